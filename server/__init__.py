@@ -1,0 +1,1 @@
+"""The control-centre server: ingest, pairing, database, processing, alerts, REST API."""

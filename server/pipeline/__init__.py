@@ -1,0 +1,1 @@
+"""Photogrammetric stages: pure functions over arrays and small frozen dataclasses."""

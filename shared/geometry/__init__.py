@@ -1,0 +1,1 @@
+"""Camera geometry both the digital twin and the pipeline use (needs numpy; import the submodules)."""

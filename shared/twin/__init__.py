@@ -1,0 +1,1 @@
+"""The digital twin: synthetic two-camera stations over a moving slope, with exact truth."""

@@ -1,0 +1,179 @@
+"""The capture sidecar: the JSON document that travels beside every picture (format_version 1)."""
+
+from __future__ import annotations
+
+import json
+import re
+from datetime import UTC, datetime
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator, model_validator
+
+from shared.errors import FormatError
+
+SIDECAR_FORMAT_VERSION = 1
+SIDECAR_SUFFIX = ".json"
+
+ID_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
+FILE_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+CAPTURE_ID_PATTERN = r"^\d{8}T\d{9}Z-[a-z0-9][a-z0-9_-]{0,31}-[a-z0-9][a-z0-9_-]{0,31}-\d{4}$"
+
+Identifier = Annotated[str, Field(pattern=ID_PATTERN, description="lower-case letters, digits, _ and -")]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+
+class ClockState(_Strict):
+    """How far the station clock was from true time when the picture was taken."""
+
+    offset_s: float = Field(allow_inf_nan=False, ge=-86400.0, le=86400.0,
+                            description="station clock minus reference clock, seconds")
+    synced: bool = Field(description="true when the last SNTP check succeeded within its tolerance")
+    source: str | None = Field(default=None, max_length=255, description="SNTP server asked, if any")
+
+
+class Exposure(_Strict):
+    """Camera exposure settings as recorded by the camera."""
+
+    iso: int = Field(gt=0, le=409600)
+    aperture_f: float = Field(gt=0.0, le=128.0, allow_inf_nan=False, description="f-number")
+    shutter_s: float = Field(gt=0.0, le=3600.0, allow_inf_nan=False, description="exposure time, seconds")
+    focal_length_mm: float = Field(gt=0.0, le=2000.0, allow_inf_nan=False)
+
+
+class ImageFile(_Strict):
+    """The picture file this sidecar describes."""
+
+    file_name: str = Field(pattern=FILE_NAME_PATTERN, description="bare file name, no folders")
+    byte_size: int = Field(gt=0, le=2**34)
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="lower-case hex SHA-256 of the file bytes")
+    width_px: int = Field(gt=0, le=100_000)
+    height_px: int = Field(gt=0, le=100_000)
+    media_type: str = Field(default="image/jpeg", pattern=r"^image/(jpeg|tiff|png|x-canon-cr2|x-nikon-nef)$")
+
+
+class SensorReadings(_Strict):
+    """Box sensors read just before the capture; None when a sensor gave no valid reading."""
+
+    battery_v: float | None = Field(default=None, ge=0.0, le=100.0, allow_inf_nan=False)
+    box_temperature_c: float | None = Field(default=None, ge=-80.0, le=100.0, allow_inf_nan=False)
+    camera_temperature_c: float | None = Field(default=None, ge=-80.0, le=100.0, allow_inf_nan=False)
+    humidity_pct: float | None = Field(default=None, ge=0.0, le=100.0, allow_inf_nan=False)
+
+
+class CaptureSidecar(_Strict):
+    """Everything the server needs to trust, file and pair one picture."""
+
+    format_version: int = Field(default=SIDECAR_FORMAT_VERSION, ge=1)
+    station_id: Identifier
+    camera_id: Identifier
+    capture_id: str = Field(pattern=CAPTURE_ID_PATTERN, description="sortable: UTC time, station, camera, seq")
+    captured_at_utc: datetime = Field(description="UTC time of the exposure, ISO 8601 with milliseconds")
+    monotonic_s: float = Field(ge=0.0, allow_inf_nan=False, description="station monotonic clock at exposure")
+    clock: ClockState
+    exposure: Exposure
+    image: ImageFile
+    sensors: SensorReadings
+    software_version: str = Field(min_length=1, max_length=64)
+
+    @field_validator("captured_at_utc", mode="before")
+    @classmethod
+    def _parse_time(cls, value: Any) -> datetime:
+        if isinstance(value, str):
+            if not re.fullmatch(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d{1,6})?(Z|[+-]\d{2}:\d{2})", value):
+                raise ValueError("expected ISO 8601 with a zone, e.g. 2026-05-01T12:00:00.000Z")
+            value = datetime.fromisoformat(value.replace("Z", "+00:00"))
+        if not isinstance(value, datetime):
+            raise ValueError("expected an ISO 8601 time string")
+        if value.tzinfo is None or value.utcoffset() is None:
+            raise ValueError("naive time: a zone is required (UTC, ending in Z)")
+        if value.utcoffset() != UTC.utcoffset(None):
+            raise ValueError("time must be in UTC (offset +00:00 or Z)")
+        return value.astimezone(UTC).replace(microsecond=(value.microsecond // 1000) * 1000)
+
+    @field_serializer("captured_at_utc")
+    def _write_time(self, value: datetime) -> str:
+        return format_utc(value)
+
+    @model_validator(mode="after")
+    def _check_capture_id(self) -> CaptureSidecar:
+        """The capture id must carry the capture time, station and camera."""
+        expected_prefix = f"{compact_utc(self.captured_at_utc)}-{self.station_id}-{self.camera_id}-"
+        if not self.capture_id.startswith(expected_prefix):
+            raise ValueError(
+                f"capture_id '{self.capture_id}' must start with '{expected_prefix}' "
+                "(capture time, station id, camera id)"
+            )
+        return self
+
+
+def format_utc(value: datetime) -> str:
+    """Format an aware time as ISO 8601 UTC with milliseconds and a Z."""
+    if value.tzinfo is None:
+        raise ValueError("naive time: a zone is required")
+    utc = value.astimezone(UTC)
+    return utc.strftime("%Y-%m-%dT%H:%M:%S.") + f"{utc.microsecond // 1000:03d}Z"
+
+
+def compact_utc(value: datetime) -> str:
+    """The time part of a capture id: YYYYMMDDTHHMMSSmmmZ (sorts as text in time order)."""
+    utc = value.astimezone(UTC)
+    return utc.strftime("%Y%m%dT%H%M%S") + f"{utc.microsecond // 1000:03d}Z"
+
+
+def make_capture_id(station_id: str, camera_id: str, captured_at_utc: datetime, sequence: int) -> str:
+    """Build the unique, sortable capture id for one exposure."""
+    if not 0 <= sequence <= 9999:
+        raise ValueError(f"sequence {sequence} outside 0..9999")
+    return f"{compact_utc(captured_at_utc)}-{station_id}-{camera_id}-{sequence:04d}"
+
+
+def sidecar_name(image_file_name: str) -> str:
+    """The sidecar's file name for a picture: the picture's name plus .json."""
+    return image_file_name + SIDECAR_SUFFIX
+
+
+def dump_sidecar(sidecar: CaptureSidecar) -> str:
+    """Serialise a sidecar to its canonical JSON text (sorted keys, UTF-8, newline at the end)."""
+    return json.dumps(sidecar.model_dump(mode="json"), sort_keys=True, indent=2) + "\n"
+
+
+def load_sidecar(text: str | bytes, source: str = "sidecar") -> CaptureSidecar:
+    """Parse and validate a sidecar; raise FormatError naming the field when it is refused."""
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise FormatError(source, "<document>", f"not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise FormatError(source, "<document>", "expected a JSON object")
+    version = data.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise FormatError(source, "format_version", f"expected an integer, got {version!r}")
+    if version > SIDECAR_FORMAT_VERSION:
+        raise FormatError(
+            source, "format_version",
+            f"version {version} is newer than this reader ({SIDECAR_FORMAT_VERSION}): upgrade slopewatch",
+        )
+    try:
+        return CaptureSidecar.model_validate(data)
+    except ValidationError as exc:
+        raise validation_to_format_error(source, exc) from None
+
+
+def validation_to_format_error(source: str, exc: ValidationError) -> FormatError:
+    """Turn pydantic's error into one FormatError that names the first bad field."""
+    first = exc.errors()[0]
+    field = ".".join(str(part) for part in first["loc"]) or "<document>"
+    kind = first["type"]
+    if kind == "extra_forbidden":
+        problem = "unknown field"
+    elif kind == "missing":
+        problem = "missing"
+    else:
+        problem = f"{first['msg']} (got {first.get('input')!r})"
+    more = len(exc.errors()) - 1
+    if more:
+        problem += f" (and {more} more problem{'s' if more > 1 else ''})"
+    return FormatError(source, field, problem)

@@ -1,0 +1,1 @@
+"""The camera-box daemon and its operator CLI (no numpy, OpenCV or scipy here)."""

@@ -1,0 +1,12 @@
+"""`slopewatch station`: commands in station/commands/, one module each."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from shared.clitools import run_commands
+
+
+def main(argv: Sequence[str], prog: str = "slopewatch station") -> int:
+    """Run one station command."""
+    return run_commands("station.commands", __doc__ or "", argv, prog)
