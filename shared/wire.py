@@ -7,7 +7,15 @@ import re
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_serializer,
+    field_validator,
+)
 
 from shared.errors import FormatError
 
@@ -69,8 +77,8 @@ class CaptureSidecar(_Strict):
     format_version: int = Field(default=SIDECAR_FORMAT_VERSION, ge=1)
     station_id: Identifier
     camera_id: Identifier
-    capture_id: str = Field(pattern=CAPTURE_ID_PATTERN, description="sortable: UTC time, station, camera, seq")
     captured_at_utc: datetime = Field(description="UTC time of the exposure, ISO 8601 with milliseconds")
+    capture_id: str = Field(pattern=CAPTURE_ID_PATTERN, description="sortable: UTC time, station, camera, seq")
     monotonic_s: float = Field(ge=0.0, allow_inf_nan=False, description="station monotonic clock at exposure")
     clock: ClockState
     exposure: Exposure
@@ -97,16 +105,17 @@ class CaptureSidecar(_Strict):
     def _write_time(self, value: datetime) -> str:
         return format_utc(value)
 
-    @model_validator(mode="after")
-    def _check_capture_id(self) -> CaptureSidecar:
+    @field_validator("capture_id")
+    @classmethod
+    def _check_capture_id(cls, value: str, info: ValidationInfo) -> str:
         """The capture id must carry the capture time, station and camera."""
-        expected_prefix = f"{compact_utc(self.captured_at_utc)}-{self.station_id}-{self.camera_id}-"
-        if not self.capture_id.startswith(expected_prefix):
-            raise ValueError(
-                f"capture_id '{self.capture_id}' must start with '{expected_prefix}' "
-                "(capture time, station id, camera id)"
-            )
-        return self
+        when, station, camera = (info.data.get(k) for k in ("captured_at_utc", "station_id", "camera_id"))
+        if when is None or station is None or camera is None:
+            return value
+        expected_prefix = f"{compact_utc(when)}-{station}-{camera}-"
+        if not value.startswith(expected_prefix):
+            raise ValueError(f"must start with '{expected_prefix}' (capture time, station id, camera id)")
+        return value
 
 
 def format_utc(value: datetime) -> str:

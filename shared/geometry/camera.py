@@ -121,7 +121,7 @@ class Camera:
     def rays(self, uv: Array) -> Array:
         """Unit ray directions in world coordinates for pixels (N, 2) of the distorted image."""
         xy = self.model.pixels_to_normalised(uv)
-        d = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        d = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
         d /= np.linalg.norm(d, axis=-1, keepdims=True)
         return d @ self.pose.r_wc
 
