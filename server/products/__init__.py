@@ -1,0 +1,1 @@
+"""Product writers: GeoTIFF, PNG maps, vectors, series files."""
