@@ -1,0 +1,86 @@
+"""Where ingest puts things: the content-addressed archive, quarantine folders and receipts."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from datetime import datetime
+from pathlib import Path
+
+from shared.fsutil import atomic_write_bytes, fsync_dir
+from shared.wire import CAPTURE_ID_PATTERN, compact_utc, format_utc
+
+RECEIPT_FORMAT_VERSION = 1
+QUARANTINE_FORMAT_VERSION = 1
+RECEIPT_DIR = "receipts"
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]")
+
+
+def archive_path(archive_dir: Path, sha256: str, media_type: str) -> Path:
+    """Content address of a picture: archive/ab/cd/<sha256>.<ext>."""
+    ext = {"image/jpeg": "jpg", "image/png": "png"}.get(media_type, "bin")
+    return archive_dir / sha256[:2] / sha256[2:4] / f"{sha256}.{ext}"
+
+
+def archive_file(source: Path, target: Path) -> None:
+    """Copy a picture into the archive (temp, fsync, rename); a present target is left as it is."""
+    if target.exists():
+        return
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+    with open(source, "rb") as src, open(tmp, "wb") as dst:
+        shutil.copyfileobj(src, dst, 1 << 20)
+        dst.flush()
+        os.fsync(dst.fileno())
+    os.replace(tmp, target)
+    fsync_dir(target.parent)
+
+
+def write_receipt(inbox: Path, capture_id: str, sha256: str, received_at: datetime, status: str,
+                  reason: str | None) -> Path:
+    """Write receipts/<capture_id>.json atomically into a station's inbox (format_version 1)."""
+    if not re.fullmatch(CAPTURE_ID_PATTERN, capture_id):
+        raise ValueError(f"refusing a receipt for an odd capture id {capture_id!r}")
+    folder = inbox / RECEIPT_DIR
+    folder.mkdir(exist_ok=True)
+    doc = {"format_version": RECEIPT_FORMAT_VERSION, "capture_id": capture_id, "sha256": sha256,
+           "received_at_utc": format_utc(received_at), "status": status, "reason": reason}
+    path = folder / f"{capture_id}.json"
+    atomic_write_bytes(path, (json.dumps(doc, sort_keys=True) + "\n").encode())
+    return path
+
+
+def safe_component(name: str) -> str:
+    """A file-name-safe rendering of a name a client sent (for quarantine folders only)."""
+    cleaned = _SAFE_NAME.sub("_", name).lstrip(".")[:80]
+    return cleaned or "unnamed"
+
+
+def quarantine_files(quarantine_dir: Path, station_dir_name: str, files: list[Path], code: str, reason: str,
+                     at: datetime, extra: dict[str, object] | None = None) -> Path:
+    """Move refused files (never delete) into quarantine/<station>/<time>-<code>-<n>/ with reason.json."""
+    base = quarantine_dir / safe_component(station_dir_name)
+    base.mkdir(parents=True, exist_ok=True)
+    stem = f"{compact_utc(at)}-{code}"
+    n = 0
+    while True:
+        folder = base / f"{stem}-{n:03d}"
+        try:
+            folder.mkdir()
+            break
+        except FileExistsError:
+            n += 1
+    moves = [(path, folder / f"{i:02d}-{safe_component(path.name)}") for i, path in enumerate(files)]
+    doc = {"format_version": QUARANTINE_FORMAT_VERSION, "code": code, "reason": reason,
+           "station_folder": station_dir_name, "at_utc": format_utc(at),
+           "files": [{"original_name": src.name, "stored_as": dst.name} for src, dst in moves], **(extra or {})}
+    atomic_write_bytes(folder / "reason.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
+    for src, dst in moves:
+        os.rename(src, dst)
+    fsync_dir(folder)
+    fsync_dir(base)
+    if files:
+        fsync_dir(files[0].parent)
+    return folder

@@ -1,0 +1,310 @@
+"""The inbox watcher: one pass over every station folder, taking only complete uploads.
+
+A capture is complete when its picture has its final name and its sidecar `IMAGE.json` is present (the
+station renames the picture first, then the sidecar). Order of effects, chosen so that kill -9 at any
+point loses and doubles nothing: archive copy (idempotent) -> database row (unique per station and capture
+id) -> receipt -> inbox files removed. A rerun finds the row and acknowledges the capture as a duplicate.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import stat
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from server.context import ServerContext, now_utc
+from server.db.models import Capture, Quarantined, Station, Telemetry
+from server.db.session import transaction
+from server.ingest.imagecheck import ImageRefused, read_header
+from server.ingest.store import RECEIPT_DIR, archive_file, archive_path, quarantine_files, write_receipt
+from shared.errors import FormatError
+from shared.fsutil import fsync_dir, sha256_file
+from shared.log import get_logger
+from shared.wire import CAPTURE_ID_PATTERN, FILE_NAME_PATTERN, SIDECAR_SUFFIX, CaptureSidecar, load_sidecar
+
+log = get_logger("server.ingest")
+_NAME = re.compile(FILE_NAME_PATTERN)
+_CAPTURE_ID = re.compile(CAPTURE_ID_PATTERN)
+
+
+@dataclass
+class IngestReport:
+    """What one pass did."""
+
+    stored: list[str] = field(default_factory=list)
+    duplicates: list[str] = field(default_factory=list)
+    quarantined: list[dict[str, str]] = field(default_factory=list)
+    waiting: int = 0
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready summary."""
+        return {"stored": self.stored, "duplicates": self.duplicates, "quarantined": self.quarantined,
+                "waiting": self.waiting}
+
+
+class Refused(Exception):
+    """An input is refused: code for machines, reason for people, capture id and hash when known."""
+
+    def __init__(self, code: str, reason: str, capture_id: str | None = None, sha256: str | None = None) -> None:
+        super().__init__(reason)
+        self.code, self.reason, self.capture_id, self.sha256 = code, reason, capture_id, sha256
+
+
+class InboxWatcher:
+    """Scan the inbox folders and ingest what is complete."""
+
+    def __init__(self, ctx: ServerContext) -> None:
+        self.ctx = ctx
+        self.cfg = ctx.config.ingest
+
+    def run_once(self, now: datetime | None = None) -> IngestReport:
+        """One pass over every station folder."""
+        report = IngestReport()
+        inbox = self.ctx.paths.inbox
+        if not inbox.is_dir():
+            return report
+        for name in sorted(os.listdir(inbox)):
+            path = inbox / name
+            st = os.lstat(path)
+            if not stat.S_ISDIR(st.st_mode):
+                self._quarantine(report, "_inbox_root", [path], "stray_file",
+                                 f"{name!r} is not a station folder", None, None, now)
+                continue
+            self._scan_station(name, path, report, now)
+        return report
+
+    # -- one station -------------------------------------------------------------------------------------
+
+    def _scan_station(self, station: str, folder: Path, report: IngestReport, at: datetime | None) -> None:
+        now = at or now_utc()
+        files: dict[str, os.stat_result] = {}
+        for name in sorted(os.listdir(folder)):
+            path = folder / name
+            st = os.lstat(path)
+            if name == RECEIPT_DIR and stat.S_ISDIR(st.st_mode):
+                continue
+            if not stat.S_ISREG(st.st_mode):
+                self._quarantine(report, station, [path], "not_regular",
+                                 f"{name!r} is not a regular file (symlink, folder or device)", None, None, at)
+                continue
+            if name.endswith(".part"):
+                if now.timestamp() - st.st_mtime > self.cfg.stale_part_s:
+                    self._quarantine(report, station, [path], "abandoned_part",
+                                     f"partial upload {name!r} untouched for over {self.cfg.stale_part_s:.0f} s",
+                                     None, None, at)
+                else:
+                    report.waiting += 1
+                continue
+            if not _NAME.fullmatch(name):
+                self._quarantine(report, station, [path], "odd_name",
+                                 f"file name {name!r} is not allowed (letters, digits, . _ - only)", None, None, at)
+                continue
+            files[name] = st
+        taken: set[str] = set()
+        for name in sorted(files):
+            image = name[: -len(SIDECAR_SUFFIX)] if name.endswith(SIDECAR_SUFFIX) else None
+            if image is None or name in taken:
+                continue
+            if image + SIDECAR_SUFFIX != name or (image not in files and image.endswith(SIDECAR_SUFFIX)):
+                continue
+            if image not in files:
+                if self._settle_orphan_sidecar(station, folder / name, report, at):
+                    taken.add(name)
+                elif now.timestamp() - files[name].st_mtime > self.cfg.stale_part_s:
+                    self._quarantine(report, station, [folder / name], "sidecar_alone",
+                                     f"sidecar {name!r} without its picture", None, None, at)
+                    taken.add(name)
+                else:
+                    report.waiting += 1
+                continue
+            taken.update({image, name})
+            self._take_pair(station, folder, image, name, report, at)
+        for name, st in files.items():
+            if name in taken:
+                continue
+            if now.timestamp() - st.st_mtime > self.cfg.stale_part_s:
+                self._quarantine(report, station, [folder / name], "no_sidecar",
+                                 f"picture {name!r} without a sidecar", None, None, at)
+            else:
+                report.waiting += 1
+
+    def _take_pair(self, station: str, folder: Path, image: str, sidecar_name: str, report: IngestReport,
+                   at: datetime | None) -> None:
+        paths = [folder / image, folder / sidecar_name]
+        try:
+            sidecar, sha = self._check(station, folder, image, sidecar_name)
+            status = self._record(station, paths[0], sidecar, sha, at)
+        except Refused as exc:
+            self._quarantine(report, station, paths, exc.code, exc.reason, exc.capture_id, exc.sha256, at)
+            return
+        write_receipt(folder, sidecar.capture_id, sha, at or now_utc(), status, None)
+        for path in paths:
+            path.unlink()
+        fsync_dir(folder)
+        (report.stored if status == "stored" else report.duplicates).append(sidecar.capture_id)
+        log.info("ingested", station=station, capture_id=sidecar.capture_id, status=status)
+
+    def _check(self, station: str, folder: Path, image: str, sidecar_name: str) -> tuple[CaptureSidecar, str]:
+        """Every refusal rule, cheapest first; returns the sidecar and the verified sha256."""
+        cfg = self.cfg
+        side_path, image_path = folder / sidecar_name, folder / image
+        side_size = os.lstat(side_path).st_size
+        if side_size > cfg.max_sidecar_bytes:
+            raise Refused("sidecar_too_large", f"sidecar is {side_size} bytes, over {cfg.max_sidecar_bytes}")
+        raw = side_path.read_bytes()
+        capture_id = _capture_id_of(raw)
+        if station not in self.ctx.stations:
+            raise Refused("unknown_station", f"inbox folder {station!r} is not a station of site "
+                          f"{self.ctx.site.site_id!r} (known: {sorted(self.ctx.stations)})")
+        try:
+            sidecar = load_sidecar(raw, source=sidecar_name)
+        except FormatError as exc:
+            code = "newer_sidecar" if exc.field == "format_version" and "newer" in exc.problem else "bad_sidecar"
+            raise Refused(code, str(exc), capture_id) from None
+        cid = sidecar.capture_id
+        if sidecar.station_id != station:
+            raise Refused("wrong_station", f"sidecar names station {sidecar.station_id!r} but arrived in the "
+                          f"inbox of {station!r}", cid)
+        camera = self.ctx.stations[station][1]
+        if sidecar.camera_id != camera.camera_id:
+            raise Refused("unknown_camera", f"camera {sidecar.camera_id!r} is not station {station!r}'s "
+                          f"camera ({camera.camera_id!r})", cid)
+        if sidecar.image.file_name != image:
+            raise Refused("name_mismatch", f"sidecar describes {sidecar.image.file_name!r} but sits beside "
+                          f"{image!r}", cid)
+        size = os.lstat(image_path).st_size
+        if size > cfg.max_image_bytes:
+            raise Refused("too_large", f"picture is {size} bytes, over the cap of {cfg.max_image_bytes}", cid)
+        if size != sidecar.image.byte_size:
+            raise Refused("size_mismatch", f"picture is {size} bytes, sidecar says {sidecar.image.byte_size} "
+                          "(truncated or padded upload)", cid)
+        try:
+            header = read_header(image_path, sidecar.image.media_type)
+        except ImageRefused as exc:
+            raise Refused("bad_image", str(exc), cid) from None
+        if (header.width_px, header.height_px) != (camera.width_px, camera.height_px):
+            raise Refused("wrong_dimensions", f"picture header says {header.width_px}x{header.height_px} px, "
+                          f"camera {self.ctx.stations[station][0]!r} is {camera.width_px}x{camera.height_px} px",
+                          cid)
+        if (sidecar.image.width_px, sidecar.image.height_px) != (header.width_px, header.height_px):
+            raise Refused("wrong_dimensions", f"sidecar says {sidecar.image.width_px}x{sidecar.image.height_px}"
+                          f" px, picture header says {header.width_px}x{header.height_px} px", cid)
+        sha = sha256_file(image_path)
+        if sha != sidecar.image.sha256:
+            raise Refused("hash_mismatch", f"sha256 of the picture is {sha}, sidecar says {sidecar.image.sha256}",
+                          cid, sha)
+        if cfg.require_clock_synced and not sidecar.clock.synced:
+            raise Refused("clock_not_synced", "station clock was not synced when the picture was taken", cid, sha)
+        if abs(sidecar.clock.offset_s) > cfg.clock_tolerance_s:
+            raise Refused("clock_offset", f"station clock offset {sidecar.clock.offset_s:+.3f} s exceeds the "
+                          f"tolerance of {cfg.clock_tolerance_s} s", cid, sha)
+        return sidecar, sha
+
+    def _record(self, station: str, image_path: Path, sidecar: CaptureSidecar, sha: str,
+                at: datetime | None) -> str:
+        """Archive and insert; 'stored' or 'duplicate'; Refused when the id is taken by other bytes."""
+        received = at or now_utc()
+        existing = self._existing(station, sidecar.capture_id)
+        if existing is not None:
+            return self._duplicate_or_refuse(existing, sidecar, sha)
+        target = archive_path(self.ctx.paths.archive, sha, sidecar.image.media_type)
+        archive_file(image_path, target)
+        camera_key = self.ctx.stations[station][0]
+        try:
+            with transaction(self.ctx.sessions) as session:
+                session.add(Capture(
+                    station_id=station, camera_id=sidecar.camera_id, camera_key=camera_key,
+                    capture_id=sidecar.capture_id, sha256=sha, captured_at_utc=sidecar.captured_at_utc,
+                    received_at_utc=received, archive_path=self.ctx.paths.relative(target),
+                    byte_size=sidecar.image.byte_size, width_px=sidecar.image.width_px,
+                    height_px=sidecar.image.height_px, clock_offset_s=sidecar.clock.offset_s,
+                    sidecar=sidecar.model_dump(mode="json")))
+                s = sidecar.sensors
+                session.add(Telemetry(
+                    station_id=station, t_utc=sidecar.captured_at_utc, source="sidecar", battery_v=s.battery_v,
+                    box_temperature_c=s.box_temperature_c, camera_temperature_c=s.camera_temperature_c,
+                    humidity_pct=s.humidity_pct, clock_offset_s=sidecar.clock.offset_s))
+                row = session.get(Station, station)
+                if row is not None and (row.last_capture_at is None
+                                        or row.last_capture_at < sidecar.captured_at_utc):
+                    row.last_capture_at = sidecar.captured_at_utc
+        except IntegrityError:
+            existing = self._existing(station, sidecar.capture_id)
+            if existing is None:
+                raise
+            return self._duplicate_or_refuse(existing, sidecar, sha)
+        return "stored"
+
+    def _existing(self, station: str, capture_id: str) -> str | None:
+        with self.ctx.sessions() as session:
+            return session.scalar(select(Capture.sha256).where(
+                Capture.station_id == station, Capture.capture_id == capture_id))
+
+    @staticmethod
+    def _duplicate_or_refuse(existing_sha: str, sidecar: CaptureSidecar, sha: str) -> str:
+        if existing_sha == sha:
+            return "duplicate"
+        raise Refused("duplicate_id", f"capture id {sidecar.capture_id} was already stored with sha256 "
+                      f"{existing_sha}; this upload has {sha}", sidecar.capture_id, sha)
+
+    def _settle_orphan_sidecar(self, station: str, path: Path, report: IngestReport, at: datetime | None) -> bool:
+        """A sidecar whose picture is gone because a pass died after removing it: finish that pass."""
+        try:
+            sidecar = load_sidecar(path.read_bytes(), source=path.name)
+        except (FormatError, OSError):
+            return False
+        existing = self._existing(station, sidecar.capture_id)
+        if existing is None or existing != sidecar.image.sha256:
+            return False
+        write_receipt(path.parent, sidecar.capture_id, existing, at or now_utc(), "duplicate", None)
+        path.unlink()
+        fsync_dir(path.parent)
+        report.duplicates.append(sidecar.capture_id)
+        return True
+
+    def _quarantine(self, report: IngestReport, station: str, paths: list[Path], code: str, reason: str,
+                    capture_id: str | None, sha: str | None, at: datetime | None) -> None:
+        when = at or now_utc()
+        present = [p for p in paths if os.path.lexists(p)]
+        folder = quarantine_files(self.ctx.paths.quarantine, station, present, code, reason, when,
+                                  {"capture_id": capture_id, "sha256": sha})
+        with transaction(self.ctx.sessions) as session:
+            session.add(Quarantined(station_id=station[:64], file_name=", ".join(p.name for p in present)[:1000],
+                                    reason=reason, code=code, path=self.ctx.paths.relative(folder), at_utc=when))
+        station_dir = self.ctx.paths.inbox / station
+        if capture_id and station in self.ctx.stations and station_dir.is_dir():
+            receipt_sha = sha or _sidecar_sha(folder) or "0" * 64
+            write_receipt(station_dir, capture_id, receipt_sha, when, "quarantined", f"{code}: {reason}")
+        report.quarantined.append({"files": ", ".join(p.name for p in present), "code": code, "reason": reason})
+        log.warning("quarantined", station=station, code=code, reason=reason)
+
+
+def _capture_id_of(raw: bytes) -> str | None:
+    """The capture id of a sidecar we may refuse, when it is well formed (for the receipt)."""
+    try:
+        doc = json.loads(raw)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    cid = doc.get("capture_id") if isinstance(doc, dict) else None
+    return cid if isinstance(cid, str) and _CAPTURE_ID.fullmatch(cid) else None
+
+
+def _sidecar_sha(folder: Path) -> str | None:
+    """The sha256 a quarantined sidecar claimed, for a receipt when the picture was never hashed."""
+    for path in folder.iterdir():
+        if path.name.endswith(".json") and path.name != "reason.json":
+            try:
+                doc = json.loads(path.read_bytes())
+                value = doc["image"]["sha256"]
+            except (ValueError, KeyError, TypeError, OSError):
+                continue
+            if isinstance(value, str) and re.fullmatch(r"[0-9a-f]{64}", value):
+                return value
+    return None
