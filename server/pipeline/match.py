@@ -1,0 +1,340 @@
+"""Dense matching of a rectified pair: SGBM in tiles, sub-pixel refinement, filters, confidence, infill.
+
+Convention (Middlebury): a left-image disparity d means left pixel (x, y) matches right pixel (x - d, y).
+Invalid disparities are NaN inside the pipeline (the PFM writer turns them into +inf).
+
+Steps for one pair (seed 002 sect. 4 step 4-5, DESIGN.md pipeline step 4):
+1. OpenCV SGBM per tile, each tile with its own disparity range: the full range, or the band
+   predicted from a reference surface (predicted disparity +- margin) so that a narrow band costs little.
+   Tiles overlap so SGM's path costs see context; memory stays bounded at 21 MP.
+2. The same on the horizontally flipped pair gives the right-image disparity; the left-right check keeps
+   pixels whose two disparities agree within lr_tolerance_px.
+3. The disparity-discontinuity filter (seed 002 sect. 4 step 5): a point is compared with its neighbours on
+   the grid; if most of them differ by more than a threshold (a sudden jump in depth), it is discarded.
+4. Least-squares sub-pixel refinement (subpixel.py) and a per-pixel precision sigma_px.
+5. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
+   (occluded pixels belong to the farther surface, i.e. the smaller disparity), then a median.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from server.pipeline.subpixel import SubpixelParams, refine_disparity
+
+F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
+BoolA = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Settings of the dense matcher (pixels of the rectified images)."""
+
+    block_size_px: int = 3
+    p1_factor: int = 8
+    p2_factor: int = 32
+    uniqueness_pct: int = 10
+    speckle_window_px: int = 100
+    speckle_range_px: int = 2
+    mode: str = "3way"  # "3way" (bounded memory), "hh" (8 paths, full image), "sgbm" (5 paths)
+    tile_px: int = 768
+    tile_overlap_px: int = 48
+    lr_tolerance_px: float = 1.0
+    discontinuity_step_px: int = 2
+    discontinuity_threshold_px: float = 2.0
+    discontinuity_min_agree: float = 0.5
+    subpixel: SubpixelParams = field(default_factory=SubpixelParams)
+    refine: bool = True
+    fill_holes: bool = False
+    max_sigma_px: float = 1.0
+
+
+@dataclass(frozen=True)
+class MatchQC:
+    """Quality numbers of one matching run (fractions of the left image's pixels)."""
+
+    pixels: int
+    raw_valid_fraction: float
+    lr_rejected_fraction: float
+    discontinuity_rejected_fraction: float
+    band_rejected_fraction: float
+    measured_fraction: float
+    filled_fraction: float
+    median_sigma_px: float
+    tiles: int
+    disparity_evaluations: int
+
+    def as_dict(self) -> dict[str, float | int]:
+        """JSON-ready numbers."""
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)  # type: ignore[misc]
+                for k, v in self.__dict__.items()}
+
+
+@dataclass(frozen=True)
+class Disparity:
+    """A left-image disparity map with its precision and confidence."""
+
+    disparity_px: F32  # NaN = invalid; filled pixels are finite but measured is False
+    sigma_px: F32  # a-posteriori matching precision (NaN where not measured)
+    confidence: F32  # 0..1; 0 where not measured
+    measured: BoolA
+    qc: MatchQC
+
+
+_MODES = {"3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh": cv2.STEREO_SGBM_MODE_HH,
+          "sgbm": cv2.STEREO_SGBM_MODE_SGBM}
+
+
+def _sgbm(left: U8, right: U8, d_min: int, n_disp: int, p: MatchParams) -> F32:
+    """SGBM on one (padded) window; NaN where SGBM gives no disparity."""
+    cn = 1 if left.ndim == 2 else left.shape[2]
+    bs = p.block_size_px
+    matcher = cv2.StereoSGBM.create(
+        minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+        P1=p.p1_factor * cn * bs * bs, P2=p.p2_factor * cn * bs * bs, disp12MaxDiff=-1,
+        uniquenessRatio=p.uniqueness_pct, speckleWindowSize=p.speckle_window_px,
+        speckleRange=p.speckle_range_px, mode=_MODES[p.mode],
+    )
+    raw = np.asarray(matcher.compute(left, right), np.int16)
+    out = raw.astype(np.float32) / 16.0
+    out[raw <= (d_min - 1) * 16] = np.nan
+    return out
+
+
+def _pad_cols(img: U8, x0: int, x1: int) -> U8:
+    """Columns x0..x1 of img (may lie outside), replicating the border."""
+    w = img.shape[1]
+    lo, hi = max(x0, 0), min(x1, w)
+    core = img[:, lo:hi]
+    return np.asarray(cv2.copyMakeBorder(core, 0, 0, lo - x0, x1 - hi, cv2.BORDER_REPLICATE), np.uint8)
+
+
+def _tile_disparity(left: U8, right: U8, y0: int, y1: int, x0: int, x1: int,
+                    d_lo: int, d_hi: int, p: MatchParams) -> F32:
+    """SGBM disparity of left[y0:y1, x0:x1] searching d in [d_lo, d_hi]."""
+    n_disp = max(16, math.ceil((d_hi - d_lo + 1) / 16.0) * 16)
+    d_max = d_lo + n_disp - 1
+    pad_l = max(d_max, 0) + p.block_size_px
+    pad_r = max(-d_lo, 0) + p.block_size_px
+    lw = _pad_cols(left[y0:y1], x0 - pad_l, x1 + pad_r)
+    rw = _pad_cols(right[y0:y1], x0 - pad_l, x1 + pad_r)
+    d = _sgbm(lw, rw, d_lo, n_disp, p)
+    return d[:, pad_l:pad_l + (x1 - x0)]
+
+
+def _tiles(size: int, tile: int) -> list[tuple[int, int]]:
+    n = max(1, math.ceil(size / tile))
+    edges = [round(i * size / n) for i in range(n + 1)]
+    return list(itertools.pairwise(edges))
+
+
+def sgbm_tiled(left: U8, right: U8, band_lo: F32, band_hi: F32, p: MatchParams) -> tuple[F32, int, int]:
+    """Left-image SGBM disparity in tiles; each tile searches the union of its pixels' bands.
+
+    Returns (disparity with NaN holes and pixels outside their band removed, tiles, disparity evaluations).
+    """
+    h, w = left.shape[:2]
+    out = np.full((h, w), np.nan, np.float32)
+    ov = p.tile_overlap_px
+    n_tiles = 0
+    evaluations = 0
+    for ty0, ty1 in _tiles(h, p.tile_px):
+        for tx0, tx1 in _tiles(w, p.tile_px):
+            lo = band_lo[ty0:ty1, tx0:tx1]
+            hi = band_hi[ty0:ty1, tx0:tx1]
+            finite = np.isfinite(lo) & np.isfinite(hi)
+            if not finite.any():
+                continue
+            d_lo = math.floor(float(lo[finite].min()))
+            d_hi = math.ceil(float(hi[finite].max()))
+            y0, y1 = max(ty0 - ov, 0), min(ty1 + ov, h)
+            x0, x1 = max(tx0 - ov, 0), min(tx1 + ov, w)
+            d = _tile_disparity(left, right, y0, y1, x0, x1, d_lo, d_hi, p)
+            out[ty0:ty1, tx0:tx1] = d[ty0 - y0:ty1 - y0, tx0 - x0:tx1 - x0]
+            n_tiles += 1
+            evaluations += (y1 - y0) * (x1 - x0) * max(16, math.ceil((d_hi - d_lo + 1) / 16) * 16)
+    return out, n_tiles, evaluations
+
+
+def right_band(band_lo: F32, band_hi: F32) -> tuple[F32, F32]:
+    """The disparity band of right-image pixels from the left-image band (forward-warped, widened)."""
+    finite = np.isfinite(band_lo) & np.isfinite(band_hi)
+    if finite.all():
+        lo_v, hi_v = float(band_lo.min()), float(band_hi.max())
+        if lo_v == float(band_lo.max()) and hi_v == float(band_hi.min()):
+            return band_lo.copy(), band_hi.copy()
+    h, w = band_lo.shape
+    rows, cols = np.nonzero(finite)
+    mid = 0.5 * (band_lo[rows, cols] + band_hi[rows, cols])
+    xr = np.round(cols - mid).astype(np.int64)
+    inside = (xr >= 0) & (xr < w)
+    lo_r = np.full((h, w), 1e9, np.float32)
+    hi_r = np.full((h, w), -1e9, np.float32)
+    lo_r[rows[inside], xr[inside]] = band_lo[rows[inside], cols[inside]]
+    hi_r[rows[inside], xr[inside]] = band_hi[rows[inside], cols[inside]]
+    # widen so that pixels the warp skipped (occlusions, depth steps) still get a band
+    k = np.ones((7, 15), np.uint8)
+    lo_s = np.asarray(cv2.erode(lo_r, k), np.float32)
+    hi_s = np.asarray(cv2.dilate(hi_r, k), np.float32)
+    lo_out = np.where(lo_s < 1e8, lo_s, np.nan).astype(np.float32)
+    hi_out = np.where(hi_s > -1e8, hi_s, np.nan).astype(np.float32)
+    return lo_out, hi_out
+
+
+def lr_check(d_left: F32, d_right: F32, tolerance_px: float) -> BoolA:
+    """Pixels of the left disparity confirmed by the right-image disparity at x - d."""
+    h, w = d_left.shape
+    xr = np.arange(w, dtype=np.float32)[None, :] - d_left
+    xi = np.round(np.nan_to_num(xr, nan=-1.0)).astype(np.int64)
+    inside = (xi >= 0) & (xi < w) & np.isfinite(d_left)
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    back = np.full((h, w), np.nan, np.float32)
+    back[inside] = d_right[rows[inside], xi[inside]]
+    with np.errstate(invalid="ignore"):
+        ok: BoolA = np.abs(d_left - back) <= tolerance_px
+    return ok
+
+
+def discontinuity_filter(d: F32, step_px: int, threshold_px: float, min_agree: float) -> BoolA:
+    """Seed 002 sect. 4 step 5: keep points that agree (|d - d_n| <= threshold) with most valid neighbours.
+
+    The neighbours are the 8 grid points at distance step_px; a point with no valid neighbour is an isolated
+    match and is discarded too.
+    """
+    h, w = d.shape
+    s = step_px
+    pad = np.pad(d, s, mode="constant", constant_values=np.nan)
+    agree = np.zeros((h, w), np.int32)
+    valid_n = np.zeros((h, w), np.int32)
+    for dy in (-s, 0, s):
+        for dx in (-s, 0, s):
+            if dy == 0 and dx == 0:
+                continue
+            nb = pad[s + dy:s + dy + h, s + dx:s + dx + w]
+            vn = np.isfinite(nb)
+            valid_n += vn
+            with np.errstate(invalid="ignore"):
+                agree += vn & (np.abs(nb - d) <= threshold_px)
+    keep: BoolA = np.isfinite(d) & (valid_n > 0) & (agree >= min_agree * np.maximum(valid_n, 1))
+    return keep
+
+
+def fill_background(d: F32) -> F32:
+    """Fill NaN runs along each row with the smaller (farther) of the disparities at the run's two ends."""
+    h, w = d.shape
+    valid = np.isfinite(d)
+    idx = np.broadcast_to(np.arange(w)[None, :], (h, w))
+    left_i = np.maximum.accumulate(np.where(valid, idx, -1), axis=1)
+    right_i = np.minimum.accumulate(np.where(valid, idx, w)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
+    lv = np.where(left_i >= 0, d[rows, np.clip(left_i, 0, w - 1)], np.inf)
+    rv = np.where(right_i < w, d[rows, np.clip(right_i, 0, w - 1)], np.inf)
+    fill = np.minimum(lv, rv)
+    out = np.where(valid, d, np.where(np.isfinite(fill), fill, np.nan)).astype(np.float32)
+    # rows without any measurement: take the column-wise neighbour rows
+    if np.isnan(out).any():
+        t = fill_background(np.ascontiguousarray(out.T)).T if np.isfinite(out).any() else out
+        out = np.where(np.isnan(out), t, out).astype(np.float32)
+    return out
+
+
+def _gray(img: U8) -> F32:
+    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    return np.asarray(g, np.float32)
+
+
+def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchParams = MatchParams(),
+               predicted_px: F32 | None = None, margin_px: float = 8.0) -> Disparity:
+    """Dense left-image disparity of a rectified pair (uint8 grey or BGR images of the same size).
+
+    Without predicted_px the search range is [d_min, d_max] everywhere. With predicted_px (a disparity
+    predicted from a reference surface, NaN where unknown) each pixel searches predicted +- margin_px,
+    clipped to [d_min, d_max]; pixels without a prediction search the whole range.
+    """
+    if left.shape != right.shape:
+        raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
+    if not d_max > d_min:
+        raise ValueError(f"disparity range [{d_min}, {d_max}] is empty")
+    h, w = left.shape[:2]
+    if predicted_px is None:
+        lo = np.full((h, w), d_min, np.float32)
+        hi = np.full((h, w), d_max, np.float32)
+    else:
+        if predicted_px.shape != (h, w):
+            raise ValueError(f"predicted disparity {predicted_px.shape} does not match the image {(h, w)}")
+        has = np.isfinite(predicted_px)
+        lo = np.where(has, np.maximum(predicted_px - margin_px, d_min), d_min).astype(np.float32)
+        hi = np.where(has, np.minimum(predicted_px + margin_px, d_max), d_max).astype(np.float32)
+    d_left, n_tiles, evals = sgbm_tiled(left, right, lo, hi, params)
+    raw_valid = np.isfinite(d_left)
+    with np.errstate(invalid="ignore"):
+        in_band = (d_left >= lo - 1.0) & (d_left <= hi + 1.0)
+    band_rejected = raw_valid & ~in_band
+    d_left[band_rejected] = np.nan
+
+    lo_r, hi_r = right_band(lo, hi)
+    d_r_flipped, n_r, evals_r = sgbm_tiled(np.ascontiguousarray(right[:, ::-1]),
+                                           np.ascontiguousarray(left[:, ::-1]),
+                                           np.ascontiguousarray(lo_r[:, ::-1]),
+                                           np.ascontiguousarray(hi_r[:, ::-1]), params)
+    d_right = np.ascontiguousarray(d_r_flipped[:, ::-1])
+    lr_ok = lr_check(d_left, d_right, params.lr_tolerance_px)
+    lr_rejected = np.isfinite(d_left) & ~lr_ok
+    d = np.where(lr_ok, d_left, np.nan).astype(np.float32)
+
+    keep = discontinuity_filter(d, params.discontinuity_step_px, params.discontinuity_threshold_px,
+                                params.discontinuity_min_agree)
+    disc_rejected = np.isfinite(d) & ~keep
+    d[~keep] = np.nan
+
+    if params.refine:
+        d, sigma = refine_disparity(_gray(left), _gray(right), d, params.subpixel)
+        too_loose = np.isfinite(d) & ~(sigma <= params.max_sigma_px)
+        sigma[too_loose] = np.nan
+    else:
+        sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
+    measured = np.isfinite(d)
+    conf = np.where(measured, 1.0 / (1.0 + (np.nan_to_num(sigma, nan=1.0) / 0.1) ** 2), 0.0).astype(np.float32)
+
+    filled_fraction = 0.0
+    if params.fill_holes and measured.any():
+        f = fill_background(d)
+        med = np.asarray(cv2.medianBlur(np.nan_to_num(f, nan=0.0).astype(np.float32), 5), np.float32)
+        d = np.where(measured, d, np.where(np.isfinite(f), med, np.nan)).astype(np.float32)
+        filled_fraction = float((np.isfinite(d) & ~measured).mean())
+    n = h * w
+    qc = MatchQC(
+        pixels=n,
+        raw_valid_fraction=float(raw_valid.mean()),
+        lr_rejected_fraction=float(lr_rejected.sum() / n),
+        discontinuity_rejected_fraction=float(disc_rejected.sum() / n),
+        band_rejected_fraction=float(band_rejected.sum() / n),
+        measured_fraction=float(measured.mean()),
+        filled_fraction=filled_fraction,
+        median_sigma_px=float(np.nanmedian(sigma)) if np.isfinite(sigma).any() else float("nan"),
+        tiles=n_tiles + n_r,
+        disparity_evaluations=evals + evals_r,
+    )
+    return Disparity(d, sigma.astype(np.float32), conf, measured, qc)
+
+
+def plain_sgbm(left: U8, right: U8, d_min: int, d_max: int, block_size_px: int = 5) -> F32:
+    """Plain full-range OpenCV SGBM with common settings, the benchmark baseline (NaN = invalid)."""
+    cn = 1 if left.ndim == 2 else left.shape[2]
+    n_disp = max(16, math.ceil((d_max - d_min + 1) / 16) * 16)
+    bs = block_size_px
+    matcher = cv2.StereoSGBM.create(minDisparity=d_min, numDisparities=n_disp, blockSize=bs,
+                                    P1=8 * cn * bs * bs, P2=32 * cn * bs * bs, disp12MaxDiff=1,
+                                    uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                    mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = np.asarray(matcher.compute(left, right), np.int16)
+    out = raw.astype(np.float32) / 16.0
+    out[raw <= (d_min - 1) * 16] = np.nan
+    return out
