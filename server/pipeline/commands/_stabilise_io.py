@@ -1,0 +1,67 @@
+"""File I/O shared by the stabilisation and calibration commands: images, masks, site cameras."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.config.loader import load_config
+from shared.config.site import CameraSection, SiteConfig
+from shared.errors import SlopewatchError
+from shared.fsutil import atomic_write_bytes
+from shared.geometry.camera import CameraModel
+
+
+def read_image(path: str | Path, what: str = "image", gray: bool = False) -> NDArray[np.uint8]:
+    """Read an 8-bit image (colour kept unless gray); a clear error for missing or corrupt files."""
+    p = Path(path)
+    if not p.is_file():
+        raise SlopewatchError(f"{what} {p}: no such file")
+    data = np.fromfile(p, dtype=np.uint8)
+    flags = cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR
+    img = cv2.imdecode(data, flags) if data.size else None
+    if img is None:
+        raise SlopewatchError(f"{what} {p}: not a readable image (corrupt or unsupported format)")
+    if img.dtype != np.uint8:
+        raise SlopewatchError(f"{what} {p}: expected 8-bit pixels, got {img.dtype}")
+    out: NDArray[np.uint8] = np.asarray(img, dtype=np.uint8)
+    return out
+
+
+def load_site_camera(site_path: str | Path, name: str) -> tuple[SiteConfig, CameraSection]:
+    """The site configuration and one of its cameras by key."""
+    site = load_config(site_path, SiteConfig)
+    if name not in site.cameras:
+        raise SlopewatchError(f"{site_path}: camera '{name}' is not one of {sorted(site.cameras)}")
+    return site, site.cameras[name]
+
+
+def camera_model_of(section: CameraSection) -> CameraModel:
+    """Interior orientation of a site.toml camera section."""
+    return CameraModel(section.width_px, section.height_px, section.fx_px, section.fy_px, section.cx_px,
+                       section.cy_px, section.k1, section.k2, section.p1, section.p2, section.k3)
+
+
+def stable_mask_from_site(site: SiteConfig, camera: str) -> NDArray[np.uint8] | None:
+    """Rasterise the site's stable-area polygons of one camera (None when it has none)."""
+    polys = [p for p in site.stable_areas if p.camera == camera]
+    if not polys:
+        return None
+    sec = site.cameras[camera]
+    mask = np.zeros((sec.height_px, sec.width_px), np.uint8)
+    for poly in polys:
+        pts = np.round(np.array(poly.vertices_px, float)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.fillPoly(mask, [pts], 255)
+    return mask
+
+
+def write_image(path: str | Path, image: NDArray[np.uint8]) -> None:
+    """Encode by the file suffix and write atomically."""
+    p = Path(path)
+    ok, buf = cv2.imencode(p.suffix or ".png", image)
+    if not ok:
+        raise SlopewatchError(f"{p}: cannot encode an image with suffix '{p.suffix}'")
+    atomic_write_bytes(p, buf.tobytes())

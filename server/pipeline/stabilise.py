@@ -1,0 +1,344 @@
+"""Stabilisation: the box rotation between an image and its reference image (seed 002 sect. 3.1, eq. 4).
+
+fit: `stabilise(reference, image, camera_model, mask, model, rng)` -> `Stabilisation` (frozen, serialisable);
+apply: `apply(image, camera_model, result)` resamples the image to the reference attitude in the same single
+remap as the undistortion.
+
+Models (seed 002 eq. 4, x_ref = K_ref R K_img^-1 x_img):
+- "rotation" (3 DoF, K fixed): RANSAC with the 2-point rotation solver on bearing vectors, then
+  Gauss-Newton on all inliers in reference pixels.
+- "rotation-focal" (4 DoF): the same plus a principal-distance factor (1 + s) of the image.
+- "homography" (8 DoF): cv2.findHomography with USAC_MAGSAC; the rotation reported is the nearest
+  rotation to K^-1 H K (seed 002 found this over-parameterised model numerically unstable).
+
+Pipeline: SIFT on a reduced level (longest side <= max_detect_px), ratio + mutual matching, coarse
+robust fit; then each inlier is re-measured at full resolution by LK tracking from its predicted position
+(forward-backward checked), and the model is re-fitted robustly and refined on the full-resolution points.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
+from server.pipeline.stabilise_features import Matches, lk_refine, sift_matches, to_gray
+from server.pipeline.undistort import remap, resample_maps
+from shared.geometry.camera import CameraModel
+from shared.geometry.rotation import matrix_to_opk
+
+Array = NDArray[np.float64]
+ModelName = Literal["rotation", "homography", "rotation-focal"]
+MODELS: tuple[ModelName, ...] = ("rotation", "homography", "rotation-focal")
+STABILISATION_FORMAT_VERSION = 1
+
+
+class StabiliseInputError(ValueError):
+    """The inputs of a stabilisation do not fit together (sizes, mask, model name)."""
+
+
+@dataclass(frozen=True)
+class StabiliseParams:
+    """Tuning and acceptance thresholds (pixels are full-resolution pixels)."""
+
+    max_detect_px: int = 1600
+    max_features: int = 6000
+    ratio: float = 0.8
+    coarse_threshold_px: float = 3.0
+    fine_threshold_px: float = 1.0
+    lk_window_px: int = 21
+    lk_fb_error_px: float = 0.1
+    lk_normalise: bool = True
+    refine_full_resolution: bool = True
+    min_inliers: int = 30
+    min_coverage: float = 0.25
+    max_residual_px: float = 0.8
+    coverage_grid: tuple[int, int] = (8, 6)
+
+
+@dataclass(frozen=True)
+class Stabilisation:
+    """Fitted attitude correction of one image against its reference, with its QC numbers and verdict."""
+
+    verdict: Literal["ok", "rejected"]
+    reason: str
+    model: ModelName
+    homography: Array = field(repr=False)
+    rotation: Array = field(repr=False)
+    rotation_deg: tuple[float, float, float]
+    rotation_sigma_deg: tuple[float, float, float]
+    focal_scale: float
+    inliers: int
+    matches: int
+    residual_px: float
+    coverage: float
+    detect_scale: float
+    frame: Literal["distorted_px", "undistorted_px"]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (the `stabilise --json` output and what the server stores)."""
+        d = asdict(self)
+        d["format_version"] = STABILISATION_FORMAT_VERSION
+        d["homography"] = [[float(v) for v in row] for row in self.homography]
+        d["rotation"] = [[float(v) for v in row] for row in self.rotation]
+        o, p, k = self.rotation_deg
+        d["rotation_deg"] = {"omega": o, "phi": p, "kappa": k}
+        so, sp, sk = self.rotation_sigma_deg
+        d["rotation_sigma_deg"] = {"omega": so, "phi": sp, "kappa": sk}
+        return d
+
+
+def rotation_to_opk_deg(r: Array) -> tuple[float, float, float]:
+    """omega, phi, kappa (deg) of R = Rx(omega) Ry(phi) Rz(kappa) in the OpenCV camera frame."""
+    o, p, k = matrix_to_opk(r)
+    return math.degrees(o), math.degrees(p), math.degrees(k)
+
+
+def nearest_rotation(m: Array) -> Array:
+    """The rotation closest (Frobenius) to a matrix, after removing its scale."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    out: Array = u @ np.diag([1.0, 1.0, d]) @ vt
+    return out
+
+
+def coverage_fraction(uv: Array, shape: tuple[int, int], mask: NDArray[np.uint8] | None,
+                      grid: tuple[int, int]) -> float:
+    """Share of grid cells (that are mostly stable area) holding at least one inlier."""
+    gx, gy = grid
+    h, w = shape
+    if mask is None:
+        usable = np.ones((gy, gx), bool)
+    else:
+        small = cv2.resize((mask > 0).astype(np.float32), (gx, gy), interpolation=cv2.INTER_AREA)
+        usable = small >= 0.25
+        if not usable.any():
+            usable = small > 0
+    if not usable.any():
+        return 0.0
+    hit = np.zeros((gy, gx), bool)
+    if len(uv):
+        cx = np.clip((uv[:, 0] / w * gx).astype(int), 0, gx - 1)
+        cy = np.clip((uv[:, 1] / h * gy).astype(int), 0, gy - 1)
+        hit[cy, cx] = True
+    return float((hit & usable).sum() / usable.sum())
+
+
+def _check_inputs(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera: CameraModel,
+                  mask: NDArray[np.uint8] | None, model: str) -> None:
+    if model not in MODELS:
+        raise StabiliseInputError(f"model '{model}': expected one of {', '.join(MODELS)}")
+    hr, wr = reference.shape[:2]
+    hi, wi = image.shape[:2]
+    if (hr, wr) != (hi, wi):
+        raise StabiliseInputError(
+            f"reference is {wr}x{hr} px but image is {wi}x{hi} px: images of different cameras?")
+    if (camera.width_px, camera.height_px) != (wr, hr):
+        raise StabiliseInputError(
+            f"images are {wr}x{hr} px but the calibration is for {camera.width_px}x{camera.height_px} px")
+    if mask is not None and mask.shape[:2] != (hr, wr):
+        raise StabiliseInputError(
+            f"mask is {mask.shape[1]}x{mask.shape[0]} px but the images are {wr}x{hr} px")
+
+
+def _undistorted_px(camera: CameraModel, uv: Array) -> Array:
+    return camera.normalised_to_pixels(camera.pixels_to_normalised(uv), distort=False)
+
+
+def _bearings(camera: CameraModel, uv: Array) -> Array:
+    xy = camera.pixels_to_normalised(uv)
+    b = np.column_stack([xy, np.ones(len(xy))])
+    out: Array = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return out
+
+
+def _distorted_from_undistorted(camera: CameraModel, uv_u: Array) -> Array:
+    xy = np.column_stack([(uv_u[:, 0] - camera.cx_px) / camera.fx_px, (uv_u[:, 1] - camera.cy_px) / camera.fy_px])
+    return camera.normalised_to_pixels(xy, distort=True)
+
+
+@dataclass(frozen=True)
+class _Fit:
+    homography: Array  # undistorted image px -> undistorted reference px
+    rotation: Array
+    focal_scale: float
+    inliers: NDArray[np.bool_]
+    residuals_px: Array  # per inlier
+    covariance: Array
+
+
+def _fit(camera: CameraModel, uv_ref: Array, uv_img: Array, model: ModelName, threshold_px: float,
+         rng: np.random.Generator) -> _Fit | None:
+    """Robust fit then least-squares refinement on all inliers; None when too few points."""
+    n = len(uv_ref)
+    k = camera.k_matrix
+    f = 0.5 * (camera.fx_px + camera.fy_px)
+    ur = _undistorted_px(camera, uv_ref)
+    ui = _undistorted_px(camera, uv_img)
+    if model == "homography":
+        if n < 4:
+            return None
+        h, inl = cv2.findHomography(ui, ur, cv2.USAC_MAGSAC, threshold_px, maxIters=10000, confidence=0.9999)
+        if h is None:
+            return None
+        inliers = inl.ravel().astype(bool)
+        if inliers.sum() >= 8:  # least-squares (DLT + LM) on all inliers
+            h2, _ = cv2.findHomography(ui[inliers], ur[inliers], 0)
+            if h2 is not None:
+                h = h2
+        h = h / h[2, 2]
+        proj = cv2.perspectiveTransform(ui.reshape(-1, 1, 2), h).reshape(-1, 2)
+        err = np.linalg.norm(proj - ur, axis=1)
+        inliers = err < threshold_px
+        kinv = np.linalg.inv(k)
+        m = kinv @ h @ k
+        m = m / np.cbrt(np.linalg.det(m))
+        return _Fit(h, nearest_rotation(m), 0.0, inliers, err[inliers], np.full((3, 3), np.nan))
+    if n < 3:
+        return None
+    b_ref = _bearings(camera, uv_ref)
+    b_img = _bearings(camera, uv_img)
+    res = ransac_rotation(b_img, b_ref, threshold_px / f, rng)
+    inliers = res.inliers
+    if inliers.sum() < 3:
+        return None
+    r = kabsch(b_img[inliers], b_ref[inliers])
+    xy_img = camera.pixels_to_normalised(uv_img)
+    estimate_focal = model == "rotation-focal"
+    refined = None
+    for _ in range(3):  # refine, re-select inliers with the refined model, refine again
+        refined = refine_rotation(xy_img[inliers], ur[inliers], k, r, estimate_focal=estimate_focal)
+        r = refined.rotation
+        s = refined.focal_scale
+        b = np.column_stack([xy_img / (1.0 + s), np.ones(n)]) @ r.T
+        proj = np.column_stack([k[0, 0] * b[:, 0] / b[:, 2] + k[0, 2], k[1, 1] * b[:, 1] / b[:, 2] + k[1, 2]])
+        err = np.linalg.norm(proj - ur, axis=1)
+        new = err < threshold_px
+        if new.sum() < 3 or np.array_equal(new, inliers):
+            inliers = new if new.sum() >= 3 else inliers
+            break
+        inliers = new
+    assert refined is not None
+    refined = refine_rotation(xy_img[inliers], ur[inliers], k, r, estimate_focal=estimate_focal)
+    r, s = refined.rotation, refined.focal_scale
+    scale_inv = np.diag([1.0 / (1.0 + s), 1.0 / (1.0 + s), 1.0])
+    h = k @ r @ scale_inv @ np.linalg.inv(k)
+    h = h / h[2, 2]
+    return _Fit(h, r, s, inliers, np.linalg.norm(refined.residuals_px, axis=1), refined.covariance)
+
+
+def _transform(uv: Array, h: NDArray[np.floating[Any]]) -> Array:
+    """Apply a homography to points (N, 2)."""
+    out: Array = np.asarray(cv2.perspectiveTransform(uv.reshape(-1, 1, 2), h), np.float64).reshape(-1, 2)
+    return out
+
+
+def _needs_warp(h: Array, uv_ref: Array, window_px: int, tol_px: float = 0.2) -> bool:
+    """Whether the motion distorts an LK window by more than tol_px (then track on a pre-warped image)."""
+    hinv = np.linalg.inv(h)
+    d = 0.5 * window_px
+    pts = uv_ref[:: max(1, len(uv_ref) // 50)]
+    offs = np.array([[d, 0.0], [0.0, d], [-d, 0.0], [0.0, -d]])
+    worst = 0.0
+    for q in pts:
+        ring = q + offs
+        mapped = cv2.perspectiveTransform(np.vstack([q[None], ring]).reshape(-1, 1, 2), hinv).reshape(-1, 2)
+        worst = max(worst, float(np.abs((mapped[1:] - mapped[0]) - offs).max()))
+    return worst > tol_px
+
+
+def _lk_through_warp(ref: NDArray[np.uint8], img: NDArray[np.uint8], uv_ref: Array, h: Array,
+                     p: StabiliseParams) -> tuple[Array, NDArray[np.bool_]]:
+    """LK between the reference and the image warped onto it by the coarse H (large or perspective motion)."""
+    warped = np.asarray(cv2.warpPerspective(img, h, (ref.shape[1], ref.shape[0]), flags=cv2.INTER_CUBIC),
+                        dtype=np.uint8)
+    q, ok = lk_refine(ref, warped, uv_ref, uv_ref.copy(), p.lk_window_px, p.lk_fb_error_px, p.lk_normalise)
+    back = _transform(q, np.linalg.inv(h))
+    inside = (back[:, 0] >= 0) & (back[:, 1] >= 0) & (back[:, 0] <= img.shape[1] - 1) & (back[:, 1] <= img.shape[0] - 1)
+    return back, ok & inside
+
+
+def _reject_reason(p: StabiliseParams, inliers: int, coverage: float, residual: float) -> str:
+    if inliers < p.min_inliers:
+        return f"too few inliers: {inliers} < {p.min_inliers} (fog, snow, night or a different scene?)"
+    if coverage < p.min_coverage:
+        return f"poor coverage: inliers cover {coverage:.0%} of the stable area < {p.min_coverage:.0%}"
+    if residual > p.max_residual_px:
+        return f"residual too high: {residual:.2f} px RMS > {p.max_residual_px} px"
+    return ""
+
+
+def _rejected(model: ModelName, reason: str, matches: int, scale: float, frame: Any,
+              inliers: int = 0, coverage: float = 0.0, residual: float = float("nan")) -> Stabilisation:
+    nan3 = (float("nan"),) * 3
+    return Stabilisation("rejected", reason, model, np.eye(3), np.eye(3), nan3, nan3, 0.0, inliers, matches,
+                         residual, coverage, scale, frame)
+
+
+def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_model: CameraModel,
+              mask: NDArray[np.uint8] | None = None, model: ModelName = "rotation",
+              rng: np.random.Generator | int | None = 0, params: StabiliseParams | None = None) -> Stabilisation:
+    """Fit the attitude correction taking `image` onto `reference` (same camera); see the module docstring."""
+    p = params or StabiliseParams()
+    _check_inputs(reference, image, camera_model, mask, model)
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    distorted = any(v != 0.0 for v in camera_model.dist_coeffs)
+    frame: Literal["distorted_px", "undistorted_px"] = "undistorted_px" if distorted else "distorted_px"
+    ref_g, img_g = to_gray(reference), to_gray(image)
+    m: Matches = sift_matches(ref_g, img_g, mask, p.max_detect_px, p.max_features, p.ratio)
+    n_matches = len(m.uv_ref)
+    coarse_thr = p.coarse_threshold_px / m.detect_scale
+    coarse = _fit(camera_model, m.uv_ref, m.uv_img, model, coarse_thr, gen)
+    if coarse is None or int(coarse.inliers.sum()) < p.min_inliers:
+        got = 0 if coarse is None else int(coarse.inliers.sum())
+        return _rejected(model, _reject_reason(p, got, 0.0, 0.0), n_matches, m.detect_scale, frame, got)
+    uv_ref, uv_img = m.uv_ref[coarse.inliers], m.uv_img[coarse.inliers]
+    thr = coarse_thr
+    if p.refine_full_resolution:
+        # predict where each reference point lies in the image, then re-measure it at full resolution
+        ur = _undistorted_px(camera_model, uv_ref)
+        pred_u = _transform(ur, np.linalg.inv(coarse.homography))
+        pred = _distorted_from_undistorted(camera_model, pred_u)
+        if not distorted and _needs_warp(coarse.homography, uv_ref, p.lk_window_px):
+            tracked, ok = _lk_through_warp(ref_g, img_g, uv_ref, coarse.homography, p)
+        else:
+            tracked, ok = lk_refine(ref_g, img_g, uv_ref, pred, p.lk_window_px, p.lk_fb_error_px, p.lk_normalise)
+        if ok.sum() >= p.min_inliers:
+            uv_ref, uv_img = uv_ref[ok], tracked[ok]
+            thr = p.fine_threshold_px
+    fine = _fit(camera_model, uv_ref, uv_img, model, thr, gen)
+    if fine is None:
+        return _rejected(model, _reject_reason(p, 0, 0.0, 0.0), n_matches, m.detect_scale, frame)
+    n_in = int(fine.inliers.sum())
+    rms = float(np.sqrt(np.mean(fine.residuals_px**2))) if n_in else float("nan")
+    cov = coverage_fraction(uv_ref[fine.inliers], reference.shape[:2], mask, p.coverage_grid)
+    reason = _reject_reason(p, n_in, cov, rms)
+    sig = np.sqrt(np.clip(np.diag(fine.covariance)[:3], 0.0, None))
+    sigma_deg = (float(np.degrees(sig[0])), float(np.degrees(sig[1])), float(np.degrees(sig[2])))
+    return Stabilisation(
+        verdict="rejected" if reason else "ok", reason=reason, model=model, homography=fine.homography,
+        rotation=fine.rotation, rotation_deg=rotation_to_opk_deg(fine.rotation), rotation_sigma_deg=sigma_deg,
+        focal_scale=fine.focal_scale, inliers=n_in, matches=n_matches, residual_px=rms, coverage=cov,
+        detect_scale=m.detect_scale, frame=frame,
+    )
+
+
+def apply(image: NDArray[np.uint8], camera_model: CameraModel, result: Stabilisation,
+          k_new: Array | None = None) -> NDArray[np.uint8]:
+    """Resample an image to the reference attitude, undistorting in the same single remap."""
+    if image.shape[:2] != (camera_model.height_px, camera_model.width_px):
+        raise StabiliseInputError(
+            f"image is {image.shape[1]}x{image.shape[0]} px, calibration {camera_model.width_px}x"
+            f"{camera_model.height_px} px")
+    maps = resample_maps(camera_model, result.homography, k_new)
+    return remap(image, maps)
+
+
+def focal_camera(width_px: int, height_px: int, focal_px: float) -> CameraModel:
+    """A distortion-free camera with the principal point at the image centre (for `--focal-px`)."""
+    return CameraModel(width_px, height_px, focal_px, focal_px, (width_px - 1) / 2.0, (height_px - 1) / 2.0)

@@ -1,0 +1,138 @@
+"""Correspondences for stabilisation: SIFT on a reduced level, then sub-pixel refinement at full resolution."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+Gray = NDArray[np.uint8]
+
+
+@dataclass(frozen=True)
+class Matches:
+    """Putative correspondences in full-resolution pixel coordinates (distorted, as in the files)."""
+
+    uv_ref: Array
+    uv_img: Array
+    detect_scale: float
+    keypoints_ref: int
+    keypoints_img: int
+
+
+def to_gray(image: NDArray[np.uint8]) -> Gray:
+    """A single-channel 8-bit view of an image."""
+    if image.ndim == 2:
+        return image
+    out: Gray = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+    return out
+
+
+def detect_scale_for(shape: tuple[int, ...], max_detect_px: int) -> float:
+    """Scale of the reduced level: the longest side becomes at most max_detect_px."""
+    return min(1.0, max_detect_px / max(shape[0], shape[1]))
+
+
+def _reduce(image: Gray, scale: float) -> Gray:
+    if scale >= 1.0:
+        return image
+    size = (round(image.shape[1] * scale), round(image.shape[0] * scale))
+    out: Gray = np.asarray(cv2.resize(image, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    return out
+
+
+def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1600,
+                 max_features: int = 6000, ratio: float = 0.8) -> Matches:
+    """SIFT keypoints (reference ones inside the stable mask), Lowe ratio test and mutual best match."""
+    scale = detect_scale_for(ref.shape, max_detect_px)
+    ref_s, img_s = _reduce(ref, scale), _reduce(img, scale)
+    mask_s = None
+    if mask is not None:
+        mask_s = _reduce(np.where(mask > 0, 255, 0).astype(np.uint8), scale)
+        mask_s = np.where(mask_s >= 128, 255, 0).astype(np.uint8)
+    sift = cv2.SIFT.create(nfeatures=max_features)
+    kr, dr = sift.detectAndCompute(ref_s, mask_s)
+    ki, di = sift.detectAndCompute(img_s, None)
+    empty = np.empty((0, 2))
+    if dr is None or di is None or len(kr) < 2 or len(ki) < 2:
+        return Matches(empty, empty, scale, len(kr), len(ki))
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    fwd = matcher.knnMatch(dr, di, k=2)
+    back = matcher.match(di, dr)
+    back_best = {m.queryIdx: m.trainIdx for m in back}
+    pairs = []
+    for cand in fwd:
+        if len(cand) < 2:
+            continue
+        m, second = cand
+        if m.distance < ratio * second.distance and back_best.get(m.trainIdx) == m.queryIdx:
+            pairs.append((m.queryIdx, m.trainIdx))
+    if not pairs:
+        return Matches(empty, empty, scale, len(kr), len(ki))
+    pr = np.array([kr[a].pt for a, _ in pairs], float)
+    pi = np.array([ki[b].pt for _, b in pairs], float)
+    # reduced-level pixel centres -> full-resolution pixel coordinates
+    full_r = (pr + 0.5) / scale - 0.5
+    full_i = (pi + 0.5) / scale - 0.5
+    return Matches(full_r, full_i, scale, len(kr), len(ki))
+
+
+def local_contrast(image: Gray, sigma_px: float = 6.0) -> Gray:
+    """Gain- and offset-invariant image: (I - local mean) / local sd, mapped back to 8 bits."""
+    f = image.astype(np.float32)
+    mean = cv2.GaussianBlur(f, (0, 0), sigma_px)
+    d = f - mean
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma_px)) + 2.0
+    out: Gray = np.clip(128.0 + 40.0 * d / sd, 0, 255).astype(np.uint8)
+    return out
+
+
+def crop_box(points: Array, shape: tuple[int, ...], margin_px: int) -> tuple[int, int, int, int]:
+    """Integer box (x0, y0, x1, y1) enclosing points plus a margin, clipped to the image."""
+    if len(points) == 0:
+        return 0, 0, shape[1], shape[0]
+    x0 = max(0, int(np.floor(points[:, 0].min())) - margin_px)
+    y0 = max(0, int(np.floor(points[:, 1].min())) - margin_px)
+    x1 = min(shape[1], int(np.ceil(points[:, 0].max())) + margin_px + 1)
+    y1 = min(shape[0], int(np.ceil(points[:, 1].max())) + margin_px + 1)
+    return x0, y0, x1, y1
+
+
+def lk_refine(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, window_px: int = 21,
+              max_fb_error_px: float = 0.1, normalise: bool = True) -> tuple[Array, NDArray[np.bool_]]:
+    """Track reference points into the image at full resolution from predicted positions (pyramidal LK).
+
+    Forward-backward check: a point is kept when tracking back lands within max_fb_error_px of where it
+    started. With normalise, both images are first made gain/offset invariant (lighting drift, seed 002
+    sect. 3.2). Only the bounding box of the points is processed, so 21 MP frames stay cheap.
+    """
+    n = len(uv_ref)
+    if n == 0:
+        return np.empty((0, 2)), np.zeros(0, bool)
+    margin = 3 * window_px
+    box_r = crop_box(uv_ref, ref.shape, margin)
+    box_i = crop_box(uv_img_pred, img.shape, margin)
+    x0, y0 = min(box_r[0], box_i[0]), min(box_r[1], box_i[1])
+    x1, y1 = max(box_r[2], box_i[2]), max(box_r[3], box_i[3])
+    a = ref[y0:y1, x0:x1]
+    b = img[y0:y1, x0:x1]
+    if normalise:
+        a, b = local_contrast(a), local_contrast(b)
+    off = np.array([x0, y0], float)
+    p0 = (uv_ref - off).astype(np.float32).reshape(-1, 1, 2)
+    p1 = (uv_img_pred - off).astype(np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-4)
+    win = (window_px, window_px)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, p1.copy(), winSize=win, maxLevel=2, criteria=crit,
+                                          flags=flags, minEigThreshold=1e-4)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, p0.copy(), winSize=win, maxLevel=2, criteria=crit,
+                                           flags=flags, minEigThreshold=1e-4)
+    fb = np.linalg.norm(p0b.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < max_fb_error_px)
+    out = p1.reshape(-1, 2).astype(np.float64) + off
+    inside = (out[:, 0] >= 0) & (out[:, 1] >= 0) & (out[:, 0] <= img.shape[1] - 1) & (out[:, 1] <= img.shape[0] - 1)
+    return out, ok & inside
