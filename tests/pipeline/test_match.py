@@ -1,0 +1,139 @@
+"""Dense matcher: known-answer shifts, sub-pixel refinement, filters, band mode, and real Middlebury Cones."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from server.pipeline.match import (
+    MatchParams,
+    discontinuity_filter,
+    fill_background,
+    lr_check,
+    match_pair,
+    plain_sgbm,
+)
+from server.pipeline.subpixel import SubpixelParams, refine_disparity, refine_disparity_reference
+
+DATA = Path(__file__).parent.parent / "data" / "middlebury-cones-q"
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    return cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 1.2)
+
+
+def _pair(true_d: np.ndarray, seed: int = 1, pad: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Right image = texture; left(x) = right(x - d(x)) (Middlebury convention)."""
+    h, w = true_d.shape
+    base = _texture(np.random.default_rng(seed), h, w + 2 * pad)
+    xs = (np.arange(w)[None, :] + pad - true_d).astype(np.float32)
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+    left = cv2.remap(base, xs, ys, cv2.INTER_CUBIC)
+    right = base[:, pad:pad + w]
+    return np.clip(left, 0, 255).astype(np.uint8), np.clip(right, 0, 255).astype(np.uint8)
+
+
+def test_subpixel_shift_recovered_better_than_sgbm_sixteenths():
+    h, w = 96, 160
+    true_d = (6.3 + 0.004 * np.arange(w)[None, :] * np.ones((h, 1))).astype(np.float32)
+    left, right = _pair(true_d)
+    inner = (slice(12, -12), slice(12, -12))
+    refined = match_pair(left, right, 0, 16)
+    raw = match_pair(left, right, 0, 16, replace(MatchParams(), refine=False))
+    err_refined = np.nanmean(np.abs(refined.disparity_px - true_d)[inner])
+    err_raw = np.nanmean(np.abs(raw.disparity_px - true_d)[inner])
+    assert np.isfinite(refined.disparity_px[inner]).mean() > 0.95
+    assert err_refined < 0.1
+    assert err_refined < err_raw
+    assert np.nanmedian(refined.sigma_px) < 0.1
+    assert refined.confidence[inner].min() >= 0.0 and refined.confidence[inner].max() <= 1.0
+
+
+def test_fast_refinement_agrees_with_reference_on_constant_shift():
+    h, w = 30, 40
+    true_d = np.full((h, w), 4.35, np.float32)
+    left, right = _pair(true_d, seed=3)
+    start = np.full((h, w), 4.0, np.float32)
+    p = SubpixelParams(window_px=7, iterations=3)
+    fast, _ = refine_disparity(left.astype(np.float32), right.astype(np.float32), start, p)
+    ref = refine_disparity_reference(left.astype(np.float32), right.astype(np.float32), start, p)
+    inner = (slice(6, -6), slice(6, -6))
+    assert np.abs(ref[inner] - true_d[inner]).mean() < 0.03
+    assert np.abs(fast[inner] - ref[inner]).mean() < 0.02
+
+
+def test_lr_check_rejects_inconsistent_pixels():
+    d_left = np.full((4, 20), 3.0, np.float32)
+    d_right = np.full((4, 20), 3.0, np.float32)
+    d_right[1, 7] = 9.0  # left pixel (1, 10) maps to right x = 7
+    ok = lr_check(d_left, d_right, 1.0)
+    assert not ok[1, 10]
+    assert ok[1, 11] and ok[0, 10]
+    assert not ok[:, :3].any()  # x - d falls outside the right image
+
+
+def test_discontinuity_filter_removes_spikes_keeps_steps():
+    d = np.full((20, 20), 10.0, np.float32)
+    d[:, 10:] = 20.0  # a genuine depth step: each side agrees with its own neighbours
+    d[5, 4] = 40.0  # a gross error
+    keep = discontinuity_filter(d, step_px=2, threshold_px=2.0, min_agree=0.5)
+    assert not keep[5, 4]
+    assert keep[:, 11:].mean() > 0.9 and keep[12, 5]
+
+
+def test_fill_background_takes_farther_side():
+    row = np.array([[5.0, 5.0, np.nan, np.nan, 9.0, 9.0]], np.float32)
+    np.testing.assert_array_equal(fill_background(row), [[5, 5, 5, 5, 9, 9]])
+
+
+def test_band_mode_matches_full_range_with_fewer_evaluations():
+    h, w = 80, 200
+    yy, xx = np.mgrid[0:h, 0:w]
+    true_d = (40.0 + 0.05 * xx + 0.03 * yy).astype(np.float32)
+    left, right = _pair(true_d, seed=5, pad=80)
+    params = replace(MatchParams(), tile_px=64, tile_overlap_px=16)
+    full = match_pair(left, right, 0, 80, params)
+    band = match_pair(left, right, 0, 80, params, predicted_px=true_d + 1.5, margin_px=6.0)
+    inner = (slice(10, -10), slice(90, -10))
+    assert np.nanmean(np.abs(band.disparity_px - true_d)[inner]) < 0.15
+    assert np.isfinite(band.disparity_px[inner]).mean() > 0.9
+    assert band.qc.disparity_evaluations * 2 < full.qc.disparity_evaluations
+
+
+def test_bad_input_is_refused():
+    img = np.zeros((10, 20), np.uint8)
+    with pytest.raises(ValueError, match="differ in size"):
+        match_pair(img, np.zeros((10, 21), np.uint8), 0, 16)
+    with pytest.raises(ValueError, match="empty"):
+        match_pair(img, img, 5, 5)
+
+
+@pytest.fixture(scope="module")
+def cones() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    left = cv2.imread(str(DATA / "left.png"), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(DATA / "right.png"), cv2.IMREAD_GRAYSCALE)
+    gt = cv2.imread(str(DATA / "disp_left_x4.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 4.0
+    gt[gt == 0] = np.nan
+    return left, right, gt
+
+
+def test_cones_bad2_over_all_pixels_beats_plain_sgbm(cones):
+    left, right, gt = cones
+    valid = np.isfinite(gt)
+
+    def bad2_all(d: np.ndarray) -> float:
+        err = np.where(np.isfinite(d), np.abs(d - gt), np.inf)
+        return float((err[valid] > 2.0).mean())
+
+    ours = match_pair(left, right, 0, 64, replace(MatchParams(), fill_holes=True))
+    plain = plain_sgbm(left, right, 0, 63)
+    assert np.isfinite(ours.disparity_px).all()
+    assert bad2_all(ours.disparity_px) < 0.10
+    assert bad2_all(ours.disparity_px) < 0.7 * bad2_all(plain)
+    measured = np.where(ours.measured, ours.disparity_px, np.nan)
+    ok = np.isfinite(measured) & valid
+    assert np.abs(measured - gt)[ok].mean() < 0.6
