@@ -102,6 +102,7 @@ class Epoch(Base):
     created_at: Mapped[datetime]
     processed_at: Mapped[datetime | None]
     qc: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    alerts_done: Mapped[bool] = mapped_column(Boolean, default=False, doc="threshold rules evaluated")
 
 
 class Capture(Base):

@@ -60,6 +60,7 @@ def upgrade() -> None:
     sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
     sa.Column('processed_at', sa.DateTime(timezone=True), nullable=True),
     sa.Column('qc', sa.JSON(), nullable=True),
+    sa.Column('alerts_done', sa.Boolean(), nullable=False),
     sa.PrimaryKeyConstraint('id', name=op.f('pk_epochs'))
     )
     with op.batch_alter_table('epochs', schema=None) as batch_op:

@@ -1,0 +1,1 @@
+"""Processing: the durable epoch queue, the stage registry and the worker processes."""

@@ -1,0 +1,71 @@
+"""The durable job queue in the database: enqueue, claim with a lease, finish, retry with backoff."""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+
+from sqlalchemy import or_, select, update
+from sqlalchemy.orm import Session
+
+from server.db.models import Epoch, Job
+
+
+def enqueue(session: Session, epoch: Epoch, now: datetime) -> Job:
+    """Queue an epoch for processing (again, when it has a job already)."""
+    job = session.scalar(select(Job).where(Job.epoch_id == epoch.id))
+    if job is None:
+        job = Job(epoch_id=epoch.id, state="queued", attempts=0, next_run_at=now, created_at=now, updated_at=now)
+        session.add(job)
+    else:
+        job.state, job.next_run_at, job.updated_at, job.attempts, job.last_error = "queued", now, now, 0, None
+        job.lease_until = None
+    epoch.state = "queued"
+    return job
+
+
+def claim(session: Session, worker: str, now: datetime, lease_s: float) -> Job | None:
+    """Take the oldest due job, or a running one whose lease ran out (its worker died); None when idle."""
+    candidates = session.scalars(
+        select(Job.id).where(or_(
+            (Job.state == "queued") & (Job.next_run_at <= now),
+            (Job.state == "running") & (Job.lease_until < now),
+        )).order_by(Job.next_run_at, Job.id).limit(5)
+    ).all()
+    for job_id in candidates:
+        taken = session.execute(
+            update(Job).where(Job.id == job_id, or_(
+                (Job.state == "queued") & (Job.next_run_at <= now),
+                (Job.state == "running") & (Job.lease_until < now),
+            )).values(state="running", worker=worker, lease_until=now + timedelta(seconds=lease_s),
+                      attempts=Job.attempts + 1, updated_at=now)
+        )
+        if taken.rowcount == 1:  # type: ignore[attr-defined]
+            job = session.get(Job, job_id, populate_existing=True)
+            if job is not None:
+                return job
+    return None
+
+
+def heartbeat(session: Session, job_id: int, worker: str, now: datetime, lease_s: float) -> bool:
+    """Extend a job's lease; False when another worker took it over."""
+    result = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.state == "running")
+                             .values(lease_until=now + timedelta(seconds=lease_s), updated_at=now))
+    return bool(result.rowcount == 1)  # type: ignore[attr-defined]
+
+
+def retry_delay_s(attempts: int, backoff_s: float) -> float:
+    """Exponential backoff: backoff_s, 2x, 4x, ... (capped at 64x)."""
+    return float(backoff_s * 2 ** min(max(attempts - 1, 0), 6))
+
+
+def fail(session: Session, job: Job, error: str, now: datetime, max_attempts: int, backoff_s: float) -> str:
+    """Record a failed attempt: requeue with backoff, or give up; returns the new state."""
+    job.last_error = error[-4000:]
+    job.updated_at = now
+    job.lease_until = None
+    if job.attempts >= max_attempts:
+        job.state = "failed"
+    else:
+        job.state = "queued"
+        job.next_run_at = now + timedelta(seconds=retry_delay_s(job.attempts, backoff_s))
+    return job.state

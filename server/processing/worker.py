@@ -1,0 +1,239 @@
+"""Run queued epochs through the configured stages; a crash resumes at the first stage not done."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select, update
+
+from server.context import ServerContext, now_utc
+from server.db.models import Capture, Epoch, Job, Product, Stabilisation, StageRun
+from server.db.session import transaction
+from server.processing.queue import claim, fail, heartbeat
+from server.processing.stages import (
+    CaptureInfo,
+    EpochContext,
+    EpochRejected,
+    ReferenceInfo,
+    StageResult,
+    load_plugins,
+    resolve_stage,
+)
+from server.series_store import add_series_values
+from shared.log import get_logger
+
+log = get_logger("server.worker")
+
+MEDIA_TYPES = {"png": "image/png", "tif": "image/tiff", "tiff": "image/tiff", "json": "application/json",
+               "geojson": "application/geo+json", "csv": "text/csv", "ply": "application/octet-stream",
+               "las": "application/octet-stream", "txt": "text/plain", "jpg": "image/jpeg"}
+
+
+class StageTimeout(Exception):
+    """A stage ran longer than stage_timeout_s."""
+
+
+def worker_name() -> str:
+    """host:pid of this process."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def product_dir(ctx: ServerContext, epoch_id: int) -> Path:
+    """products/epoch-000123/ under the data dir."""
+    return ctx.paths.products / f"epoch-{epoch_id:06d}"
+
+
+def _captures(ctx: ServerContext, rows: list[Capture]) -> dict[str, CaptureInfo]:
+    return {c.camera_key: CaptureInfo(c.capture_id, c.station_id, c.camera_key, ctx.paths.resolve(c.archive_path),
+                                      c.captured_at_utc, c.width_px, c.height_px, c.sidecar) for c in rows}
+
+
+def _done_results(session: Any, epoch_id: int) -> dict[str, dict[str, Any]]:
+    runs = session.scalars(select(StageRun).where(StageRun.epoch_id == epoch_id, StageRun.status == "done")
+                           .order_by(StageRun.id)).all()
+    return {r.stage: dict(r.qc or {}) for r in runs}
+
+
+def build_context(ctx: ServerContext, epoch_id: int, attempt: int) -> EpochContext:
+    """Load what the stages of one epoch may read."""
+    with ctx.sessions() as session:
+        epoch = session.get(Epoch, epoch_id)
+        if epoch is None:
+            raise LookupError(f"epoch {epoch_id} does not exist")
+        caps = session.scalars(select(Capture).where(Capture.epoch_id == epoch_id)).all()
+        ref_row = session.scalar(select(Epoch).where(Epoch.is_reference.is_(True)))
+        reference = None
+        if ref_row is not None:
+            ref_caps = session.scalars(select(Capture).where(Capture.epoch_id == ref_row.id)).all()
+            reference = ReferenceInfo(ref_row.id, _captures(ctx, list(ref_caps)), product_dir(ctx, ref_row.id),
+                                      _done_results(session, ref_row.id))
+        return EpochContext(epoch_id=epoch.id, t_utc=epoch.t_utc, complete=epoch.complete,
+                            captures=_captures(ctx, list(caps)), site=ctx.site, config=ctx.config,
+                            product_dir=product_dir(ctx, epoch_id), results=_done_results(session, epoch_id),
+                            reference=reference, attempt=attempt)
+
+
+@contextmanager
+def _time_limit(seconds: float) -> Iterator[None]:
+    """Raise StageTimeout after seconds (only in a process's main thread, where SIGALRM can be used)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _expired(_sig: int, _frame: Any) -> None:
+        raise StageTimeout(f"stage ran longer than {seconds:g} s")
+
+    previous = signal.signal(signal.SIGALRM, _expired)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _store_result(ctx: ServerContext, session: Any, epoch: EpochContext, run: StageRun, stage: str,
+                  result: StageResult, now: datetime) -> None:
+    root = epoch.product_dir.resolve()
+    for product in result.products:
+        path = product.path.resolve()
+        if not path.is_relative_to(root) or not path.is_file():
+            raise ValueError(f"stage {stage!r} reported product {product.path} outside {root} or missing")
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        ext = path.suffix.lstrip(".").lower()
+        row = session.scalar(select(Product).where(Product.epoch_id == epoch.epoch_id,
+                                                   Product.name == product.name))
+        if row is None:
+            row = Product(epoch_id=epoch.epoch_id, name=product.name)
+            session.add(row)
+        row.stage, row.kind, row.media_type = stage, product.kind, MEDIA_TYPES.get(ext, "application/octet-stream")
+        row.path, row.sha256, row.byte_size = ctx.paths.relative(path), digest, path.stat().st_size
+        row.created_at, row.stats = now, product.stats
+    for s in result.stabilisations:
+        old = session.scalar(select(Stabilisation).where(Stabilisation.epoch_id == epoch.epoch_id,
+                                                         Stabilisation.camera_key == s.camera_key))
+        if old is not None:
+            session.delete(old)
+            session.flush()
+        session.add(Stabilisation(epoch_id=epoch.epoch_id, camera_key=s.camera_key, omega_deg=s.omega_deg,
+                                  phi_deg=s.phi_deg, kappa_deg=s.kappa_deg, inliers=s.inliers,
+                                  residual_rms_px=s.residual_rms_px))
+    add_series_values(session, epoch.epoch_id, epoch.t_utc, result.series)
+    run.status, run.qc = "done", result.qc
+
+
+def run_job(ctx: ServerContext, job: Job, worker: str) -> str:
+    """Run every stage not yet done for the job's epoch; returns the epoch's final state for this attempt."""
+    cfg = ctx.config.processing
+    epoch_id, attempt = job.epoch_id, job.attempts
+    with transaction(ctx.sessions) as session:
+        session.execute(update(StageRun).where(StageRun.epoch_id == epoch_id, StageRun.status == "running")
+                        .values(status="abandoned", error="worker died or lease expired"))
+        session.execute(update(Epoch).where(Epoch.id == epoch_id).values(state="processing"))
+    epoch = build_context(ctx, epoch_id, attempt)
+    results = dict(epoch.results)
+    for stage in cfg.stages:
+        if stage in results:
+            continue
+        started = now_utc()
+        with transaction(ctx.sessions) as session:
+            if not heartbeat(session, job.id, worker, started, cfg.lease_s):
+                log.warning("lease_lost", epoch=epoch_id, stage=stage)
+                return "lost"
+            run = StageRun(epoch_id=epoch_id, stage=stage, attempt=attempt, status="running", started_at=started)
+            session.add(run)
+        t0 = time.perf_counter()
+        try:
+            fn = resolve_stage(stage)
+            with _time_limit(cfg.stage_timeout_s):
+                result = fn(_with_results(epoch, results))
+            if not isinstance(result, StageResult):
+                raise TypeError(f"stage {stage!r} returned {type(result).__name__}, not StageResult")
+            duration = time.perf_counter() - t0
+            with transaction(ctx.sessions) as session:
+                run = session.merge(run)
+                run.duration_s = duration
+                _store_result(ctx, session, epoch, run, stage, result, now_utc())
+            results[stage] = dict(result.qc)
+            log.info("stage_done", epoch=epoch_id, stage=stage, duration_s=round(duration, 3))
+        except EpochRejected as exc:
+            _finish_failed_stage(ctx, run, time.perf_counter() - t0, str(exc))
+            with transaction(ctx.sessions) as session:
+                session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
+                    state="rejected", reason=f"{stage}: {exc}", processed_at=now_utc(),
+                    qc={"stages": results, "rejected_by": stage}))
+                session.execute(update(Job).where(Job.id == job.id).values(state="done", lease_until=None,
+                                                                          last_error=str(exc)))
+            log.warning("epoch_rejected", epoch=epoch_id, stage=stage, reason=str(exc))
+            return "rejected"
+        except Exception as exc:
+            error = f"{stage}: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+            _finish_failed_stage(ctx, run, time.perf_counter() - t0, error)
+            with transaction(ctx.sessions) as session:
+                row = session.get(Job, job.id)
+                assert row is not None
+                state = fail(session, row, error, now_utc(), cfg.max_attempts, cfg.backoff_s)
+                session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
+                    state="failed" if state == "failed" else "queued"))
+            log.error("stage_failed", epoch=epoch_id, stage=stage, error=str(exc), job_state=state)
+            return "failed" if state == "failed" else "retry"
+    with transaction(ctx.sessions) as session:
+        session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
+            state="done", processed_at=now_utc(), qc={"stages": results}))
+        session.execute(update(Job).where(Job.id == job.id).values(state="done", lease_until=None))
+    log.info("epoch_done", epoch=epoch_id)
+    return "done"
+
+
+def _with_results(epoch: EpochContext, results: dict[str, dict[str, Any]]) -> EpochContext:
+    from dataclasses import replace
+    return replace(epoch, results=dict(results))
+
+
+def _finish_failed_stage(ctx: ServerContext, run: StageRun, duration: float, error: str) -> None:
+    with transaction(ctx.sessions) as session:
+        row = session.merge(run)
+        row.status, row.duration_s, row.error = "failed", duration, error[-4000:]
+
+
+def process_available(ctx: ServerContext, max_jobs: int | None = None, worker: str | None = None) -> list[str]:
+    """Claim and run due jobs until none is left (or max_jobs ran); the outcome of each."""
+    cfg = ctx.config.processing
+    load_plugins(cfg.plugin_modules)
+    name = worker or worker_name()
+    outcomes: list[str] = []
+    while max_jobs is None or len(outcomes) < max_jobs:
+        with transaction(ctx.sessions) as session:
+            job = claim(session, name, now_utc(), cfg.lease_s)
+        if job is None:
+            break
+        outcomes.append(run_job(ctx, job, name))
+    return outcomes
+
+
+def worker_loop(config_path: str, stop: threading.Event | Any | None = None) -> None:
+    """A worker process: claim and run jobs until stopped (SIGTERM or the stop event)."""
+    from shared.log import setup_logging
+    ctx = ServerContext.open(config_path)
+    setup_logging(ctx.config.log_level)
+    stopping = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    log.info("worker_started", worker=worker_name())
+    try:
+        while not stopping.is_set() and not (stop is not None and stop.is_set()):
+            if not process_available(ctx, max_jobs=1):
+                stopping.wait(ctx.config.processing.poll_interval_s)
+    finally:
+        ctx.close()
