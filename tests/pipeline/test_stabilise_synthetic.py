@@ -164,7 +164,7 @@ def test_resample_maps_identity_is_undistortion() -> None:
 def test_two_point_solver_and_kabsch_are_exact_without_noise() -> None:
     rng = np.random.default_rng(8)
     r = opk((3.0, -2.0, 10.0))
-    b_img = rng.normal(size=(50, 3)) + [0, 0, 5]
+    b_img = rng.normal(size=(50, 3)) + np.array([0.0, 0.0, 5.0])
     b_img /= np.linalg.norm(b_img, axis=1, keepdims=True)
     b_ref = b_img @ r.T
     rots = two_point_rotations(b_img[:5], b_img[5:10], b_ref[:5], b_ref[5:10])
