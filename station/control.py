@@ -1,0 +1,119 @@
+"""How the operator CLI talks to a running daemon: pid file, status file, request files, signals."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+from shared.fsutil import atomic_write_text
+
+STATUS_FORMAT_VERSION = 1
+
+
+class Paths:
+    """Files under state_dir."""
+
+    def __init__(self, state_dir: str | Path) -> None:
+        self.root = Path(state_dir)
+        self.pid = self.root / "daemon.pid"
+        self.status = self.root / "status.json"
+        self.log = self.root / "daemon.log"
+        self.requests = self.root / "requests"
+
+    def ensure(self) -> None:
+        """Create the folders."""
+        self.requests.mkdir(parents=True, exist_ok=True)
+
+
+def daemon_pid(paths: Paths) -> int | None:
+    """The running daemon's pid, or None when none is running."""
+    try:
+        pid = int(paths.pid.read_text().strip())
+    except (FileNotFoundError, ValueError):
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        return pid
+    return pid
+
+
+def signal_daemon(paths: Paths, signum: int) -> bool:
+    """Send a signal to the running daemon; False when none runs."""
+    pid = daemon_pid(paths)
+    if pid is None:
+        return False
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signum)
+        return True
+    return False
+
+
+def write_status(paths: Paths, status: dict[str, Any]) -> None:
+    """Atomically replace status.json."""
+    doc = {"format_version": STATUS_FORMAT_VERSION, **status}
+    atomic_write_text(paths.status, json.dumps(doc, indent=2, sort_keys=True, default=str) + "\n")
+
+
+def read_status(paths: Paths) -> dict[str, Any] | None:
+    """The daemon's last status, or None."""
+    try:
+        doc = json.loads(paths.status.read_text(encoding="utf-8"))
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    if not isinstance(doc, dict) or doc.get("format_version", 0) > STATUS_FORMAT_VERSION:
+        return None
+    return doc
+
+
+def submit_request(paths: Paths, kind: str, **fields: Any) -> str:
+    """Drop a request file for the daemon and wake it (SIGUSR1); return the request id."""
+    paths.ensure()
+    request_id = f"{time.time_ns()}-{kind}"
+    atomic_write_text(paths.requests / f"{request_id}.json",
+                      json.dumps({"format_version": 1, "kind": kind, **fields}) + "\n")
+    signal_daemon(paths, signal.SIGUSR1)
+    return request_id
+
+
+def take_requests(paths: Paths) -> list[tuple[str, dict[str, Any]]]:
+    """Pending requests (oldest first); each file is removed as it is taken."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    if not paths.requests.is_dir():
+        return out
+    for path in sorted(paths.requests.glob("*.json")):
+        if path.name.startswith(".") or path.name.endswith(".result.json"):
+            continue
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            doc = {"kind": "invalid"}
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        out.append((path.name[:-5], doc))
+    return out
+
+
+def write_result(paths: Paths, request_id: str, result: dict[str, Any]) -> None:
+    """Answer a request."""
+    atomic_write_text(paths.requests / f"{request_id}.result.json", json.dumps(result) + "\n")
+
+
+def wait_result(paths: Paths, request_id: str, timeout_s: float) -> dict[str, Any] | None:
+    """Wait for a request's answer (removed once read)."""
+    path = paths.requests / f"{request_id}.result.json"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            doc: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+            path.unlink()
+            return doc
+        time.sleep(0.1)
+    return None

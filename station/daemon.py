@@ -1,0 +1,343 @@
+"""The station daemon: scheduler (UTC cron), capture, upload thread, telemetry, clock check, signals.
+
+Runs in the foreground under any supervisor. Main loop (the only place that pings the systemd watchdog):
+wake at least every second, handle SIGHUP reloads and operator requests, refresh status.json.
+SIGTERM/SIGINT: stop scheduling, let a running shot finish (it has a hard timeout), abandon an upload
+between chunks (the server keeps the .part for the resume), write the last status, exit 0.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import logging.handlers
+import os
+import signal
+import threading
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from apscheduler.schedulers.background import BackgroundScheduler
+from apscheduler.triggers.cron import CronTrigger
+
+from shared.config import ConfigError, load_config
+from shared.config.station import StationConfig
+from shared.fsutil import atomic_write_text
+from shared.log import KeyValueFormatter, get_logger
+from shared.wire import format_utc
+from station import sdnotify
+from station.capture import CaptureOutcome, Capturer
+from station.clock import ClockWatch
+from station.control import Paths, take_requests, write_result, write_status
+from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
+from station.hardware.camera.supervisor import CaptureSupervisor
+from station.hardware.modem.serial import LinkManager
+from station.hardware.sensors.base import SensorStatus
+from station.spool import Spool
+from station.uploader import Uploader, in_window
+
+log = get_logger("station.daemon")
+
+STATUS_EVERY_S = 15.0
+OUTBOX_MAX_FILES = 1000
+
+
+def cron_trigger(expr: str) -> CronTrigger:
+    """A crontab expression evaluated in UTC (both boxes fire at the same instants)."""
+    return CronTrigger.from_crontab(expr, timezone=UTC)
+
+
+def next_capture_utc(expr: str, now: datetime | None = None) -> str | None:
+    """The next instant of a crontab expression after now, as ISO UTC."""
+    nxt = cron_trigger(expr).get_next_fire_time(None, now or datetime.now(UTC))
+    return format_utc(nxt) if nxt else None
+
+
+class Daemon:
+    """One station's long-running process."""
+
+    def __init__(self, config_path: str | Path) -> None:
+        self.config_path = Path(config_path)
+        self.cfg = load_config(self.config_path, StationConfig)
+        cfg = self.cfg
+        self.paths = Paths(cfg.state_dir)
+        self.stop = threading.Event()
+        self.tick = threading.Event()
+        self.wake_upload = threading.Event()
+        self.reload_requested = False
+        self.spool = Spool(cfg.spool_dir, cfg.spool)
+        self.clock = ClockWatch(cfg.clock.sntp_server, cfg.clock.sntp_port, cfg.clock.timeout_s,
+                                cfg.clock.tolerance_s)
+        self.sensors = make_sensors(cfg.sensors)
+        self.modem = make_modem(cfg.modem)
+        self.link = self._make_link(cfg)
+        retries, delay = camera_retries(cfg)
+        self.supervisor = CaptureSupervisor(make_camera(cfg), retries, delay, sleep=self.stop.wait)
+        self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules)
+        self.uploader = Uploader(self.spool, lambda: make_transport(self.cfg), cfg.upload, stop=self.stop) \
+            if cfg.upload.transport is not None else None
+        self.device_lock = threading.Lock()
+        self.capture_lock = threading.Lock()
+        self.last_capture: CaptureOutcome | None = None
+        self.last_sensors = SensorStatus(readings=self.sensors.read().readings, ok=False, error="not read yet")
+        self.last_modem: dict[str, Any] | None = None
+        self.skips: collections.Counter[str] = collections.Counter()
+        self.captures_stored = 0
+        self.scheduler = BackgroundScheduler(timezone=UTC, job_defaults={
+            "coalesce": True, "max_instances": 1, "misfire_grace_time": cfg.schedule.misfire_grace_s})
+        self._upload_thread: threading.Thread | None = None
+        self._log_handler: logging.Handler | None = None
+
+    def _make_link(self, cfg: StationConfig) -> LinkManager | None:
+        m = cfg.modem
+        if m.link_up_command is None and m.link_check_command is None:
+            return None
+        return LinkManager(self.modem, m.link_up_command, m.link_down_command,
+                           m.link_check_command, m.backoff_initial_s, m.backoff_max_s)
+
+    # ---- lifecycle -------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Run until SIGTERM/SIGINT; return the exit code."""
+        self.paths.ensure()
+        self._add_file_log()
+        atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
+        self.spool.recover()
+        signal.signal(signal.SIGTERM, self._on_stop)
+        signal.signal(signal.SIGINT, self._on_stop)
+        signal.signal(signal.SIGHUP, self._on_reload)
+        signal.signal(signal.SIGUSR1, self._on_wake)
+        sched = self.cfg.schedule
+        self.scheduler.add_job(self.capture_job, cron_trigger(sched.capture_cron), id="capture")
+        self.scheduler.add_job(self.telemetry_job, "interval", minutes=sched.telemetry_interval_min,
+                               id="telemetry", next_run_time=datetime.now(UTC))
+        self.scheduler.add_job(self.clock_job, "interval", minutes=sched.clock_check_interval_min, id="clock",
+                               next_run_time=datetime.now(UTC))
+        self.scheduler.start()
+        self._upload_thread = threading.Thread(target=self._upload_loop, name="uploader", daemon=True)
+        self._upload_thread.start()
+        log.info("started", station_id=self.cfg.station_id, pid=os.getpid(), cron=sched.capture_cron)
+        sdnotify.notify("READY=1\nSTATUS=capturing on schedule")
+        watchdog = sdnotify.watchdog_interval_s()
+        last_status = 0.0
+        try:
+            while not self.stop.is_set():
+                self.tick.wait(min(1.0, watchdog or 1.0))
+                self.tick.clear()
+                if watchdog:
+                    sdnotify.notify("WATCHDOG=1")
+                if self.reload_requested:
+                    self.reload_requested = False
+                    self.reload()
+                self._handle_requests()
+                if time.monotonic() - last_status >= STATUS_EVERY_S:
+                    self.write_status()
+                    last_status = time.monotonic()
+        finally:
+            self._shutdown()
+        return 0
+
+    def _shutdown(self) -> None:
+        sdnotify.notify("STOPPING=1")
+        log.info("stopping")
+        self.stop.set()
+        self.wake_upload.set()
+        self.scheduler.shutdown(wait=True)
+        if self._upload_thread is not None:
+            self._upload_thread.join(60.0)
+        self.write_status(running=False)
+        try:
+            if self.paths.pid.read_text().strip() == str(os.getpid()):
+                self.paths.pid.unlink()
+        except FileNotFoundError:
+            pass
+        self.sensors.close()
+        self.modem.close()
+        log.info("stopped")
+        if self._log_handler is not None:
+            logging.getLogger().removeHandler(self._log_handler)
+            self._log_handler.close()
+
+    def _add_file_log(self) -> None:
+        handler = logging.handlers.RotatingFileHandler(self.paths.log, maxBytes=1_000_000, backupCount=3)
+        handler.setFormatter(KeyValueFormatter(with_time=True))
+        root = logging.getLogger()
+        root.addHandler(handler)
+        if root.level == logging.NOTSET or root.level > logging.getLevelName(self.cfg.log_level.upper()):
+            root.setLevel(self.cfg.log_level.upper())
+        self._log_handler = handler
+
+    def _on_stop(self, signum: int, frame: FrameType | None) -> None:
+        self.stop.set()
+        self.tick.set()
+
+    def _on_reload(self, signum: int, frame: FrameType | None) -> None:
+        self.reload_requested = True
+        self.tick.set()
+
+    def _on_wake(self, signum: int, frame: FrameType | None) -> None:
+        self.tick.set()
+
+    def reload(self) -> bool:
+        """Re-read station.toml; keep the running configuration when the new one is invalid."""
+        try:
+            new = load_config(self.config_path, StationConfig)
+        except ConfigError as exc:
+            log.error("reload_refused", error=str(exc))
+            return False
+        old = self.cfg
+        for key in ("station_id", "spool_dir", "state_dir"):
+            if getattr(new, key) != getattr(old, key):
+                log.warning("reload_needs_restart", key=key)
+                setattr(new, key, getattr(old, key))
+        self.cfg = new
+        self.spool.cfg = new.spool
+        self.capturer.rules = new.rules
+        if new.camera != old.camera:
+            with self.capture_lock:
+                self.supervisor.camera = make_camera(new)
+                self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
+        if new.sensors != old.sensors:
+            with self.device_lock:
+                self.sensors.close()
+                self.sensors = make_sensors(new.sensors)
+        if new.modem != old.modem:
+            with self.device_lock:
+                self.modem.close()
+                self.modem = make_modem(new.modem)
+            self.link = self._make_link(new)
+        c = new.clock
+        self.clock.server, self.clock.port, self.clock.timeout_s, self.clock.tolerance_s = (
+            c.sntp_server, c.sntp_port, c.timeout_s, c.tolerance_s)
+        if new.upload.transport is None:
+            self.uploader = None
+        elif self.uploader is None:
+            self.uploader = Uploader(self.spool, lambda: make_transport(self.cfg), new.upload, stop=self.stop)
+        else:
+            self.uploader.cfg = new.upload
+        if new.schedule.capture_cron != old.schedule.capture_cron:
+            self.scheduler.reschedule_job("capture", trigger=cron_trigger(new.schedule.capture_cron))
+        self.scheduler.modify_job("capture", misfire_grace_time=new.schedule.misfire_grace_s)
+        log.info("reloaded", cron=new.schedule.capture_cron)
+        self.write_status()
+        self.wake_upload.set()
+        return True
+
+    # ---- jobs ------------------------------------------------------------------------------------
+
+    def capture_job(self, request_id: str | None = None, honour_rules: bool = True) -> CaptureOutcome:
+        """Scheduled (or requested) capture."""
+        with self.capture_lock:
+            with self.device_lock:
+                self.last_sensors = self.sensors.read()
+            slot = datetime.now(UTC).replace(second=0, microsecond=0)
+            outcome = self.capturer.capture(slot, self.last_sensors.readings, self.clock.state(), honour_rules)
+        self.last_capture = outcome
+        if outcome.result == "skipped" and outcome.reason:
+            self.skips[outcome.reason] += 1
+        if outcome.result == "stored":
+            self.captures_stored += 1
+        if request_id:
+            write_result(self.paths, request_id, outcome.as_dict())
+        self.wake_upload.set()
+        self.write_status()
+        return outcome
+
+    def telemetry_job(self) -> None:
+        """Read sensors and modem; queue a telemetry document for the server."""
+        with self.device_lock:
+            self.last_sensors = self.sensors.read()
+            self.last_modem = self.modem.status().as_dict()
+        doc = self.status()
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        outbox = self.spool.outbox_dir
+        atomic_write_text(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json",
+                          json.dumps({"kind": "telemetry", **doc}, sort_keys=True, default=str) + "\n")
+        old = sorted(p for p in outbox.glob("telemetry-*.json"))
+        for path in old[:-OUTBOX_MAX_FILES]:
+            path.unlink()
+        self.write_status()
+
+    def clock_job(self) -> None:
+        """SNTP check; its result goes into every sidecar."""
+        check = self.clock.check()
+        if check is not None:
+            state = self.clock.state()
+            log.info("clock_checked", offset_s=round(check.offset_s, 4), synced=state.synced)
+        elif self.clock.last_error:
+            log.warning("clock_check_failed", error=self.clock.last_error)
+
+    # ---- upload thread ---------------------------------------------------------------------------
+
+    def _upload_loop(self) -> None:
+        while not self.stop.is_set():
+            uploader = self.uploader
+            now = datetime.now(UTC)
+            if uploader is not None and uploader.due(now) and self._has_work():
+                if self.link is None or self.link.ensure_up():
+                    uploader.run_round(now)
+            elif self.link is not None and self.cfg.upload.windows_utc and not in_window(
+                    now, self.cfg.upload.windows_utc) and self.link.state == "up":
+                self.link.bring_down()
+            self.wake_upload.wait(self.cfg.upload.poll_interval_s)
+            self.wake_upload.clear()
+
+    def _has_work(self) -> bool:
+        return bool(self.spool.captures()) or any(self.spool.outbox_dir.glob("*.json"))
+
+    # ---- operator requests and status ------------------------------------------------------------
+
+    def _handle_requests(self) -> None:
+        for request_id, doc in take_requests(self.paths):
+            kind = doc.get("kind")
+            if kind == "capture-now":
+                self.scheduler.add_job(self.capture_job, kwargs={"request_id": request_id,
+                                                                 "honour_rules": not doc.get("force", False)},
+                                       id=f"capture-now-{request_id}", misfire_grace_time=300)
+            elif kind == "retry":
+                self.wake_upload.set()
+                if self.uploader is not None:
+                    self.uploader.next_try_monotonic = 0.0
+                    self.uploader.failures = 0
+                write_result(self.paths, request_id, {"result": "ok"})
+            elif kind == "reload":
+                write_result(self.paths, request_id, {"result": "ok" if self.reload() else "refused"})
+            else:
+                write_result(self.paths, request_id, {"result": "error", "reason": f"unknown request {kind!r}"})
+
+    def status(self, running: bool = True) -> dict[str, Any]:
+        """Everything `station status` shows."""
+        usage = self.spool.usage()
+        job = self.scheduler.get_job("capture") if self.scheduler.running else None
+        nxt = format_utc(job.next_run_time) if job is not None and job.next_run_time else None
+        clock = self.clock.state()
+        return {
+            "station_id": self.cfg.station_id, "pid": os.getpid(), "running": running,
+            "updated_at_utc": format_utc(datetime.now(UTC)),
+            "last_capture": self.last_capture.as_dict() if self.last_capture else None,
+            "captures_stored": self.captures_stored,
+            "skipped": dict(self.skips),
+            "queue": {"count": usage.count, "bytes": usage.queued_bytes, "free_bytes": usage.free_bytes,
+                      "quota_bytes": usage.quota_bytes, "fraction": round(usage.fraction, 4)},
+            "evictions": len(self.spool.evictions()),
+            "sensors": {**self.last_sensors.readings.model_dump(), "ok": self.last_sensors.ok,
+                        "error": self.last_sensors.error},
+            "modem": self.last_modem,
+            "link": self.link.state if self.link else None,
+            "clock": {"offset_s": clock.offset_s, "synced": clock.synced, "source": clock.source,
+                      "error": self.clock.last_error},
+            "next_capture_utc": nxt,
+            "upload": self.uploader.status() if self.uploader else None,
+            "camera_lost": self.supervisor.lost,
+        }
+
+    def write_status(self, running: bool = True) -> None:
+        """Refresh status.json."""
+        try:
+            write_status(self.paths, self.status(running))
+        except OSError as exc:
+            log.error("status_not_written", error=str(exc))

@@ -1,0 +1,1 @@
+"""hardware camera interfaces and adapters."""

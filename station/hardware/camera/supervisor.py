@@ -1,0 +1,91 @@
+"""Escalation for failed shots: retry, USB reset, power cycle, then report and carry on."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared.log import get_logger
+from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, FaultKind
+
+log = get_logger("station.camera")
+
+# Kinds that go straight to a USB reset instead of plain retries; kinds not worth retrying at all.
+_RESET_FIRST: frozenset[FaultKind] = frozenset({"usb", "io", "not_found"})
+_HOPELESS: frozenset[FaultKind] = frozenset({"unsupported"})
+
+
+@dataclass
+class ShotReport:
+    """How one scheduled capture went: the steps taken and the final fault, if any."""
+
+    ok: bool
+    steps: list[str] = field(default_factory=list)
+    faults: list[str] = field(default_factory=list)
+    info: CaptureInfo | None = None
+
+    @property
+    def last_fault(self) -> str | None:
+        """The fault that ended a failed capture."""
+        return self.faults[-1] if self.faults else None
+
+
+def plan_next(kind: FaultKind, retries_left: int, reset_done: bool, cycle_done: bool) -> str:
+    """Pure escalation rule: the next step after a fault ('retry', 'usb_reset', 'power_cycle', 'give_up')."""
+    if kind in _HOPELESS:
+        return "give_up"
+    if retries_left > 0 and kind not in _RESET_FIRST:
+        return "retry"
+    if not reset_done:
+        return "usb_reset"
+    if not cycle_done:
+        return "power_cycle"
+    return "give_up"
+
+
+class CaptureSupervisor:
+    """Wraps a Camera; logs once when the camera is lost and once when it is back."""
+
+    def __init__(self, camera: Camera, retries: int, retry_delay_s: float,
+                 sleep: Callable[[float], bool] | None = None) -> None:
+        self.camera = camera
+        self.retries = retries
+        self.retry_delay_s = retry_delay_s
+        self._sleep = sleep or threading.Event().wait
+        self.lost = False
+
+    def shoot(self, out_path: Path) -> ShotReport:
+        """Try to capture, escalating on faults; never raises CameraFault."""
+        report = ShotReport(ok=False)
+        retries_left, reset_done, cycle_done = self.retries, False, False
+        step = "shot"
+        while True:
+            report.steps.append(step)
+            try:
+                report.info = self.camera.capture(out_path)
+                report.ok = True
+                if self.lost:
+                    log.info("camera_back", camera_id=self.camera.camera_id, after_steps=len(report.steps))
+                    self.lost = False
+                return report
+            except CameraFault as fault:
+                report.faults.append(fault.kind)
+                nxt = plan_next(fault.kind, retries_left, reset_done, cycle_done)
+                log.warning("shot_failed", kind=fault.kind, code=fault.code, next=nxt, message=fault.message)
+            if nxt == "retry":
+                retries_left -= 1
+                self._sleep(self.retry_delay_s)
+            elif nxt == "usb_reset":
+                reset_done = True
+                self.camera.usb_reset()
+            elif nxt == "power_cycle":
+                cycle_done = True
+                self.camera.power_cycle()
+            else:
+                if not self.lost:
+                    log.error("camera_lost", camera_id=self.camera.camera_id, faults=",".join(report.faults))
+                    self.lost = True
+                return report
+            step = nxt

@@ -1,0 +1,1 @@
+"""hardware modem interfaces and adapters."""

@@ -1,0 +1,1 @@
+"""hardware sensors interfaces and adapters."""
