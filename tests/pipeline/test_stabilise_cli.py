@@ -49,6 +49,7 @@ vertices_px = [[0.0, 0.0], [750.0, 0.0], [750.0, 562.0], [0.0, 562.0]]
 @pytest.fixture()
 def pair(tmp_path: Path) -> tuple[Path, Path]:
     a = cv2.imread(str(DATA / "leuven/leuvenA.jpg"))
+    assert a is not None
     k = np.array([[FX, 0, CX], [0, FY, CY], [0, 0, 1.0]])
     r = small_rotation_cam(*(math.radians(x) for x in ANGLES))
     moved = cv2.warpPerspective(a, k @ r @ np.linalg.inv(k), (751, 563),
@@ -93,6 +94,7 @@ def test_site_camera_gives_exact_angles_and_writes_corrected_image(
     assert d["camera_attitude_deg"]["omega"] == pytest.approx(90.0 + ANGLES[0], abs=0.01)
     corrected = cv2.imread(str(out_img), cv2.IMREAD_GRAYSCALE)
     reference = cv2.imread(str(ref), cv2.IMREAD_GRAYSCALE)
+    assert corrected is not None and reference is not None
     inner = (slice(40, -40), slice(40, -40))
     assert np.abs(corrected.astype(float) - reference)[inner].mean() < 6.0
 

@@ -31,7 +31,8 @@ def texture(h: int, w: int, seed: int) -> np.ndarray:
         n = rng.standard_normal((h // s + 2, w // s + 2)).astype(np.float32)
         img += cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC) * s**0.5
     img = (img - img.mean()) / img.std()
-    return np.clip(128 + 45 * img, 0, 255).astype(np.uint8)
+    out: np.ndarray = np.clip(128 + 45 * img, 0, 255).astype(np.uint8)
+    return out
 
 
 def rotate_view(ref: np.ndarray, cam: CameraModel, r: np.ndarray) -> np.ndarray:
@@ -43,7 +44,8 @@ def rotate_view(ref: np.ndarray, cam: CameraModel, r: np.ndarray) -> np.ndarray:
     b = np.column_stack([xy, np.ones(len(xy))]) @ r.T
     src = cam.normalised_to_pixels(b[:, :2] / b[:, 2:3])
     out = map_coordinates(ref.astype(float), [src[:, 1], src[:, 0]], order=3, mode="reflect")
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8).reshape(h, w)
+    img: np.ndarray = np.clip(np.rint(out), 0, 255).astype(np.uint8).reshape(h, w)
+    return img
 
 
 def opk(deg: tuple[float, float, float]) -> np.ndarray:
