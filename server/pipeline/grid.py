@@ -105,3 +105,39 @@ def sample_bilinear(array: FloatArray, cols: FloatArray, rows: FloatArray) -> Fl
         v11 = np.where((fc == 0) | (fr == 0), np.where(fc == 0, v10, v01), v11)
         out = (v00 * (1 - fc) * (1 - fr) + v01 * fc * (1 - fr) + v10 * (1 - fc) * fr + v11 * fc * fr)
     return np.where(inside, out, np.nan)
+
+
+class ShiftSampler:
+    """Fast bilinear values of array(r - drow, c - dcol) at fixed integer cells for many constant shifts.
+
+    The fast path of :func:`sample_bilinear` for the Nuth & Kääb iteration (checked against it in the tests):
+    the array is padded with NaN once, so each shift is one index offset and four gathers.
+    """
+
+    def __init__(self, array: FloatArray, rows: NDArray[np.int64], cols: NDArray[np.int64],
+                 margin: int = 16) -> None:
+        self._array = array
+        self._rows, self._cols = rows, cols
+        self._pad(margin)
+
+    def _pad(self, margin: int) -> None:
+        self.margin = margin
+        self._padded = np.pad(self._array.astype(np.float64, copy=False), margin, constant_values=np.nan)
+        self._width = self._padded.shape[1]
+        self._flat = self._padded.ravel()
+        self._base = (self._rows + margin) * self._width + (self._cols + margin)
+
+    def __call__(self, dcol: float, drow: float) -> FloatArray:
+        """Samples for one shift; NaN outside the grid or next to NaN."""
+        fl_r, fl_c = math.floor(-drow), math.floor(-dcol)
+        if max(abs(fl_r), abs(fl_c)) + 2 > self.margin:
+            self._pad(max(abs(fl_r), abs(fl_c)) * 2 + 2)
+        fr, fc = -drow - fl_r, -dcol - fl_c
+        idx = self._base + (fl_r * self._width + fl_c)
+        out = np.zeros(idx.shape)
+        w = self._width
+        for offset, weight in ((0, (1 - fr) * (1 - fc)), (1, (1 - fr) * fc), (w, fr * (1 - fc)),
+                               (w + 1, fr * fc)):
+            if weight > 0.0:  # a zero-weight neighbour must not spread its NaN
+                out += weight * self._flat[idx + offset]
+        return out

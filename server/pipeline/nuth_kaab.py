@@ -17,8 +17,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
-from server.pipeline.grid import BoolArray, FloatArray, shift_bilinear
+from server.pipeline.grid import BoolArray, FloatArray, ShiftSampler, shift_bilinear
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,8 @@ class NuthKaabParams:
     min_bin_count: int = 5
     min_points: int = 100
     min_slope_tan: float = 1e-6
+    max_points: int = 100_000  # random subsample; xdem uses 5e5. 1e5 leaves > 1000 points per aspect bin
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -58,23 +61,25 @@ def slope_aspect_px(reference: FloatArray) -> tuple[FloatArray, FloatArray]:
     return slope_tan, aspect
 
 
-def _binned_cosine_fit(y: FloatArray, aspect: FloatArray, bins: int, min_count: int) -> tuple[float, float]:
-    """Least-squares fit of y = A cos(psi) + B sin(psi) + C to per-bin medians of y; returns (A, B)."""
-    index = np.minimum(((aspect + math.pi) / (2 * math.pi) * bins).astype(np.int64), bins - 1)
-    order = np.lexsort((y, index))
-    idx_sorted, y_sorted = index[order], y[order]
-    starts = np.searchsorted(idx_sorted, np.arange(bins), side="left")
-    ends = np.searchsorted(idx_sorted, np.arange(bins), side="right")
-    counts = ends - starts
-    used = counts >= min_count
-    if np.count_nonzero(used) < 3:
+def _binned_cosine_fit(y: FloatArray, bounds: NDArray[np.int64], centres: FloatArray,
+                       min_count: int) -> tuple[float, float]:
+    """Least-squares fit of y = A cos(psi) + B sin(psi) + C to per-bin medians of y; returns (A, B).
+
+    ``y`` is ordered by aspect bin; bin k holds y[bounds[k]:bounds[k + 1]] and has centre ``centres[k]``.
+    """
+    medians, used = [], []
+    for k in range(len(centres)):
+        lo, hi = int(bounds[k]), int(bounds[k + 1])
+        seg = y[lo:hi]
+        seg = seg[np.isfinite(seg)]
+        if seg.size >= min_count:
+            medians.append(float(np.median(seg)))
+            used.append(k)
+    if len(used) < 3:
         raise CoregistrationError("too few aspect directions with data to fit the Nuth & Kääb cosine")
-    mid_lo = starts + (counts - 1) // 2
-    mid_hi = starts + counts // 2
-    medians = 0.5 * (y_sorted[np.minimum(mid_lo, len(y) - 1)] + y_sorted[np.minimum(mid_hi, len(y) - 1)])
-    centres = -math.pi + (np.arange(bins) + 0.5) * (2 * math.pi / bins)
-    design = np.column_stack([np.cos(centres[used]), np.sin(centres[used]), np.ones(np.count_nonzero(used))])
-    coef, *_ = np.linalg.lstsq(design, medians[used], rcond=None)
+    c = centres[np.asarray(used)]
+    design = np.column_stack([np.cos(c), np.sin(c), np.ones(len(used))])
+    coef, *_ = np.linalg.lstsq(design, np.asarray(medians), rcond=None)
     return float(coef[0]), float(coef[1])
 
 
@@ -89,29 +94,40 @@ def fit_nuth_kaab(
     if reference.shape != dem.shape:
         raise CoregistrationError(f"grids differ in shape: {reference.shape} vs {dem.shape}")
     slope_tan, aspect = slope_aspect_px(reference)
-    usable = np.isfinite(reference) & np.isfinite(slope_tan) & (slope_tan > p.min_slope_tan)
+    usable = np.isfinite(reference) & np.isfinite(slope_tan) & (slope_tan > p.min_slope_tan) & np.isfinite(dem)
     if stable is not None:
         usable &= stable
-    if np.count_nonzero(usable & np.isfinite(dem)) < p.min_points:
+    n_usable = int(np.count_nonzero(usable))
+    if n_usable < p.min_points:
         raise CoregistrationError(
-            f"only {int(np.count_nonzero(usable & np.isfinite(dem)))} usable pixels (overlap of both DEMs"
-            f"{', stable mask' if stable is not None else ''}, non-flat); need {p.min_points}")
-    ref_u, tan_u, asp_u = reference[usable], slope_tan[usable], aspect[usable]
+            f"only {n_usable} usable pixels (overlap of both DEMs{', stable mask' if stable is not None else ''}"
+            f", non-flat); need {p.min_points}")
+    rows, cols = np.nonzero(usable)
+    if n_usable > p.max_points:  # random subsample, as xdem does (subsample=5e5)
+        pick = np.sort(np.random.default_rng(p.seed).choice(n_usable, p.max_points, replace=False))
+        rows, cols = rows[pick], cols[pick]
+    bins = np.minimum(((aspect[rows, cols] + math.pi) / (2 * math.pi) * p.aspect_bins).astype(np.int64),
+                      p.aspect_bins - 1)
+    order = np.argsort(bins, kind="stable")
+    rows, cols, bins = rows[order], cols[order], bins[order]
+    bounds = np.searchsorted(bins, np.arange(p.aspect_bins + 1))
+    centres = np.asarray(-math.pi + (np.arange(p.aspect_bins) + 0.5) * (2 * math.pi / p.aspect_bins),
+                         dtype=np.float64)
+    ref_u, tan_u = reference[rows, cols], slope_tan[rows, cols]
+    sampler = ShiftSampler(dem, rows, cols)
     x = y = 0.0
     history: list[tuple[float, float, float]] = []
     converged = False
     points = 0
     iterations = 0
     for iterations in range(1, p.max_iterations + 1):  # noqa: B007 - final count is reported
-        shifted = shift_bilinear(dem, x, y)[usable]
-        dh = ref_u - shifted
+        dh = ref_u - sampler(x, y)
         ok = np.isfinite(dh)
         points = int(np.count_nonzero(ok))
         if points < p.min_points:
             raise CoregistrationError(f"shift ({x:.1f}, {y:.1f}) px leaves only {points} overlapping pixels")
-        dh_ok = dh[ok]
-        z = float(np.median(dh_ok))
-        a_cos, b_sin = _binned_cosine_fit((dh_ok - z) / tan_u[ok], asp_u[ok], p.aspect_bins, p.min_bin_count)
+        z = float(np.median(dh[ok]))
+        a_cos, b_sin = _binned_cosine_fit((dh - z) / tan_u, bounds, centres, p.min_bin_count)
         # dh = gx*dcol + gy*drow for a remaining offset (dcol, drow) = (B, -A); the DEM moves back by it.
         step_col, step_row = b_sin, -a_cos
         x -= step_col
@@ -120,7 +136,7 @@ def fit_nuth_kaab(
         if math.hypot(step_col, step_row) < p.tolerance_px:
             converged = True
             break
-    final = ref_u - shift_bilinear(dem, x, y)[usable]
+    final = ref_u - sampler(x, y)
     z_final = float(np.nanmedian(final))
     return NuthKaabFit(x_px=x, y_px=y, z_m=z_final, iterations=iterations, converged=converged,
                        points=points, history=tuple(history))

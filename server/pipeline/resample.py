@@ -44,6 +44,8 @@ def resample_onto(
         epsg, target_epsg = crs.to_epsg(), target_crs.to_epsg()
         if epsg is not None and epsg == target_epsg:
             crs = target_crs
+    if crs == target_crs and transform == target_transform and array.shape == target_shape:
+        return np.array(array, dtype=np.float64)  # same grid: nothing to warp
     src_crs = crs if crs is not None else CRS.from_epsg(3857)  # both missing: treat as one local metric plane
     dst_crs = target_crs if target_crs is not None else src_crs
     out = np.full(target_shape, np.nan, dtype=np.float64)
