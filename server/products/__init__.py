@@ -1,1 +1,1 @@
-"""Product writers: GeoTIFF, PNG maps, vectors, series files."""
+"""Product writers: GeoTIFF grids, point clouds (PLY, LAS, TXT), meshes (PLY)."""

@@ -1,0 +1,190 @@
+"""Gridding a point cloud into a surface model: per-cell median height, count, spread, precision, orthoimage.
+
+The grid lives in a plane frame: the slope frame (seed 000 eqs. 1-3; height along Ze, cells in (Xe, Ye)),
+which works on faces steeper than 45 degrees, or the world frame for a map-view export (height = Z).
+Cell (row, col) covers a <= u < a + cell, b <= v < b + cell with u = u0 + col * cell and, for the slope frame,
+v = v0 + row * cell (rows run down the dip, +Ye); for the map view rows run south (v = v_top - row * cell).
+
+Per cell: median height (seed 002's DSM is the per-point cloud; the grid median is robust to the vegetation
+and gross errors that survive the filters), count, spread = NMAD = 1.4826 median |h - median|, precision =
+1.2533 median(sigma) / sqrt(count) (the standard error of a median), and the mean colour (orthoimage).
+Everything is vectorised with sorts and bincounts; memory is O(points).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.geometry.slope_frame import SlopeFrame
+
+Array = NDArray[np.float64]
+F32 = NDArray[np.float32]
+NMAD_K = 1.4826
+MEDIAN_SE_K = 1.2533
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Where a grid lies in its plane: first cell corner (u0, v0), cell size, shape, row direction."""
+
+    u0_m: float
+    v0_m: float
+    cell_m: float
+    rows: int
+    cols: int
+    rows_down_v: bool = True  # True: v grows with row (slope frame); False: v falls with row (map view)
+
+    def cell_index(self, u: Array, v: Array) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """(row, col) of coordinates; outside cells are -1."""
+        col = np.floor((u - self.u0_m) / self.cell_m).astype(np.int64)
+        rowf = (v - self.v0_m) / self.cell_m if self.rows_down_v else (self.v0_m - v) / self.cell_m
+        row = np.floor(rowf).astype(np.int64)
+        bad = (col < 0) | (col >= self.cols) | (row < 0) | (row >= self.rows)
+        col[bad] = -1
+        row[bad] = -1
+        return row, col
+
+    def centres(self) -> tuple[Array, Array]:
+        """u, v of every cell centre, (rows, cols) each."""
+        cols = self.u0_m + (np.arange(self.cols) + 0.5) * self.cell_m
+        step = self.cell_m if self.rows_down_v else -self.cell_m
+        rows = self.v0_m + (np.arange(self.rows) + 0.5) * step
+        uu, vv = np.meshgrid(cols, rows)
+        return uu, vv
+
+    def transform(self) -> tuple[float, float, float, float, float, float]:
+        """GDAL-style affine (a, b, c, d, e, f): u = a col + b row + c, v = d col + e row + f (cell corners)."""
+        e = self.cell_m if self.rows_down_v else -self.cell_m
+        return (self.cell_m, 0.0, self.u0_m, 0.0, e, self.v0_m)
+
+
+@dataclass(frozen=True)
+class SurfaceGrid:
+    """A gridded surface model and its QC layers (NaN / 0 where a cell has no point)."""
+
+    spec: GridSpec
+    frame: SlopeFrame | None  # None: map view in world coordinates
+    height_m: F32
+    count: NDArray[np.int32]
+    spread_m: F32
+    precision_m: F32
+    ortho_rgb: NDArray[np.uint8]  # (rows, cols, 3)
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of cells holding at least one point."""
+        return float((self.count > 0).mean())
+
+    def cell_centres_world(self) -> tuple[Array, NDArray[np.bool_]]:
+        """World coordinates (rows, cols, 3) of every cell centre at its height, and the valid mask."""
+        uu, vv = self.spec.centres()
+        hh = self.height_m.astype(np.float64)
+        uvw = np.stack([uu, vv, hh], axis=-1)
+        xyz = uvw if self.frame is None else self.frame.to_world(uvw)
+        return xyz, np.isfinite(self.height_m)
+
+
+def grid_spec_for(u: Array, v: Array, cell_m: float, rows_down_v: bool = True,
+                  max_cells: int = 60_000_000) -> GridSpec:
+    """The smallest grid (aligned to multiples of the cell size) holding all coordinates."""
+    if not cell_m > 0:
+        raise ValueError(f"cell size {cell_m} m must be positive")
+    if len(u) == 0:
+        raise ValueError("no points to grid")
+    u0 = math.floor(float(u.min()) / cell_m) * cell_m
+    u1 = math.ceil(float(u.max()) / cell_m + 1e-9) * cell_m
+    cols = max(1, round((u1 - u0) / cell_m))
+    if rows_down_v:
+        v0 = math.floor(float(v.min()) / cell_m) * cell_m
+        rows = max(1, round((math.ceil(float(v.max()) / cell_m + 1e-9) * cell_m - v0) / cell_m))
+    else:
+        v0 = math.ceil(float(v.max()) / cell_m + 1e-9) * cell_m
+        rows = max(1, round((v0 - math.floor(float(v.min()) / cell_m) * cell_m) / cell_m))
+    if rows * cols > max_cells:
+        raise ValueError(f"grid of {rows} x {cols} cells at {cell_m} m is too large: points spread too far "
+                         "(gross outliers?) or the cell is too small")
+    return GridSpec(u0, v0, cell_m, rows, cols, rows_down_v)
+
+
+def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
+    """Unique keys, the median of values per key and the count per key."""
+    order = np.lexsort((values, keys))
+    k, vals = keys[order], values[order]
+    uniq, start, counts = np.unique(k, return_index=True, return_counts=True)
+    lo = start + (counts - 1) // 2
+    hi = start + counts // 2
+    return uniq, 0.5 * (vals[lo] + vals[hi]), counts
+
+
+def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSpec,
+                frame: SlopeFrame | None) -> SurfaceGrid:
+    """Grid points already expressed in the grid's plane frame: columns (u, v, height)."""
+    row, col = spec.cell_index(uvh_m[:, 0], uvh_m[:, 1])
+    inside = row >= 0
+    key = (row * spec.cols + col)[inside]
+    h = uvh_m[inside, 2]
+    n_cells = spec.rows * spec.cols
+    height = np.full(n_cells, np.nan, np.float32)
+    count = np.zeros(n_cells, np.int32)
+    spread = np.full(n_cells, np.nan, np.float32)
+    precision = np.full(n_cells, np.nan, np.float32)
+    ortho = np.zeros((n_cells, 3), np.uint8)
+    if key.size:
+        cells, med, counts = _group_median(key, h)
+        height[cells] = med
+        count[cells] = counts
+        med_of_point = np.empty(n_cells)
+        med_of_point[cells] = med
+        _, mad, _ = _group_median(key, np.abs(h - med_of_point[key]))
+        spread[cells] = NMAD_K * mad
+        _, sig_med, _ = _group_median(key, sigma_m[inside].astype(np.float64))
+        precision[cells] = MEDIAN_SE_K * sig_med / np.sqrt(counts)
+        for ch in range(3):
+            sums = np.bincount(key, weights=rgb[inside, ch].astype(np.float64), minlength=n_cells)
+            ortho[cells, ch] = np.round(sums[cells] / counts).astype(np.uint8)
+    shape = (spec.rows, spec.cols)
+    return SurfaceGrid(spec, frame, height.reshape(shape), count.reshape(shape), spread.reshape(shape),
+                       precision.reshape(shape), ortho.reshape((*shape, 3)))
+
+
+def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], frame: SlopeFrame, cell_m: float,
+                  spec: GridSpec | None = None) -> SurfaceGrid:
+    """Surface model in the slope frame (height along Ze); spec fixes the grid (e.g. the reference's)."""
+    uvw = frame.to_slope(xyz_m)
+    spec = spec or grid_spec_for(uvw[:, 0], uvw[:, 1], cell_m, rows_down_v=True)
+    return grid_points(uvw, sigma_m, rgb, spec, frame)
+
+
+def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], cell_m: float) -> SurfaceGrid:
+    """Map-view surface model in world coordinates (north-up rows, height = Z)."""
+    spec = grid_spec_for(xyz_m[:, 0], xyz_m[:, 1], cell_m, rows_down_v=False)
+    return grid_points(np.asarray(xyz_m, float), sigma_m, rgb, spec, None)
+
+
+def mesh_from_grid(surface: SurfaceGrid, max_step_cells: float = 3.0) -> tuple[Array, NDArray[np.uint8],
+                                                                              NDArray[np.int32]]:
+    """Triangulated mesh of the grid: world vertices (V, 3), vertex colours (V, 3), faces (F, 3).
+
+    Two triangles per 2 x 2 block of filled cells; a triangle is dropped where its heights jump by more than
+    max_step_cells cell sizes (a depth discontinuity, not a surface).
+    """
+    xyz, valid = surface.cell_centres_world()
+    index = np.full(valid.shape, -1, np.int64)
+    index[valid] = np.arange(int(valid.sum()))
+    h = surface.height_m
+    tl, tr = index[:-1, :-1], index[:-1, 1:]
+    bl, br = index[1:, :-1], index[1:, 1:]
+    h_tl, h_tr, h_bl, h_br = h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]
+    limit = max_step_cells * surface.spec.cell_m
+    faces = []
+    for a, b, c, ha, hb, hc in ((tl, bl, tr, h_tl, h_bl, h_tr), (tr, bl, br, h_tr, h_bl, h_br)):
+        with np.errstate(invalid="ignore"):
+            span = np.maximum(np.maximum(ha, hb), hc) - np.minimum(np.minimum(ha, hb), hc)
+        ok = (a >= 0) & (b >= 0) & (c >= 0) & (span <= limit)
+        faces.append(np.stack([a[ok], b[ok], c[ok]], axis=1))
+    tri = np.concatenate(faces).astype(np.int32) if faces else np.zeros((0, 3), np.int32)
+    return xyz[valid], surface.ortho_rgb[valid], tri

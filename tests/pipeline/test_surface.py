@@ -1,0 +1,83 @@
+"""Slope-frame gridding: known planes, medians robust to blunders, spread, precision, ortho, mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from server.pipeline.slope_frame import fit_slope_frame
+from server.pipeline.surface import grid_points, grid_spec_for, map_view_surface, mesh_from_grid, slope_surface
+from shared.geometry.slope_frame import SlopeFrame
+
+
+def _slope_points(rng: np.random.Generator, n: int = 20000, noise: float = 0.02):
+    frame = SlopeFrame.from_dip(55.0, 180.0, np.array([1000.0, 2000.0, 1500.0]))
+    uvw = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-40, 40, n), rng.normal(0, noise, n)])
+    return frame, frame.to_world(uvw), uvw
+
+
+def test_fit_recovers_a_steep_plane_despite_outliers():
+    rng = np.random.default_rng(0)
+    truth, xyz, _ = _slope_points(rng)
+    xyz[:500] += rng.normal(0, 5.0, (500, 3))  # vegetation / blunders
+    frame = fit_slope_frame(xyz, rng=1)
+    assert float(frame.normal @ truth.normal) > 0.99999
+    assert abs(frame.inclination_deg - 55.0) < 0.05
+    assert frame.normal[2] > 0  # outward = upward component
+    np.testing.assert_allclose(np.cross(frame.axes[0], frame.axes[1]), frame.axes[2], atol=1e-12)
+
+
+def test_grid_median_count_spread_and_precision():
+    rng = np.random.default_rng(2)
+    frame, xyz, _uvw = _slope_points(rng, n=40000, noise=0.02)
+    xyz[:100] += frame.normal * 3.0  # gross errors along the normal
+    sigma = np.full(len(xyz), 0.05, np.float32)
+    rgb = np.tile(np.array([[10, 200, 30]], np.uint8), (len(xyz), 1))
+    grid = slope_surface(xyz, sigma, rgb, frame, cell_m=2.0)
+    filled = grid.count > 0
+    assert grid.coverage > 0.95
+    assert grid.count.sum() == len(xyz)
+    assert np.nanmax(np.abs(grid.height_m)) < 0.1  # medians ignore the 3 m blunders
+    assert abs(float(np.nanmedian(grid.spread_m)) - 0.02) < 0.005  # NMAD of N(0, 2 cm)
+    expected = 1.2533 * 0.05 / np.sqrt(grid.count[filled])
+    np.testing.assert_allclose(grid.precision_m[filled], expected, rtol=1e-5)
+    assert (grid.ortho_rgb[filled] == [10, 200, 30]).all()
+
+
+def test_grid_cells_hold_exactly_their_points():
+    uvh = np.array([[0.5, 0.5, 1.0], [0.7, 0.2, 3.0], [1.5, 0.5, 5.0], [0.5, 1.5, 7.0], [1.2, 1.9, 9.0]])
+    spec = grid_spec_for(uvh[:, 0], uvh[:, 1], 1.0)
+    g = grid_points(uvh, np.ones(5, np.float32), np.zeros((5, 3), np.uint8), spec, None)
+    assert (spec.rows, spec.cols) == (2, 2)
+    np.testing.assert_array_equal(g.count, [[2, 1], [1, 1]])
+    np.testing.assert_array_equal(g.height_m, [[2.0, 5.0], [7.0, 9.0]])
+
+
+def test_map_view_grid_is_north_up():
+    xyz = np.array([[10.2, 20.9, 1.0], [10.2, 20.1, 2.0], [11.9, 20.1, 3.0]])
+    g = map_view_surface(xyz, np.ones(3, np.float32), np.zeros((3, 3), np.uint8), 1.0)
+    a, _b, c, _d, e, f = g.spec.transform()
+    assert (a, e, c, f) == (1.0, -1.0, 10.0, 21.0)
+    np.testing.assert_array_equal(g.height_m, [[1.5, 3.0]])
+
+
+def test_mesh_connects_neighbours_and_skips_cliffs():
+    rng = np.random.default_rng(3)
+    frame, xyz, _ = _slope_points(rng, n=20000, noise=0.0)
+    g = slope_surface(xyz, np.ones(len(xyz), np.float32), np.zeros((len(xyz), 3), np.uint8), frame, 4.0)
+    verts, _, faces = mesh_from_grid(g)
+    full = int(((g.count[:-1, :-1] > 0) & (g.count[1:, 1:] > 0) & (g.count[:-1, 1:] > 0)
+                & (g.count[1:, :-1] > 0)).sum())
+    assert len(faces) == 2 * full
+    assert len(verts) == int((g.count > 0).sum())
+    # vertices are world points on the plane
+    assert np.abs(frame.to_slope(verts)[:, 2]).max() < 1e-6
+    cliff = g.height_m.copy()
+    cliff[:, g.spec.cols // 2:] += 50.0
+    g2 = type(g)(g.spec, g.frame, cliff, g.count, g.spread_m, g.precision_m, g.ortho_rgb)
+    assert len(mesh_from_grid(g2)[2]) < len(faces)
+
+
+def test_too_large_grid_is_refused():
+    with pytest.raises(ValueError, match="too large"):
+        grid_spec_for(np.array([0.0, 1e6]), np.array([0.0, 1e6]), 0.01)
