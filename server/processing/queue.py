@@ -7,11 +7,14 @@ from datetime import datetime, timedelta
 from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
-from server.db.models import Epoch, Job
+from server.db.models import Epoch, Job, StageRun
 
 
-def enqueue(session: Session, epoch: Epoch, now: datetime) -> Job:
-    """Queue an epoch for processing (again, when it has a job already)."""
+def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = False) -> Job:
+    """Queue an epoch for processing (again, when it has a job); fresh reruns even the stages already done."""
+    if fresh:
+        session.execute(update(StageRun).where(StageRun.epoch_id == epoch.id, StageRun.status == "done")
+                        .values(status="superseded"))
     job = session.scalar(select(Job).where(Job.epoch_id == epoch.id))
     if job is None:
         job = Job(epoch_id=epoch.id, state="queued", attempts=0, next_run_at=now, created_at=now, updated_at=now)

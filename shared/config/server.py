@@ -134,8 +134,7 @@ class AlertsSection(ConfigModel):
     rules: list[ThresholdRule] = Field(default_factory=list)
     health: HealthSection = Field(default_factory=HealthSection)
     inhibit: list[InhibitRule] = Field(
-        default_factory=lambda: [InhibitRule(source="station_offline", target="no_pictures"),
-                                 InhibitRule(source="station_offline", target="incomplete_epochs")]
+        default_factory=lambda: [InhibitRule(source="station_offline", target="no_pictures")]
     )
     repeat_interval_s: float = Field(default=21_600.0, gt=0.0, description="repeat an open alert after, s")
     send_resolved: bool = True

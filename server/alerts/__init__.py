@@ -1,0 +1,1 @@
+"""Alerts: rule evaluation, the pure notification decision, the e-mail outbox."""

@@ -1,0 +1,1 @@
+"""The REST API (FastAPI): displacement, epochs, stations, series, alerts, health and metrics."""

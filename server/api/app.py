@@ -1,0 +1,134 @@
+"""The FastAPI application: routes, JSON errors with a reason, /health and Prometheus /metrics."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.security import HTTPAuthorizationCredentials
+from sqlalchemy import func, select, text
+from sqlalchemy.exc import SQLAlchemyError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from server.api.deps import ReadDep, SessionDep, TokenCache, bearer, require_read
+from server.api.routes import alerts, epochs, stations
+from server.api.schemas import ErrorResponse, HealthOut
+from server.context import ServerContext, now_utc
+from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, Station
+from shared import __version__
+from shared.log import get_logger
+
+log = get_logger("server.api")
+
+
+def _error(status: int, reason: str, detail: Any = None, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"status": status, "reason": reason, "detail": detail}}, status_code=status,
+                        headers=headers)
+
+
+def create_app(ctx: ServerContext) -> FastAPI:
+    """The API bound to a server context."""
+    app = FastAPI(title="slopewatch", version=__version__,
+                  description="Landslide monitoring by fixed-base stereo photogrammetry: displacement, epochs, "
+                              "stations, series and alerts. Send `Authorization: Bearer <token>`.",
+                  responses={422: {"model": ErrorResponse}, 500: {"model": ErrorResponse}})
+    app.state.ctx = ctx
+    app.state.tokens = TokenCache()
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _error(exc.status_code, str(exc.detail), headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        first = errors[0] if errors else {}
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        reason = f"{where}: {first.get('msg', 'invalid request')}" if where else "invalid request"
+        detail = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg"))} for e in errors]
+        return _error(422, reason, detail)
+
+    @app.exception_handler(SQLAlchemyError)
+    async def _db_error(_request: Request, exc: SQLAlchemyError) -> JSONResponse:
+        log.error("database_error", error=str(exc))
+        return _error(503, "database unavailable, try again")
+
+    @app.exception_handler(Exception)
+    async def _any_error(_request: Request, exc: Exception) -> JSONResponse:
+        log.error("internal_error", error=repr(exc))
+        return _error(500, "internal error")
+
+    app.include_router(epochs.router)
+    app.include_router(stations.router)
+    app.include_router(alerts.router)
+
+    @app.get("/health", response_model=HealthOut, tags=["operations"],
+             responses={503: {"model": ErrorResponse}})
+    def health(request: Request, session: SessionDep,
+               credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> HealthOut:
+        """Liveness: database reachable, queue depth, newest picture (public unless configured otherwise)."""
+        if not ctx.config.api.public_health:
+            require_read(request, credentials)
+        try:
+            session.execute(text("select 1"))
+        except SQLAlchemyError:
+            raise HTTPException(503, "database unreachable") from None
+        queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).tuples().all())
+        last = session.scalar(select(func.max(Station.last_capture_at)))
+        return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
+                         last_capture_at=last)
+
+    @app.get("/metrics", response_class=PlainTextResponse, tags=["operations"],
+             responses={200: {"content": {"text/plain": {}}}, 401: {"model": ErrorResponse}})
+    def metrics(session: SessionDep, _: ReadDep) -> PlainTextResponse:
+        """Prometheus text exposition: counts of captures, epochs, jobs, quarantined inputs, alerts, mail."""
+        return PlainTextResponse(render_metrics(session), media_type="text/plain; version=0.0.4")
+
+    return app
+
+
+def _line(name: str, value: float, labels: dict[str, str] | None = None) -> str:
+    if labels:
+        inner = ",".join(f'{k}="{v.replace(chr(92), chr(92) * 2).replace(chr(34), chr(92) + chr(34))}"'
+                         for k, v in sorted(labels.items()))
+        return f"{name}{{{inner}}} {value:g}"
+    return f"{name} {value:g}"
+
+
+def render_metrics(session: Any) -> str:
+    """The metrics in Prometheus text format 0.0.4."""
+    out: list[str] = []
+
+    def family(name: str, kind: str, help_text: str, samples: Sequence[tuple[dict[str, str] | None, float]]) -> None:
+        out.append(f"# HELP {name} {help_text}")
+        out.append(f"# TYPE {name} {kind}")
+        out.extend(_line(name, v, labels) for labels, v in samples)
+
+    family("slopewatch_captures_total", "counter", "Pictures stored, by station.",
+           [({"station": s}, n) for s, n in session.execute(
+               select(Capture.station_id, func.count()).group_by(Capture.station_id)).tuples().all()])
+    family("slopewatch_quarantined_total", "counter", "Inputs refused by ingest, by reason code.",
+           [({"code": c}, n) for c, n in session.execute(
+               select(Quarantined.code, func.count()).group_by(Quarantined.code)).tuples().all()])
+    family("slopewatch_epochs", "gauge", "Epochs by processing state.",
+           [({"state": s}, n) for s, n in session.execute(
+               select(Epoch.state, func.count()).group_by(Epoch.state)).tuples().all()])
+    family("slopewatch_jobs", "gauge", "Processing jobs by state.",
+           [({"state": s}, n) for s, n in session.execute(
+               select(Job.state, func.count()).group_by(Job.state)).tuples().all()])
+    family("slopewatch_alerts_active", "gauge", "Active alerts by level.",
+           [({"level": lv or "none"}, n) for lv, n in session.execute(
+               select(Alert.level, func.count()).where(Alert.active.is_(True)).group_by(Alert.level))
+            .tuples().all()])
+    unsent = session.scalar(select(func.count()).select_from(Notification).where(Notification.sent_at.is_(None)))
+    family("slopewatch_notifications_unsent", "gauge", "E-mails waiting in the outbox.", [(None, int(unsent or 0))])
+    now = now_utc()
+    ages = []
+    for station_id, last in session.execute(select(Station.id, Station.last_capture_at)).tuples().all():
+        if last is not None:
+            ages.append(({"station": station_id}, (now - last).total_seconds()))
+    family("slopewatch_last_capture_age_seconds", "gauge", "Seconds since the newest picture, by station.", ages)
+    return "\n".join(out) + "\n"

@@ -1,0 +1,24 @@
+"""`slopewatch server serve`: API, ingest, pairing, workers, alerts and mail in one process."""
+
+from __future__ import annotations
+
+import argparse
+
+from server.commands._common import add_config
+from server.service import serve
+from shared.log import setup_logging
+
+NAME = "serve"
+HELP = "run the REST API, inbox watcher, pairing, worker processes, alert rules and mail until stopped"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of serve."""
+    add_config(parser)
+    parser.add_argument("--workers", type=int, help="worker processes (default: processing.workers; 0 inline)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve."""
+    setup_logging("info")
+    return serve(args.config, workers=args.workers)

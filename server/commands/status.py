@@ -1,0 +1,39 @@
+"""`slopewatch server status`: counts of captures, epochs, jobs, quarantine and alerts."""
+
+from __future__ import annotations
+
+import argparse
+
+from sqlalchemy import func, select
+
+from server.commands._common import add_config, open_ctx
+from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined
+from shared.clitools import print_json
+
+NAME = "status"
+HELP = "print counts of captures, epochs by state, jobs, quarantined inputs, active alerts and unsent mail"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of status."""
+    add_config(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the counts."""
+    ctx = open_ctx(args)
+    try:
+        with ctx.sessions() as s:
+            out = {
+                "captures": s.scalar(select(func.count()).select_from(Capture)),
+                "epochs": dict(s.execute(select(Epoch.state, func.count()).group_by(Epoch.state)).tuples().all()),
+                "jobs": dict(s.execute(select(Job.state, func.count()).group_by(Job.state)).tuples().all()),
+                "quarantined": s.scalar(select(func.count()).select_from(Quarantined)),
+                "active_alerts": s.scalar(select(func.count()).select_from(Alert).where(Alert.active.is_(True))),
+                "unsent_mail": s.scalar(select(func.count()).select_from(Notification)
+                                        .where(Notification.sent_at.is_(None))),
+            }
+    finally:
+        ctx.close()
+    print_json(out)
+    return 0

@@ -1,0 +1,62 @@
+"""API tokens: random secrets shown once, stored as SHA-256 only."""
+
+from __future__ import annotations
+
+import hashlib
+import secrets
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from server.context import ServerContext, now_utc
+from server.db.models import ApiToken
+from server.db.session import transaction
+from shared.errors import SlopewatchError
+
+ROLES = ("read", "admin")
+
+
+def hash_token(token: str) -> str:
+    """The stored form of a token."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def create_token(ctx: ServerContext, name: str, role: str) -> str:
+    """Create a token with a role; returns the secret (it cannot be recovered later)."""
+    if role not in ROLES:
+        raise SlopewatchError(f"token role {role!r}: expected one of {ROLES}")
+    if not name or len(name) > 64:
+        raise SlopewatchError("token name: expected 1 to 64 characters")
+    secret = f"sw{role[0]}_{secrets.token_urlsafe(32)}"
+    try:
+        with transaction(ctx.sessions) as session:
+            session.add(ApiToken(name=name, role=role, token_sha256=hash_token(secret), created_at=now_utc()))
+    except IntegrityError:
+        raise SlopewatchError(f"a token named {name!r} exists already") from None
+    return secret
+
+
+def revoke_token(ctx: ServerContext, name: str) -> None:
+    """Revoke a token by name."""
+    with transaction(ctx.sessions) as session:
+        row = session.scalar(select(ApiToken).where(ApiToken.name == name))
+        if row is None:
+            raise SlopewatchError(f"no token named {name!r}")
+        row.revoked_at = now_utc()
+
+
+def list_tokens(ctx: ServerContext) -> list[dict[str, str | None]]:
+    """Names, roles and dates of every token (never the secrets)."""
+    with ctx.sessions() as session:
+        rows = session.scalars(select(ApiToken).order_by(ApiToken.id)).all()
+        return [{"name": r.name, "role": r.role, "created_at": r.created_at.isoformat(),
+                 "revoked_at": r.revoked_at.isoformat() if r.revoked_at else None} for r in rows]
+
+
+def role_of(ctx: ServerContext, token: str) -> str | None:
+    """The role of a valid, unrevoked token, or None."""
+    with ctx.sessions() as session:
+        row = session.scalar(select(ApiToken).where(ApiToken.token_sha256 == hash_token(token)))
+        if row is None or row.revoked_at is not None:
+            return None
+        return row.role
