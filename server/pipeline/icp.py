@@ -1,0 +1,184 @@
+"""Point-to-plane ICP on stable ground: a 3D shift, plus a small rotation where the data support it.
+
+Minimises sum_i w_i ((R p_i + t - q_i) . n_i)^2 over the source points p_i, their nearest target points q_i
+and the target normals n_i, with R linearised as I + [omega]x in each step (Chen & Medioni 1992; the
+point-to-plane form of seed 001 sect. 3.6's ICP-Matching). Pairs further than ``max_distance_m`` or beyond
+``trim_k`` robust sigmas of the residuals are dropped. The rotation is estimated only when the
+normals constrain it: the smallest eigenvalue of the rotation block of the normal matrix, relative to the
+largest, must exceed ``min_rotation_conditioning``; otherwise only the translation is solved.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from server.pipeline.grid import FloatArray, GridGeometry
+
+NMAD_K = 1.4826
+
+
+@dataclass(frozen=True)
+class IcpParams:
+    """ICP settings."""
+
+    max_iterations: int = 30
+    tolerance_m: float = 1e-5
+    max_distance_m: float = 1.0
+    trim_k: float = 3.0
+    estimate_rotation: bool = True
+    min_rotation_conditioning: float = 1e-4
+    min_pairs: int = 50
+
+
+@dataclass(frozen=True)
+class IcpFit:
+    """Rigid transform x' = R x + t (about ``centre``) that brings the source onto the target."""
+
+    rotation: tuple[tuple[float, ...], ...]
+    translation_m: tuple[float, float, float]
+    centre_m: tuple[float, float, float]
+    rotation_estimated: bool
+    iterations: int
+    converged: bool
+    pairs: int
+    rms_before_m: float
+    rms_after_m: float
+    sigma_translation_m: tuple[float, float, float]
+
+    def apply(self, points: FloatArray) -> FloatArray:
+        """Transform (N, 3) source points."""
+        r = np.asarray(self.rotation)
+        c = np.asarray(self.centre_m)
+        return np.asarray((points - c) @ r.T + c + np.asarray(self.translation_m), dtype=np.float64)
+
+    def rotation_deg(self) -> tuple[float, float, float]:
+        """Small-angle rotation about x, y, z in degrees."""
+        r = np.asarray(self.rotation)
+        return (math.degrees(r[2, 1] - r[1, 2]) / 2, math.degrees(r[0, 2] - r[2, 0]) / 2,
+                math.degrees(r[1, 0] - r[0, 1]) / 2)
+
+
+class IcpError(ValueError):
+    """Too few pairs for ICP (no overlap or no stable ground)."""
+
+
+def _skew_rotation(omega: FloatArray) -> FloatArray:
+    """Rotation matrix for a rotation vector (Rodrigues)."""
+    theta = float(np.linalg.norm(omega))
+    if theta < 1e-15:
+        return np.eye(3)
+    k = omega / theta
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.asarray(np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * kx @ kx, dtype=np.float64)
+
+
+def icp_point_to_plane(source: FloatArray, target: FloatArray, target_normals: FloatArray,
+                       params: IcpParams | None = None) -> IcpFit:
+    """Fit the rigid transform of source (N, 3) onto target (M, 3) with unit target normals (M, 3)."""
+    p = params or IcpParams()
+    if len(source) < p.min_pairs or len(target) < p.min_pairs:
+        raise IcpError(f"too few points for ICP: {len(source)} source, {len(target)} target")
+    centre = source.mean(axis=0)
+    src = source - centre
+    tgt = target - centre
+    tree = cKDTree(tgt)
+    rot = np.eye(3)
+    trans = np.zeros(3)
+    rms_before = math.nan
+    converged = False
+    use_rotation = p.estimate_rotation
+    pairs = 0
+    rms = math.nan
+    cov = np.full((6, 6), np.nan)
+    iterations = 0
+    for iterations in range(1, p.max_iterations + 1):
+        moved = src @ rot.T + trans
+        dist, idx = tree.query(moved, distance_upper_bound=p.max_distance_m)
+        ok = np.isfinite(dist)
+        if np.count_nonzero(ok) < p.min_pairs:
+            raise IcpError(f"only {int(np.count_nonzero(ok))} point pairs within {p.max_distance_m} m")
+        n = target_normals[idx[ok]]
+        q = tgt[idx[ok]]
+        m = moved[ok]
+        r = np.einsum("ij,ij->i", m - q, n)
+        med = float(np.median(r))
+        spread = NMAD_K * float(np.median(np.abs(r - med)))
+        keep = np.abs(r - med) <= max(p.trim_k * spread, 1e-9)
+        if np.count_nonzero(keep) < p.min_pairs:
+            keep = np.ones_like(keep)
+        m, n, r = m[keep], n[keep], r[keep]
+        pairs = len(r)
+        rms = float(math.sqrt(float(np.mean(r * r))))
+        if iterations == 1:
+            rms_before = rms
+        a = np.hstack([np.cross(m, n), n])
+        ata = a.T @ a
+        if use_rotation:
+            rot_block = np.linalg.eigvalsh(ata[:3, :3])
+            if rot_block[0] < p.min_rotation_conditioning * max(rot_block[-1], 1e-30):
+                use_rotation = False
+        if use_rotation:
+            x = np.linalg.solve(ata, -a.T @ r)
+            omega, dt = x[:3], x[3:]
+            dof = 6
+        else:
+            at = a[:, 3:]
+            x = np.linalg.lstsq(at, -r, rcond=None)[0]
+            omega, dt = np.zeros(3), x
+            ata = np.zeros((6, 6))
+            ata[3:, 3:] = at.T @ at
+            dof = 3
+        d_rot = _skew_rotation(omega)
+        rot = d_rot @ rot
+        trans = d_rot @ trans + dt
+        resid_var = float(np.sum((r + a[:, 6 - dof:] @ x) ** 2) / max(pairs - dof, 1))
+        sub = ata[6 - dof:, 6 - dof:]
+        cov = np.full((6, 6), np.nan)
+        cov[6 - dof:, 6 - dof:] = resid_var * np.linalg.pinv(sub)  # pinv: flat ground leaves x, y free
+        if float(np.linalg.norm(dt)) < p.tolerance_m and float(np.linalg.norm(omega)) < p.tolerance_m * 1e-2:
+            converged = True
+            break
+    moved = src @ rot.T + trans
+    dist, idx = tree.query(moved, distance_upper_bound=p.max_distance_m)
+    ok = np.isfinite(dist)
+    r_after = np.einsum("ij,ij->i", moved[ok] - tgt[idx[ok]], target_normals[idx[ok]])
+    med = float(np.median(r_after))
+    spread = NMAD_K * float(np.median(np.abs(r_after - med)))
+    inl = np.abs(r_after - med) <= max(p.trim_k * spread, 1e-9)
+    rms_after = float(math.sqrt(float(np.mean(r_after[inl] ** 2)))) if inl.any() else rms
+    # translation about the source centroid: x' = R (x - c) + c + t
+    sig = np.sqrt(np.diag(cov)[3:])
+    return IcpFit(rotation=tuple(tuple(float(v) for v in row) for row in rot),
+                  translation_m=(float(trans[0]), float(trans[1]), float(trans[2])),
+                  centre_m=(float(centre[0]), float(centre[1]), float(centre[2])),
+                  rotation_estimated=use_rotation, iterations=iterations, converged=converged, pairs=pairs,
+                  rms_before_m=rms_before, rms_after_m=rms_after,
+                  sigma_translation_m=(float(sig[0]), float(sig[1]), float(sig[2])))
+
+
+def grid_to_points(height: FloatArray, geometry: GridGeometry, region: NDArray[np.bool_] | None = None,
+                   ) -> tuple[FloatArray, FloatArray]:
+    """Cell centres (x, y, h) in metres of a projected grid's finite cells, with unit surface normals."""
+    a, b, c, d, e, f = geometry.transform
+    mx, my = geometry.metres_per_unit()
+    rows, cols = np.nonzero(np.isfinite(height) & (region if region is not None else True))
+    x = (a * (cols + 0.5) + b * (rows + 0.5) + c) * mx
+    y = (d * (cols + 0.5) + e * (rows + 0.5) + f) * my
+    grads = np.gradient(np.asarray(height, dtype=np.float64))
+    g_row, g_col = np.asarray(grads[0]), np.asarray(grads[1])
+    # gradient in world x/y: solve the 2x2 transform (pixel -> metres) for d h / d x, d h / d y
+    jac = np.array([[a * mx, b * mx], [d * my, e * my]])
+    inv = np.linalg.inv(jac)
+    gc, gr = g_col[rows, cols], g_row[rows, cols]
+    hx = gc * inv[0, 0] + gr * inv[1, 0]
+    hy = gc * inv[0, 1] + gr * inv[1, 1]
+    normals = np.column_stack([-hx, -hy, np.ones_like(hx)])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    pts = np.column_stack([x, y, height[rows, cols]])
+    good = np.all(np.isfinite(normals), axis=1)
+    return np.asarray(pts[good], dtype=np.float64), np.asarray(normals[good], dtype=np.float64)

@@ -1,0 +1,73 @@
+"""Change mask and surface differences: thresholds, sigma sources, minimum area, slope-normal difference."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from server.pipeline.change_mask import ChangeMaskParams, change_mask
+from server.pipeline.dem_difference import diff_stats, nmad, normal_difference
+from server.pipeline.grid import ShiftSampler, sample_bilinear
+
+
+def test_detects_blob_ignores_noise_and_small_specks() -> None:
+    rng = np.random.default_rng(2)
+    diff = rng.normal(0, 0.01, (100, 100))
+    diff[40:60, 40:60] += 0.08  # 20 x 20 cells of 8 cm
+    diff[5, 5] = 0.5  # a single gross error
+    stable = np.zeros((100, 100), dtype=bool)
+    stable[:, :30] = True
+    cm = change_mask(diff, 0.25, stable)
+    assert cm.sigma_m == pytest.approx(0.01, rel=0.15)
+    assert cm.mask[40:60, 40:60].mean() > 0.95
+    assert not cm.mask[5, 5]
+    assert cm.mask[np.ix_(range(70, 100), range(70, 100))].sum() == 0
+    assert cm.regions == 1 and cm.changed_area_m2 == pytest.approx(cm.mask.sum() * 0.25)
+
+
+def test_k_sigma_raises_threshold_on_noisy_epochs() -> None:
+    rng = np.random.default_rng(3)
+    diff = rng.normal(0, 0.05, (80, 80))  # noisy epoch: 2 sigma = 10 cm > 5 cm
+    stable = np.ones((80, 80), dtype=bool)
+    cm = change_mask(diff, 1.0, stable)
+    assert float(cm.threshold_m.min()) == pytest.approx(2 * nmad(diff), rel=1e-9)
+    assert cm.mask.mean() < 0.06
+    fixed = change_mask(diff, 1.0, params=ChangeMaskParams(sigma_source="none", min_area_m2=0.0))
+    assert fixed.mask.mean() > 0.2
+
+
+def test_per_cell_sigma() -> None:
+    diff = np.full((10, 10), 0.07)
+    sig = np.full((10, 10), 0.01)
+    sig[:, 5:] = 0.05  # imprecise half: 2 sigma = 10 cm > 7 cm
+    cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell", min_area_m2=2))
+    assert cm.mask[:, :5].all() and not cm.mask[:, 5:].any()
+    with pytest.raises(ValueError, match="precision"):
+        change_mask(diff, 1.0, params=ChangeMaskParams(sigma_source="cell"))
+    with pytest.raises(ValueError, match="stable"):
+        change_mask(diff, 1.0, np.zeros((10, 10), dtype=bool))
+
+
+def test_normal_difference_on_inclined_plane() -> None:
+    _rows, cols = np.mgrid[0:30, 0:30].astype(float)
+    ref = cols * 1.0  # 45 degree plane on a 1 m grid
+    moved = ref + 0.1
+    d = normal_difference(ref, moved, (1.0, 1.0))
+    assert np.allclose(d, 0.1 * math.cos(math.radians(45)))
+    s = diff_stats(d)
+    assert s.count == 900 and s.nmad == pytest.approx(0.0, abs=1e-12)
+    assert diff_stats(np.full((2, 2), np.nan)).count == 0
+
+
+def test_fast_shift_sampler_matches_reference_path() -> None:
+    a = np.random.default_rng(4).normal(size=(30, 40))
+    a[10, 12] = np.nan
+    rows, cols = np.nonzero(np.ones_like(a, dtype=bool))
+    fast = ShiftSampler(a, rows, cols, margin=2)
+    for dc, dr in [(0.3, -0.2), (-1.75, 2.5), (5.5, 0.0), (-20.2, 3.1)]:  # the last grows the margin
+        got = fast(dc, dr)
+        want = sample_bilinear(a, (cols - dc).astype(np.float64), (rows - dr).astype(np.float64))
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+        np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=1e-12)
