@@ -170,6 +170,7 @@ class Daemon:
         if root.level == logging.NOTSET or root.level > logging.getLevelName(self.cfg.log_level.upper()):
             root.setLevel(self.cfg.log_level.upper())
         self._log_handler = handler
+        logging.getLogger("apscheduler").setLevel(logging.WARNING)
 
     def _on_stop(self, signum: int, frame: FrameType | None) -> None:
         self.stop.set()

@@ -34,7 +34,12 @@ def _wrap(func: F) -> F:
     return cast(F, inner)
 
 
+MAX_IN_FLIGHT = 2  # unacknowledged 32 KiB writes: bounds what a link cut can waste
+
+
 class _SftpWriter(RemoteWriter):
+    """Pipelined writes, but never more than MAX_IN_FLIGHT unacknowledged (paramiko would allow ~100)."""
+
     def __init__(self, sftp: paramiko.SFTPClient, path: str, offset: int) -> None:
         self._sftp = sftp
         try:
@@ -47,6 +52,10 @@ class _SftpWriter(RemoteWriter):
     @_wrap
     def write(self, data: bytes) -> None:
         self._file.write(data)
+        self._file.flush()
+        pending = self._file._reqs  # type: ignore[attr-defined]
+        while len(pending) > MAX_IN_FLIGHT:
+            self._sftp._read_response(pending.popleft())  # type: ignore[attr-defined]
 
     @_wrap
     def fsync(self) -> None:

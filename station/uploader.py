@@ -41,9 +41,11 @@ class RateLimiter:
         self.stop = stop or threading.Event()
         self._tokens = float(bytes_per_s or 0)
         self._last = time.monotonic()
+        self.total = 0  # every byte handed to the link, including those lost in a cut
 
     def consume(self, n: int) -> None:
-        """Wait until n bytes may be sent."""
+        """Wait until n bytes may be sent, and count them."""
+        self.total += n
         if self.rate is None:
             return
         while True:
@@ -190,7 +192,8 @@ class Uploader:
         finally:
             transport.close()
             self.next_try_monotonic = time.monotonic() + self.backoff_s()
-        self.bytes_sent_total += result.bytes_sent
+            result.bytes_sent = limiter.total
+            self.bytes_sent_total += limiter.total
         return result
 
     def _needs_send(self, capture: QueuedCapture, now_utc: datetime) -> bool:
@@ -234,8 +237,7 @@ class Uploader:
                                      ["attempts"] + 1)
         try:
             for local in (capture.image_path, capture.sidecar_path):
-                result.bytes_sent += send_file(transport, local, local.name, limiter, self.stop,
-                                               self.cfg.chunk_bytes)
+                send_file(transport, local, local.name, limiter, self.stop, self.cfg.chunk_bytes)
         except (TransportError, OSError) as exc:
             self.spool.set_state(capture.capture_id, last_error=str(exc))
             raise
@@ -252,7 +254,7 @@ class Uploader:
         for path in files:
             if self.stop.is_set():
                 return
-            result.bytes_sent += send_file(transport, path, f"{TELEMETRY_DIR}/{path.name}", limiter, self.stop)
+            send_file(transport, path, f"{TELEMETRY_DIR}/{path.name}", limiter, self.stop)
             path.unlink()
             result.telemetry_sent += 1
 

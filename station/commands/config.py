@@ -1,0 +1,107 @@
+"""`slopewatch station config show|validate|set KEY VALUE`: read, check and change station.toml."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from shared.clitools import print_json
+from shared.config import ConfigError, parse_config
+from shared.config.station import StationConfig
+from shared.errors import SlopewatchError
+from shared.fsutil import atomic_write_bytes
+from station.commands._common import add_config
+from station.control import Paths, signal_daemon
+
+NAME = "config"
+HELP = "show, validate or change station.toml (set validates, writes atomically, reloads the daemon)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options."""
+    add_config(parser)
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    for name, text in (("show", "print the validated configuration with defaults (JSON)"),
+                       ("validate", "check the file; exit 1 naming the bad key")):
+        add_config(actions.add_parser(name, help=text, description=text), nested=True)
+    setter = actions.add_parser("set", help="change one key (validated, atomic, daemon reloads)")
+    add_config(setter, nested=True)
+    setter.add_argument("key", help="dotted key, e.g. schedule.capture_cron")
+    setter.add_argument("value", help="TOML value (12, true, [1, 2], \"text\"); bare words are text")
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(str(path), [f"not valid TOML: {exc}"]) from None
+
+
+def parse_value(text: str) -> Any:
+    """A TOML value from the command line; anything that is not valid TOML is taken as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def set_key(data: dict[str, Any], key: str, value: Any) -> None:
+    """Set a dotted key in nested tables, creating tables as needed."""
+    parts = key.split(".")
+    if not all(parts):
+        raise SlopewatchError(f"bad key {key!r}")
+    node = data
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise SlopewatchError(f"key {key!r}: '{part}' is not a table")
+        node = child
+    node[parts[-1]] = value
+
+
+def run(args: argparse.Namespace) -> int:
+    """Do the action."""
+    path = Path(args.config)
+    data = _read(path)
+    cfg = parse_config(data, StationConfig, str(path))
+    check_cron(cfg, str(path))
+    if args.action == "show":
+        print_json(cfg.model_dump(mode="json"))
+        return 0
+    if args.action == "validate":
+        print_json({"valid": True, "path": str(path), "station_id": cfg.station_id})
+        return 0
+    set_key(data, args.key, parse_value(args.value))
+    new = parse_config(data, StationConfig, f"{path} (after setting {args.key})")
+    check_cron(new, f"{path} (after setting {args.key})")
+    atomic_write_bytes(path, tomli_w.dumps(data).encode("utf-8"))
+    reloaded = signal_daemon(Paths(new.state_dir), signal.SIGHUP)
+    print_json({"set": args.key, "value": data_value(data, args.key), "path": str(path),
+                "daemon_reloaded": reloaded})
+    return 0
+
+
+def check_cron(cfg: StationConfig, source: str) -> None:
+    """Refuse a crontab expression APScheduler cannot read."""
+    from station.daemon import cron_trigger
+
+    try:
+        cron_trigger(cfg.schedule.capture_cron)
+    except ValueError as exc:
+        raise ConfigError(source, [f"key 'schedule.capture_cron': bad value {cfg.schedule.capture_cron!r}: "
+                                   f"expected a 5-field crontab (minute hour day month weekday): {exc}"]) from None
+
+
+def data_value(data: dict[str, Any], key: str) -> Any:
+    """Look a dotted key up."""
+    node: Any = data
+    for part in key.split("."):
+        node = node[part]
+    return node

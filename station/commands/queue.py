@@ -1,0 +1,52 @@
+"""`slopewatch station queue list|retry`: the pictures waiting on the box."""
+
+from __future__ import annotations
+
+import argparse
+
+from shared.clitools import print_json
+from shared.errors import SlopewatchError
+from shared.wire import format_utc
+from station.commands._common import add_config, load
+from station.control import submit_request
+from station.spool import Spool
+
+NAME = "queue"
+HELP = "list the captures waiting for upload or receipt, or retry them now"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options."""
+    add_config(parser)
+    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
+    add_config(actions.add_parser("list", help="the queue as JSON"), nested=True)
+    retry = actions.add_parser("retry", help="forget attempts/quarantine and upload again now")
+    add_config(retry, nested=True)
+    retry.add_argument("capture_ids", nargs="*", help="retry only these (default: all)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """List or retry."""
+    cfg, paths = load(args)
+    spool = Spool(cfg.spool_dir, cfg.spool)
+    captures = spool.captures()
+    if args.action == "list":
+        rows = []
+        for q in captures:
+            state = spool.state(q.capture_id)
+            rows.append({"capture_id": q.capture_id, "file_name": q.file_name, "bytes": q.byte_size,
+                         "captured_at_utc": format_utc(q.captured_at_utc), "attempts": state["attempts"],
+                         "sent_at_utc": state["sent_at_utc"], "last_error": state["last_error"],
+                         "quarantined": state["quarantined"], "reason": state["reason"]})
+        print_json({"count": len(rows), "bytes": sum(q.byte_size for q in captures), "captures": rows})
+        return 0
+    known = {q.capture_id for q in captures}
+    wanted = args.capture_ids or sorted(known)
+    unknown = [c for c in wanted if c not in known]
+    if unknown:
+        raise SlopewatchError(f"not in the queue: {', '.join(unknown)}")
+    for capture_id in wanted:
+        spool.clear_state(capture_id)
+    request_id = submit_request(paths, "retry")
+    print_json({"retried": wanted, "request_id": request_id})
+    return 0

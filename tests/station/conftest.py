@@ -1,0 +1,30 @@
+"""Fixtures for the station tests: a real sshd, configs, and the CI rule that sshd tests never skip there."""
+
+from __future__ import annotations
+
+import subprocess
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.station.sshd_peer import SshdPeer, start_sshd, why_unavailable
+from tests.support.peers import require_peer
+
+
+@pytest.fixture(scope="session")
+def sshd() -> Iterator[SshdPeer]:
+    """A real OpenSSH sshd on 127.0.0.1 with a chrooted internal-sftp inbox; FAILS under CI=true if missing."""
+    reason = why_unavailable()
+    require_peer(reason is None, f"OpenSSH sshd ({reason})")
+    # The chroot must be root-owned and not group/other writable: keep it out of pytest's 0700 tmp tree.
+    workdir = Path(tempfile.mkdtemp(prefix="sw-sshd-"))
+    workdir.chmod(0o755)  # sshd reads authorized_keys as the station user
+    try:
+        peer = start_sshd(workdir / "peer")
+    except (RuntimeError, OSError, subprocess.CalledProcessError) as exc:
+        require_peer(False, f"OpenSSH sshd (could not start: {exc})")
+        raise
+    yield peer
+    peer.stop()
