@@ -81,6 +81,16 @@ class VirtualPoint(ConfigModel):
     description: str = ""
 
 
+class ControlPoint(ConfigModel):
+    """A ground control point (e.g. a painted target) with surveyed world coordinates."""
+
+    id: str = Field(pattern=ID_PATTERN)
+    x_m: Finite
+    y_m: Finite
+    z_m: Finite
+    description: str = ""
+
+
 class SiteConfig(ConfigModel):
     """The whole site.toml."""
 
@@ -94,6 +104,9 @@ class SiteConfig(ConfigModel):
     stable_areas: list[ImagePolygon] = Field(default_factory=list)
     areas_of_interest: list[ImagePolygon] = Field(default_factory=list)
     virtual_points: list[VirtualPoint] = Field(default_factory=list)
+    control_points: list[ControlPoint] = Field(
+        default_factory=list, description="optional ground control points (world coordinates, metres)"
+    )
 
     @model_validator(mode="after")
     def _polygons_name_cameras(self) -> SiteConfig:
