@@ -157,6 +157,7 @@ class Daemon:
             pass
         self.sensors.close()
         self.modem.close()
+        self.supervisor.camera.close()
         log.info("stopped")
         if self._log_handler is not None:
             logging.getLogger().removeHandler(self._log_handler)
@@ -200,6 +201,7 @@ class Daemon:
         self.capturer.rules = new.rules
         if new.camera != old.camera:
             with self.capture_lock:
+                self.supervisor.camera.close()
                 self.supervisor.camera = make_camera(new)
                 self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
         if new.sensors != old.sensors:

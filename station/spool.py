@@ -283,7 +283,8 @@ class Spool:
         """Upload bookkeeping of one capture (empty defaults when none)."""
         path = self._state_path(capture_id)
         blank: dict[str, Any] = {"format_version": STATE_FORMAT_VERSION, "attempts": 0, "sent_at_utc": None,
-                                 "last_error": None, "quarantined": False, "reason": None}
+                                 "last_error": None, "quarantined": False, "reason": None,
+                                 "resend_clean": False}
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
         except (FileNotFoundError, json.JSONDecodeError):

@@ -60,6 +60,10 @@ class Transport(ABC):
         """Atomically rename, replacing dst (posix-rename semantics)."""
 
     @abstractmethod
+    def remove(self, path: str) -> None:
+        """Delete a remote file if it exists."""
+
+    @abstractmethod
     def read_small(self, path: str) -> bytes | None:
         """Whole content of a small file, or None when missing."""
 

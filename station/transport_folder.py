@@ -73,6 +73,10 @@ class FolderTransport(Transport):
         os.replace(self._p(src), target)
         fsync_dir(target.parent)
 
+    def remove(self, path: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self._p(path).unlink()
+
     def read_small(self, path: str) -> bytes | None:
         try:
             return self._p(path).read_bytes()

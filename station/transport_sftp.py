@@ -152,6 +152,11 @@ class SftpTransport(Transport):
         self.sftp.posix_rename(self._path(src), self._path(dst))
 
     @_wrap
+    def remove(self, path: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.sftp.remove(self._path(path))
+
+    @_wrap
     def read_small(self, path: str) -> bytes | None:
         try:
             with self.sftp.open(self._path(path), "rb") as handle:

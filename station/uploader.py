@@ -229,20 +229,28 @@ class Uploader:
                 self.spool.set_state(capture.capture_id, quarantined=True, reason=receipt.reason)
                 result.quarantined.append(capture.capture_id)
                 log.warning("quarantined_by_server", capture_id=capture.capture_id, reason=receipt.reason)
-            # a receipt for other bytes (damaged in transit) is ignored: the capture is sent again
+            elif receipt.sha256 != capture.sha256 and not self.spool.state(capture.capture_id)["resend_clean"]:
+                # the server got other bytes (damaged in transit): send again from zero, not from a prefix
+                self.spool.set_state(capture.capture_id, resend_clean=True, sent_at_utc=None)
+                log.warning("receipt_sha_mismatch", capture_id=capture.capture_id, server_sha256=receipt.sha256)
 
     def _send_capture(self, transport: Transport, capture: QueuedCapture, limiter: RateLimiter,
                       result: RoundResult, now_utc: datetime) -> None:
         state = self.spool.set_state(capture.capture_id, attempts=self.spool.state(capture.capture_id)
                                      ["attempts"] + 1)
         try:
+            if state.get("resend_clean"):
+                for name in (capture.file_name, capture.file_name + ".part", capture.sidecar_path.name,
+                             capture.sidecar_path.name + ".part"):
+                    transport.remove(name)
+                transport.remove(receipt_name(capture.capture_id))
             for local in (capture.image_path, capture.sidecar_path):
                 send_file(transport, local, local.name, limiter, self.stop, self.cfg.chunk_bytes)
         except (TransportError, OSError) as exc:
             self.spool.set_state(capture.capture_id, last_error=str(exc))
             raise
         self.spool.set_state(capture.capture_id, sent_at_utc=now_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
-                             last_error=None)
+                             last_error=None, resend_clean=False)
         result.uploaded.append(capture.capture_id)
         log.info("uploaded", capture_id=capture.capture_id, attempt=state["attempts"])
 

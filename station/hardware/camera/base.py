@@ -65,6 +65,9 @@ class Camera(ABC):
         """Cut and restore the camera's power; False when not possible."""
         return False
 
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release helper processes or ports."""
+
 
 def _child_main(conn: Any, target: Callable[..., dict[str, Any]], args: tuple[Any, ...]) -> None:
     try:

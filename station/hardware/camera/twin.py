@@ -1,52 +1,65 @@
 """The twin camera (the demo's camera): pictures from the digital twin instead of a DSLR.
 
-Two sources, tried in order:
-1. the twin's render API, imported lazily (numpy/cv2 never load in a field station):
-   `shared.twin.render.render_capture(twin_dir, camera, when_utc, out_path) -> dict(width_px, height_px)`,
-   run in a child process with the hard timeout like every other shot;
-2. pictures already rendered by `slopewatch twin render` under twin_dir whose path names the camera key
-   (e.g. twin_dir/left/epoch-0003.jpg or twin_dir/images/left-0003.png); successive shots walk through
-   them in name order and wrap around.
+Preferred source: `shared.twin.api.render_capture(twin_dir, camera_key, when_utc)`, imported lazily inside a
+long-lived worker process (numpy/cv2 never load in the daemon itself; the worker keeps the twin's scene
+cache between shots). Every shot still has a hard timeout: on silence the worker is killed and restarted.
+Fallback when the twin API cannot be imported (a station-only install): replay pictures already rendered by
+`slopewatch twin render` under twin_dir whose path names the camera key (epochs/NNN/<key>.jpg), in order.
 """
 
 from __future__ import annotations
 
-import importlib
+import contextlib
+import multiprocessing
 import shutil
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from shared.config.station import TwinCamera as TwinConfig
+from shared.log import get_logger
 from shared.wire import Exposure
-from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, jpeg_size, run_in_child
+from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, jpeg_size
 
-_MEDIA = {".jpg": ("image/jpeg", "jpg"), ".jpeg": ("image/jpeg", "jpg"), ".png": ("image/png", "png"),
-          ".tif": ("image/tiff", "tif"), ".tiff": ("image/tiff", "tif")}
+log = get_logger("station.camera.twin")
+
+_MEDIA = {".jpg": ("image/jpeg", "jpg"), ".jpeg": ("image/jpeg", "jpg"), ".png": ("image/png", "png")}
 
 
-def _api() -> Any | None:
+def twin_api_available() -> bool:
+    """True when shared.twin.api and its numpy stack can be imported (checked in a child, not here)."""
+    import importlib.util
+
     try:
-        module = importlib.import_module("shared.twin.render")
-    except ImportError:
-        return None
-    return getattr(module, "render_capture", None)
+        return importlib.util.find_spec("shared.twin.api") is not None and \
+            importlib.util.find_spec("numpy") is not None
+    except (ImportError, ValueError):
+        return False
 
 
-def _render_child(twin_dir: str, camera: str, when_iso: str, out_path: str) -> dict[str, Any]:
-    render = _api()
-    if render is None:
-        raise CameraFault("not_found", "shared.twin.render.render_capture is not available")
-    result: dict[str, Any] = dict(render(twin_dir, camera, datetime.fromisoformat(when_iso), out_path))
-    return result
+def _worker(conn: Any, twin_dir: str, camera: str) -> None:
+    """Child process: render on request until the pipe closes."""
+    import importlib
 
+    render_capture = importlib.import_module("shared.twin.api").render_capture  # numpy, cv2 load only here
 
-def _png_size(path: Path) -> tuple[int, int] | None:
-    with open(path, "rb") as handle:
-        head = handle.read(24)
-    if head[:8] != b"\x89PNG\r\n\x1a\n":
-        return None
-    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    while True:
+        try:
+            request = conn.recv()
+        except EOFError:
+            return
+        if request is None:
+            return
+        when_iso, out_path = request
+        try:
+            cap = render_capture(twin_dir, camera, datetime.fromisoformat(when_iso))
+            with open(out_path, "wb") as handle:
+                handle.write(cap.jpeg)
+            side = cap.sidecar
+            conn.send(("ok", {"width_px": side.image.width_px, "height_px": side.image.height_px,
+                              "media_type": side.image.media_type, "exposure": side.exposure.model_dump()}))
+        except Exception as exc:
+            conn.send(("fault", f"{type(exc).__name__}: {exc}"))
 
 
 class TwinCameraAdapter(Camera):
@@ -57,6 +70,8 @@ class TwinCameraAdapter(Camera):
         self.camera_id = cfg.camera_id
         self.station_id = station_id
         self.shots = 0
+        self._proc: Any = None
+        self._conn: Any = None
 
     def rendered(self) -> list[Path]:
         """Pre-rendered pictures of this camera under twin_dir, in name order."""
@@ -65,18 +80,49 @@ class TwinCameraAdapter(Camera):
         return sorted(p for p in root.rglob("*") if p.suffix.lower() in _MEDIA and p.is_file()
                       and key in p.relative_to(root).as_posix().lower())
 
+    def _start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        parent, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker, args=(child, self.cfg.twin_dir, self.cfg.camera), daemon=True)
+        self._proc.start()
+        child.close()
+        self._conn = parent
+
+    def _kill(self) -> None:
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(5)
+        if self._conn is not None:
+            self._conn.close()
+        self._proc = self._conn = None
+
     def capture(self, out_path: Path) -> CaptureInfo:
         """One twin picture."""
         if not Path(self.cfg.twin_dir).is_dir():
             raise CameraFault("not_found", f"twin_dir {self.cfg.twin_dir} does not exist")
-        exposure = Exposure(iso=100, aperture_f=8.0, shutter_s=0.004, focal_length_mm=50.0)
-        if _api() is not None:
-            when = datetime.now(UTC).isoformat()
-            got = run_in_child(_render_child, (self.cfg.twin_dir, self.cfg.camera, when, str(out_path)),
-                               self.cfg.capture_timeout_s)
-            media, ext = _MEDIA.get(Path(got.get("file_name", "x.png")).suffix.lower(), ("image/png", "png"))
-            return CaptureInfo(int(got["width_px"]), int(got["height_px"]), got.get("media_type", media),
-                               got.get("extension", ext), exposure)
+        if twin_api_available() and (Path(self.cfg.twin_dir) / "twin.json").exists():
+            return self._render(out_path)
+        return self._replay(out_path)
+
+    def _render(self, out_path: Path) -> CaptureInfo:
+        if self._proc is None or not self._proc.is_alive():
+            self._start()
+        try:
+            self._conn.send((datetime.now(UTC).isoformat(), str(out_path)))
+            if not self._conn.poll(self.cfg.capture_timeout_s):
+                self._kill()
+                raise CameraFault("timeout", f"twin render gave no answer within {self.cfg.capture_timeout_s:g} s")
+            answer = self._conn.recv()
+        except (EOFError, OSError) as exc:
+            self._kill()
+            raise CameraFault("unknown", f"twin worker died: {exc}") from None
+        if answer[0] != "ok":
+            raise CameraFault("camera_error", answer[1])
+        got = answer[1]
+        return CaptureInfo(got["width_px"], got["height_px"], got["media_type"], "jpg",
+                           Exposure(**got["exposure"]))
+
+    def _replay(self, out_path: Path) -> CaptureInfo:
         pictures = self.rendered()
         if not pictures:
             raise CameraFault("not_found", f"no rendered pictures for camera '{self.cfg.camera}' in "
@@ -85,6 +131,14 @@ class TwinCameraAdapter(Camera):
         self.shots += 1
         shutil.copyfile(source, out_path)
         media, ext = _MEDIA[source.suffix.lower()]
-        size = jpeg_size(out_path) if ext == "jpg" else _png_size(out_path) if ext == "png" else None
+        size = jpeg_size(out_path) if ext == "jpg" else None
         width, height = size or (1, 1)
-        return CaptureInfo(width, height, media, ext, exposure)
+        return CaptureInfo(width, height, media, ext,
+                           Exposure(iso=100, aperture_f=8.0, shutter_s=0.004, focal_length_mm=50.0))
+
+    def close(self) -> None:
+        """Stop the render worker."""
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
+        self._kill()

@@ -1,0 +1,104 @@
+"""Camera: escalation rules, hard timeout on a hanging shot, the real libgphoto2 with no camera, twin replay."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from shared.config.station import FakeCamera as FakeCameraConfig
+from shared.config.station import Gphoto2Camera as Gphoto2Config
+from shared.config.station import TwinCamera as TwinConfig
+from station.hardware.camera.base import CameraFault, classify_gphoto2, jpeg_size
+from station.hardware.camera.fake import FakeCamera, fake_jpeg
+from station.hardware.camera.gphoto2 import Gphoto2Camera
+from station.hardware.camera.supervisor import CaptureSupervisor, plan_next
+from station.hardware.camera.twin import TwinCameraAdapter
+
+
+@pytest.mark.parametrize(("kind", "retries", "reset", "cycle", "expected"), [
+    ("busy", 2, False, False, "retry"),
+    ("busy", 0, False, False, "usb_reset"),
+    ("timeout", 0, True, False, "power_cycle"),
+    ("io", 2, False, False, "usb_reset"),        # I/O goes straight to a reset
+    ("not_found", 2, True, False, "power_cycle"),
+    ("io", 0, True, True, "give_up"),
+    ("unsupported", 2, False, False, "give_up"),
+])
+def test_escalation_table(kind: str, retries: int, reset: bool, cycle: bool, expected: str) -> None:
+    assert plan_next(kind, retries, reset, cycle) == expected  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("code", "kind"), [(-52, "usb"), (-53, "usb"), (-110, "busy"), (-7, "io"),
+                                            (-10, "timeout"), (-105, "not_found"), (-1, "unknown")])
+def test_gphoto2_codes(code: int, kind: str) -> None:
+    assert classify_gphoto2(code) == kind
+
+
+def fake(faults: list[str], **extra: object) -> FakeCamera:
+    return FakeCamera(FakeCameraConfig(type="fake", faults=faults, image_bytes=2000, **extra),  # type: ignore[arg-type]
+                      in_process=True)
+
+
+def test_busy_then_ok_is_retried(tmp_path: Path) -> None:
+    camera = fake(["busy", "busy"])
+    report = CaptureSupervisor(camera, retries=2, retry_delay_s=0).shoot(tmp_path / "a.img")
+    assert report.ok and report.steps == ["shot", "retry", "retry"]
+    assert jpeg_size(tmp_path / "a.img") == (640, 480)
+
+
+def test_io_errors_escalate_to_reset_then_power_cycle_then_report(tmp_path: Path) -> None:
+    camera = fake(["io", "io", "io", "io"])
+    supervisor = CaptureSupervisor(camera, retries=2, retry_delay_s=0)
+    report = supervisor.shoot(tmp_path / "a.img")
+    assert not report.ok
+    assert report.steps == ["shot", "usb_reset", "power_cycle"]
+    assert camera.resets == ["usb_reset", "power_cycle"]
+    assert supervisor.lost
+    # the next scheduled shot works again and the camera is reported back
+    assert supervisor.shoot(tmp_path / "b.img").ok and not supervisor.lost
+
+
+def test_hanging_shot_is_killed_by_the_hard_timeout(tmp_path: Path) -> None:
+    camera = FakeCamera(FakeCameraConfig(type="fake", faults=["hang"], capture_timeout_s=1.0, image_bytes=500))
+    with pytest.raises(CameraFault) as info:
+        camera.capture(tmp_path / "a.img")
+    assert info.value.kind == "timeout"
+    camera.capture(tmp_path / "b.img")  # the next shot (child process) succeeds
+    assert (tmp_path / "b.img").stat().st_size == 500
+
+
+def test_real_libgphoto2_without_a_camera_is_classified(tmp_path: Path) -> None:
+    camera = Gphoto2Camera(Gphoto2Config(type="gphoto2", capture_timeout_s=30))
+    with pytest.raises(CameraFault) as info:
+        camera.capture(tmp_path / "a.img")
+    assert info.value.kind in ("not_found", "usb")  # -105 model not found on a box with no DSLR
+    assert not camera.usb_reset() and not camera.power_cycle()  # nothing configured
+
+
+def test_power_cycle_hook_runs_the_configured_command(tmp_path: Path) -> None:
+    marker = tmp_path / "cycled"
+    camera = Gphoto2Camera(Gphoto2Config(type="gphoto2", power_cycle_command=["touch", str(marker)],
+                                         power_cycle_wait_s=0))
+    assert camera.power_cycle() and marker.exists()
+
+
+def test_fake_jpeg_header_is_parsed() -> None:
+    data = fake_jpeg(5616, 3744, 1000, seed=1)
+    assert len(data) == 1000 and data[:2] == b"\xff\xd8" and data[-2:] == b"\xff\xd9"
+
+
+def test_twin_adapter_replays_rendered_pictures(tmp_path: Path) -> None:
+    twin = tmp_path / "twin" / "epochs"
+    for index in range(2):
+        folder = twin / f"{index:03d}"
+        folder.mkdir(parents=True)
+        (folder / "left.jpg").write_bytes(fake_jpeg(100 + index, 50, 400, seed=index))
+        (folder / "right.jpg").write_bytes(fake_jpeg(7, 7, 400, seed=9))
+    camera = TwinCameraAdapter(TwinConfig(type="twin", twin_dir=str(tmp_path / "twin"), camera="left"), "left")
+    widths = [camera.capture(tmp_path / f"{i}.jpg").width_px for i in range(3)]
+    assert widths == [100, 101, 100]
+    shutil.rmtree(tmp_path / "twin")
+    with pytest.raises(CameraFault, match="does not exist"):
+        camera.capture(tmp_path / "x.jpg")
