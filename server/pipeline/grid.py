@@ -87,6 +87,9 @@ def shift_bilinear(array: FloatArray, dcol: float, drow: float) -> FloatArray:
 def sample_bilinear(array: FloatArray, cols: FloatArray, rows: FloatArray) -> FloatArray:
     """Bilinear samples of array at fractional (col, row); NaN outside the grid or next to NaN."""
     h, w = array.shape
+    finite = np.isfinite(cols) & np.isfinite(rows)
+    cols = np.where(finite, cols, -2.0)
+    rows = np.where(finite, rows, -2.0)
     c0 = np.floor(cols).astype(np.int64)
     r0 = np.floor(rows).astype(np.int64)
     fc = cols - c0

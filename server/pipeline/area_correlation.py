@@ -1,0 +1,94 @@
+"""Area-based matcher to compare with (seed 001 sect. 3.6): NCC of image chips with a sub-pixel peak.
+
+Like IMCORR on shaded relief or orthoimages: chips on a regular grid of the earlier image are searched in
+the later one; the normalised cross-correlation peak, refined by parabolas, gives the horizontal move; the
+vertical component is the later surface height at the moved point minus the earlier height (2.5D vectors).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from server.pipeline.correspond import EpochGrid, Vectors, plane_xy
+from server.pipeline.grid import BoolArray, FloatArray, sample_bilinear
+from server.pipeline.similarity import subpixel_peak
+
+
+@dataclass(frozen=True)
+class AreaCorrelationParams:
+    """Settings; each value and why."""
+
+    spacing_px: int = 6  # one vector per 6 px: about the chip radius, so neighbouring chips overlap half
+    chip_half_px: int = 10  # 21 x 21 px chips: area matching needs more support than a corner template
+    max_displacement_m: float = 0.8  # same search radius as the correspondence matcher
+    min_rho: float = 0.6  # IMCORR-style acceptance: weaker peaks are mostly wrong on natural texture
+    source: str = "ortho"  # "ortho" or "shaded" (hillshade of the surface, seed 001's ALS/TLS case)
+
+
+def hillshade(height: FloatArray, cell_m: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0,
+              ) -> FloatArray:
+    """Shaded relief in [0, 1] of a height grid (NaN stays NaN)."""
+    gy, gx = np.gradient(height, cell_m)
+    slope = np.arctan(np.hypot(gx, gy))
+    aspect = np.arctan2(-gx, gy)
+    az, alt = math.radians(azimuth_deg), math.radians(altitude_deg)
+    shade = math.sin(alt) * np.cos(slope) + math.cos(alt) * np.sin(slope) * np.cos(az - aspect)
+    return np.asarray(np.clip(shade, 0.0, 1.0), dtype=np.float64)
+
+
+def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | None,
+                     params: AreaCorrelationParams | None = None) -> Vectors:
+    """2.5D vectors from NCC of chips on a grid inside region (all cells if None)."""
+    p = params or AreaCorrelationParams()
+    px = min(earlier.geometry.pixel_size_m())
+    if p.source == "shaded":
+        img1, img2 = hillshade(earlier.height, px), hillshade(later.height, px)
+    elif p.source == "ortho":
+        img1, img2 = earlier.ortho, later.ortho
+    else:
+        raise ValueError(f"unknown source {p.source!r}")
+    fill1 = float(np.nanmean(img1)) if np.isfinite(img1).any() else 0.0
+    fill2 = float(np.nanmean(img2)) if np.isfinite(img2).any() else 0.0
+    i1 = np.where(np.isfinite(img1), img1, fill1).astype(np.float32)
+    i2 = np.where(np.isfinite(img2), img2, fill2).astype(np.float32)
+    hw = p.chip_half_px
+    s = math.ceil(p.max_displacement_m / px) + 1
+    h, w = i1.shape
+    b = hw + s + 1
+    rows, cols = np.mgrid[b : h - b : p.spacing_px, b : w - b : p.spacing_px]
+    rows, cols = rows.ravel(), cols.ravel()
+    keep = np.isfinite(earlier.height[rows, cols]) & np.isfinite(img1[rows, cols])
+    if region is not None:
+        keep &= region[rows, cols]
+    rows, cols = rows[keep], cols[keep]
+    starts, ends, quality = [], [], []
+    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+        chip = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
+        if chip.std() <= 0 or not np.isfinite(img1[r - hw : r + hw + 1, c - hw : c + hw + 1]).all():
+            continue
+        win = i2[r - hw - s : r + hw + s + 1, c - hw - s : c + hw + s + 1]
+        rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED).astype(np.float64)
+        pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)
+        if rho[pr, pc] < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
+            continue  # weak, or on the window edge (the move may be larger than the search)
+        sc, sr = subpixel_peak(rho, int(pr), int(pc))
+        c2, r2 = c + sc - s, r + sr - s
+        z1 = float(earlier.height[r, c])
+        z2 = float(sample_bilinear(later.height, np.array([c2]), np.array([r2]))[0])
+        if not np.isfinite(z2):
+            continue
+        x1, y1 = plane_xy(earlier.geometry, np.array([float(c)]), np.array([float(r)]))
+        x2, y2 = plane_xy(later.geometry, np.array([c2]), np.array([r2]))
+        starts.append((x1[0], y1[0], z1))
+        ends.append((x2[0], y2[0], z2))
+        quality.append(float(rho[pr, pc]))
+    start = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+    end = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(quality, dtype=np.float64)
+    return Vectors(start_m=start, end_m=end, quality=q, probability=np.ones(len(q)),
+                   residual_m=np.full(len(q), np.nan), method=f"area_ncc_{p.source}_seed001",
+                   stats={"chips": float(len(rows)), "accepted": float(len(q))})

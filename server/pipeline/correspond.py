@@ -1,0 +1,160 @@
+"""Correspondences between two epochs' surface models (seed 000 sect. 3.1 (2)-(3), sect. 3.2 eqs. 16-17).
+
+Harris features on the earlier orthoimage inside changed areas; for each, the n best similarity peaks
+(R = rho + q Var, eq. 12) in a search window of the later orthoimage are its candidates; probability
+relaxation with the cubic-surface terrain constraint picks one (eqs. 10-15); the 3D vector between the
+feature on the earlier surface and the chosen point on the later surface is dF (eq. 16), |dF| (eq. 17).
+
+Both epochs are grids on one plane (map view or slope frame: the caller resamples them onto one grid);
+coordinates are (x, y) of the plane in metres and the height of the surface model.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.ndimage import maximum_filter
+
+from server.pipeline.grid import BoolArray, FloatArray, GridGeometry, sample_bilinear
+from server.pipeline.harris import HarrisParams, harris_features
+from server.pipeline.relaxation import RelaxationParams, relax
+from server.pipeline.similarity import similarity_map, subpixel_peak, top_peaks
+
+
+@dataclass(frozen=True)
+class EpochGrid:
+    """One epoch on the common grid: surface height (m) and grey orthoimage, NaN = no data."""
+
+    height: FloatArray
+    ortho: FloatArray
+    geometry: GridGeometry
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Correspondence settings; each value and why."""
+
+    candidates: int = 5  # seed 000: "the closest 3 to 5 points"; 5 keeps the true one on repetitive texture
+    template_half_px: int = 7  # 15 x 15 px: enough texture for a stable NCC, small against slope curvature
+    max_displacement_m: float = 0.8  # search radius: above the largest move expected between epochs
+    q: float = 0.5  # eq. 12 weight of the variance term: correlation dominates, contrast breaks ties
+    min_rho: float = 0.3  # candidates below this correlation carry no information
+    min_separation_px: int = 2  # candidate peaks closer than 2 px are one peak
+    harris: HarrisParams = field(default_factory=HarrisParams)
+    relaxation: RelaxationParams = field(default_factory=RelaxationParams)
+
+
+@dataclass(frozen=True)
+class Vectors:
+    """3D displacement vectors: start on the earlier surface, end on the later one (metres)."""
+
+    start_m: FloatArray
+    end_m: FloatArray
+    quality: FloatArray  # similarity (R or rho) of the accepted match
+    probability: FloatArray
+    residual_m: FloatArray
+    method: str
+    stats: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def delta_m(self) -> FloatArray:
+        """dF = (X2 - X1, Y2 - Y1, Z2 - Z1), seed 000 eq. 16."""
+        return np.asarray(self.end_m - self.start_m, dtype=np.float64)
+
+    @property
+    def magnitude_m(self) -> FloatArray:
+        """|dF|, seed 000 eq. 17."""
+        return np.asarray(np.linalg.norm(self.delta_m, axis=1), dtype=np.float64)
+
+    def __len__(self) -> int:
+        return int(self.start_m.shape[0])
+
+
+def plane_xy(geometry: GridGeometry, cols: FloatArray, rows: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Plane coordinates (m) of fractional pixel positions (col, row), pixel centres at +0.5."""
+    a, b, c, d, e, f = geometry.transform
+    mx, my = geometry.metres_per_unit()
+    x = (a * (cols + 0.5) + b * (rows + 0.5) + c) * mx
+    y = (d * (cols + 0.5) + e * (rows + 0.5) + f) * my
+    return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+
+
+def _grey32(image: FloatArray) -> NDArray[np.float32]:
+    fill = float(np.nanmean(image)) if np.isfinite(image).any() else 0.0
+    return np.where(np.isfinite(image), image, fill).astype(np.float32)
+
+
+def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.int64], params: MatchParams,
+                    ) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray]:
+    """Per feature: start (F, 3), candidate disparities (F, n, 3), similarity R (F, n), valid, rho (F, n)."""
+    n = params.candidates
+    hw = params.template_half_px
+    px_w, px_h = earlier.geometry.pixel_size_m()
+    s = math.ceil(params.max_displacement_m / min(px_w, px_h)) + 1
+    i1, i2 = _grey32(earlier.ortho), _grey32(later.ortho)
+    nan1, nan2 = ~np.isfinite(earlier.ortho), ~np.isfinite(later.ortho)
+    f = len(features)
+    disp = np.zeros((f, n, 3))
+    sim = np.zeros((f, n))
+    rho_out = np.zeros((f, n))
+    valid = np.zeros((f, n), dtype=bool)
+    cols = features[:, 0].astype(np.float64)
+    rows = features[:, 1].astype(np.float64)
+    x1, y1 = plane_xy(earlier.geometry, cols, rows)
+    z1 = earlier.height[features[:, 1], features[:, 0]] if f else np.zeros(0)
+    start = np.column_stack([x1, y1, z1])
+    for i, (c, r) in enumerate(features):
+        if not np.isfinite(z1[i]) or nan1[r - hw : r + hw + 1, c - hw : c + hw + 1].any():
+            continue
+        tpl = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
+        if tpl.std() <= 0:
+            continue
+        r0, c0 = r - hw - s, c - hw - s
+        win = i2[r0 : r + hw + s + 1, c0 : c + hw + s + 1]
+        if win.shape != (2 * (hw + s) + 1, 2 * (hw + s) + 1) or r0 < 0 or c0 < 0:
+            continue
+        big, rho = similarity_map(tpl, win, params.q)
+        bad = nan2[r0 : r + hw + s + 1, c0 : c + hw + s + 1]
+        if bad.any():  # a placement touching no-data is not a candidate
+            touched = maximum_filter(bad.astype(np.uint8), size=2 * hw + 1)[hw:-hw, hw:-hw] > 0
+            big = np.where(touched, 0.0, big)
+        for j, (pr, pc) in enumerate(top_peaks(big, n, params.min_separation_px)):
+            if rho[pr, pc] < params.min_rho:
+                continue
+            sc, sr = subpixel_peak(rho, pr, pc)
+            dc, dr = sc - s, sr - s
+            z2 = sample_bilinear(later.height, np.array([c + dc]), np.array([r + dr]))[0]
+            if not np.isfinite(z2):
+                continue
+            x2, y2 = plane_xy(later.geometry, np.array([c + dc]), np.array([r + dr]))
+            disp[i, j] = (x2[0] - x1[i], y2[0] - y1[i], z2 - z1[i])
+            sim[i, j] = big[pr, pc]
+            rho_out[i, j] = rho[pr, pc]
+            valid[i, j] = True
+    return start, disp, sim, valid, rho_out
+
+
+def match_correspondences(earlier: EpochGrid, later: EpochGrid, changed: BoolArray | None,
+                          params: MatchParams | None = None) -> Vectors:
+    """Harris + candidates + relaxation: accepted 3D vectors from earlier to later inside changed cells."""
+    p = params or MatchParams()
+    if earlier.height.shape != later.height.shape or earlier.ortho.shape != earlier.height.shape:
+        raise ValueError("both epochs must be on one grid (height and ortho of equal shape)")
+    px = min(earlier.geometry.pixel_size_m())
+    border = p.template_half_px + math.ceil(p.max_displacement_m / px) + 2
+    hp = HarrisParams(**{**p.harris.__dict__, "border_px": max(border, p.harris.border_px)})
+    features = harris_features(earlier.ortho, changed, hp)
+    start, disp, sim, valid, _rho = find_candidates(earlier, later, features, p)
+    res = relax(start, disp, sim, valid, p.relaxation)
+    ok = res.accepted
+    idx = np.nonzero(ok)[0]
+    best = res.best[idx]
+    end = start[idx] + disp[idx, best]
+    stats = {"features": float(len(features)), "with_candidates": float(np.count_nonzero(valid.any(axis=1))),
+             "accepted": float(len(idx)), "iterations": float(res.iterations),
+             "converged": float(res.converged)}
+    return Vectors(start_m=start[idx], end_m=end, quality=sim[idx, best], probability=res.probability[idx, best],
+                   residual_m=res.residual_m[idx, best], method="harris_relaxation_seed000", stats=stats)
