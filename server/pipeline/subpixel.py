@@ -1,16 +1,22 @@
 """Sub-pixel disparity refinement by least-squares matching along the epipolar line.
 
-SGBM's 1/16 px output is pixel-locked (biased towards integer disparities). Each pixel is refined with a
-1-D least-squares match (Gruen's adaptive least-squares correlation reduced to a shift along x, with a
-radiometric offset): in a window W around the pixel, with the right image resampled at x - d,
+SGBM's 1/16 px output is pixel-locked (biased towards integer disparities). Each pixel p is refined by a
+1-D least-squares match (Gruen's adaptive least-squares correlation reduced to a shift along x plus a
+radiometric offset): over the window W(p), find d and c minimising
 
-    r(x) = I_L(x) - I_R(x - d),   g(x) = dI_R/dx (x - d),
-    delta = - sum_W (g - mean g)(r - mean r) / sum_W (g - mean g)^2,   d <- d + delta,
+    sum_q w_q (I_L(x_q) - I_R(x_q - d) - c)^2.
 
-iterated a few times. The zero-mean sums make the estimate invariant to a brightness offset between the
-images. The a-posteriori precision of the shift is sigma_d^2 = sigma_0^2 / sum_W (g - mean g)^2 with
-sigma_0^2 the window's residual variance (standard least-squares error propagation); it is the matching
-precision that triangulation propagates to object space.
+Linearising I_R around each window pixel's current disparity d_q (the right image is resampled once per
+iteration at x - d_q, giving W_q and its gradient g_q, residual r_q = I_L - W_q):
+
+    e_q = rho_q + g_q d - c,   rho_q = r_q - g_q d_q   =>   d = -cov_w(g, rho) / var_w(g),
+
+a closed form per pixel made of weighted window means (box filters), so one pass over the image per
+iteration. Weights w_q are 0 on pixels without a disparity. The a-posteriori precision is
+sigma_d^2 = s0^2 / sum_q w_q (g_q - mean g)^2, s0^2 the residual variance with n - 2 degrees of freedom
+(standard least-squares error propagation); it is the matching precision that triangulation propagates.
+Sums are in float64 (disparities of thousands of pixels times squared gradients) and the image is
+processed in row chunks so that memory stays bounded.
 """
 
 from __future__ import annotations
@@ -22,20 +28,109 @@ import numpy as np
 from numpy.typing import NDArray
 
 F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
 class SubpixelParams:
     """Window and iteration settings of the least-squares refinement."""
 
-    window_px: int = 7
+    window_px: int = 9
     iterations: int = 3
     max_step_px: float = 1.0
+    chunk_rows: int = 256
+    affine: bool = True  # also estimate the disparity's slopes along x and y in the window
 
 
-def _box(img: F32, size: int) -> F32:
-    return np.asarray(cv2.boxFilter(img, cv2.CV_32F, (size, size), normalize=True,
-                                    borderType=cv2.BORDER_REFLECT), np.float32)
+def _box(img: F64, size: int) -> F64:
+    return np.asarray(cv2.boxFilter(img, cv2.CV_64F, (size, size), normalize=True,
+                                    borderType=cv2.BORDER_REFLECT), np.float64)
+
+
+def _solve3(s: list[list[F64]], b: list[F64]) -> tuple[F64, F64, F64, F64]:
+    """Per-pixel 3x3 symmetric solve by Cramer's rule: (theta_0, theta_1, theta_2, (S^-1)_00)."""
+    a00, a01, a02 = s[0]
+    a11, a12, a22 = s[1][1], s[1][2], s[2][2]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    good = np.abs(det) > 1e-12 * np.maximum(np.abs(a00 * a11 * a22), 1e-30)
+    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan)
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    t0 = (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv_det
+    t1 = (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv_det
+    t2 = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det
+    return t0, t1, t2, c00 * inv_det
+
+
+def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, ys: F32, p: SubpixelParams) -> tuple[F32, F32]:
+    h, w = left.shape
+    valid = np.isfinite(d_in)
+    wgt = valid.astype(np.float64)
+    d0 = np.where(valid, d_in, 0.0).astype(np.float64)
+    d = d0.copy()
+    xs = np.broadcast_to(np.arange(w, dtype=np.float64)[None, :], (h, w))
+    yv = ys.astype(np.float64)
+    n = p.window_px
+    lf = left.astype(np.float64)
+    ok = valid.copy()
+    sigma = np.full((h, w), np.nan)
+    n_par = 4.0 if p.affine else 2.0
+    for _ in range(p.iterations):
+        mapx = np.ascontiguousarray(xs - d, dtype=np.float32)
+        warped = np.asarray(cv2.remap(right, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
+                            np.float64)
+        g = np.asarray(cv2.remap(grad, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float64)
+        rho = (lf - warped) - g * d
+        wsum = _box(wgt, n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(wsum > 0, 1.0 / wsum, 0.0)
+
+            def mean(f: F64) -> F64:
+                return _box(wgt * f, n) * inv  # noqa: B023 - used within this iteration only
+
+            mu, mr = mean(g), mean(rho)
+            g2, gr = g * g, g * rho
+            m1, r1 = mean(g2), mean(gr)
+            suu = m1 - mu * mu
+            sur = r1 - mu * mr
+            srr = mean(rho * rho) - mr * mr
+            count = wsum * n * n
+            dof = np.maximum(count - n_par, 1.0)
+            if p.affine:
+                # the disparity may vary linearly inside the window (slanted surfaces):
+                # d + a (x_q - x_p) + b (y_q - y_p); features g, g dx, g dy, centred in the window
+                mx, my = mean(g2 * xs), mean(g2 * yv)
+                fx = mean(g * xs) - xs * mu
+                fy = mean(g * yv) - yv * mu
+                s01 = mx - xs * m1 - mu * fx
+                s02 = my - yv * m1 - mu * fy
+                s11 = mean(g2 * xs * xs) - 2 * xs * mx + xs * xs * m1 - fx * fx
+                s22 = mean(g2 * yv * yv) - 2 * yv * my + yv * yv * m1 - fy * fy
+                s12 = mean(g2 * xs * yv) - xs * my - yv * mx + xs * yv * m1 - fx * fy
+                b1 = mean(gr * xs) - xs * r1 - fx * mr
+                b2 = mean(gr * yv) - yv * r1 - fy * mr
+                t0, t1, t2, var_dd = _solve3([[suu, s01, s02], [s01, s11, s12], [s02, s12, s22]],
+                                             [-sur, -b1, -b2])
+                good = np.isfinite(t0) & (suu > 1e-6)
+                d_new = np.where(good, t0, d)
+                resid = srr + np.where(good, t0 * sur + t1 * b1 + t2 * b2, 0.0)
+            else:
+                good = suu > 1e-6
+                d_new = np.where(good, -sur / np.where(good, suu, 1.0), d)
+                resid = srr - sur * sur / np.where(good, suu, np.inf)
+                var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
+            s0 = np.maximum(resid, 0.0) * count / dof
+            sigma = np.sqrt(s0 * var_dd / count)
+        d_new = np.clip(d_new, d - 0.5, d + 0.5)
+        ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
+        d = np.where(ok, d_new, d0)
+    out = np.where(valid, np.where(ok, d, d0), np.nan).astype(np.float32)
+    sig = np.where(valid & ok, sigma, np.nan).astype(np.float32)
+    return out, sig
 
 
 def refine_disparity(left: F32, right: F32, disparity_px: F32,
@@ -48,37 +143,18 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
     left = np.asarray(left, np.float32)
     right = np.asarray(right, np.float32)
     h, w = left.shape
-    valid = np.isfinite(disparity_px)
-    d0 = np.where(valid, disparity_px, 0.0).astype(np.float32)
-    d = d0.copy()
     grad = np.asarray(cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
-    xs = np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w))
-    ys = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
-    n = params.window_px
+    out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
-    ok = valid.copy()
-    for _ in range(params.iterations):
-        mapx = np.ascontiguousarray(xs - d)
-        warped = np.asarray(cv2.remap(right, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
-                            np.float32)
-        g = np.asarray(cv2.remap(grad, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
-        r = left - warped
-        mg, mr = _box(g, n), _box(r, n)
-        sgg = _box(g * g, n) - mg * mg
-        sgr = _box(g * r, n) - mg * mr
-        srr = _box(r * r, n) - mr * mr
-        with np.errstate(divide="ignore", invalid="ignore"):
-            delta = np.where(sgg > 1e-6, -sgr / sgg, 0.0).astype(np.float32)
-            # residual variance after the step, per pixel, scaled to the window's degrees of freedom
-            dof = max(n * n - 2, 1)
-            s0 = np.maximum(srr - sgr * sgr / np.where(sgg > 1e-6, sgg, np.inf), 0.0) * (n * n) / dof
-            sigma = np.sqrt(s0 / (np.where(sgg > 1e-6, sgg, np.nan) * n * n)).astype(np.float32)
-        delta = np.clip(delta, -0.5, 0.5)
-        d = d + delta
-        ok &= np.abs(d - d0) <= params.max_step_px
-        ok &= sgg > 1e-6
-    out = np.where(valid, np.where(ok, d, d0), np.nan).astype(np.float32)
-    sigma = np.where(valid & ok, sigma, np.nan).astype(np.float32)
+    halo = params.window_px * (params.iterations + 1)
+    for r0 in range(0, h, params.chunk_rows):
+        r1 = min(h, r0 + params.chunk_rows)
+        a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
+        # remap reads rows of the right image at the same y: give it the chunk with its own row coordinates
+        ys = np.ascontiguousarray(np.broadcast_to(np.arange(a1 - a0, dtype=np.float32)[:, None], (a1 - a0, w)))
+        d, s = _refine_chunk(left[a0:a1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1], ys, params)
+        out[r0:r1] = d[r0 - a0:r1 - a0]
+        sigma[r0:r1] = s[r0 - a0:r1 - a0]
     return out, sigma
 
 

@@ -42,15 +42,21 @@ def depth_precision_m(depth_m: float, focal_px: float, baseline_m: float, sigma_
 
 
 def triangulate(rect: Rectification, disparity_px: F32, sigma_px: F32, colour: NDArray[np.uint8],
-                mask: NDArray[np.bool_] | None = None, min_parallax_px: float = 1e-3) -> PointCloud:
-    """World points of every valid rectified left pixel (colour: rectified left image, grey or BGR)."""
+                mask: NDArray[np.bool_] | None = None, min_parallax_px: float = 1e-3,
+                row0: int = 0) -> PointCloud:
+    """World points of every valid rectified left pixel (colour: rectified left image, grey or BGR).
+
+    disparity and sigma may be a strip of rows starting at row0; colour and mask cover the whole image.
+    """
+    n_rows = disparity_px.shape[0]
     ok = np.isfinite(disparity_px) & np.isfinite(sigma_px)
     if mask is not None:
-        ok &= mask
+        ok &= mask[row0:row0 + n_rows]
     parallax = disparity_px - np.float32(rect.doffs_px)
     ok &= parallax > min_parallax_px
-    rows, cols = np.nonzero(ok)
-    par = parallax[rows, cols].astype(np.float64)
+    srows, cols = np.nonzero(ok)
+    par = parallax[srows, cols].astype(np.float64)
+    rows = srows + row0
     f, b = rect.focal_px, rect.baseline_m
     z = f * b / par
     xn = (cols - rect.cx_left_px) / f
@@ -58,7 +64,7 @@ def triangulate(rect: Rectification, disparity_px: F32, sigma_px: F32, colour: N
     p_rect = np.stack([xn * z, yn * z, z], axis=1)
     xyz = rect.left.pose.centre_m + p_rect @ rect.r_cw_rect.T
     ray_len = np.sqrt(xn * xn + yn * yn + 1.0)
-    sigma = (z * z / (f * b) * ray_len * sigma_px[rows, cols]).astype(np.float32)
+    sigma = (z * z / (f * b) * ray_len * sigma_px[srows, cols]).astype(np.float32)
     picked = colour[rows, cols]
     rgb = np.repeat(picked[:, None], 3, axis=1) if colour.ndim == 2 else picked[:, ::-1]  # BGR -> RGB
     return PointCloud(xyz, np.ascontiguousarray(rgb, dtype=np.uint8), sigma,

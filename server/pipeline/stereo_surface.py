@@ -1,0 +1,231 @@
+"""One epoch's surface from a stereo pair: rectify, match (guided band), triangulate, grid (DESIGN steps 3-6).
+
+Pure: images, cameras and an optional reference in; point cloud, grids, QC and timings out. Matching runs in
+horizontal strips (each strip matched, refined and triangulated before the next) so that memory stays
+bounded at 21 MP. The search band per pixel comes from the reference surface when one is given (its grid
+projected into the rectified left image), else from a coarse pass at reduced resolution over the site's
+depth range (coarse-to-fine), so that the full-resolution search is always a narrow band.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from server.pipeline.match import MatchParams, MatchQC, fill_background, match_pair
+from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
+from server.pipeline.slope_frame import fit_slope_frame
+from server.pipeline.surface import GridSpec, SurfaceGrid, map_view_surface, slope_surface
+from server.pipeline.triangulate import PointCloud, predicted_disparity, triangulate
+from shared.geometry.camera import Camera
+from shared.geometry.slope_frame import SlopeFrame
+
+U8 = NDArray[np.uint8]
+F32 = NDArray[np.float32]
+Array = NDArray[np.float64]
+
+
+class SurfaceInputError(ValueError):
+    """The pair cannot give a surface (no overlap, blank images, reference of another place)."""
+
+
+@dataclass(frozen=True)
+class SurfaceParams:
+    """Settings of the epoch surface stage."""
+
+    match: MatchParams = field(default_factory=MatchParams)
+    strip_rows: int = 1024
+    strip_overlap_rows: int = 32
+    coarse_max_range_px: float = 96.0
+    margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
+    reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
+    cell_m: float | None = None  # None: twice the median ground pixel
+    map_cell_m: float | None = None
+    min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
+    min_measured_fraction: float = 0.05
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ReferenceSurface:
+    """A reference surface model: its slope frame and grid (from an earlier epoch's products)."""
+
+    frame: SlopeFrame
+    grid: SurfaceGrid
+
+
+@dataclass(frozen=True)
+class EpochSurface:
+    """Products and QC of one epoch."""
+
+    rect: Rectification
+    cloud: PointCloud
+    slope_grid: SurfaceGrid
+    map_grid: SurfaceGrid
+    frame: SlopeFrame
+    qc: dict[str, object]
+    timings_s: dict[str, float]
+
+
+def _texture(img: U8) -> float:
+    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+    small = cv2.resize(g, (max(1, g.shape[1] // 8), max(1, g.shape[0] // 8)), interpolation=cv2.INTER_AREA)
+    lap = cv2.Laplacian(np.asarray(small, np.float32), cv2.CV_32F)
+    return float(np.std(np.asarray(lap)))
+
+
+def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams) -> tuple[F32, float]:
+    """Predicted full-resolution disparity from a matching pass at reduced scale, and the margin to use."""
+    span = d_hi - d_lo
+    scale = min(1.0, p.coarse_max_range_px / max(span, 1.0))
+    scale = max(scale, 1.0 / 32.0)
+    h, w = left.shape[:2]
+    size = (max(16, round(w * scale)), max(16, round(h * scale)))
+    ls = np.asarray(cv2.resize(left, size, interpolation=cv2.INTER_AREA), np.uint8)
+    rs = np.asarray(cv2.resize(right, size, interpolation=cv2.INTER_AREA), np.uint8)
+    sx = size[0] / w
+    coarse_params = replace(p.match, refine=False, fill_holes=True, tile_px=max(p.match.tile_px, 1024))
+    coarse = match_pair(ls, rs, math.floor(d_lo * sx), math.ceil(d_hi * sx), coarse_params)
+    pred = np.asarray(cv2.resize(coarse.disparity_px, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / sx
+    margin = p.margin_px if p.margin_px is not None else max(6.0, 3.0 / sx)
+    return pred, margin
+
+
+def _band_from_reference(rect: Rectification, ref: ReferenceSurface, p: SurfaceParams) -> tuple[F32, float]:
+    """Predicted disparity of the reference surface in the rectified left image (NaN where it is unseen)."""
+    xyz, valid = ref.grid.cell_centres_world()
+    col, row, d = predicted_disparity(rect, xyz[valid])
+    h, w = rect.height_px, rect.width_px
+    block = 8
+    hb, wb = math.ceil(h / block), math.ceil(w / block)
+    ci, ri = np.floor(col / block).astype(np.int64), np.floor(row / block).astype(np.int64)
+    ok = np.isfinite(d) & (ci >= 0) & (ci < wb) & (ri >= 0) & (ri < hb)
+    coarse = np.full(hb * wb, -np.inf, np.float32)
+    np.maximum.at(coarse, ri[ok] * wb + ci[ok], d[ok].astype(np.float32))  # nearest surface wins
+    grid = np.where(np.isfinite(coarse), coarse, np.nan).reshape(hb, wb).astype(np.float32)
+    if not np.isfinite(grid).any():
+        raise SurfaceInputError("the reference surface does not project into the left image: "
+                                "is it a reference of another site or camera setup?")
+    filled = fill_background(grid)
+    pred = np.asarray(cv2.resize(filled, (wb * block, hb * block), interpolation=cv2.INTER_LINEAR),
+                      np.float32)[:h, :w]
+    z_med = float(np.nanmedian(rect.focal_px * rect.baseline_m / np.maximum(d[ok] - rect.doffs_px, 1e-6)))
+    margin_from_motion = rect.focal_px * rect.baseline_m / (z_med * z_med) * p.reference_margin_m
+    margin = p.margin_px if p.margin_px is not None else max(4.0, margin_from_motion + 2.0)
+    return pred, margin
+
+
+def _aoi_mask(rect: Rectification, polygons_px: list[Array]) -> NDArray[np.bool_] | None:
+    """Rasterise area-of-interest polygons (original left pixels) in the rectified left image."""
+    if not polygons_px:
+        return None
+    mask = np.zeros((rect.height_px, rect.width_px), np.uint8)
+    for poly in polygons_px:
+        dense = []
+        for a, b in zip(poly, np.roll(poly, -1, axis=0), strict=True):
+            t = np.linspace(0.0, 1.0, 32, endpoint=False)[:, None]
+            dense.append(a + t * (b - a))
+        pts = original_to_rectified(rect, "left", np.concatenate(dense))
+        cv2.fillPoly(mask, [np.round(pts).astype(np.int32)], 1)
+    return mask.astype(bool)
+
+
+def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, depth_range_m: tuple[float, float],
+                      params: SurfaceParams = SurfaceParams(), reference: ReferenceSurface | None = None,
+                      aoi_polygons_px: list[Array] | None = None) -> EpochSurface:
+    """All the stages for one epoch (original, distorted images; cameras with corrected orientations)."""
+    timings: dict[str, float] = {}
+    for name, img, cam in (("left", left_img, left), ("right", right_img, right)):
+        if img.shape[:2] != (cam.model.height_px, cam.model.width_px):
+            raise SurfaceInputError(f"{name} image is {img.shape[1]}x{img.shape[0]} px but its calibration says "
+                                    f"{cam.model.width_px}x{cam.model.height_px} px")
+        if _texture(img) < params.min_texture:
+            raise SurfaceInputError(f"{name} image has no texture to match (blank, fogged, snow or night)")
+    t0 = time.perf_counter()
+    rect = rectify_pair(left, right)
+    rl = remap_image(left_img, rect.map_left)
+    rr = remap_image(right_img, rect.map_right)
+    inside = valid_mask(rect, "left")
+    timings["rectify_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    near, far = depth_range_m
+    d_hi = rect.disparity_for_depth(near * 0.95)
+    d_lo = rect.disparity_for_depth(far * 1.05)
+    if reference is not None:
+        pred, margin = _band_from_reference(rect, reference, params)
+    else:
+        pred, margin = _band_from_coarse(rl, rr, d_lo, d_hi, params)
+    timings["band_s"] = time.perf_counter() - t0
+
+    aoi = _aoi_mask(rect, aoi_polygons_px or [])
+    keep_mask = inside if aoi is None else inside & aoi
+    t0 = time.perf_counter()
+    h = rect.height_px
+    clouds: list[PointCloud] = []
+    qcs: list[MatchQC] = []
+    t_tri = 0.0
+    for s0 in range(0, h, params.strip_rows):
+        s1 = min(h, s0 + params.strip_rows)
+        a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
+        res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
+                         predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin)
+        qcs.append(res.qc)
+        core = slice(s0 - a0, s1 - a0)
+        disp = np.where(res.measured[core], res.disparity_px[core], np.nan).astype(np.float32)
+        t1 = time.perf_counter()
+        c = triangulate(rect, disp, res.sigma_px[core], rl, mask=keep_mask, row0=s0)
+        t_tri += time.perf_counter() - t1
+        clouds.append(c)
+    cloud = PointCloud(np.concatenate([c.xyz_m for c in clouds]), np.concatenate([c.rgb for c in clouds]),
+                       np.concatenate([c.sigma_m for c in clouds]), np.concatenate([c.pixel_rc for c in clouds]))
+    timings["match_s"] = time.perf_counter() - t0 - t_tri
+    timings["triangulate_s"] = t_tri
+    measured = len(cloud) / max(int(keep_mask.sum()), 1)
+    if measured < params.min_measured_fraction:
+        raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
+                                "the calibration is wrong or the scene is hidden")
+
+    t0 = time.perf_counter()
+    frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)
+    depth = (cloud.xyz_m - left.pose.centre_m) @ rect.r_cw_rect[:, 2]
+    ground_px = float(np.median(depth)) / rect.focal_px
+    cell = params.cell_m if params.cell_m is not None else 2.0 * ground_px
+    spec: GridSpec | None = None
+    if reference is not None and (params.cell_m is None or math.isclose(reference.grid.spec.cell_m, cell)):
+        spec = reference.grid.spec  # the same cells as the reference, so that models difference cell by cell
+        cell = spec.cell_m
+    slope_grid = slope_surface(cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec)
+    map_grid = map_view_surface(cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell)
+    timings["grid_s"] = time.perf_counter() - t0
+
+    n_pix = sum(q.pixels for q in qcs)
+
+    def frac(attr: str) -> float:
+        return float(sum(getattr(q, attr) * q.pixels for q in qcs) / max(n_pix, 1))
+
+    qc: dict[str, object] = {
+        "points": len(cloud),
+        "measured_fraction_of_overlap": measured,
+        "overlap_pixels": int(keep_mask.sum()),
+        "lr_rejected_fraction": frac("lr_rejected_fraction"),
+        "discontinuity_rejected_fraction": frac("discontinuity_rejected_fraction"),
+        "band_rejected_fraction": frac("band_rejected_fraction"),
+        "median_sigma_px": float(np.nanmedian([q.median_sigma_px for q in qcs])),
+        "median_point_precision_m": float(np.median(cloud.sigma_m)),
+        "band": "reference" if reference is not None else "coarse-to-fine",
+        "band_margin_px": margin,
+        "disparity_range_px": [d_lo, d_hi],
+        "disparity_evaluations": sum(q.disparity_evaluations for q in qcs),
+        "cell_m": cell,
+        "ground_pixel_m": ground_px,
+        "slope_grid_coverage": slope_grid.coverage,
+        "slope_inclination_deg": frame.inclination_deg,
+        "baseline_m": rect.baseline_m,
+    }
+    return EpochSurface(rect, cloud, slope_grid, map_grid, frame, qc, timings)

@@ -1,0 +1,105 @@
+"""The epoch surface stage end to end on a rendered textured slope with exact truth (small images)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from server.pipeline.stereo_surface import (
+    ReferenceSurface,
+    SurfaceInputError,
+    SurfaceParams,
+    surface_from_pair,
+)
+from shared.geometry.camera import Camera, CameraModel, Pose
+from shared.geometry.rotation import look_at_r_cw
+from shared.geometry.slope_frame import SlopeFrame
+
+TARGET = np.array([0.0, 550.0, 100.0])
+
+
+def scene(seed: int = 0) -> tuple[SlopeFrame, np.ndarray, float]:
+    """A 50-degree slope facing the cameras, with a random texture image over (u, v) at 0.25 m cells."""
+    frame = SlopeFrame.from_dip(50.0, 180.0, TARGET)
+    rng = np.random.default_rng(seed)
+    cell = 0.25
+    tex = rng.uniform(0, 255, (2400, 2400)).astype(np.float32)
+    tex = cv2.GaussianBlur(tex, (0, 0), 3.0)
+    tex = cv2.normalize(tex, None, 20, 235, cv2.NORM_MINMAX)
+    return frame, tex, cell
+
+
+def cameras() -> tuple[Camera, Camera]:
+    model = CameraModel(480, 320, 700.0, 700.0, 241.0, 158.0, -0.03, 0.05, 1e-5, -1e-5, 0.0)
+    c_l, c_r = np.array([-75.0, 0.0, 0.0]), np.array([75.0, 0.0, -6.0])
+    return (Camera(model, Pose(c_l, look_at_r_cw(c_l, TARGET))),
+            Camera(model, Pose(c_r, look_at_r_cw(c_r, TARGET + np.array([2.0, 0.0, 1.0])))))
+
+
+def render(cam: Camera, frame: SlopeFrame, tex: np.ndarray, cell: float, bump_m: float = 0.0) -> np.ndarray:
+    """Ray-cast every pixel onto the plane (optionally displaced along Ze by bump_m) and sample the texture."""
+    m = cam.model
+    uu, vv = np.meshgrid(np.arange(m.width_px, dtype=float), np.arange(m.height_px, dtype=float))
+    rays = cam.rays(np.stack([uu.ravel(), vv.ravel()], 1))
+    n = frame.normal
+    origin = frame.origin_m + n * bump_m
+    t = ((origin - cam.pose.centre_m) @ n) / (rays @ n)
+    pts = cam.pose.centre_m + rays * t[:, None]
+    uvw = frame.to_slope(pts)
+    half = tex.shape[0] * cell / 2
+    mx = ((uvw[:, 0] + half) / cell).reshape(uu.shape).astype(np.float32)
+    my = ((uvw[:, 1] + half) / cell).reshape(uu.shape).astype(np.float32)
+    img = cv2.remap(tex, mx, my, cv2.INTER_LINEAR)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    frame, tex, cell = scene()
+    left, right = cameras()
+    return frame, left, right, render(left, frame, tex, cell), render(right, frame, tex, cell)
+
+
+def test_surface_of_a_plane_matches_truth(pair):
+    frame, left, right, il, ir = pair
+    out = surface_from_pair(il, ir, left, right, (450.0, 700.0), replace(SurfaceParams(), strip_rows=128))
+    dist = frame.to_slope(out.cloud.xyz_m)[:, 2]
+    assert len(out.cloud) > 0.6 * il.size
+    # 1 px of disparity is ~3.7 m of depth here (f = 700 px, B = 150 m, Z = 550 m)
+    assert np.median(np.abs(dist)) < 0.1
+    assert np.mean(np.abs(dist) > 0.5) < 0.02
+    assert abs(np.median(dist)) < 0.05
+    # the fitted frame is the true slope frame
+    assert float(out.frame.normal @ frame.normal) > 0.9999
+    assert out.slope_grid.coverage > 0.5
+    grid_err = np.abs(out.slope_grid.height_m - frame.to_slope(out.frame.origin_m)[2])
+    assert np.nanmedian(grid_err) < 0.1 and np.nanpercentile(grid_err, 99) < 0.6
+    # predicted precision is of the size of the observed error
+    assert 0.02 < float(np.median(out.cloud.sigma_m)) < 0.3
+    assert set(out.timings_s) >= {"rectify_s", "match_s", "triangulate_s", "grid_s"}
+    assert out.qc["band"] == "coarse-to-fine"
+
+
+def test_reference_band_finds_a_moved_surface(pair):
+    frame, left, right, il, ir = pair
+    first = surface_from_pair(il, ir, left, right, (450.0, 700.0))
+    _, tex, cell = scene()
+    il2, ir2 = render(left, frame, tex, cell, bump_m=1.0), render(right, frame, tex, cell, bump_m=1.0)
+    ref = ReferenceSurface(first.frame, first.slope_grid)
+    second = surface_from_pair(il2, ir2, left, right, (450.0, 700.0), reference=ref)
+    assert second.qc["band"] == "reference"
+    d_lo, d_hi = first.qc["disparity_range_px"]
+    assert 2 * second.qc["band_margin_px"] < 0.25 * (d_hi - d_lo)
+    change = np.nanmedian(second.slope_grid.height_m - first.slope_grid.height_m)
+    assert abs(change - 1.0) < 0.05
+
+
+def test_blank_and_mismatched_inputs_are_refused(pair):
+    _, left, right, il, ir = pair
+    with pytest.raises(SurfaceInputError, match="texture"):
+        surface_from_pair(np.full_like(il, 128), ir, left, right, (450.0, 700.0))
+    with pytest.raises(SurfaceInputError, match="calibration says"):
+        surface_from_pair(il[:-2], ir, left, right, (450.0, 700.0))
