@@ -1,0 +1,184 @@
+"""Processing queue: stages from the registry, products and QC stored, retries with backoff, rejection."""
+
+from __future__ import annotations
+
+import time
+from datetime import timedelta
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from server.context import ServerContext, now_utc
+from server.db.models import Epoch, Job, Product, SeriesValue, Stabilisation, StageRun
+from server.db.session import transaction
+from server.ingest.watcher import InboxWatcher
+from server.pairing import pair_pending
+from server.processing.queue import claim, retry_delay_s
+from server.processing.stages import (
+    EpochContext,
+    EpochRejected,
+    ProductOut,
+    SeriesOut,
+    StabilisationOut,
+    StageResult,
+    register_stage,
+    resolve_stage,
+)
+from server.processing.worker import process_available
+from shared.errors import SlopewatchError
+from shared.fsutil import atomic_write_text
+from tests.server.factory import STATIONS, T0, make_server, upload, upload_pair
+
+CALLS: list[tuple[int, int]] = []
+
+
+def fake_displacement(ctx: EpochContext) -> StageResult:
+    """A stand-in for the pipeline's displacement stage: values grow with the epoch."""
+    CALLS.append((ctx.epoch_id, ctx.attempt))
+    assert "verify" in ctx.results and "left" in ctx.results["verify"]
+    ctx.product_dir.mkdir(parents=True, exist_ok=True)
+    path = ctx.product_dir / "displacement.geojson"
+    atomic_write_text(path, '{"type": "FeatureCollection", "features": []}')
+    d = 0.002 * ctx.epoch_id ** 2
+    return StageResult(qc={"points": 2, "reference": ctx.reference.epoch_id if ctx.reference else None},
+                       products=[ProductOut("displacement.geojson", path, "geojson", {"max_m": d})],
+                       stabilisations=[StabilisationOut("left", 0.001, 0.002, 0.003, 400, 0.3)],
+                       series=[SeriesOut("p1", d, zone="lobe"), SeriesOut("p2", d / 2, zone="lobe")])
+
+
+def flaky(ctx: EpochContext) -> StageResult:
+    """Fails every time."""
+    raise RuntimeError("disk on fire")
+
+
+def refuses(ctx: EpochContext) -> StageResult:
+    """Rejects every epoch for a reason in the data."""
+    raise EpochRejected("too few inliers (3): fog?")
+
+
+def sleepy(ctx: EpochContext) -> StageResult:
+    """Runs over its time limit."""
+    time.sleep(3)
+    return StageResult()
+
+
+register_stage("test_displacement", fake_displacement, replace=True)
+register_stage("test_flaky", flaky, replace=True)
+register_stage("test_refuses", refuses, replace=True)
+register_stage("test_sleepy", sleepy, replace=True)
+
+
+def _epochs(ctx: ServerContext, n: int, hours: float = 6.0) -> None:
+    for i in range(n):
+        upload_pair(ctx, T0 + timedelta(hours=hours * i), i)
+    InboxWatcher(ctx).run_once()
+    assert len(pair_pending(ctx)) == n
+
+
+def test_stages_store_products_qc_timings_and_series(tmp_path: Path, db_url: str) -> None:
+    ctx = make_server(tmp_path, db_url, processing={"stages": ["verify", "test_displacement"]})
+    _epochs(ctx, 3)
+    assert process_available(ctx) == ["done", "done", "done"]
+    with ctx.sessions() as s:
+        runs = s.scalars(select(StageRun).order_by(StageRun.id)).all()
+        assert [(r.stage, r.status) for r in runs] == [("verify", "done"), ("test_displacement", "done")] * 3
+        assert all(r.duration_s is not None and r.duration_s >= 0 for r in runs)
+        assert runs[0].qc is not None and runs[0].qc["left"]["preview_px"] == [20, 15]
+        products = s.scalars(select(Product).where(Product.epoch_id == 1).order_by(Product.name)).all()
+        assert [p.name for p in products] == ["displacement.geojson", "preview_left.png", "preview_right.png"]
+        assert all(ctx.paths.resolve(p.path).stat().st_size == p.byte_size for p in products)
+        series = s.scalars(select(SeriesValue).where(SeriesValue.point_id == "p1")
+                           .order_by(SeriesValue.t_utc)).all()
+        assert [round(v.displacement_m, 6) for v in series] == [0.002, 0.008, 0.018]
+        assert series[0].velocity_m_per_day is None
+        assert series[1].velocity_m_per_day == pytest.approx(0.006 / 0.25)
+        assert series[2].acceleration_m_per_day2 == pytest.approx((0.010 / 0.25 - 0.006 / 0.25) / 0.25)
+        assert s.scalars(select(Stabilisation)).all()[0].inliers == 400
+        assert {e.state for e in s.scalars(select(Epoch)).all()} == {"done"}
+    ctx.close()
+
+
+def test_failures_retry_with_backoff_then_fail(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                      processing={"stages": ["verify", "test_flaky"], "max_attempts": 3, "backoff_s": 60.0})
+    _epochs(ctx, 1)
+    assert process_available(ctx) == ["retry"]
+    with ctx.sessions() as s:
+        job = s.scalars(select(Job)).one()
+        assert job.state == "queued" and job.attempts == 1 and "disk on fire" in (job.last_error or "")
+        delay = (job.next_run_at - job.updated_at).total_seconds()
+        assert delay == pytest.approx(60.0, abs=0.01)
+    assert process_available(ctx) == []  # not due yet
+    for expected in ("retry", "failed"):
+        with transaction(ctx.sessions) as s:
+            job = s.scalars(select(Job)).one()
+            job.next_run_at = job.next_run_at - timedelta(hours=1)
+        assert process_available(ctx) == [expected]
+    with ctx.sessions() as s:
+        assert s.scalars(select(Job)).one().state == "failed"
+        assert s.scalars(select(Epoch)).one().state == "failed"
+        verify = s.scalars(select(StageRun).where(StageRun.stage == "verify")).all()
+        assert len(verify) == 1, "verify was done once and is not repeated on retries"
+    assert [retry_delay_s(n, 10.0) for n in (1, 2, 3, 20)] == [10.0, 20.0, 40.0, 640.0]
+    ctx.close()
+
+
+def test_rejection_is_final_with_reason(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", processing={"stages": ["test_refuses"]})
+    _epochs(ctx, 1)
+    assert process_available(ctx) == ["rejected"]
+    with ctx.sessions() as s:
+        epoch = s.scalars(select(Epoch)).one()
+        assert epoch.state == "rejected" and "fog" in (epoch.reason or "")
+        assert s.scalars(select(Job)).one().state == "done"
+    ctx.close()
+
+
+def test_stage_timeout_counts_as_failure(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                      processing={"stages": ["test_sleepy"], "stage_timeout_s": 0.2, "max_attempts": 1})
+    _epochs(ctx, 1)
+    assert process_available(ctx) == ["failed"]
+    with ctx.sessions() as s:
+        assert "StageTimeout" in (s.scalars(select(Job)).one().last_error or "")
+    ctx.close()
+
+
+def test_verify_rejects_a_black_picture(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
+    ok, black = cv2.imencode(".jpg", np.zeros((120, 160), np.uint8))
+    assert ok
+    upload(ctx, STATIONS["left"], T0, 0, data=black.tobytes())
+    upload(ctx, STATIONS["right"], T0 + timedelta(seconds=0.2), 0)
+    InboxWatcher(ctx).run_once()
+    pair_pending(ctx)
+    assert process_available(ctx) == ["rejected"]
+    with ctx.sessions() as s:
+        assert "dark" in (s.scalars(select(Epoch)).one().reason or "")
+    ctx.close()
+
+
+def test_a_lost_lease_is_taken_over(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", processing={"lease_s": 60.0})
+    _epochs(ctx, 1)
+    now = now_utc()
+    with transaction(ctx.sessions) as s:
+        assert claim(s, "dead-worker", now, 60.0) is not None
+    with transaction(ctx.sessions) as s:
+        assert claim(s, "other", now + timedelta(seconds=30), 60.0) is None
+    with transaction(ctx.sessions) as s:
+        job = claim(s, "other", now + timedelta(seconds=61), 60.0)
+        assert job is not None and job.worker == "other" and job.attempts == 2
+    ctx.close()
+
+
+def test_unknown_stage_names_are_refused() -> None:
+    with pytest.raises(SlopewatchError, match="unknown stage"):
+        resolve_stage("no_such_stage")
+    with pytest.raises(SlopewatchError, match="cannot be loaded"):
+        resolve_stage("no.such.module:fn")
+    with pytest.raises(SlopewatchError, match="cannot be loaded"):
+        resolve_stage("/no/such/file.py:fn")
