@@ -70,8 +70,8 @@ class Daemon:
         self.wake_upload = threading.Event()
         self.reload_requested = False
         self.spool = Spool(cfg.spool_dir, cfg.spool)
-        self.clock = ClockWatch(cfg.clock.sntp_server, cfg.clock.sntp_port, cfg.clock.timeout_s,
-                                cfg.clock.tolerance_s)
+        self.clock = ClockWatch(cfg.clock.sntp_server if cfg.clock.enabled else None, cfg.clock.sntp_port,
+                                cfg.clock.timeout_s, cfg.clock.tolerance_s)
         self.sensors = make_sensors(cfg.sensors)
         self.modem = make_modem(cfg.modem)
         self.link = self._make_link(cfg)
@@ -215,7 +215,7 @@ class Daemon:
             self.link = self._make_link(new)
         c = new.clock
         self.clock.server, self.clock.port, self.clock.timeout_s, self.clock.tolerance_s = (
-            c.sntp_server, c.sntp_port, c.timeout_s, c.tolerance_s)
+            c.sntp_server if c.enabled else None, c.sntp_port, c.timeout_s, c.tolerance_s)
         if new.upload.transport is None:
             self.uploader = None
         elif self.uploader is None:

@@ -132,7 +132,8 @@ class ScheduleSection(ConfigModel):
 class ClockSection(ConfigModel):
     """SNTP clock check."""
 
-    sntp_server: str | None = Field(default="pool.ntp.org", description="None disables the check")
+    enabled: bool = Field(default=True, description="false disables the SNTP check (sidecars say synced=false)")
+    sntp_server: str = Field(default="pool.ntp.org", min_length=1)
     sntp_port: int = Field(default=123, gt=0, lt=65536)
     timeout_s: float = Field(default=5.0, gt=0.0)
     tolerance_s: float = Field(default=0.5, gt=0.0, description="|offset| above this means not synced")

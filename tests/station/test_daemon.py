@@ -1,0 +1,168 @@
+"""The daemon as a subprocess: capture-now, reload through `config set`, SIGTERM, sd_notify, kill -9 resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+import tomli_w
+
+from shared.fsutil import sha256_file
+from shared.wire import load_sidecar
+from station.sim.receipt_writer import process_inbox
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write_config(base: Path, **overrides: object) -> Path:
+    cfg: dict[str, object] = {
+        "station_id": "left", "spool_dir": str(base / "spool"), "state_dir": str(base / "state"),
+        "camera": {"type": "fake", "image_bytes": 50_000, "capture_timeout_s": 20},
+        "schedule": {"capture_cron": "0 0 1 1 *"},
+        "clock": {"enabled": False},
+        "sensors": {"type": "fake"},
+        "upload": {"poll_interval_s": 0.2, "receipt_wait_s": 3600,
+                   "transport": {"type": "folder", "path": str(base / "inbox")}},
+    }
+    for key, value in overrides.items():
+        section, _, name = key.partition("__")
+        if name:
+            cfg.setdefault(section, {})[name] = value  # type: ignore[index]
+        else:
+            cfg[section] = value
+    (base / "inbox").mkdir(exist_ok=True)
+    path = base / "station.toml"
+    path.write_text(tomli_w.dumps(cfg))
+    return path
+
+
+def cli(config: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    done = subprocess.run([sys.executable, "-m", "shared.cli", "station", *args[:1], "--config", str(config),
+                           *args[1:]], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    if check:
+        assert done.returncode == 0, done.stderr
+    return done
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not reached in time")
+
+
+@pytest.fixture
+def start_daemon() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(config: Path, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "station", "run", "--config", str(config)],
+                                cwd=ROOT, stderr=subprocess.DEVNULL, env={**os.environ, **(env or {})})
+        procs.append(proc)
+        state = Path(json.loads(cli(config, "config", "show").stdout)["state_dir"])
+        wait_for(lambda: (state / "daemon.pid").exists() and (state / "status.json").exists())
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_capture_now_upload_receipt_and_clean_stop(tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]
+                                                   ) -> None:
+    config = write_config(tmp_path)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify.sock"))
+    notify.settimeout(10)
+    proc = start_daemon(config, env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
+                                     "WATCHDOG_USEC": "2000000"})
+    messages = [notify.recv(4096).decode() for _ in range(2)]
+    assert messages[0].startswith("READY=1") and "WATCHDOG=1" in messages
+    out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+    assert out["result"] == "stored"
+    sidecar_path = tmp_path / "inbox" / f"{out['capture_id']}.jpg.json"
+    wait_for(sidecar_path.exists)
+    sidecar = load_sidecar(sidecar_path.read_bytes())
+    assert sidecar.sensors.battery_v == pytest.approx(12.7)
+    assert sha256_file(tmp_path / "inbox" / sidecar.image.file_name) == sidecar.image.sha256
+    process_inbox(tmp_path / "inbox", tmp_path / "archive")
+    wait_for(lambda: json.loads(cli(config, "queue", "list").stdout)["count"] == 0)
+    status = json.loads(cli(config, "status").stdout)
+    assert status["daemon_running"] and status["last_capture"]["capture_id"] == out["capture_id"]
+    assert status["next_capture_utc"].startswith(f"{time.gmtime().tm_year + 1}-01-01T00:00")
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(30) == 0
+    assert not (tmp_path / "state" / "daemon.pid").exists()
+    assert "event=stopped" in cli(config, "logs", "-n", "5").stdout
+    notify.close()
+
+
+def test_config_set_reloads_the_running_daemon(tmp_path: Path,
+                                               start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path)
+    start_daemon(config)
+    done = json.loads(cli(config, "config", "set", "schedule.capture_cron", "30 6 * * *").stdout)
+    assert done["daemon_reloaded"] is True
+    wait_for(lambda: "T06:30:00" in (json.loads((tmp_path / "state" / "status.json").read_text())
+                                     .get("next_capture_utc") or ""))
+    bad = cli(config, "config", "set", "rules.min_battery_v", "'twelve'", check=False)
+    assert bad.returncode == 1 and "rules.min_battery_v" in bad.stderr
+    assert "30 6 * * *" in config.read_text()  # the refused change wrote nothing
+
+
+def test_battery_rule_skips_and_force_overrides(tmp_path: Path,
+                                                start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path, rules__min_battery_v=13.0)
+    start_daemon(config)
+    skipped = cli(config, "capture-now", "--wait-s", "30", check=False)
+    assert skipped.returncode == 1 and json.loads(skipped.stdout)["reason"] == "battery_low"
+    assert json.loads(cli(config, "capture-now", "--force", "--wait-s", "30").stdout)["result"] == "stored"
+    assert json.loads(cli(config, "status").stdout)["skipped"] == {"battery_low": 1}
+
+
+def test_kill_9_mid_upload_resumes_from_the_servers_prefix(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path, camera={"type": "fake", "image_bytes": 1_500_000},
+                          upload={"poll_interval_s": 0.2, "bandwidth_limit_bytes_s": 600_000,
+                                  "transport": {"type": "folder", "path": str(tmp_path / "inbox")}})
+    proc = start_daemon(config)
+    out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+    part = tmp_path / "inbox" / f"{out['capture_id']}.jpg.part"
+    wait_for(lambda: part.exists() and part.stat().st_size > 300_000)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    cut_at = part.stat().st_size
+    assert cut_at < 1_500_000
+    start_daemon(config)
+    sidecar_path = tmp_path / "inbox" / f"{out['capture_id']}.jpg.json"
+    wait_for(sidecar_path.exists, timeout_s=30)
+    sidecar = load_sidecar(sidecar_path.read_bytes())
+    assert sha256_file(tmp_path / "inbox" / sidecar.image.file_name) == sidecar.image.sha256
+    log = (tmp_path / "state" / "daemon.log").read_text()
+    resumed = [line for line in log.splitlines() if "event=resume" in line]
+    assert resumed and int(resumed[0].split("offset=")[1].split()[0]) > 0
+
+
+def test_commands_refuse_bad_input_clearly(tmp_path: Path) -> None:
+    missing = cli(tmp_path / "nope.toml", "status", check=False)
+    assert missing.returncode == 1 and "nope.toml" in missing.stderr
+    config = write_config(tmp_path)
+    no_daemon = cli(config, "capture-now", check=False)
+    assert no_daemon.returncode == 1 and "no station daemon is running" in no_daemon.stderr
+    unknown = cli(config, "config", "set", "camera.colour", "red", check=False)
+    assert unknown.returncode == 1 and "camera.colour" in unknown.stderr
+    assert cli(config, "queue", "retry", "nothere", check=False).returncode == 1
+    status = json.loads(cli(config, "status").stdout)
+    assert status["daemon_running"] is False and status["queue"]["count"] == 0
