@@ -1,0 +1,73 @@
+"""site.toml updates for the calibration commands (validated before anything is written) and CSV readers."""
+
+from __future__ import annotations
+
+import csv
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+from numpy.typing import NDArray
+
+from shared.config.loader import parse_config
+from shared.config.site import SITE_FORMAT_VERSION, SiteConfig
+from shared.errors import SlopewatchError
+from shared.fsutil import atomic_write_bytes
+
+
+def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
+                       new_section: dict[str, Any] | None = None) -> SiteConfig:
+    """Set keys of [cameras.NAME] (creating it from new_section when absent), validate, write atomically.
+
+    The whole file is re-validated with the new values before the temp file is renamed over it, so a bad
+    calibration never reaches disk. Comments in the file are not preserved (TOML writers drop them).
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SlopewatchError(f"{p}: no such site file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SlopewatchError(f"{p}: not valid TOML: {exc}") from None
+    version = data.get("format_version", 1)
+    if isinstance(version, int) and version > SITE_FORMAT_VERSION:
+        raise SlopewatchError(f"{p}: format_version {version} is newer than this program ({SITE_FORMAT_VERSION})")
+    cams = data.setdefault("cameras", {})
+    if camera not in cams:
+        if new_section is None:
+            raise SlopewatchError(f"{p}: camera '{camera}' is not one of {sorted(cams)}; give --station-id "
+                                  "to create it")
+        cams[camera] = dict(new_section)
+    cams[camera].update(values)
+    site = parse_config(data, SiteConfig, str(p))
+    atomic_write_bytes(p, tomli_w.dumps(data).encode("utf-8"))
+    return site
+
+
+def read_points_csv(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
+    """A CSV with a 'label' column and numeric columns -> {label: values}; clear errors on bad rows."""
+    p = Path(path)
+    if not p.is_file():
+        raise SlopewatchError(f"{p}: no such file")
+    out: dict[str, NDArray[np.float64]] = {}
+    with p.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        lower = {h.lower(): h for h in header}
+        missing = [c for c in ("label", *columns) if c.lower() not in lower]
+        if missing:
+            raise SlopewatchError(f"{p}: missing column(s) {missing}; expected label,{','.join(columns)}")
+        for line, row in enumerate(reader, start=2):
+            row = {k.strip(): v for k, v in row.items() if k is not None}
+            try:
+                vals = np.array([float(row[lower[c.lower()]]) for c in columns])
+            except (TypeError, ValueError):
+                raise SlopewatchError(f"{p}: line {line}: expected numbers in {list(columns)}") from None
+            if not np.all(np.isfinite(vals)):
+                raise SlopewatchError(f"{p}: line {line}: non-finite value")
+            out[row[lower["label"]].strip()] = vals
+    if not out:
+        raise SlopewatchError(f"{p}: no points")
+    return out
