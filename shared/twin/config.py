@@ -66,6 +66,8 @@ class TwinConfig(ConfigModel):
     facing_azimuth_deg: float = Field(default=160.0, description="direction the slope faces, from north")
     slope_size_m: tuple[float, float] = (300.0, 200.0)
     relief_scale: float = Field(default=1.0, ge=0.0, le=3.0, description="multiplies every relief amplitude")
+    boulders_per_100m2: float = Field(default=0.67, ge=0.0, le=10.0)
+    roughness_m: float = Field(default=0.35, ge=0.0, le=5.0, description="relief at 1.5-25 m wavelengths")
     # stations
     camera: CameraSpec = Field(default_factory=CameraSpec)
     distance_m: float = Field(default=570.0, gt=100.0, description="horizontal distance cameras-slope centre")

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.twin.fields import F32, GridField
-from shared.twin.raytrace import MIN_STRIDE, Surface, coarse_depth, interpolate_depth, intersect_pixels
+from shared.twin.raytrace import MIN_STRIDE, Hits, Surface, coarse_depth, interpolate_depth, intersect_pixels
 from shared.twin.scene import CAMERA_KEYS, Scene, _rng
 
 BAND_PIXELS = 1 << 19
@@ -45,6 +45,7 @@ class RenderOptions:
     weather: bool = True
     targets: bool = True
     markers: tuple[Marker, ...] = ()
+    keep_linear: bool = False
 
 
 @dataclass
@@ -55,6 +56,7 @@ class RenderedImage:
     range_m: F32
     converged_fraction: float
     info: dict[str, object] = field(default_factory=dict)
+    linear: F32 | None = None
 
 
 def footprint_m(scene: Scene) -> float:
@@ -229,7 +231,8 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
         out += np.float32(cfg.noise_dn) * rng.standard_normal(out.shape, dtype=np.float32)
     rgb8 = np.clip(np.rint(out), 0, 255).astype(np.uint8)
     return RenderedImage(rgb8, ranges, ok_count / float(w * h),
-                         {"camera": key, "epoch": index, "weather": state.weather, "gain": float(gain)})
+                         {"camera": key, "epoch": index, "weather": state.weather, "gain": float(gain)},
+                         linear if opts.keep_linear else None)
 
 
 def encode_jpeg(rgb: NDArray[np.uint8], quality: int) -> bytes:
@@ -238,3 +241,12 @@ def encode_jpeg(rgb: NDArray[np.uint8], quality: int) -> bytes:
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return bytes(buf.tobytes())
+
+
+def trace_pixels(scene: Scene, key: str, index: int, u: F32, v: F32) -> Hits:
+    """First surface hits of the rays of pixels (u, v) of camera `key` at epoch `index` (marched, exact)."""
+    cam = scene.camera_at(key, index)
+    surface = Surface.of(scene.height, scene.displacement(index))
+    centre = scene.frame.to_slope(cam.pose.centre_m)
+    return intersect_pixels(cam, scene.frame.axes, centre, surface, np.asarray(u, np.float32).ravel(),
+                            np.asarray(v, np.float32).ravel())

@@ -202,7 +202,7 @@ def _relief(cfg: TwinConfig, uu: F64, vv: F64) -> tuple[F32, F32]:
     shape = uu.shape
     s = cfg.relief_scale
     h = 4.0 * band_noise(rng, shape, HEIGHT_CELL_M, 40.0, 600.0, 1.2).astype(np.float64)
-    h += 0.35 * band_noise(rng, shape, HEIGHT_CELL_M, 1.5, 25.0, 1.0)
+    h += cfg.roughness_m * band_noise(rng, shape, HEIGHT_CELL_M, 1.5, 25.0, 1.0)
     # gullies running down the dip with meandering axes
     for _ in range(4):
         u_axis = rng.uniform(-170.0, 170.0)
@@ -220,7 +220,7 @@ def _relief(cfg: TwinConfig, uu: F64, vv: F64) -> tuple[F32, F32]:
     # boulders: smooth bumps
     u0, v0 = float(uu[0, 0]), float(vv[0, 0])
     ny, nx = shape
-    n_boulders = int(uu.size * HEIGHT_CELL_M**2 / 150.0)
+    n_boulders = int(uu.size * HEIGHT_CELL_M**2 * cfg.boulders_per_100m2 / 100.0)
     bu = rng.uniform(u0, u0 + nx * HEIGHT_CELL_M, n_boulders)
     bv = rng.uniform(v0, v0 + ny * HEIGHT_CELL_M, n_boulders)
     br = rng.uniform(0.8, 3.0, n_boulders)
