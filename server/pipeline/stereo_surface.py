@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -68,7 +69,7 @@ class EpochSurface:
     slope_grid: SurfaceGrid
     map_grid: SurfaceGrid
     frame: SlopeFrame
-    qc: dict[str, object]
+    qc: dict[str, Any]
     timings_s: dict[str, float]
 
 
@@ -209,7 +210,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     def frac(attr: str) -> float:
         return float(sum(getattr(q, attr) * q.pixels for q in qcs) / max(n_pix, 1))
 
-    qc: dict[str, object] = {
+    qc: dict[str, Any] = {
         "points": len(cloud),
         "measured_fraction_of_overlap": measured,
         "overlap_pixels": int(keep_mask.sum()),

@@ -1,0 +1,164 @@
+"""The epoch surface folder: write every product of one epoch, read one back as a reference.
+
+Layout of DIR (all files written into a staging folder beside DIR, which is renamed to DIR at the end, so
+DIR never holds a partial set):
+  cloud.ply, cloud.las, cloud.txt (+ cloud.txt.json)   point cloud in world coordinates (site CRS)
+  mesh.ply                                            triangulated slope-frame grid, world coordinates
+  surface_map.tif                                     map view (world CRS): height Z, count, spread, precision
+  ortho_map.tif                                       map-view orthoimage (RGB)
+  surface_slope.tif, ortho_slope.tif                  the same in the slope frame (height along Ze, no CRS)
+  surface.json                                        format version, site, slope frame, grid (for --reference)
+  report.json                                         points, coverage, timings per stage, QC, versions
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.pipeline.stereo_surface import EpochSurface, ReferenceSurface
+from server.pipeline.surface import GridSpec, SurfaceGrid
+from server.products.las import write_points_las
+from server.products.mesh import write_surface_mesh
+from server.products.ply import write_points_ply
+from server.products.pointcloud_txt import write_points_txt
+from shared.errors import FormatError, SlopewatchError
+from shared.fsutil import atomic_write_text, fsync_dir
+from shared.geometry.slope_frame import SlopeFrame
+
+SURFACE_FORMAT = "slopewatch-surface"
+SURFACE_FORMAT_VERSION = 1
+
+
+def staging_dir(out: Path) -> Path:
+    """A fresh staging folder beside out; out must not exist or be empty."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise SlopewatchError(f"--out {out}: exists and is not an empty folder (products are never overwritten)")
+    if not out.parent.is_dir():
+        raise SlopewatchError(f"--out {out}: parent folder {out.parent} does not exist")
+    stage = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if stage.exists():
+        shutil.rmtree(stage)
+    stage.mkdir()
+    return stage
+
+
+def publish(stage: Path, out: Path) -> None:
+    """Rename the complete staging folder to its final name."""
+    if out.exists():
+        out.rmdir()
+    os.replace(stage, out)
+    fsync_dir(out.parent)
+
+
+def discard(stage: Path) -> None:
+    """Remove a staging folder after a failure."""
+    with contextlib.suppress(FileNotFoundError):
+        shutil.rmtree(stage)
+
+
+def jsonable(obj: Any) -> Any:
+    """Numbers and containers made JSON-safe: numpy scalars to Python, NaN/inf to None."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
+def _grid_bands(grid: SurfaceGrid) -> np.ndarray:
+    count = grid.count.astype(np.float32)
+    count[grid.count == 0] = np.nan
+    return np.stack([grid.height_m, count, grid.spread_m, grid.precision_m])
+
+
+def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int,
+                report: dict[str, Any]) -> dict[str, str]:
+    """Write every product into the staging folder; returns {product: file name}."""
+    from server.products.geotiff import write_geotiff
+
+    c = result.cloud
+    comments = [f"site {site_id}", f"crs EPSG:{crs_epsg}", "precision = 1-sigma along the left ray, metres"]
+    write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments)
+    write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg)
+    write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)
+    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, comments)
+    names = ("height_m", "count", "spread_m", "precision_m")
+    frame = result.frame
+    frame_tags = {"frame": "slope (seed 000 eqs. 1-3): u along Xe, v along Ye, height along Ze",
+                  "origin_m": json.dumps([float(v) for v in frame.origin_m]),
+                  "axes_rows_xe_ye_ze": json.dumps([[float(v) for v in row] for row in frame.axes]),
+                  "site_id": site_id, "world_crs_epsg": str(crs_epsg)}
+    write_geotiff(stage / "surface_map.tif", _grid_bands(result.map_grid), result.map_grid.spec.transform(),
+                  crs_epsg, band_names=names, tags={"frame": "map view, height = Z", "site_id": site_id})
+    write_geotiff(stage / "ortho_map.tif", np.moveaxis(result.map_grid.ortho_rgb, -1, 0),
+                  result.map_grid.spec.transform(), crs_epsg, nodata=None, band_names=("red", "green", "blue"))
+    write_geotiff(stage / "surface_slope.tif", _grid_bands(result.slope_grid), result.slope_grid.spec.transform(),
+                  None, band_names=names, tags=frame_tags)
+    write_geotiff(stage / "ortho_slope.tif", np.moveaxis(result.slope_grid.ortho_rgb, -1, 0),
+                  result.slope_grid.spec.transform(), None, nodata=None, band_names=("red", "green", "blue"),
+                  tags=frame_tags)
+    spec = result.slope_grid.spec
+    meta = {
+        "format": SURFACE_FORMAT, "format_version": SURFACE_FORMAT_VERSION, "site_id": site_id,
+        "crs_epsg": crs_epsg,
+        "slope_frame": {"origin_m": [float(v) for v in frame.origin_m],
+                        "axes": [[float(v) for v in row] for row in frame.axes]},
+        "slope_grid": {"u0_m": spec.u0_m, "v0_m": spec.v0_m, "cell_m": spec.cell_m, "rows": spec.rows,
+                       "cols": spec.cols, "file": "surface_slope.tif"},
+    }
+    atomic_write_text(stage / "surface.json", json.dumps(meta, indent=2) + "\n")
+    products = {"cloud_ply": "cloud.ply", "cloud_las": "cloud.las", "cloud_txt": "cloud.txt", "mesh_ply": "mesh.ply",
+                "surface_map": "surface_map.tif", "ortho_map": "ortho_map.tif",
+                "surface_slope": "surface_slope.tif", "ortho_slope": "ortho_slope.tif",
+                "surface_json": "surface.json"}
+    report = jsonable({**report, "products": products, "mesh": {"vertices": n_vert, "faces": n_face}})
+    atomic_write_text(stage / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    return products
+
+
+def read_reference(folder: Path, site_id: str) -> ReferenceSurface:
+    """The slope frame and grid of an earlier epoch's folder; refuses another site's or a newer format."""
+    from server.products.geotiff import read_geotiff
+
+    meta_path = folder / "surface.json"
+    if not meta_path.is_file():
+        raise SlopewatchError(f"--reference {folder}: no surface.json (not a surface folder)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise FormatError(str(meta_path), "json", str(exc)) from None
+    if meta.get("format") != SURFACE_FORMAT:
+        raise FormatError(str(meta_path), "format", f"expected {SURFACE_FORMAT!r}")
+    version = meta.get("format_version")
+    if not isinstance(version, int) or version > SURFACE_FORMAT_VERSION:
+        raise FormatError(str(meta_path), "format_version",
+                          f"{version!r} is newer than this reader ({SURFACE_FORMAT_VERSION})")
+    if meta.get("site_id") != site_id:
+        raise SlopewatchError(f"--reference {folder}: belongs to site {meta.get('site_id')!r}, not {site_id!r}")
+    try:
+        fr = meta["slope_frame"]
+        g = meta["slope_grid"]
+        frame = SlopeFrame(np.array(fr["origin_m"], float), np.array(fr["axes"], float))
+        spec = GridSpec(float(g["u0_m"]), float(g["v0_m"]), float(g["cell_m"]), int(g["rows"]), int(g["cols"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(str(meta_path), "slope_frame/slope_grid", f"incomplete: {exc}") from None
+    raster = read_geotiff(folder / str(g.get("file", "surface_slope.tif")), band=None)
+    bands = raster.array
+    if bands.shape[-2:] != (spec.rows, spec.cols):
+        raise FormatError(str(meta_path), "slope_grid", f"grid {spec.rows}x{spec.cols} does not match the GeoTIFF")
+    height = bands[0].astype(np.float32)
+    count = np.nan_to_num(bands[1], nan=0.0).astype(np.int32)
+    empty = np.zeros((spec.rows, spec.cols, 3), np.uint8)
+    grid = SurfaceGrid(spec, frame, height, count, bands[2].astype(np.float32), bands[3].astype(np.float32), empty)
+    return ReferenceSurface(frame, grid)

@@ -1,0 +1,143 @@
+"""`slopewatch pipeline surface` and `disparity` as a user runs them: products that open, bad input refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tomli_w
+
+from server.pipeline.pfm import read_pfm
+from server.products.geotiff import read_geotiff
+from server.products.las import read_las
+from server.products.ply import read_ply
+from server.products.pointcloud_txt import read_points_txt
+from shared.cli import main
+from shared.geometry.camera import orientation_from_pose
+from tests.pipeline.test_surface_pair import cameras, render, scene
+
+CONES = Path(__file__).parent.parent / "data" / "middlebury-cones-q"
+
+
+def _site(tmp: Path, crs: int = 2056) -> Path:
+    left, right = cameras()
+    cams = {}
+    for key, cam in (("left", left), ("right", right)):
+        m = cam.model
+        cams[key] = {"station_id": f"st-{key}", "width_px": m.width_px, "height_px": m.height_px,
+                     "fx_px": m.fx_px, "fy_px": m.fy_px, "cx_px": m.cx_px, "cy_px": m.cy_px,
+                     "k1": m.k1, "k2": m.k2, "p1": m.p1, "p2": m.p2, "k3": m.k3,
+                     "orientation": orientation_from_pose(cam.pose).model_dump()}
+    site = {"site_id": "testslope", "crs_epsg": crs, "depth_range_m": [450.0, 700.0], "cameras": cams,
+            "areas_of_interest": [{"name": "slope", "camera": "left",
+                                   "vertices_px": [[40.0, 30.0], [440.0, 30.0], [440.0, 290.0], [40.0, 290.0]]}]}
+    path = tmp / "site.toml"
+    path.write_text(tomli_w.dumps(site))
+    return path
+
+
+@pytest.fixture(scope="module")
+def epoch(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("epoch")
+    frame, tex, cell = scene()
+    left, right = cameras()
+    for key, cam in (("L", left), ("R", right)):
+        cv2.imwrite(str(tmp / f"{key}.jpg"), render(cam, frame, tex, cell), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return tmp, _site(tmp), frame
+
+
+def test_surface_command_writes_products_that_open(epoch, capsys):
+    tmp, site, frame = epoch
+    out = tmp / "e000"
+    code = main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"),
+                 "--right", str(tmp / "R.jpg"), "--out", str(out), "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report == json.loads((out / "report.json").read_text())
+    n = report["points"]
+    assert n > 50_000 and report["crs_epsg"] == 2056
+    assert {"rectify_s", "match_s", "triangulate_s", "grid_s", "write_s", "total_s"} <= set(report["timings_s"])
+    assert report["versions"]["slopewatch"]
+    ply = read_ply(out / "cloud.ply")
+    assert len(ply.elements["vertex"]) == n
+    las, epsg = read_las(out / "cloud.las")
+    assert las.header.point_count == n and epsg == 2056
+    xyz, _ = read_points_txt(out / "cloud.txt")
+    assert len(xyz) == n
+    # the cloud lies on the true slope (JPEG and all)
+    assert np.median(np.abs(frame.to_slope(xyz)[:, 2])) < 0.15
+    dsm = read_geotiff(out / "surface_map.tif", band=None)
+    assert dsm.crs is not None and dsm.crs.to_epsg() == 2056
+    assert dsm.band_names == ("height_m", "count", "spread_m", "precision_m")
+    x0, y0 = dsm.transform @ (0, 0)
+    x1, y1 = dsm.transform @ (dsm.shape[1], dsm.shape[0])
+    assert x0 <= xyz[:, 0].min() and x1 >= xyz[:, 0].max() and y1 <= xyz[:, 1].min() and y0 >= xyz[:, 1].max()
+    assert np.nansum(dsm.array[1]) == n
+    mesh = read_ply(out / "mesh.ply")
+    assert mesh.faces is not None and len(mesh.faces) > 1000
+    assert not any(p.name.startswith(".") for p in tmp.iterdir())
+
+    # the second epoch uses the first as its reference: same grid, band from the reference
+    out2 = tmp / "e001"
+    assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"),
+                 "--right", str(tmp / "R.jpg"), "--reference", str(out), "--out", str(out2)]) == 0
+    r2 = json.loads((out2 / "report.json").read_text())
+    assert r2["qc"]["band"] == "reference"
+    s1 = read_geotiff(out / "surface_slope.tif").array
+    s2 = read_geotiff(out2 / "surface_slope.tif").array
+    assert s1.shape == s2.shape and np.nanmedian(np.abs(s1 - s2)) < 0.02
+
+
+def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):
+    tmp, site, _ = epoch
+    blank = tmp_path / "blank.jpg"
+    cv2.imwrite(str(blank), np.full((320, 480, 3), 128, np.uint8))
+    small = tmp_path / "small.jpg"
+    cv2.imwrite(str(small), np.zeros((100, 100, 3), np.uint8))
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "surface.json").write_text(json.dumps({"format": "slopewatch-surface", "format_version": 1,
+                                                    "site_id": "elsewhere"}))
+    cases = [
+        (["--left", str(blank), "--right", str(tmp / "R.jpg")], "texture"),
+        (["--left", str(small), "--right", str(tmp / "R.jpg")], "calibration says"),
+        (["--left", str(tmp_path / "missing.jpg"), "--right", str(tmp / "R.jpg")], "does not exist"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--reference", str(other)], "elsewhere"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--left-camera", "nope"], "nope"),
+    ]
+    for extra, message in cases:
+        out = tmp_path / "out"
+        code = main(["pipeline", "surface", "--site", str(site), *extra, "--out", str(out)])
+        err = capsys.readouterr().err
+        assert code == 1 and message in err, (extra, err)
+        assert not out.exists()
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_disparity_command_on_cones(tmp_path, capsys):
+    out = tmp_path / "d.pfm"
+    code = main(["pipeline", "disparity", str(CONES / "left.png"), str(CONES / "right.png"),
+                 "--range", "0", "64", "--out", str(out), "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    d = read_pfm(out)
+    assert d.shape == (375, 450)
+    assert np.isposinf(d).any() and np.isfinite(d).mean() > 0.8
+    gt = cv2.imread(str(CONES / "disp_left_x4.png"), cv2.IMREAD_UNCHANGED) / 4.0
+    ok = np.isfinite(d) & (gt > 0)
+    assert np.median(np.abs(d - gt)[ok]) < 0.3
+    assert summary["format_version"] == 1 and json.loads((tmp_path / "d.pfm.json").read_text())["qc"]
+
+    shutil.copy(CONES / "left.png", tmp_path / "l.png")
+    for args, message in [(["--range", "10", "5"], "MIN < MAX"),
+                          (["--range", "0", "64", "--out", str(tmp_path / "nodir" / "x.pfm")], "does not exist")]:
+        full = ["pipeline", "disparity", str(tmp_path / "l.png"), str(CONES / "right.png"), *args]
+        if "--out" not in args:
+            full += ["--out", str(tmp_path / "bad.pfm")]
+        assert main(full) == 1
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "bad.pfm").exists()
