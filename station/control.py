@@ -83,8 +83,8 @@ def submit_request(paths: Paths, kind: str, **fields: Any) -> str:
     return request_id
 
 
-def take_requests(paths: Paths) -> list[tuple[str, dict[str, Any]]]:
-    """Pending requests (oldest first); each file is removed as it is taken."""
+def pending_requests(paths: Paths) -> list[tuple[str, dict[str, Any]]]:
+    """Requests not yet answered (oldest first); each stays on disk until write_result, so it survives a crash."""
     out: list[tuple[str, dict[str, Any]]] = []
     if not paths.requests.is_dir():
         return out
@@ -95,15 +95,15 @@ def take_requests(paths: Paths) -> list[tuple[str, dict[str, Any]]]:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             doc = {"kind": "invalid"}
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
         out.append((path.name[:-5], doc))
     return out
 
 
 def write_result(paths: Paths, request_id: str, result: dict[str, Any]) -> None:
-    """Answer a request."""
+    """Answer a request and retire it."""
     atomic_write_text(paths.requests / f"{request_id}.result.json", json.dumps(result) + "\n")
+    with contextlib.suppress(FileNotFoundError):
+        (paths.requests / f"{request_id}.json").unlink()
 
 
 def wait_result(paths: Paths, request_id: str, timeout_s: float) -> dict[str, Any] | None:

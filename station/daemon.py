@@ -9,6 +9,7 @@ between chunks (the server keeps the .part for the resume), write the last statu
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import logging
 import logging.handlers
@@ -32,7 +33,7 @@ from shared.wire import format_utc
 from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
-from station.control import Paths, take_requests, write_result, write_status
+from station.control import Paths, pending_requests, write_result, write_status
 from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
 from station.hardware.camera.supervisor import CaptureSupervisor
 from station.hardware.modem.serial import LinkManager
@@ -90,6 +91,7 @@ class Daemon:
         self.scheduler = BackgroundScheduler(timezone=UTC, job_defaults={
             "coalesce": True, "max_instances": 1, "misfire_grace_time": cfg.schedule.misfire_grace_s})
         self._upload_thread: threading.Thread | None = None
+        self._taken: set[str] = set()  # requests handed to a job in this process
         self._log_handler: logging.Handler | None = None
 
     def _make_link(self, cfg: StationConfig) -> LinkManager | None:
@@ -295,7 +297,10 @@ class Daemon:
     # ---- operator requests and status ------------------------------------------------------------
 
     def _handle_requests(self) -> None:
-        for request_id, doc in take_requests(self.paths):
+        for request_id, doc in pending_requests(self.paths):
+            if request_id in self._taken:
+                continue
+            self._taken.add(request_id)
             kind = doc.get("kind")
             if kind == "capture-now":
                 self.scheduler.add_job(self.capture_job, kwargs={"request_id": request_id,
@@ -339,7 +344,12 @@ class Daemon:
         }
 
     def write_status(self, running: bool = True) -> None:
-        """Refresh status.json."""
+        """Refresh status.json (and drop request answers nobody collected within an hour)."""
+        cutoff = time.time() - 3600
+        for path in self.paths.requests.glob("*.result.json"):
+            with contextlib.suppress(FileNotFoundError):
+                if path.stat().st_mtime < cutoff:
+                    path.unlink()
         try:
             write_status(self.paths, self.status(running))
         except OSError as exc:

@@ -8,7 +8,10 @@ import threading
 
 
 class CutProxy:
-    """Forwards 127.0.0.1:port to a target; each connection is closed after cut_after_bytes upstream bytes."""
+    """Forwards 127.0.0.1:port to a target; the link drops each time another cut_after_bytes went upstream.
+
+    The budget counts across connections (a link that drops every 2 MB, whoever is using it).
+    """
 
     def __init__(self, target_port: int, cut_after_bytes: int | None = None, target_host: str = "127.0.0.1") -> None:
         self.target = (target_host, target_port)
@@ -21,6 +24,7 @@ class CutProxy:
         self.port: int = self.listener.getsockname()[1]
         self.upstream_bytes = 0
         self.cuts = 0
+        self._next_cut = cut_after_bytes
         self.down = False
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -41,13 +45,12 @@ class CutProxy:
             except OSError:
                 client.close()
                 continue
-            budget = [self.cut_after_bytes]
             pair = (client, server)
-            threading.Thread(target=self._pump, args=(client, server, budget, pair, True), daemon=True).start()
-            threading.Thread(target=self._pump, args=(server, client, budget, pair, False), daemon=True).start()
+            threading.Thread(target=self._pump, args=(client, server, pair, True), daemon=True).start()
+            threading.Thread(target=self._pump, args=(server, client, pair, False), daemon=True).start()
 
-    def _pump(self, src: socket.socket, dst: socket.socket, budget: list[int | None],
-              pair: tuple[socket.socket, socket.socket], upstream: bool) -> None:
+    def _pump(self, src: socket.socket, dst: socket.socket, pair: tuple[socket.socket, socket.socket],
+              upstream: bool) -> None:
         try:
             while True:
                 data = src.recv(65536)
@@ -55,15 +58,15 @@ class CutProxy:
                     break
                 if upstream:
                     with self._lock:
+                        cut = self._next_cut is not None and self.upstream_bytes + len(data) >= self._next_cut
+                        if cut and self._next_cut is not None and self.cut_after_bytes is not None:
+                            data = data[: self._next_cut - self.upstream_bytes]
+                            self._next_cut += self.cut_after_bytes
+                            self.cuts += 1
                         self.upstream_bytes += len(data)
-                        left = budget[0]
-                        if left is not None:
-                            if len(data) >= left:
-                                dst.sendall(data[:left])
-                                budget[0] = 0
-                                self.cuts += 1
-                                break
-                            budget[0] = left - len(data)
+                    if cut:
+                        dst.sendall(data)
+                        break
                 dst.sendall(data)
         except OSError:
             pass
