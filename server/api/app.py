@@ -76,7 +76,7 @@ def create_app(ctx: ServerContext) -> FastAPI:
             session.execute(text("select 1"))
         except SQLAlchemyError:
             raise HTTPException(503, "database unreachable") from None
-        queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).tuples().all())
+        queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
         last = session.scalar(select(func.max(Station.last_capture_at)))
         return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
                          last_capture_at=last)
@@ -109,25 +109,25 @@ def render_metrics(session: Any) -> str:
 
     family("slopewatch_captures_total", "counter", "Pictures stored, by station.",
            [({"station": s}, n) for s, n in session.execute(
-               select(Capture.station_id, func.count()).group_by(Capture.station_id)).tuples().all()])
+               select(Capture.station_id, func.count()).group_by(Capture.station_id)).all()])
     family("slopewatch_quarantined_total", "counter", "Inputs refused by ingest, by reason code.",
            [({"code": c}, n) for c, n in session.execute(
-               select(Quarantined.code, func.count()).group_by(Quarantined.code)).tuples().all()])
+               select(Quarantined.code, func.count()).group_by(Quarantined.code)).all()])
     family("slopewatch_epochs", "gauge", "Epochs by processing state.",
            [({"state": s}, n) for s, n in session.execute(
-               select(Epoch.state, func.count()).group_by(Epoch.state)).tuples().all()])
+               select(Epoch.state, func.count()).group_by(Epoch.state)).all()])
     family("slopewatch_jobs", "gauge", "Processing jobs by state.",
            [({"state": s}, n) for s, n in session.execute(
-               select(Job.state, func.count()).group_by(Job.state)).tuples().all()])
+               select(Job.state, func.count()).group_by(Job.state)).all()])
     family("slopewatch_alerts_active", "gauge", "Active alerts by level.",
            [({"level": lv or "none"}, n) for lv, n in session.execute(
                select(Alert.level, func.count()).where(Alert.active.is_(True)).group_by(Alert.level))
-            .tuples().all()])
+            .all()])
     unsent = session.scalar(select(func.count()).select_from(Notification).where(Notification.sent_at.is_(None)))
     family("slopewatch_notifications_unsent", "gauge", "E-mails waiting in the outbox.", [(None, int(unsent or 0))])
     now = now_utc()
     ages = []
-    for station_id, last in session.execute(select(Station.id, Station.last_capture_at)).tuples().all():
+    for station_id, last in session.execute(select(Station.id, Station.last_capture_at)).all():
         if last is not None:
             ages.append(({"station": station_id}, (now - last).total_seconds()))
     family("slopewatch_last_capture_age_seconds", "gauge", "Seconds since the newest picture, by station.", ages)

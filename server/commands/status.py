@@ -26,8 +26,8 @@ def run(args: argparse.Namespace) -> int:
         with ctx.sessions() as s:
             out = {
                 "captures": s.scalar(select(func.count()).select_from(Capture)),
-                "epochs": dict(s.execute(select(Epoch.state, func.count()).group_by(Epoch.state)).tuples().all()),
-                "jobs": dict(s.execute(select(Job.state, func.count()).group_by(Job.state)).tuples().all()),
+                "epochs": dict(s.execute(select(Epoch.state, func.count()).group_by(Epoch.state)).all()),
+                "jobs": dict(s.execute(select(Job.state, func.count()).group_by(Job.state)).all()),
                 "quarantined": s.scalar(select(func.count()).select_from(Quarantined)),
                 "active_alerts": s.scalar(select(func.count()).select_from(Alert).where(Alert.active.is_(True))),
                 "unsent_mail": s.scalar(select(func.count()).select_from(Notification)

@@ -1,0 +1,143 @@
+"""REST API: token auth, JSON errors, pagination, products with ETag/Last-Modified, metrics, OpenAPI."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+import httpx
+
+from server.api.app import create_app
+from server.context import ServerContext
+from server.ingest.watcher import InboxWatcher
+from server.pairing import pair_pending
+from server.processing.stages import EpochContext, ProductOut, SeriesOut, StageResult, register_stage
+from server.processing.worker import process_available
+from server.tokens import create_token, revoke_token
+from shared.fsutil import atomic_write_text
+from tests.server.factory import STATIONS, T0, LiveServer, make_server, upload_pair
+
+
+def api_products(ctx: EpochContext) -> StageResult:
+    """Writes a GeoJSON and a series value."""
+    ctx.product_dir.mkdir(parents=True, exist_ok=True)
+    path = ctx.product_dir / "displacement.geojson"
+    atomic_write_text(path, '{"type": "FeatureCollection", "features": [], "epoch": %d}' % ctx.epoch_id)
+    return StageResult(products=[ProductOut("displacement.geojson", path, "geojson", {"max_m": 0.01})],
+                       series=[SeriesOut("p1", 0.01 * ctx.epoch_id, zone="lobe", dx_m=0.01)])
+
+
+register_stage("test_api_products", api_products, replace=True)
+
+
+@pytest.fixture
+def served(tmp_path: Path, db_url: str) -> Iterator[tuple[ServerContext, httpx.Client, str, str]]:
+    ctx = make_server(tmp_path, db_url, processing={"stages": ["verify", "test_api_products"]})
+    for i in range(3):
+        upload_pair(ctx, T0 + timedelta(hours=i), i)
+    InboxWatcher(ctx).run_once()
+    pair_pending(ctx)
+    process_available(ctx)
+    read, admin = create_token(ctx, "hazard", "read"), create_token(ctx, "ops", "admin")
+    app = create_app(ctx)
+    with LiveServer(app) as live, httpx.Client(base_url=live.url, timeout=10.0) as client:
+        client.app = app  # type: ignore[attr-defined]
+        yield ctx, client, read, admin
+    ctx.close()
+
+
+def h(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def test_auth_is_required_and_errors_are_json(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
+    ctx, client, read, admin = served
+    for path in ("/api/v1/epochs", "/api/v1/displacement/latest", "/api/v1/stations", "/metrics"):
+        r = client.get(path)
+        assert r.status_code == 401 and r.json()["error"]["reason"].startswith("missing token")
+        assert r.headers["www-authenticate"] == "Bearer"
+    r = client.get("/api/v1/epochs", headers=h("nonsense"))
+    assert r.status_code == 401 and r.json()["error"]["reason"] == "unknown or revoked token"
+    assert client.post("/api/v1/epochs/1/reference", headers=h(read)).status_code == 403
+    r = client.get("/api/v1/epochs/999", headers=h(read))
+    assert r.status_code == 404 and r.json() == {"error": {"status": 404, "reason": "epoch 999 does not exist",
+                                                           "detail": None}}
+    r = client.get("/api/v1/epochs?limit=0", headers=h(read))
+    assert r.status_code == 422 and r.json()["error"]["reason"].startswith("query.limit")
+    assert client.get("/health").json()["status"] == "ok"
+    revoke_token(ctx, "hazard")
+    client.app.state.tokens = type(client.app.state.tokens)()  # type: ignore[attr-defined]
+    assert client.get("/api/v1/epochs", headers=h(read)).status_code == 401
+
+
+def test_epochs_paginate_and_link_products(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
+    _, client, read, _ = served
+    page = client.get("/api/v1/epochs?limit=2", headers=h(read)).json()
+    assert page["total"] == 3 and [e["id"] for e in page["items"]] == [3, 2]
+    assert page["next"] == "/api/v1/epochs?limit=2&offset=2"
+    rest = client.get(page["next"], headers=h(read)).json()
+    assert [e["id"] for e in rest["items"]] == [1] and rest["next"] is None
+    detail = client.get("/api/v1/epochs/1", headers=h(read)).json()
+    assert {c["station_id"] for c in detail["captures"]} == set(STATIONS.values())
+    assert [s["stage"] for s in detail["stages"]] == ["verify", "test_api_products"]
+    assert all(s["duration_s"] is not None for s in detail["stages"])
+    names = {p["name"]: p for p in detail["products"]}
+    assert set(names) == {"displacement.geojson", "preview_left.png", "preview_right.png"}
+    r = client.get(names["preview_left.png"]["url"], headers=h(read))
+    assert r.status_code == 200 and r.content.startswith(b"\x89PNG")
+    assert r.headers["etag"] == f'"{names["preview_left.png"]["sha256"]}"'
+    assert r.headers["content-type"] == "image/png"
+    again = client.get(names["preview_left.png"]["url"], headers={**h(read), "If-None-Match": r.headers["etag"]})
+    assert again.status_code == 304 and again.content == b""
+    since = client.get(names["preview_left.png"]["url"],
+                       headers={**h(read), "If-Modified-Since": r.headers["last-modified"]})
+    assert since.status_code == 304
+    stale = client.get(names["preview_left.png"]["url"], headers={**h(read), "If-None-Match": '"other"'})
+    assert stale.status_code == 200
+    assert client.get("/api/v1/epochs/1/products/nothing.tif", headers=h(read)).status_code == 404
+
+
+def test_latest_series_stations_alerts(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
+    _, client, read, admin = served
+    latest = client.get("/api/v1/displacement/latest", headers=h(read)).json()
+    assert latest["epoch_id"] == 3
+    assert latest["links"]["geojson"] == "/api/v1/epochs/3/products/displacement.geojson"
+    assert latest["points"][0]["displacement_m"] == pytest.approx(0.03)
+    assert latest["statistics"]["points"]["max_abs_displacement_m"] == pytest.approx(0.03)
+    series = client.get("/api/v1/points/p1/series", headers=h(read)).json()
+    assert [round(v["displacement_m"], 3) for v in series["values"]] == [0.01, 0.02, 0.03]
+    assert series["values"][1]["velocity_m_per_day"] == pytest.approx(0.01 * 24, rel=1e-3)
+    csv = client.get("/api/v1/points/p1/series?format=csv", headers=h(read))
+    assert csv.headers["content-type"].startswith("text/csv") and csv.text.count("\n") == 4
+    assert client.get("/api/v1/points/nope/series", headers=h(read)).status_code == 404
+    stations = client.get("/api/v1/stations", headers=h(read)).json()
+    assert [s["id"] for s in stations] == sorted(STATIONS.values()) and stations[0]["captures"] == 3
+    tele = client.get("/api/v1/stations/box-left/telemetry?limit=2", headers=h(read)).json()
+    assert len(tele["items"]) == 2 and tele["items"][0]["battery_v"] == 12.6
+    assert client.get("/api/v1/stations/box-left/telemetry?since=2026-05-01T00:00:00",
+                      headers=h(read)).status_code == 422
+    assert client.get("/api/v1/stations/ghost/telemetry", headers=h(read)).status_code == 404
+    assert client.get("/api/v1/alerts", headers=h(read)).json() == {"alerts": [], "notifications": []}
+    r = client.post("/api/v1/epochs/2/reference", headers=h(admin))
+    assert r.status_code == 200 and r.json() == {"reference_epoch_id": 2, "requeued": []}
+    assert client.get("/api/v1/epochs/2", headers=h(read)).json()["is_reference"] is True
+    assert client.post("/api/v1/epochs/77/reference", headers=h(admin)).status_code == 404
+    re = client.post("/api/v1/epochs/3/reprocess", headers=h(admin))
+    assert re.status_code == 200 and re.json()["state"] == "queued"
+
+
+def test_metrics_and_openapi(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
+    _, client, read, _ = served
+    text = client.get("/metrics", headers=h(read)).text
+    assert 'slopewatch_captures_total{station="box-left"} 3' in text
+    assert 'slopewatch_epochs{state="done"} 3' in text
+    assert "# TYPE slopewatch_last_capture_age_seconds gauge" in text
+    schema = client.get("/openapi.json").json()
+    for path in ("/api/v1/displacement/latest", "/api/v1/epochs", "/api/v1/epochs/{epoch_id}",
+                 "/api/v1/epochs/{epoch_id}/products/{name}", "/api/v1/stations",
+                 "/api/v1/stations/{station_id}/telemetry", "/api/v1/points/{point_id}/series", "/api/v1/alerts",
+                 "/health", "/metrics"):
+        assert path in schema["paths"], path
+    assert "HTTPBearer" in schema["components"]["securitySchemes"]
