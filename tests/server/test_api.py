@@ -6,8 +6,8 @@ from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 
-import pytest
 import httpx
+import pytest
 
 from server.api.app import create_app
 from server.context import ServerContext
@@ -24,7 +24,7 @@ def api_products(ctx: EpochContext) -> StageResult:
     """Writes a GeoJSON and a series value."""
     ctx.product_dir.mkdir(parents=True, exist_ok=True)
     path = ctx.product_dir / "displacement.geojson"
-    atomic_write_text(path, '{"type": "FeatureCollection", "features": [], "epoch": %d}' % ctx.epoch_id)
+    atomic_write_text(path, f'{{"type": "FeatureCollection", "features": [], "epoch": {ctx.epoch_id}}}')
     return StageResult(products=[ProductOut("displacement.geojson", path, "geojson", {"max_m": 0.01})],
                        series=[SeriesOut("p1", 0.01 * ctx.epoch_id, zone="lobe", dx_m=0.01)])
 
@@ -53,7 +53,7 @@ def h(token: str) -> dict[str, str]:
 
 
 def test_auth_is_required_and_errors_are_json(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
-    ctx, client, read, admin = served
+    ctx, client, read, _ = served
     for path in ("/api/v1/epochs", "/api/v1/displacement/latest", "/api/v1/stations", "/metrics"):
         r = client.get(path)
         assert r.status_code == 401 and r.json()["error"]["reason"].startswith("missing token")
