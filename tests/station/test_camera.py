@@ -102,3 +102,21 @@ def test_twin_adapter_replays_rendered_pictures(tmp_path: Path) -> None:
     shutil.rmtree(tmp_path / "twin")
     with pytest.raises(CameraFault, match="does not exist"):
         camera.capture(tmp_path / "x.jpg")
+
+
+def test_twin_adapter_renders_through_the_twin_api_in_a_worker(tmp_path: Path) -> None:
+    pytest.importorskip("numpy")
+    api = pytest.importorskip("shared.twin.api")
+    from shared.twin.config import scenario_config
+
+    (tmp_path / "twin").mkdir()  # the adapter renders on demand from the twin config alone
+    (tmp_path / "twin" / api.TWIN_FILE).write_text(scenario_config("saxe", seed=3, epochs=1, scale=0.05)
+                                                   .model_dump_json())
+    camera = TwinCameraAdapter(TwinConfig(type="twin", twin_dir=str(tmp_path / "twin"), camera="right"), "right")
+    try:
+        info = camera.capture(tmp_path / "a.jpg")
+        again = camera.capture(tmp_path / "b.jpg")
+    finally:
+        camera.close()
+    assert jpeg_size(tmp_path / "a.jpg") == (info.width_px, info.height_px) == (again.width_px, again.height_px)
+    assert info.exposure.focal_length_mm > 0

@@ -166,3 +166,29 @@ def test_commands_refuse_bad_input_clearly(tmp_path: Path) -> None:
     assert cli(config, "queue", "retry", "nothere", check=False).returncode == 1
     status = json.loads(cli(config, "status").stdout)
     assert status["daemon_running"] is False and status["queue"]["count"] == 0
+
+
+def test_pty_sensor_board_and_modem_reach_status_and_sidecar(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    from shared.wire import SensorReadings
+    from station.sim.pty_device import ModemSim, SensorSim
+
+    sensors = SensorSim(SensorReadings(battery_v=12.2, box_temperature_c=-3.0, camera_temperature_c=-2.5,
+                                       humidity_pct=71.0), garbage_lines=2)
+    modem = ModemSim(csq=14, operator="AlpNet")
+    try:
+        config = write_config(tmp_path, sensors={"type": "serial", "port": sensors.port, "timeout_s": 2.0},
+                              modem={"type": "serial", "port": modem.port, "timeout_s": 2.0})
+        start_daemon(config)
+        wait_for(lambda: (json.loads((tmp_path / "state" / "status.json").read_text()).get("modem") or {})
+                 .get("csq") == 14)
+        out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+        status = json.loads(cli(config, "status").stdout)
+        assert status["modem"]["operator"] == "AlpNet" and status["modem"]["rssi_dbm"] == -85
+        assert status["sensors"]["box_temperature_c"] == pytest.approx(-3.0)
+        # no receipts in this test, so the capture stays in the spool
+        sidecar = json.loads((tmp_path / "spool" / "queue" / f"{out['capture_id']}.jpg.json").read_text())
+        assert sidecar["sensors"]["humidity_pct"] == pytest.approx(71.0)
+    finally:
+        sensors.close()
+        modem.close()
