@@ -77,11 +77,14 @@ class DisplacementGrid:
 
 
 def grid_medians(start_m: FloatArray, delta_m: FloatArray, x0_m: float, y0_m: float, cell_m: float,
-                 shape: tuple[int, int], min_count: int = 1) -> DisplacementGrid:
-    """Median dx, dy, dz, |d| of the vectors starting in each cell of a north-up grid with top-left (x0, y0)."""
+                 shape: tuple[int, int], min_count: int = 1, rows_increase_y: bool = False) -> DisplacementGrid:
+    """Median dx, dy, dz, |d| of the vectors starting in each cell of a grid with corner (x0, y0).
+
+    North-up (rows run towards -y) by default; ``rows_increase_y`` for slope-frame grids (rows down the dip).
+    """
     rows, cols = shape
     c = np.floor((start_m[:, 0] - x0_m) / cell_m).astype(np.int64)
-    r = np.floor((y0_m - start_m[:, 1]) / cell_m).astype(np.int64)
+    r = np.floor(((start_m[:, 1] - y0_m) if rows_increase_y else (y0_m - start_m[:, 1])) / cell_m).astype(np.int64)
     ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows) & np.all(np.isfinite(delta_m), axis=1)
     key = r[ok] * cols + c[ok]
     vals = np.column_stack([delta_m[ok], np.linalg.norm(delta_m[ok], axis=1)])
@@ -97,4 +100,4 @@ def grid_medians(start_m: FloatArray, delta_m: FloatArray, x0_m: float, y0_m: fl
                 out[:, u] = np.median(vals[s0 : s0 + nn], axis=0)
     grid = out.reshape(4, rows, cols)
     return DisplacementGrid(components_m=grid[:3], magnitude_m=grid[3], count=count.reshape(rows, cols),
-                            transform=(cell_m, 0.0, x0_m, 0.0, -cell_m, y0_m))
+                            transform=(cell_m, 0.0, x0_m, 0.0, cell_m if rows_increase_y else -cell_m, y0_m))

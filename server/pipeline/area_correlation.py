@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from server.pipeline.correspond import EpochGrid, Vectors, plane_xy
-from server.pipeline.grid import BoolArray, FloatArray, sample_bilinear
-from server.pipeline.similarity import subpixel_peak
+from server.pipeline.correspond import EpochGrid, Vectors, patch_height_change, plane_xy
+from server.pipeline.grid import BoolArray, FloatArray
+from server.pipeline.similarity import refine_translation, subpixel_peak
 
 
 @dataclass(frozen=True)
@@ -76,11 +76,12 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
         if rho[pr, pc] < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
             continue  # weak, or on the window edge (the move may be larger than the search)
         sc, sr = subpixel_peak(rho, int(pr), int(pc))
-        c2, r2 = c + sc - s, r + sr - s
+        c2, r2, _ = refine_translation(chip, i2, c + sc - s, r + sr - s)
         z1 = float(earlier.height[r, c])
-        z2 = float(sample_bilinear(later.height, np.array([c2]), np.array([r2]))[0])
-        if not np.isfinite(z2):
+        dz = patch_height_change(earlier.height, later.height, c, r, c2 - c, r2 - r, hw)
+        if not np.isfinite(dz):
             continue
+        z2 = z1 + dz
         x1, y1 = plane_xy(earlier.geometry, np.array([float(c)]), np.array([float(r)]))
         x2, y2 = plane_xy(later.geometry, np.array([c2]), np.array([r2]))
         starts.append((x1[0], y1[0], z1))

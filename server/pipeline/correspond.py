@@ -21,7 +21,7 @@ from scipy.ndimage import maximum_filter
 from server.pipeline.grid import BoolArray, FloatArray, GridGeometry, sample_bilinear
 from server.pipeline.harris import HarrisParams, harris_features
 from server.pipeline.relaxation import RelaxationParams, relax
-from server.pipeline.similarity import similarity_map, subpixel_peak, top_peaks
+from server.pipeline.similarity import refine_translation, similarity_map, subpixel_peak, top_peaks
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,18 @@ def _grey32(image: FloatArray) -> NDArray[np.float32]:
     return np.where(np.isfinite(image), image, fill).astype(np.float32)
 
 
+def patch_height_change(h1: FloatArray, h2: FloatArray, col: int, row: int, dcol: float, drow: float,
+                        half_px: int) -> float:
+    """Median of h2(q + d) - h1(q) over the (2 half + 1)^2 patch around (col, row): the vertical part of a
+    patch's move, robust to the height noise of single cells (NaN when fewer than half the cells have data)."""
+    rr, cc = np.mgrid[row - half_px : row + half_px + 1, col - half_px : col + half_px + 1]
+    z1 = h1[rr, cc].ravel()
+    z2 = sample_bilinear(h2, (cc + dcol).ravel().astype(np.float64), (rr + drow).ravel().astype(np.float64))
+    dz = z2 - z1
+    dz = dz[np.isfinite(dz)]
+    return float(np.median(dz)) if dz.size * 2 >= rr.size else float("nan")
+
+
 def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.int64], params: MatchParams,
                     ) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray]:
     """Per feature: start (F, 3), candidate disparities (F, n, 3), similarity R (F, n), valid, rho (F, n)."""
@@ -125,12 +137,13 @@ def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.i
             if rho[pr, pc] < params.min_rho:
                 continue
             sc, sr = subpixel_peak(rho, pr, pc)
-            dc, dr = sc - s, sr - s
-            z2 = sample_bilinear(later.height, np.array([c + dc]), np.array([r + dr]))[0]
-            if not np.isfinite(z2):
+            fc, fr, _ = refine_translation(tpl, i2, c + sc - s, r + sr - s)  # parabola -> Lucas-Kanade
+            dc, dr = fc - c, fr - r
+            dz = patch_height_change(earlier.height, later.height, int(c), int(r), dc, dr, hw)
+            if not np.isfinite(dz):
                 continue
             x2, y2 = plane_xy(later.geometry, np.array([c + dc]), np.array([r + dr]))
-            disp[i, j] = (x2[0] - x1[i], y2[0] - y1[i], z2 - z1[i])
+            disp[i, j] = (x2[0] - x1[i], y2[0] - y1[i], dz)
             sim[i, j] = big[pr, pc]
             rho_out[i, j] = rho[pr, pc]
             valid[i, j] = True

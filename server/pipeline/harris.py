@@ -25,7 +25,7 @@ class HarrisParams:
     sigma_i_px: float = 2.0  # integration scale (eq. 8): 2 x sigma_d, the usual Harris-Laplace ratio
     r: float = 0.04  # eq. 9: the seed gives 0.04-0.06; the low end keeps more edge-like corners on rock
     k_relative: float = 0.01  # k = 1 % of the strongest response in the area: scale-free across light
-    nms_radius_px: int = 4  # features at least 4 px apart: templates of 15 px then overlap by < 50 %
+    nms_radius_px: int = 3  # features at least 3 px apart: dense enough for 2 x 2 m medians at 0.25 m cells
     max_features: int = 3000  # bound on work per epoch; strongest first
     border_px: int = 0  # keep this far from the image edge (set by the matcher to template + search)
 

@@ -68,3 +68,34 @@ def top_peaks(surface: FloatArray, n: int, min_separation_px: int = 2) -> list[t
             if len(out) == n:
                 break
     return out
+
+
+def refine_translation(template: NDArray[np.float32], image: NDArray[np.float32], col: float, row: float,
+                       iterations: int = 12, tolerance_px: float = 0.002) -> tuple[float, float, bool]:
+    """Sub-pixel (col, row) of the template centre in image by Lucas-Kanade on brightness-normalised patches.
+
+    Starts from a correlation peak; each step solves the linearised least-squares translation (inverse
+    compositional: template gradients fixed). Returns the start when it does not converge within 1 px.
+    """
+    th, tw = template.shape
+    t = (template - template.mean()) / max(float(template.std()), 1e-6)
+    gy, gx = np.gradient(t.astype(np.float64))
+    jac = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    hess = jac.T @ jac
+    if np.linalg.cond(hess) > 1e6:
+        return col, row, False
+    hinv = np.linalg.inv(hess)
+    c, r = col, row
+    for _ in range(iterations):
+        patch = cv2.getRectSubPix(image, (tw, th), (c, r)).astype(np.float64)
+        s = float(patch.std())
+        if s <= 1e-9:
+            return col, row, False
+        err = (patch - patch.mean()) / s - t
+        dp = hinv @ (jac.T @ err.ravel())
+        c, r = c - float(dp[0]), r - float(dp[1])
+        if abs(c - col) > 1.0 or abs(r - row) > 1.0:
+            return col, row, False
+        if float(np.hypot(dp[0], dp[1])) < tolerance_px:
+            return c, r, True
+    return c, r, True

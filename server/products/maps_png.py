@@ -64,11 +64,14 @@ def render_map_png(array: np.ndarray, transform: Sequence[float], title: str, da
     span = abs(extent[1] - extent[0])
     length = _nice_length(span)
     x0 = extent[0] + 0.05 * span
-    y0 = min(extent[2], extent[3]) + 0.05 * abs(extent[3] - extent[2])
+    y_lo, y_hi = min(extent[2], extent[3]), max(extent[2], extent[3])
+    rows_down = e > 0  # slope-frame grids: v grows with the row (down the dip), so draw it downwards
+    y0 = (y_hi - 0.05 * (y_hi - y_lo)) if rows_down else (y_lo + 0.05 * (y_hi - y_lo))
     ax.plot([x0, x0 + length], [y0, y0], color="k", linewidth=4, solid_capstyle="butt")
-    ax.text(x0 + length / 2, y0, f"{length:g} m", ha="center", va="bottom", fontsize=9)
+    ax.text(x0 + length / 2, y0 - (0.015 if rows_down else -0.015) * (y_hi - y_lo), f"{length:g} m",
+            ha="center", va="bottom", fontsize=9)
     ax.set_xlim(extent[0], extent[1])
-    ax.set_ylim(min(extent[2], extent[3]), max(extent[2], extent[3]))
+    ax.set_ylim((y_hi, y_lo) if rows_down else (y_lo, y_hi))
     buf = io.BytesIO()
     fig.savefig(buf, format="png", metadata={"Software": FORMAT_TAG, "Title": title})
     return buf.getvalue()

@@ -1,0 +1,247 @@
+"""`slopewatch pipeline change`: compare an epoch's surface model with the reference and write the products.
+
+Reads two surface folders as `slopewatch pipeline surface` writes them (surface.json, surface_slope.tif /
+ortho_slope.tif, or the map-view pair with --frame map), co-registers on the site's stable ground, and writes
+into --out (staged beside it, renamed when complete):
+  difference.tif / difference.png       difference along the slope normal after co-registration (m)
+  change_mask.tif                        1 = changed (5 cm or k sigma, minimum area)
+  displacement.tif / displacement.png    2 x 2 m grid medians: bands dx, dy, dz, magnitude (grid frame)
+  vectors_relaxation.{geojson,csv}       seed 000 matcher, world coordinates (site CRS)
+  vectors_area.{geojson,csv}             seed 001 area-correlation matcher (comparison)
+  virtual_points.{csv,json}              displacement at the site's virtual points (series rows)
+  report.json                            format version, co-registration, statistics, matcher comparison
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.errors import FormatError, SlopewatchError
+from shared.fsutil import atomic_write_text
+
+NAME = "change"
+HELP = "compare an epoch's surface model with the reference: difference, change mask, vectors, grids, series"
+REPORT_FORMAT = "slopewatch-change"
+REPORT_VERSION = 1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Command-line arguments."""
+    parser.add_argument("--site", type=Path, required=True, help="site.toml (stable areas, virtual points)")
+    parser.add_argument("--reference", type=Path, required=True, help="reference epoch surface folder")
+    parser.add_argument("--epoch", type=Path, required=True, help="epoch surface folder to compare")
+    parser.add_argument("--out", type=Path, required=True, help="products folder (must not exist or be empty)")
+    parser.add_argument("--frame", choices=("slope", "map"), default="slope", help="grid to compare (default slope)")
+    parser.add_argument("--stable", type=Path, default=None,
+                        help="stable mask GeoTIFF on the grid (non-zero = stable) instead of the site polygons")
+    parser.add_argument("--threshold-m", type=float, default=0.05, help="change threshold (default 0.05 m)")
+    parser.add_argument("--k-sigma", type=float, default=2.0, help="threshold in stable-ground sigmas (default 2)")
+    parser.add_argument("--min-area-m2", type=float, default=1.0, help="smallest changed region kept (m^2)")
+    parser.add_argument("--no-coregister", action="store_true", help="skip the stable-ground co-registration")
+    parser.add_argument("--no-area-matcher", action="store_true", help="skip the seed 001 comparison matcher")
+    parser.add_argument("--max-displacement-m", type=float, default=0.8, help="matcher search radius (m)")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+def _read_folder(folder: Path, frame: str) -> tuple[dict[str, Any], Any, Any, Any]:
+    """surface.json, height raster, precision array, grey ortho of one surface folder."""
+    from server.products.geotiff import read_geotiff
+
+    meta_path = folder / "surface.json"
+    if not meta_path.is_file():
+        raise SlopewatchError(f"{folder}: no surface.json (not a surface folder)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise FormatError(str(meta_path), "json", str(exc)) from None
+    if meta.get("format") != "slopewatch-surface":
+        raise FormatError(str(meta_path), "format", "expected 'slopewatch-surface'")
+    if not isinstance(meta.get("format_version"), int) or meta["format_version"] > 1:
+        raise FormatError(str(meta_path), "format_version", f"{meta.get('format_version')!r} is newer than 1")
+    surface = read_geotiff(folder / f"surface_{frame}.tif", band=None)
+    ortho = read_geotiff(folder / f"ortho_{frame}.tif", band=None)
+    if surface.array.ndim != 3 or ortho.array.shape[-2:] != surface.array.shape[-2:]:
+        raise FormatError(str(folder), f"surface_{frame}.tif", "height bands and ortho differ in grid")
+    grey = np.nanmean(ortho.array, axis=0) if ortho.array.ndim == 3 else ortho.array
+    height = surface.array[0]
+    grey = np.where(np.isfinite(height), grey, np.nan)
+    precision = surface.array[3] if surface.array.shape[0] >= 4 else None
+    return meta, surface, precision, grey
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read, compare, write the products folder, print the report."""
+    from server.pipeline.change import ChangeParams, change_report, measure_change
+    from server.pipeline.change_mask import ChangeMaskParams
+    from server.pipeline.commands._surface_io import discard, jsonable, publish, staging_dir
+    from server.pipeline.coregister import CoregistrationError
+    from server.pipeline.correspond import EpochGrid, MatchParams
+    from server.pipeline.resample import GridMismatchError, geometry_of, resample_onto
+    from server.pipeline.site_masks import polygon_masks
+    from server.products.geotiff import read_geotiff
+    from shared.config import load_config
+    from shared.config.site import SiteConfig
+    from shared.geometry.camera import camera_from_site
+    from shared.geometry.slope_frame import SlopeFrame
+
+    for name, val in (("--threshold-m", args.threshold_m), ("--k-sigma", args.k_sigma),
+                      ("--max-displacement-m", args.max_displacement_m)):
+        if not val > 0:
+            raise SlopewatchError(f"{name} {val}: must be > 0")
+    if args.min_area_m2 < 0:
+        raise SlopewatchError(f"--min-area-m2 {args.min_area_m2}: must be >= 0")
+    site = load_config(args.site, SiteConfig)
+    ref_meta, ref_s, _ref_prec, ref_grey = _read_folder(args.reference, args.frame)
+    ep_meta, ep_s, _ep_prec, ep_grey = _read_folder(args.epoch, args.frame)
+    for label, meta in (("--reference", ref_meta), ("--epoch", ep_meta)):
+        if meta.get("site_id") != site.site_id:
+            raise SlopewatchError(f"{label}: surface of site {meta.get('site_id')!r}, not {site.site_id!r}")
+    frame = None
+    if "slope_frame" in ref_meta:
+        frame = SlopeFrame(np.array(ref_meta["slope_frame"]["origin_m"], float),
+                           np.array(ref_meta["slope_frame"]["axes"], float))
+    if args.frame == "slope":
+        if ref_meta.get("slope_frame") != ep_meta.get("slope_frame"):
+            raise SlopewatchError("reference and epoch were gridded in different slope frames; regrid the epoch "
+                                  "on the reference (slopewatch pipeline surface --reference)")
+        if frame is None:
+            raise FormatError(str(args.reference / "surface.json"), "slope_frame", "missing")
+    try:
+        ep_height = resample_onto(ep_s.array[0], ep_s.transform, ep_s.crs, ref_s.transform, ref_s.shape, ref_s.crs)
+        ep_ortho = resample_onto(ep_grey, ep_s.transform, ep_s.crs, ref_s.transform, ref_s.shape, ref_s.crs)
+    except GridMismatchError as exc:
+        raise SlopewatchError(f"cannot bring the epoch onto the reference grid: {exc}") from exc
+    geometry = geometry_of(ref_s.transform, ref_s.shape, ref_s.crs)
+    if geometry.geographic:
+        raise SlopewatchError("surface grids must be metric (slope frame or projected CRS), not degrees")
+    reference = EpochGrid(height=ref_s.array[0], ortho=ref_grey, geometry=geometry)
+    epoch = EpochGrid(height=ep_height, ortho=ep_ortho, geometry=geometry)
+    if not np.isfinite(reference.height).any() or not np.isfinite(epoch.height).any():
+        raise SlopewatchError("a surface model has no valid cells (all nodata)")
+    if not (np.isfinite(reference.height) & np.isfinite(epoch.height)).any():
+        raise SlopewatchError("the reference and epoch surface models do not overlap")
+
+    rows, cols = reference.height.shape
+    rr, cc = np.mgrid[0:rows, 0:cols]
+    a, b, c, d, e, f = geometry.transform
+    gx = a * (cc + 0.5) + b * (rr + 0.5) + c
+    gy = d * (cc + 0.5) + e * (rr + 0.5) + f
+    gh = np.nan_to_num(reference.height)
+    plane = np.stack([gx.ravel(), gy.ravel(), gh.ravel()], axis=1)
+    world = frame.to_world(plane) if args.frame == "slope" and frame is not None else plane
+    area = None
+    if args.stable is not None:
+        m = read_geotiff(args.stable)
+        flags = np.where(np.isfinite(m.array), (m.array != 0).astype(float), np.nan)
+        try:
+            on = resample_onto(flags, m.transform, m.crs, ref_s.transform, ref_s.shape, ref_s.crs, method="nearest")
+        except GridMismatchError as exc:
+            raise SlopewatchError(f"--stable {args.stable}: {exc}") from exc
+        stable = np.isfinite(on) & (on > 0.5)
+    else:
+        cams = {k: camera_from_site(s) for k, s in site.cameras.items() if s.orientation is not None}
+        if not cams or not site.stable_areas:
+            raise SlopewatchError(f"{args.site}: no oriented cameras or no stable_areas; pass --stable MASK.tif")
+        st_polys: dict[str, list[list[tuple[float, float]]]] = {}
+        aoi_polys: dict[str, list[list[tuple[float, float]]]] = {}
+        for poly in site.stable_areas:
+            st_polys.setdefault(poly.camera, []).append([tuple(v) for v in poly.vertices_px])  # type: ignore[misc]
+        for poly in site.areas_of_interest:
+            aoi_polys.setdefault(poly.camera, []).append([tuple(v) for v in poly.vertices_px])  # type: ignore[misc]
+        st_flat, aoi_flat = polygon_masks(world, cams, st_polys, aoi_polys)
+        stable = st_flat.reshape(rows, cols)
+        area = aoi_flat.reshape(rows, cols) if aoi_polys else None
+    stable &= np.isfinite(reference.height) & np.isfinite(epoch.height)
+    if not stable.any():
+        raise SlopewatchError("no stable area left inside the overlap of the two surface models")
+
+    params = ChangeParams(
+        coregister=not args.no_coregister,
+        mask=ChangeMaskParams(threshold_m=args.threshold_m, k_sigma=args.k_sigma, min_area_m2=args.min_area_m2),
+        match=MatchParams(max_displacement_m=args.max_displacement_m),
+        area=None if args.no_area_matcher else ChangeParams().area,
+    )
+    try:
+        result = measure_change(reference, epoch, stable, area, params)
+    except (CoregistrationError, ValueError) as exc:
+        raise SlopewatchError(f"cannot compare {args.epoch} with {args.reference}: {exc}") from exc
+    report = {"format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
+              "frame": args.frame, "reference": str(args.reference), "epoch": str(args.epoch),
+              "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+              "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()),
+                       "stable_cells": int(stable.sum())},
+              **change_report(result)}
+    stage = staging_dir(args.out)
+    try:
+        report["virtual_points"] = _write_products(stage, result, site, frame if args.frame == "slope" else None,
+                                                   ref_s, ep_meta, report)
+        atomic_write_text(stage / "report.json", json.dumps(jsonable(report), indent=2, allow_nan=False) + "\n")
+        publish(stage, args.out)
+    except BaseException:
+        discard(stage)
+        raise
+    if args.json:
+        from shared.clitools import print_json
+        print_json(jsonable(report))
+    else:
+        m = report["matchers"]["relaxation"]
+        print(f"change: stable NMAD {report['stable_after']['nmad']:.3f} m, changed "
+              f"{report['change_mask']['changed_area_m2']:.1f} m2, {m['vectors']} vectors "
+              f"(median {m['median_magnitude_m']:.3f} m); wrote {args.out}")
+    return 0
+
+
+def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any, ep_meta: dict[str, Any],
+                    report: dict[str, Any]) -> list[dict[str, Any]]:
+    """Write every product into the staging folder; returns the virtual-point rows."""
+    from server.pipeline.series import displacement_at
+    from server.products.geotiff import write_geotiff
+    from server.products.maps_png import write_map_png
+    from server.products.series_files import write_series
+    from server.products.vectors import write_vectors
+
+    crs = ref_s.crs
+    tags = {"product": "slopewatch change", "frame": report["frame"], "site_id": site.site_id}
+    write_geotiff(stage / "difference.tif", result.difference_m, ref_s.transform, crs, tags=tags,
+                  band_names=("normal_difference_m",))
+    write_geotiff(stage / "change_mask.tif", result.mask.mask.astype(np.uint8), ref_s.transform, crs, nodata=None,
+                  tags=tags, band_names=("changed",))
+    g = result.grid
+    bands = np.concatenate([g.components_m, g.magnitude_m[None]], axis=0)
+    write_geotiff(stage / "displacement.tif", bands, g.transform, crs, tags=tags,
+                  band_names=("d1_m", "d2_m", "d3_m", "magnitude_m"))
+    date = str(ep_meta.get("time_utc") or ep_meta.get("captured_at_utc") or report["created_utc"])
+    labels = ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)", "Northing (m)")
+    write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
+                  "Surface change along the slope normal", date, units="m", axis_labels=labels)
+    main = result.vectors["relaxation"]
+    write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
+                  date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
+                  vectors=(main.start_m[:, :2], main.delta_m[:, :2]))
+    epsg = site.crs_epsg
+    for name, v in result.vectors.items():
+        start, end = v.start_m, v.end_m
+        if frame is not None and len(v):
+            start, end = frame.to_world(start), frame.to_world(end)
+        write_vectors(stage, f"vectors_{name}", start, end, v.quality, v.probability, v.residual_m, epsg,
+                      meta={"method": v.method, "site_id": site.site_id})
+    rows = []
+    for vp in site.virtual_points:
+        xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
+        loc = frame.to_slope(xyz)[0] if frame is not None else xyz[0]
+        pd = displacement_at(main.start_m, main.delta_m, (float(loc[0]), float(loc[1])), radius_m=2.0)
+        delta = np.array(pd.delta_m)
+        if frame is not None and np.all(np.isfinite(delta)):
+            delta = frame.vectors_to_world(delta[None])[0]
+        rows.append({"time_utc": date, "point": vp.id, "dx_m": delta[0], "dy_m": delta[1], "dz_m": delta[2],
+                     "magnitude_m": pd.magnitude_m, "sigma_m": float(np.linalg.norm(pd.sigma_m)),
+                     "count": pd.count})
+    write_series(stage, "virtual_points", rows, meta={"site_id": site.site_id, "components": "world E, N, Up",
+                                                       "radius_m": 2.0})
+    return rows
