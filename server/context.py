@@ -23,6 +23,7 @@ class Paths:
 
     data_dir: Path
     inbox: Path
+    station_subdir: str = ""
 
     @property
     def archive(self) -> Path:
@@ -40,8 +41,8 @@ class Paths:
         return self.data_dir / "products"
 
     def station_inbox(self, station_id: str) -> Path:
-        """The SFTP folder of one station."""
-        return self.inbox / station_id
+        """The folder a station uploads into (inside its SFTP chroot when station_subdir is set)."""
+        return self.inbox / station_id / self.station_subdir if self.station_subdir else self.inbox / station_id
 
     def resolve(self, relative: str) -> Path:
         """A path stored relative to the data dir, made absolute (refusing escapes)."""
@@ -70,7 +71,7 @@ class ServerContext:
         self.config_path = config_path
         data_dir = Path(config.data_dir)
         inbox = Path(config.ingest.inbox_dir) if config.ingest.inbox_dir else data_dir / "inbox"
-        self.paths = Paths(data_dir=data_dir, inbox=inbox)
+        self.paths = Paths(data_dir=data_dir, inbox=inbox, station_subdir=config.ingest.station_subdir)
         self.engine: Engine = make_engine(config.database_url, immediate=not read_only_engine)
         self.sessions: sessionmaker[Session] = make_sessionmaker(self.engine)
         self.stations: dict[str, tuple[str, CameraSection]] = {

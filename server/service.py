@@ -11,6 +11,7 @@ Typical use (this is what `slopewatch demo` drives):
 from __future__ import annotations
 
 import multiprocessing
+import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -151,15 +152,35 @@ def serve(config_path: str | Path, *, workers: int | None = None) -> int:
                                            access_log=False))
     log.info("serving", host=ctx.config.listen_host, port=ctx.config.listen_port, workers=n_workers,
              started=now_utc().isoformat())
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    api_thread = threading.Thread(target=server.run, name="slopewatch-api", daemon=True)
+    api_thread.start()
     try:
-        server.run()
+        while not stop.is_set() and api_thread.is_alive():
+            _restart_dead_workers(procs, spawn, str(config_path))
+            stop.wait(1.0)
     finally:
+        log.info("stopping")
+        server.should_exit = True
+        api_thread.join(timeout=30)
         scheduler.stop.set()
         scheduler.thread.join(timeout=30)
         for proc in procs:
             proc.terminate()
         for proc in procs:
             proc.join(timeout=30)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         api_ctx.close()
         ctx.close()
     return 0
+
+
+def _restart_dead_workers(procs: list[Any], spawn: Any, config_path: str) -> None:
+    """A worker that died (OOM, segfault in a native library) is replaced; its epoch resumes by lease."""
+    for i, proc in enumerate(procs):
+        if not proc.is_alive():
+            log.warning("worker_died", pid=proc.pid, exitcode=proc.exitcode)
+            procs[i] = spawn.Process(target=worker_loop, args=(config_path,), daemon=True)
+            procs[i].start()

@@ -77,7 +77,10 @@ class InboxWatcher:
                 self._quarantine(report, "_inbox_root", [path], "stray_file",
                                  f"{name!r} is not a station folder", None, None, now)
                 continue
-            self._scan_station(name, path, report, now)
+            folder = self.ctx.paths.station_inbox(name)
+            if folder != path and not folder.is_dir():
+                continue
+            self._scan_station(name, folder, report, now)
         return report
 
     # -- one station -------------------------------------------------------------------------------------
@@ -278,7 +281,7 @@ class InboxWatcher:
         with transaction(self.ctx.sessions) as session:
             session.add(Quarantined(station_id=station[:64], file_name=", ".join(p.name for p in present)[:1000],
                                     reason=reason, code=code, path=self.ctx.paths.relative(folder), at_utc=when))
-        station_dir = self.ctx.paths.inbox / station
+        station_dir = self.ctx.paths.station_inbox(station)
         if capture_id and station in self.ctx.stations and station_dir.is_dir():
             receipt_sha = sha or _sidecar_sha(folder) or "0" * 64
             write_receipt(station_dir, capture_id, receipt_sha, when, "quarantined", f"{code}: {reason}")

@@ -20,6 +20,10 @@ class IngestSection(ConfigModel):
     inbox_dir: str | None = Field(
         default=None, description="folder holding one sub-folder per station; default DATA_DIR/inbox"
     )
+    station_subdir: str = Field(
+        default="", pattern=r"^([A-Za-z0-9_-]+)?$",
+        description="writable folder inside each station's (root-owned) SFTP chroot, e.g. 'inbox'; '' for none",
+    )
     poll_interval_s: float = Field(default=2.0, gt=0.0, description="seconds between inbox scans")
     max_image_bytes: int = Field(default=80_000_000, gt=0, description="pictures larger than this are refused")
     max_sidecar_bytes: int = Field(default=65_536, gt=0, description="sidecars larger than this are refused")

@@ -131,7 +131,7 @@ def upload(ctx: ServerContext, station: str, t: datetime, seq: int = 0, data: by
     data = make_jpeg(seed=seq + (0 if station.endswith("left") else 1000)) if data is None else data
     cid = make_capture_id(station, "cam", t, seq)
     name = name or f"{cid}.jpg"
-    inbox = ctx.paths.inbox / (folder or station)
+    inbox = ctx.paths.inbox / folder if folder else ctx.paths.station_inbox(station)
     inbox.mkdir(parents=True, exist_ok=True)
     doc = doc if doc is not None else sidecar_doc(station, t, seq, data, name, **over)
     image = inbox / name

@@ -81,6 +81,15 @@ def test_repeat_upload_is_acknowledged_not_duplicated(tmp_path: Path, db_url: st
     ctx.close()
 
 
+def test_chrooted_layout_uses_the_station_subdir(tmp_path: Path) -> None:
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", ingest={"station_subdir": "inbox"})
+    up = upload(ctx, LEFT, T0, 3)
+    assert up.image.parent == ctx.paths.inbox / LEFT / "inbox"
+    assert InboxWatcher(ctx).run_once().stored == [up.capture_id]
+    assert (ctx.paths.inbox / LEFT / "inbox" / "receipts" / f"{up.capture_id}.json").is_file()
+    ctx.close()
+
+
 def test_incomplete_files_wait(tmp_path: Path) -> None:
     ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
     up = upload(ctx, LEFT, T0, 2)
