@@ -48,7 +48,15 @@ OUTBOX_MAX_FILES = 1000
 
 
 def cron_trigger(expr: str) -> CronTrigger:
-    """A crontab expression evaluated in UTC (both boxes fire at the same instants)."""
+    """A crontab expression evaluated in UTC (both boxes fire at the same instants).
+
+    Five fields (minute hour day month weekday) as in crontab; six fields put seconds first (demos).
+    """
+    fields = expr.split()
+    if len(fields) == 6:
+        second, minute, hour, day, month, weekday = fields
+        return CronTrigger(second=second, minute=minute, hour=hour, day=day, month=month, day_of_week=weekday,
+                           timezone=UTC)
     return CronTrigger.from_crontab(expr, timezone=UTC)
 
 

@@ -123,7 +123,8 @@ class SpoolSection(ConfigModel):
 class ScheduleSection(ConfigModel):
     """Capture instants (identical on both boxes) and housekeeping intervals."""
 
-    capture_cron: str = Field(default="0 8-16/2 * * *", description="crontab (UTC): minute hour dom month dow")
+    capture_cron: str = Field(default="0 8-16/2 * * *",
+                              description="crontab (UTC): minute hour dom month dow; 6 fields = seconds first")
     misfire_grace_s: int = Field(default=300, gt=0)
     telemetry_interval_min: float = Field(default=15.0, gt=0.0)
     clock_check_interval_min: float = Field(default=15.0, gt=0.0)

@@ -192,3 +192,30 @@ def test_pty_sensor_board_and_modem_reach_status_and_sidecar(
     finally:
         sensors.close()
         modem.close()
+
+
+def test_sigterm_mid_upload_abandons_safely_and_the_restart_completes(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path, camera={"type": "fake", "image_bytes": 2_000_000},
+                          upload={"poll_interval_s": 0.2, "bandwidth_limit_bytes_s": 500_000,
+                                  "transport": {"type": "folder", "path": str(tmp_path / "inbox")}})
+    proc = start_daemon(config)
+    out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+    part = tmp_path / "inbox" / f"{out['capture_id']}.jpg.part"
+    wait_for(lambda: part.exists() and part.stat().st_size > 200_000)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(20) == 0
+    assert part.exists() and part.stat().st_size < 2_000_000  # abandoned between chunks, prefix kept
+    assert "upload_abandoned" in (tmp_path / "state" / "daemon.log").read_text()
+    start_daemon(config)
+    wait_for((tmp_path / "inbox" / f"{out['capture_id']}.jpg.json").exists, timeout_s=30)
+
+
+def test_six_field_cron_fires_every_few_seconds(tmp_path: Path,
+                                                start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path, schedule={"capture_cron": "*/2 * * * * *", "misfire_grace_s": 5})
+    start_daemon(config)
+    wait_for(lambda: len(list((tmp_path / "inbox").glob("*.jpg.json"))) >= 2, timeout_s=30)
+    names = sorted(p.name for p in (tmp_path / "inbox").glob("*.jpg.json"))
+    seconds = [int(n[13:15]) for n in names]  # YYYYMMDDTHHMMSS: both shots on even seconds
+    assert all(s % 2 == 0 for s in seconds)
