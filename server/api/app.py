@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
-from fastapi.security import HTTPAuthorizationCredentials
 from sqlalchemy import func, select, text
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api.deps import ReadDep, SessionDep, TokenCache, bearer, require_read
+from server.api.deps import ReadDep, SessionDep, TokenCache, require_read
 from server.api.routes import alerts, epochs, stations
 from server.api.schemas import ErrorResponse, HealthOut
 from server.context import ServerContext, now_utc
@@ -65,13 +64,12 @@ def create_app(ctx: ServerContext) -> FastAPI:
     app.include_router(stations.router)
     app.include_router(alerts.router)
 
-    @app.get("/health", response_model=HealthOut, tags=["operations"],
+    health_auth = [] if ctx.config.api.public_health else [Depends(require_read)]
+
+    @app.get("/health", response_model=HealthOut, tags=["operations"], dependencies=health_auth,
              responses={503: {"model": ErrorResponse}})
-    def health(request: Request, session: SessionDep,
-               credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> HealthOut:
+    def health(session: SessionDep) -> HealthOut:
         """Liveness: database reachable, queue depth, newest picture (public unless configured otherwise)."""
-        if not ctx.config.api.public_health:
-            require_read(request, credentials)
         try:
             session.execute(text("select 1"))
         except SQLAlchemyError:

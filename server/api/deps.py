@@ -9,6 +9,7 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from server.context import ServerContext
 from server.tokens import hash_token, role_of
@@ -17,7 +18,7 @@ bearer = HTTPBearer(auto_error=False, description="read token (hazard managers) 
 TOKEN_CACHE_S = 5.0
 
 
-def get_ctx(request: Request) -> ServerContext:
+async def get_ctx(request: Request) -> ServerContext:
     """The server context the app was built with."""
     ctx: ServerContext = request.app.state.ctx
     return ctx
@@ -35,40 +36,40 @@ class TokenCache:
     def __init__(self) -> None:
         self._entries: dict[str, tuple[float, str | None]] = {}
 
-    def role(self, ctx: ServerContext, token: str) -> str | None:
-        """The token's role, from the cache or the database."""
+    async def role(self, ctx: ServerContext, token: str) -> str | None:
+        """The token's role, from the cache or (in a worker thread) the database."""
         key = hash_token(token)
         hit = self._entries.get(key)
         now = time.monotonic()
         if hit is not None and now - hit[0] < TOKEN_CACHE_S:
             return hit[1]
-        role = role_of(ctx, token)
+        role = await run_in_threadpool(role_of, ctx, token)
         if len(self._entries) > 10_000:
             self._entries.clear()
         self._entries[key] = (now, role)
         return role
 
 
-def _role(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:
+async def _role(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
         raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    role = request.app.state.tokens.role(request.app.state.ctx, credentials.credentials)
+    role = await request.app.state.tokens.role(request.app.state.ctx, credentials.credentials)
     if role is None:
         raise HTTPException(401, "unknown or revoked token", headers={"WWW-Authenticate": "Bearer"})
     return str(role)
 
 
-def require_read(request: Request,
-                 credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+async def require_read(request: Request,
+                       credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
     """Any valid token."""
-    return _role(request, credentials)
+    return await _role(request, credentials)
 
 
-def require_admin(request: Request,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
+async def require_admin(request: Request,
+                        credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> str:
     """An admin token."""
-    role = _role(request, credentials)
+    role = await _role(request, credentials)
     if role != "admin":
         raise HTTPException(403, "this needs an admin token")
     return role

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
+import time
 from email.utils import format_datetime, parsedate_to_datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
 from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import AdminDep, CtxDep, ReadDep, SessionDep
 from server.api.schemas import (
@@ -23,7 +26,7 @@ from server.api.schemas import (
     ReferenceOut,
     StageRunOut,
 )
-from server.context import now_utc
+from server.context import ServerContext, now_utc
 from server.db.models import Capture, Epoch, Product, SeriesValue, StageRun
 from server.db.session import transaction
 from server.processing.queue import enqueue
@@ -121,30 +124,57 @@ def get_product(epoch_id: int, name: str, request: Request, session: SessionDep,
     return FileResponse(path, media_type=p.media_type, headers=headers, filename=p.name)
 
 
-@router.get("/displacement/latest", response_model=LatestDisplacement, responses=NOT_FOUND)
-def latest_displacement(session: SessionDep, _: ReadDep) -> LatestDisplacement:
-    """The newest processed epoch: time, statistics, point values and links to GeoTIFF, PNG and GeoJSON."""
-    e = session.scalar(select(Epoch).where(Epoch.state == "done").order_by(Epoch.t_utc.desc()).limit(1))
-    if e is None:
+LATEST_TTL_S = 1.0
+
+
+def _latest_body(ctx: ServerContext) -> bytes | None:
+    """The JSON of the newest processed epoch, or None when nothing was processed yet."""
+    with ctx.sessions() as session:
+        e = session.scalar(select(Epoch).where(Epoch.state == "done").order_by(Epoch.t_utc.desc()).limit(1))
+        if e is None:
+            return None
+        prods = session.scalars(select(Product).where(Product.epoch_id == e.id).order_by(Product.name)).all()
+        points = session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == e.id)
+                                 .order_by(SeriesValue.point_id)).all()
+        links: dict[str, str] = {"epoch": f"{PREFIX}/epochs/{e.id}"}
+        for kind in ("geotiff", "png", "geojson"):
+            chosen = [p for p in prods if p.kind == kind]
+            chosen.sort(key=lambda p: ("displacement" not in p.name, p.name))
+            if chosen:
+                links[kind] = _product(chosen[0]).url
+        stats: dict[str, object] = {}
+        for p in prods:
+            if p.stats and "displacement" in p.name:
+                stats[p.name] = p.stats
+        if points:
+            values = [abs(v.displacement_m) for v in points]
+            stats["points"] = {"count": len(values), "max_abs_displacement_m": max(values)}
+        latest = LatestDisplacement(epoch_id=e.id, t_utc=e.t_utc, statistics=stats,
+                                    points=[_point(v) for v in points], links=links,
+                                    products=[_product(p) for p in prods])
+        return latest.model_dump_json().encode()
+
+
+@router.get("/displacement/latest", response_model=LatestDisplacement,
+            responses={**NOT_FOUND, 304: {"description": "not modified"}})
+async def latest_displacement(request: Request, ctx: CtxDep, _: ReadDep) -> Response:
+    """The newest processed epoch: time, statistics, point values and links to GeoTIFF, PNG and GeoJSON.
+
+    The document is rebuilt at most once per second (hazard dashboards poll it) and carries an ETag.
+    """
+    cached: tuple[float, bytes | None, str] | None = getattr(request.app.state, "latest", None)
+    now = time.monotonic()
+    if cached is None or now - cached[0] > LATEST_TTL_S:
+        body = await run_in_threadpool(_latest_body, ctx)
+        cached = (now, body, f'"{hashlib.sha256(body).hexdigest()[:32]}"' if body else "")
+        request.app.state.latest = cached
+    body, etag = cached[1], cached[2]
+    if body is None:
         raise HTTPException(404, "no epoch has been processed yet")
-    prods = session.scalars(select(Product).where(Product.epoch_id == e.id).order_by(Product.name)).all()
-    points = session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == e.id)
-                             .order_by(SeriesValue.point_id)).all()
-    links: dict[str, str] = {"epoch": f"{PREFIX}/epochs/{e.id}"}
-    for kind in ("geotiff", "png", "geojson"):
-        chosen = [p for p in prods if p.kind == kind]
-        chosen.sort(key=lambda p: ("displacement" not in p.name, p.name))
-        if chosen:
-            links[kind] = _product(chosen[0]).url
-    stats: dict[str, object] = {}
-    for p in prods:
-        if p.stats and "displacement" in p.name:
-            stats[p.name] = p.stats
-    if points:
-        values = [abs(v.displacement_m) for v in points]
-        stats["points"] = {"count": len(values), "max_abs_displacement_m": max(values)}
-    return LatestDisplacement(epoch_id=e.id, t_utc=e.t_utc, statistics=stats, points=[_point(v) for v in points],
-                              links=links, products=[_product(p) for p in prods])
+    headers = {"ETag": etag, "Cache-Control": f"private, max-age={LATEST_TTL_S:g}"}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 @router.post("/epochs/{epoch_id}/reference", response_model=ReferenceOut,
