@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
-from server.pipeline.stabilise_features import Matches, lk_refine, sift_matches, to_gray
+from server.pipeline.stabilise_features import Matches, lk_refine, lk_refine_patches, sift_matches, to_gray
 from server.pipeline.undistort import remap, resample_maps
 from shared.geometry.camera import CameraModel
 from shared.geometry.rotation import matrix_to_opk
@@ -47,7 +47,7 @@ class StabiliseParams:
     """Tuning and acceptance thresholds (pixels are full-resolution pixels)."""
 
     max_detect_px: int = 1600
-    max_features: int = 6000
+    max_features: int = 2500
     ratio: float = 0.8
     coarse_threshold_px: float = 3.0
     fine_threshold_px: float = 1.0
@@ -307,7 +307,8 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
         if not distorted and _needs_warp(coarse.homography, uv_ref, p.lk_window_px):
             tracked, ok = _lk_through_warp(ref_g, img_g, uv_ref, coarse.homography, p)
         else:
-            tracked, ok = lk_refine(ref_g, img_g, uv_ref, pred, p.lk_window_px, p.lk_fb_error_px, p.lk_normalise)
+            tracked, ok = lk_refine_patches(ref_g, img_g, uv_ref, pred, p.lk_window_px, p.lk_fb_error_px,
+                                            p.lk_normalise)
         if ok.sum() >= p.min_inliers:
             uv_ref, uv_img = uv_ref[ok], tracked[ok]
             thr = p.fine_threshold_px

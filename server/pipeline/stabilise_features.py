@@ -45,7 +45,7 @@ def _reduce(image: Gray, scale: float) -> Gray:
 
 
 def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1600,
-                 max_features: int = 6000, ratio: float = 0.8) -> Matches:
+                 max_features: int = 2500, ratio: float = 0.8) -> Matches:
     """SIFT keypoints (reference ones inside the stable mask), Lowe ratio test and mutual best match."""
     scale = detect_scale_for(ref.shape, max_detect_px)
     ref_s, img_s = _reduce(ref, scale), _reduce(img, scale)
@@ -80,7 +80,7 @@ def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1
     return Matches(full_r, full_i, scale, len(kr), len(ki))
 
 
-def local_contrast(image: Gray, sigma_px: float = 6.0) -> Gray:
+def local_contrast(image: Gray | NDArray[np.float32], sigma_px: float = 4.0) -> Gray:
     """Gain- and offset-invariant image: (I - local mean) / local sd, mapped back to 8 bits."""
     f = image.astype(np.float32)
     mean = cv2.GaussianBlur(f, (0, 0), sigma_px)
@@ -136,3 +136,69 @@ def lk_refine(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, window_px
     out = p1.reshape(-1, 2).astype(np.float64) + off
     inside = (out[:, 0] >= 0) & (out[:, 1] >= 0) & (out[:, 0] <= img.shape[1] - 1) & (out[:, 1] <= img.shape[0] - 1)
     return out, ok & inside
+
+
+def _patches(image: Gray, origins: NDArray[np.int64], size: int) -> NDArray[np.float32]:
+    """Square patches (N, size, size) with top-left corners origins (N, 2) = (x, y), edge-clamped."""
+    h, w = image.shape
+    ar = np.arange(size)
+    ys = np.clip(origins[:, 1, None] + ar[None], 0, h - 1)
+    xs = np.clip(origins[:, 0, None] + ar[None], 0, w - 1)
+    out: NDArray[np.float32] = image[ys[:, :, None], xs[:, None, :]].astype(np.float32)
+    return out
+
+
+def _atlas(patches: NDArray[np.float32], cols: int) -> NDArray[np.float32]:
+    n, size, _ = patches.shape
+    rows = -(-n // cols)
+    full = np.zeros((rows * cols, size, size), np.float32)
+    full[:n] = patches
+    out: NDArray[np.float32] = full.reshape(rows, cols, size, size).transpose(0, 2, 1, 3).reshape(
+        rows * size, cols * size)
+    return out
+
+
+def lk_refine_patches(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, window_px: int = 21,
+                      max_fb_error_px: float = 0.1, normalise: bool = True, margin_px: int = 16,
+                      ) -> tuple[Array, NDArray[np.bool_]]:
+    """Fast path of `lk_refine`: the same LK, run once on an atlas of small per-point patches.
+
+    Each point gets a patch around it in both images; all patches are tiled into one image pair so that a
+    single pyramidal LK call tracks every point, and the local-contrast filter (shift-invariant, so both
+    images see the same filter) runs on the atlas. The margin keeps the filter (3 sigma = 12 px) from mixing
+    neighbouring patches into the window. Cost grows with the number of points, not with the 21 MP frame.
+    Predictions must be within a few pixels of the truth.
+    """
+    n = len(uv_ref)
+    if n == 0:
+        return np.empty((0, 2)), np.zeros(0, bool)
+    size = window_px + 2 * margin_px
+    half = size // 2
+    o_ref = np.round(uv_ref).astype(np.int64) - half
+    o_img = np.round(uv_img_pred).astype(np.int64) - half
+    cols = int(np.ceil(np.sqrt(n)))
+    fa, fb_ = _atlas(_patches(ref, o_ref, size), cols), _atlas(_patches(img, o_img, size), cols)
+    if normalise:
+        atlas_a, atlas_b = local_contrast(fa), local_contrast(fb_)
+    else:
+        atlas_a, atlas_b = fa.astype(np.uint8), fb_.astype(np.uint8)
+    k = np.arange(n)
+    cell = np.column_stack([(k % cols) * size, (k // cols) * size]).astype(np.float64)
+    p0 = (uv_ref - o_ref + cell).astype(np.float32).reshape(-1, 1, 2)
+    p1 = (uv_img_pred - o_img + cell).astype(np.float32).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-4)
+    win = (window_px, window_px)
+    flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    t1, st1, _ = cv2.calcOpticalFlowPyrLK(atlas_a, atlas_b, p0, p1.copy(), winSize=win, maxLevel=1,
+                                          criteria=crit, flags=flags, minEigThreshold=1e-4)
+    t0, st2, _ = cv2.calcOpticalFlowPyrLK(atlas_b, atlas_a, t1, p0.copy(), winSize=win, maxLevel=1,
+                                          criteria=crit, flags=flags, minEigThreshold=1e-4)
+    t1f = t1.reshape(-1, 2).astype(np.float64)
+    fb = np.linalg.norm(t0.reshape(-1, 2) - p0.reshape(-1, 2), axis=1)
+    local = t1f - cell
+    inside_patch = np.all((local >= window_px / 2) & (local <= size - 1 - window_px / 2), axis=1)
+    out = local + o_img
+    h, w = img.shape
+    inside = (out[:, 0] >= 0) & (out[:, 1] >= 0) & (out[:, 0] <= w - 1) & (out[:, 1] <= h - 1)
+    ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < max_fb_error_px) & inside_patch & inside
+    return out, ok
