@@ -1,0 +1,219 @@
+"""Benchmark: the epoch surface stage on the digital twin against its exact truth, beside plain SGBM.
+
+For one twin folder (rendered here unless --twin names one) it runs, each in its own process (so that peak
+memory is per variant):
+  ours-c2f        surface_from_pair without a reference (coarse-to-fine band), epoch 0
+  ours-reference  surface_from_pair on epoch 0 guided by epoch 0's first surface as reference (the band a
+                  reference gives; timed without the first pass)
+  plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
+                  the site's whole depth range, no refinement, triangulated the same way, epoch 0
+and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
+(exact ray-surface intersection by Newton on the twin's height field). Coverage = measured points / pixels
+of the area of interest 'slope' inside the rectified left image.
+
+Writes bench/reports/surface_twin_<tag>.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from server.pipeline.match import plain_sgbm  # noqa: E402
+from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
+from server.pipeline.stereo_surface import (  # noqa: E402
+    ReferenceSurface,
+    SurfaceParams,
+    _aoi_mask,
+    surface_from_pair,
+)
+from server.pipeline.triangulate import triangulate  # noqa: E402
+from shared.config.loader import load_config  # noqa: E402
+from shared.config.site import SiteConfig  # noqa: E402
+from shared.geometry.camera import camera_from_site  # noqa: E402
+
+
+def _load(twin: Path, epoch: int) -> tuple[Any, Any, Any, np.ndarray, np.ndarray, list[np.ndarray]]:
+    site = load_config(twin / "site.toml", SiteConfig)
+    left, right = camera_from_site(site.cameras["left"]), camera_from_site(site.cameras["right"])
+    e = twin / "epochs" / f"{epoch:03d}"
+    il = cv2.imread(str(e / "left.jpg"), cv2.IMREAD_COLOR)
+    ir = cv2.imread(str(e / "right.jpg"), cv2.IMREAD_COLOR)
+    aoi = [np.array(p.vertices_px, float) for p in site.areas_of_interest if p.camera == "left" and p.name == "slope"]
+    return site, left, right, il, ir, aoi
+
+
+def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Signed depth error (m) along the ray from centre of each point against the epoch-0 truth surface.
+
+    The truth is the twin's reference height grid along Ze (truth/000.npz); rendered with truth_cell_m equal
+    to the twin's 0.5 m height cells, its bilinear interpolation is exactly the rendered surface.
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    from shared.geometry.slope_frame import SlopeFrame
+    from shared.twin.api import load_truth
+
+    arrays, doc = load_truth(twin, 0)
+    sf = doc["slope_frame"]
+    frame = SlopeFrame(np.array(sf["origin_world_m"], float), np.array(sf["axes_rows_world"], float))
+    height = RegularGridInterpolator((arrays["v_m"], arrays["u_m"]), arrays["reference_w_m"].astype(np.float64),
+                                     bounds_error=False, fill_value=np.nan)
+    c = frame.to_slope(centre)
+    p = frame.to_slope(xyz)
+    ray = p - c
+    t_meas = np.linalg.norm(ray, axis=1)
+    ray /= t_meas[:, None]
+
+    def f(t: np.ndarray) -> np.ndarray:
+        q = c + ray * t[:, None]
+        return q[:, 2] - height(np.column_stack([q[:, 1], q[:, 0]]))
+
+    t = t_meas.copy()
+    for _ in range(8):
+        h = 0.02
+        der = (f(t + h) - f(t - h)) / (2 * h)
+        step = np.where(np.abs(der) > 1e-6, f(t) / der, 0.0)
+        t = t - np.clip(np.nan_to_num(step), -5.0, 5.0)
+    err = t_meas - t
+    return err[np.isfinite(err)]
+
+
+def _stats(err: np.ndarray) -> dict[str, float]:
+    a = np.abs(err)
+    med = float(np.median(err))
+    return {"rms_m": float(np.sqrt(np.mean(err ** 2))), "median_m": med, "mean_m": float(np.mean(err)),
+            "nmad_m": float(1.4826 * np.median(np.abs(err - med))), "p95_abs_m": float(np.percentile(a, 95)),
+            "rms_inliers_m": float(np.sqrt(np.mean(err[a < 1.0] ** 2))),
+            "gross_gt_1m_fraction": float(np.mean(a >= 1.0))}
+
+
+def _variant(name: str, twin: str, q: Any) -> None:
+    twin_p = Path(twin)
+    site, left, right, il, ir, aoi = _load(twin_p, 0)
+    t0 = time.perf_counter()
+    if name == "plain-sgbm":
+        rect = rectify_pair(left, right)
+        rl, rr = remap_image(il, rect.map_left), remap_image(ir, rect.map_right)
+        near, far = site.depth_range_m
+        d_hi = rect.disparity_for_depth(near * 0.95)
+        d_lo = rect.disparity_for_depth(far * 1.05)
+        t1 = time.perf_counter()
+        disp = plain_sgbm(rl, rr, int(np.floor(d_lo)), int(np.ceil(d_hi)))
+        t_match = time.perf_counter() - t1
+        inside = valid_mask(rect, "left")
+        mask = _aoi_mask(rect, aoi)
+        keep = inside if mask is None else inside & mask
+        sigma = np.full(disp.shape, 1.0 / 16.0 / np.sqrt(12.0), np.float32)
+        cloud = triangulate(rect, disp, sigma, rl, mask=keep)
+        seconds = time.perf_counter() - t0
+        extra = {"match_s": t_match, "disparity_range_px": [d_lo, d_hi]}
+        overlap = int(keep.sum())
+    else:
+        params = SurfaceParams()
+        res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, aoi_polygons_px=aoi)
+        if name == "ours-reference":
+            # epoch 0 again, now guided by its own first surface (the band a reference gives)
+            ref = ReferenceSurface(res.frame, res.slope_grid)
+            t0 = time.perf_counter()
+            res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, reference=ref,
+                                    aoi_polygons_px=aoi)
+        seconds = time.perf_counter() - t0
+        cloud = res.cloud
+        rect = res.rect
+        extra = {**res.timings_s, "qc": res.qc}
+        overlap = int(res.qc["overlap_pixels"])
+    err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
+           "peak_rss_mb": rss_mb, "depth_error": _stats(err),
+           "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
+
+
+def run_variant(name: str, twin: Path) -> dict[str, Any]:
+    """One variant in a fresh process."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_variant, args=(name, str(twin), q))
+    p.start()
+    out = q.get()
+    p.join()
+    return out  # type: ignore[no-any-return]
+
+
+def main() -> int:
+    """Render (or reuse) a twin, run each variant, write the report."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--twin", type=Path, default=None, help="an existing twin folder")
+    ap.add_argument("--scale", type=float, default=0.25)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
+    ap.add_argument("--variants", default="ours-c2f,ours-reference,plain-sgbm")
+    ap.add_argument("--tag", default=None)
+    args = ap.parse_args()
+    twin = args.twin
+    if twin is None:
+        twin = Path(f"/tmp/slopewatch-bench-twin-s{args.seed}-x{args.scale}")
+        if not twin.exists():
+            from shared.twin.api import render_scene
+            from shared.twin.config import scenario_config
+
+            cfg = scenario_config("stable", seed=args.seed, epochs=1, scale=args.scale)
+            cfg.truth_cell_m = 0.5  # the twin's own height cells: bilinear truth is exact
+            render_scene(cfg, twin)
+    site = load_config(twin / "site.toml", SiteConfig)
+    cam = site.cameras["left"]
+    results: dict[str, Any] = {}
+    for name in args.variants.split(","):
+        runs = [run_variant(name, twin) for _ in range(args.runs)]
+        best = runs[0]
+        best["seconds_runs"] = [r["seconds"] for r in runs]
+        best["seconds"] = statistics.median(best["seconds_runs"])
+        best["peak_rss_mb"] = max(r["peak_rss_mb"] for r in runs)
+        results[name] = best
+        print(f"{name}: {best['seconds']:.2f} s, {best['points']} points, coverage {best['coverage']:.3f}, "
+              f"depth RMS {best['depth_error']['rms_m']:.3f} m (inliers {best['depth_error']['rms_inliers_m']:.3f}),"
+              f" peak {best['peak_rss_mb']:.0f} MB", flush=True)
+    tag = args.tag or f"x{args.scale:g}"
+    report = {
+        "benchmark": "surface_twin", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                    "opencv": cv2.__version__, "numpy": np.__version__},
+        "inputs": {"twin": str(twin), "scale": args.scale, "seed": args.seed, "image_px": [cam.width_px, cam.height_px],
+                   "focal_px": cam.fx_px, "depth_range_m": list(site.depth_range_m), "runs": args.runs},
+        "results": results,
+    }
+    out = ROOT / "bench" / "reports" / f"surface_twin_{tag}"
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
+             f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
+             "depth error along the left ray vs the twin's exact surface, area of interest 'slope'.", "",
+             "| variant | time s | points | coverage | depth RMS m | RMS <1 m m | median m | NMAD m | >1 m | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        e = r["depth_error"]
+        lines.append(f"| {name} | {r['seconds']:.2f} | {r['points']} | {r['coverage']:.3f} | {e['rms_m']:.3f} | "
+                     f"{e['rms_inliers_m']:.3f} | {e['median_m']:+.3f} | {e['nmad_m']:.3f} | "
+                     f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}.json/.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
