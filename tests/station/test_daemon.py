@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import signal
@@ -15,6 +17,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
+from shared import cli as shared_cli
 from shared.fsutil import sha256_file
 from shared.wire import load_sidecar
 from station.sim.receipt_writer import process_inbox
@@ -45,8 +48,15 @@ def write_config(base: Path, **overrides: object) -> Path:
 
 
 def cli(config: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    done = subprocess.run([sys.executable, "-m", "shared.cli", "station", *args[:1], "--config", str(config),
-                           *args[1:]], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    """Run one `slopewatch station` command in this process (the daemon is the only subprocess)."""
+    out, err = io.StringIO(), io.StringIO()
+    argv = ["station", *args[:1], "--config", str(config), *args[1:]]
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = shared_cli.main(argv)
+        except SystemExit as exc:  # argparse errors
+            code = int(exc.code or 0)
+    done = subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
     if check:
         assert done.returncode == 0, done.stderr
     return done

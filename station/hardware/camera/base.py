@@ -80,9 +80,21 @@ def _child_main(conn: Any, target: Callable[..., dict[str, Any]], args: tuple[An
         conn.close()
 
 
+_CONTEXT: Any = None
+
+
+def _context() -> Any:
+    """A forkserver context: each shot forks a clean single-threaded server (no daemon threads inherited)."""
+    global _CONTEXT
+    if _CONTEXT is None:
+        _CONTEXT = multiprocessing.get_context("forkserver")
+        _CONTEXT.set_forkserver_preload(["station.hardware.camera.base"])
+    return _CONTEXT
+
+
 def run_in_child(target: Callable[..., dict[str, Any]], args: tuple[Any, ...], timeout_s: float) -> dict[str, Any]:
     """Run target(*args) in a fresh process; kill it after timeout_s and raise CameraFault('timeout')."""
-    ctx = multiprocessing.get_context("spawn")
+    ctx = _context()
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child_main, args=(child, target, args), daemon=True)
     proc.start()
