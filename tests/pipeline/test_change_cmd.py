@@ -1,0 +1,121 @@
+"""`slopewatch pipeline change` end to end on surface folders built from the digital twin's exact truth."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from server.pipeline.grid import sample_bilinear
+from server.products.geotiff import read_geotiff, write_geotiff
+from server.products.vectors import read_vectors_csv
+from shared.config import load_config
+from shared.config.site import SiteConfig
+from shared.geometry.slope_frame import SlopeFrame
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _generator() -> Any:
+    spec = importlib.util.spec_from_file_location("change_twin_surfaces", ROOT / "bench" / "change_twin_surfaces.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def twin(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    gen = _generator()
+    root = tmp_path_factory.mktemp("twin")
+    window = gen.Window(u0_m=44.0, v0_m=-5.0, width_m=46.0, height_m=30.0, cell_m=0.25)
+    # three epochs of the accelerating saxe lobe: epoch 1 moves 0.1-0.35 m inside this window
+    info: dict[str, Any] = gen.make_twin_surfaces(root, epochs=3, window=window,
+                                                   offsets_m={1: (0.06, -0.04, 0.03)})
+    return info
+
+
+def run_change(twin: dict[str, Any], out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "shared.cli", "pipeline", "change", "--site", twin["site"],
+           "--reference", twin["epochs"][0], "--epoch", twin["epochs"][1], "--out", str(out), "--json", *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+
+
+def test_change_end_to_end_against_twin_truth(twin: dict[str, Any], tmp_path: Path) -> None:
+    out = tmp_path / "change"
+    proc = run_change(twin, out)
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(proc.stdout)
+    assert rep == json.loads((out / "report.json").read_text())
+    # co-registration on stable ground removes the planted misalignment (what to add: the opposite)
+    shift = rep["coregistration"]["shift_m"]
+    assert shift["z"] == pytest.approx(-0.03, abs=0.005)
+    assert np.hypot(shift["x"] * 4 - 0.06 * 4, shift["y"] * 4 + 0.04 * 4) < 0.1  # within 2.5 cm
+    assert rep["stable_after"]["nmad"] < 0.015 and abs(rep["stable_after"]["mean"]) < 0.005
+    assert rep["stable_before"]["rms"] > rep["stable_after"]["rms"]
+    assert rep["change_mask"]["changed_area_m2"] > 20
+    # vectors against the truth displacement (slope frame)
+    truth = np.load(twin["truth"][1])
+    d, u, v = truth["displacement_slope_m"], truth["u_m"][0], truth["v_m"][:, 0]
+    frame = SlopeFrame(np.array(twin["frame"]["origin_m"]), np.array(twin["frame"]["axes"]))
+    for name in ("relaxation", "area"):
+        c = read_vectors_csv(out / f"vectors_{name}.csv")
+        s = frame.to_slope(np.column_stack([c["x1_m"], c["y1_m"], c["z1_m"]]))
+        e = frame.to_slope(np.column_stack([c["x2_m"], c["y2_m"], c["z2_m"]]))
+        cols, rows = (s[:, 0] - u[0]) / 0.25, (s[:, 1] - v[0]) / 0.25
+        tr = np.stack([sample_bilinear(d[..., k].astype(float), cols, rows) for k in range(3)], axis=1)
+        err = np.linalg.norm((e - s) - tr, axis=1)
+        assert len(err) >= 15, name
+        assert float(np.sqrt(np.mean(err**2))) < 0.02, name
+        assert float(np.max(err)) < 0.06, name
+    diff = read_geotiff(out / "difference.tif")
+    assert diff.shape == (120, 184) and diff.crs is None
+    disp = read_geotiff(out / "displacement.tif", band=None)
+    assert disp.band_names == ("d1_m", "d2_m", "d3_m", "magnitude_m") and np.isfinite(disp.array[3]).any()
+    assert read_geotiff(out / "change_mask.tif").array.max() == 1
+    gj = json.loads((out / "vectors_relaxation.geojson").read_text())
+    site = load_config(twin["site"], SiteConfig)
+    assert gj["format_version"] == 1 and gj["crs"]["properties"]["name"] == f"urn:ogc:def:crs:EPSG::{site.crs_epsg}"
+    assert len(gj["features"]) == rep["matchers"]["relaxation"]["vectors"]
+    for png in ("difference.png", "displacement.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "virtual_points.csv").read_text().startswith("# slopewatch-series 1")
+    assert not list(tmp_path.glob(".change.partial-*"))
+
+
+def test_refuses_nonempty_out_wrong_site_and_no_stable(twin: dict[str, Any], tmp_path: Path) -> None:
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "x").write_text("keep")
+    proc = run_change(twin, out)
+    assert proc.returncode == 1 and "not an empty folder" in proc.stderr
+    assert (out / "x").read_text() == "keep"
+
+    ref = Path(twin["epochs"][0])
+    mask = tmp_path / "none.tif"
+    sr = read_geotiff(ref / "surface_slope.tif")
+    write_geotiff(mask, np.zeros(sr.shape), sr.transform, None)
+    proc = run_change(twin, tmp_path / "o2", "--stable", str(mask))
+    assert proc.returncode == 1 and "no stable area" in proc.stderr
+    assert not (tmp_path / "o2").exists() and not list(tmp_path.glob(".o2.partial-*"))
+
+    bad = tmp_path / "badref"
+    bad.mkdir()
+    for f in ref.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    meta = json.loads((bad / "surface.json").read_text())
+    (bad / "surface.json").write_text(json.dumps({**meta, "format_version": 7}))
+    cmd = [sys.executable, "-m", "shared.cli", "pipeline", "change", "--site", twin["site"], "--reference",
+           str(bad), "--epoch", twin["epochs"][1], "--out", str(tmp_path / "o3")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 1 and "newer" in proc.stderr and not (tmp_path / "o3").exists()
+    (bad / "surface.json").write_text(json.dumps({**meta, "site_id": "elsewhere"}))
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+    assert proc.returncode == 1 and "elsewhere" in proc.stderr
