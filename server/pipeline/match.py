@@ -54,6 +54,7 @@ class MatchParams:
     refine: bool = True
     fill_holes: bool = False
     max_sigma_px: float = 1.0
+    band_mode: str = "warp"  # with a prediction: "warp" (residual search) or "tiles" (per-tile ranges)
 
 
 @dataclass(frozen=True)
@@ -250,44 +251,82 @@ def _gray(img: U8) -> F32:
     return np.asarray(g, np.float32)
 
 
+def _lr_pass(left: U8, right: U8, lo: F32, hi: F32, lo_r: F32, hi_r: F32,
+             p: MatchParams) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+    """Left SGBM in band, right SGBM (flipped pair), left-right check: (d, raw valid, band rej., lr rej., ...)."""
+    d_left, n_tiles, evals = sgbm_tiled(left, right, lo, hi, p)
+    raw_valid = np.isfinite(d_left)
+    with np.errstate(invalid="ignore"):
+        in_band = (d_left >= lo - 1.0) & (d_left <= hi + 1.0)
+    band_rejected = raw_valid & ~in_band
+    d_left[band_rejected] = np.nan
+    d_r_flipped, n_r, evals_r = sgbm_tiled(np.ascontiguousarray(right[:, ::-1]),
+                                           np.ascontiguousarray(left[:, ::-1]),
+                                           np.ascontiguousarray(lo_r[:, ::-1]),
+                                           np.ascontiguousarray(hi_r[:, ::-1]), p)
+    d_right = np.ascontiguousarray(d_r_flipped[:, ::-1])
+    lr_ok = lr_check(d_left, d_right, p.lr_tolerance_px)
+    lr_rejected = np.isfinite(d_left) & ~lr_ok
+    d = np.where(lr_ok, d_left, np.nan).astype(np.float32)
+    return d, raw_valid, band_rejected, lr_rejected, n_tiles + n_r, evals + evals_r
+
+
+def _match_banded(left: U8, right: U8, predicted_px: F32 | None, d_min: float, d_max: float, margin_px: float,
+                  p: MatchParams) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+    """Direct search: every tile searches the union of its pixels' bands (the full range without a prediction)."""
+    h, w = left.shape[:2]
+    if predicted_px is None:
+        lo = np.full((h, w), d_min, np.float32)
+        hi = np.full((h, w), d_max, np.float32)
+    else:
+        has = np.isfinite(predicted_px)
+        lo = np.where(has, np.maximum(predicted_px - margin_px, d_min), d_min).astype(np.float32)
+        hi = np.where(has, np.minimum(predicted_px + margin_px, d_max), d_max).astype(np.float32)
+    lo_r, hi_r = right_band(lo, hi)
+    return _lr_pass(left, right, lo, hi, lo_r, hi_r, p)
+
+
+def _match_residual(left: U8, right: U8, predicted_px: F32, d_min: float, d_max: float, margin_px: float,
+                    p: MatchParams) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+    """Guided search in the residual domain: the right image is first resampled at x - predicted(x, y), so
+    that SGBM searches only the residual r in [-margin, margin] everywhere (one narrow constant range, however
+    much the prediction varies across a tile); d = predicted + r. Unknown predictions are filled from the
+    nearest known ones along the row (the farther side)."""
+    h, w = left.shape[:2]
+    pred = np.clip(fill_background(np.asarray(predicted_px, np.float32)), d_min, d_max).astype(np.float32)
+    xs = np.arange(w, dtype=np.float32)[None, :] - pred
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
+    warped = np.asarray(cv2.remap(right, np.ascontiguousarray(xs), ys, cv2.INTER_CUBIC,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.uint8)
+    m = float(math.ceil(margin_px))
+    band = np.full((h, w), m, np.float32)
+    r, raw_valid, band_rejected, lr_rejected, tiles, evals = _lr_pass(left, warped, -band, band, -band, band, p)
+    return (pred + r).astype(np.float32), raw_valid, band_rejected, lr_rejected, tiles, evals
+
+
 def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchParams = MatchParams(),
                predicted_px: F32 | None = None, margin_px: float = 8.0) -> Disparity:
     """Dense left-image disparity of a rectified pair (uint8 grey or BGR images of the same size).
 
     Without predicted_px the search range is [d_min, d_max] everywhere. With predicted_px (a disparity
-    predicted from a reference surface, NaN where unknown) each pixel searches predicted +- margin_px,
-    clipped to [d_min, d_max]; pixels without a prediction search the whole range.
+    predicted from a reference surface or a coarse pass, NaN where unknown) each pixel searches
+    predicted +- margin_px, clipped to [d_min, d_max]: in band_mode "warp" through a resampled right image
+    (unknown predictions filled from their neighbours), in "tiles" per tile (pixels without a prediction
+    search the whole range).
     """
     if left.shape != right.shape:
         raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
     if not d_max > d_min:
         raise ValueError(f"disparity range [{d_min}, {d_max}] is empty")
     h, w = left.shape[:2]
-    if predicted_px is None:
-        lo = np.full((h, w), d_min, np.float32)
-        hi = np.full((h, w), d_max, np.float32)
+    if predicted_px is not None and predicted_px.shape != (h, w):
+        raise ValueError(f"predicted disparity {predicted_px.shape} does not match the image {(h, w)}")
+    if predicted_px is not None and params.band_mode == "warp" and np.isfinite(predicted_px).any():
+        d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_residual(
+            left, right, predicted_px, d_min, d_max, margin_px, params)
     else:
-        if predicted_px.shape != (h, w):
-            raise ValueError(f"predicted disparity {predicted_px.shape} does not match the image {(h, w)}")
-        has = np.isfinite(predicted_px)
-        lo = np.where(has, np.maximum(predicted_px - margin_px, d_min), d_min).astype(np.float32)
-        hi = np.where(has, np.minimum(predicted_px + margin_px, d_max), d_max).astype(np.float32)
-    d_left, n_tiles, evals = sgbm_tiled(left, right, lo, hi, params)
-    raw_valid = np.isfinite(d_left)
-    with np.errstate(invalid="ignore"):
-        in_band = (d_left >= lo - 1.0) & (d_left <= hi + 1.0)
-    band_rejected = raw_valid & ~in_band
-    d_left[band_rejected] = np.nan
-
-    lo_r, hi_r = right_band(lo, hi)
-    d_r_flipped, n_r, evals_r = sgbm_tiled(np.ascontiguousarray(right[:, ::-1]),
-                                           np.ascontiguousarray(left[:, ::-1]),
-                                           np.ascontiguousarray(lo_r[:, ::-1]),
-                                           np.ascontiguousarray(hi_r[:, ::-1]), params)
-    d_right = np.ascontiguousarray(d_r_flipped[:, ::-1])
-    lr_ok = lr_check(d_left, d_right, params.lr_tolerance_px)
-    lr_rejected = np.isfinite(d_left) & ~lr_ok
-    d = np.where(lr_ok, d_left, np.nan).astype(np.float32)
+        d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_banded(
+            left, right, predicted_px, d_min, d_max, margin_px, params)
 
     keep = discontinuity_filter(d, params.discontinuity_step_px, params.discontinuity_threshold_px,
                                 params.discontinuity_min_agree)
@@ -319,8 +358,8 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
         measured_fraction=float(measured.mean()),
         filled_fraction=filled_fraction,
         median_sigma_px=float(np.nanmedian(sigma)) if np.isfinite(sigma).any() else float("nan"),
-        tiles=n_tiles + n_r,
-        disparity_evaluations=evals + evals_r,
+        tiles=n_tiles,
+        disparity_evaluations=evals,
     )
     return Disparity(d, sigma.astype(np.float32), conf, measured, qc)
 

@@ -90,14 +90,17 @@ def test_fill_background_takes_farther_side():
     np.testing.assert_array_equal(fill_background(row), [[5, 5, 5, 5, 9, 9]])
 
 
-def test_band_mode_matches_full_range_with_fewer_evaluations():
+@pytest.mark.parametrize("mode", ["warp", "tiles"])
+def test_band_mode_matches_full_range_with_fewer_evaluations(mode):
     h, w = 80, 200
     yy, xx = np.mgrid[0:h, 0:w]
     true_d = (40.0 + 0.05 * xx + 0.03 * yy).astype(np.float32)
     left, right = _pair(true_d, seed=5, pad=80)
-    params = replace(MatchParams(), tile_px=64, tile_overlap_px=16)
+    params = replace(MatchParams(), tile_px=64, tile_overlap_px=16, band_mode=mode)
     full = match_pair(left, right, 0, 80, params)
-    band = match_pair(left, right, 0, 80, params, predicted_px=true_d + 1.5, margin_px=6.0)
+    predicted = true_d + 1.5 + 0.5 * np.sin(xx / 17.0).astype(np.float32)
+    predicted[:5, :5] = np.nan  # unknown predictions are allowed
+    band = match_pair(left, right, 0, 80, params, predicted_px=predicted, margin_px=6.0)
     inner = (slice(10, -10), slice(90, -10))
     assert np.nanmean(np.abs(band.disparity_px - true_d)[inner]) < 0.15
     assert np.isfinite(band.disparity_px[inner]).mean() > 0.9

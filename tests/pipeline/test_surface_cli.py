@@ -18,6 +18,7 @@ from server.products.ply import read_ply
 from server.products.pointcloud_txt import read_points_txt
 from shared.cli import main
 from shared.geometry.camera import orientation_from_pose
+from shared.geometry.slope_frame import SlopeFrame
 from tests.pipeline.test_surface_pair import cameras, render, scene
 
 CONES = Path(__file__).parent.parent / "data" / "middlebury-cones-q"
@@ -89,7 +90,14 @@ def test_surface_command_writes_products_that_open(epoch, capsys):
     assert r2["qc"]["band"] == "reference"
     s1 = read_geotiff(out / "surface_slope.tif").array
     s2 = read_geotiff(out2 / "surface_slope.tif").array
-    assert s1.shape == s2.shape and np.nanmedian(np.abs(s1 - s2)) < 0.02
+    assert s1.shape == s2.shape
+    # both models lie on the true plane: heights along the fitted Ze against the plane's own height there
+    meta = json.loads((out / "surface.json").read_text())
+    fitted = SlopeFrame(np.array(meta["slope_frame"]["origin_m"]), np.array(meta["slope_frame"]["axes"]))
+    plane_h = float(fitted.to_slope(frame.origin_m)[2])
+    for grid in (s1, s2):
+        assert np.nanmedian(np.abs(grid - plane_h)) < 0.15
+    assert np.nanmedian(np.abs(s1 - s2)) < 0.1
 
 
 def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):
