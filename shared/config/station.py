@@ -44,6 +44,10 @@ class TwinCamera(ConfigModel):
     twin_dir: str = Field(description="folder written by `slopewatch twin render`")
     camera: str = Field(description="camera key in the twin's site.toml (e.g. left)")
     capture_timeout_s: float = Field(default=120.0, gt=0.0)
+    epoch_every_s: float | None = Field(
+        default=None, gt=0.0,
+        description="demo clock: render epoch floor(unix_time / this) mod the twin's epochs (same on both "
+                    "boxes for the same slot); None = the twin's own schedule for the capture time")
 
 
 class FakeCamera(ConfigModel):

@@ -112,7 +112,8 @@ def test_twin_adapter_renders_through_the_twin_api_in_a_worker(tmp_path: Path) -
     (tmp_path / "twin").mkdir()  # the adapter renders on demand from the twin config alone
     (tmp_path / "twin" / api.TWIN_FILE).write_text(scenario_config("saxe", seed=3, epochs=1, scale=0.05)
                                                    .model_dump_json())
-    camera = TwinCameraAdapter(TwinConfig(type="twin", twin_dir=str(tmp_path / "twin"), camera="right"), "right")
+    camera = TwinCameraAdapter(TwinConfig(type="twin", twin_dir=str(tmp_path / "twin"), camera="right",
+                                          epoch_every_s=3600.0), "right")
     try:
         info = camera.capture(tmp_path / "a.jpg")
         again = camera.capture(tmp_path / "b.jpg")

@@ -37,11 +37,12 @@ def twin_api_available() -> bool:
         return False
 
 
-def _worker(conn: Any, twin_dir: str, camera: str) -> None:
+def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None) -> None:
     """Child process: render on request until the pipe closes."""
     import importlib
 
-    render_capture = importlib.import_module("shared.twin.api").render_capture  # numpy, cv2 load only here
+    api = importlib.import_module("shared.twin.api")  # numpy, cv2 load only here
+    epochs = api.load_twin_config(twin_dir).epochs
 
     while True:
         try:
@@ -52,7 +53,9 @@ def _worker(conn: Any, twin_dir: str, camera: str) -> None:
             return
         when_iso, out_path = request
         try:
-            cap = render_capture(twin_dir, camera, datetime.fromisoformat(when_iso))
+            when = datetime.fromisoformat(when_iso)
+            target: Any = when if epoch_every_s is None else int(when.timestamp() // epoch_every_s) % epochs
+            cap = api.render_capture(twin_dir, camera, target)
             with open(out_path, "wb") as handle:
                 handle.write(cap.jpeg)
             side = cap.sidecar
@@ -83,7 +86,8 @@ class TwinCameraAdapter(Camera):
     def _start(self) -> None:
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker, args=(child, self.cfg.twin_dir, self.cfg.camera), daemon=True)
+        self._proc = ctx.Process(target=_worker, args=(child, self.cfg.twin_dir, self.cfg.camera,
+                                                       self.cfg.epoch_every_s), daemon=True)
         self._proc.start()
         child.close()
         self._conn = parent
