@@ -1,0 +1,166 @@
+"""Bench: the whole chain on rendered twin pictures: twin render -> pipeline surface -> pipeline change.
+
+Measures what a user gets from stereo surfaces (the surface stage is another module; this bench measures
+the change stage on its real input): repeatability on the `stable` scenario (difference RMS / mean on the
+grid after stable-ground co-registration, false change area) and the vectors of the `saxe` scenario
+against the twin's truth (world coordinates mapped into the twin's slope frame).
+
+Run: /work/venv/bin/python bench/change_twin_stereo.py  -> bench/reports/change_twin_stereo.{json,md}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.pipeline.grid import sample_bilinear
+from server.products.geotiff import read_geotiff
+from server.products.vectors import read_vectors_csv
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "change_stereo"
+REPORTS = ROOT / "bench" / "reports"
+SCALE = 0.25
+
+
+def sw(*args: str) -> tuple[dict[str, Any], float]:
+    """Run a slopewatch command with --json; its report and wall time."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "shared.cli", *args, "--json"], capture_output=True, text=True,
+                          timeout=3600, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)}: {proc.stderr.strip()[-2000:]}")
+    text = proc.stdout
+    return json.loads(text[text.index("{"):]), time.perf_counter() - t0
+
+
+def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
+    """Render, build the surfaces (epoch 0 as reference), compare each later epoch."""
+    base = OUT / scenario
+    if base.exists():
+        shutil.rmtree(base)
+    base.mkdir(parents=True)
+    twin = base / "twin"
+    _, t_render = sw("twin", "render", "--out", str(twin), "--epochs", str(epochs), "--seed", str(seed),
+                     "--scenario", scenario, "--scale", str(SCALE))
+    site = str(twin / "site.toml")
+    surf = []
+    t_surf = []
+    for k in range(epochs):
+        e = twin / "epochs" / f"{k:03d}"
+        args = ["pipeline", "surface", "--site", site, "--left", str(e / "left.jpg"), "--right", str(e / "right.jpg"),
+                "--out", str(base / f"surface_{k:03d}")]
+        if k:
+            args += ["--reference", str(surf[0])]
+        _, t = sw(*args)
+        surf.append(base / f"surface_{k:03d}")
+        t_surf.append(t)
+    out: dict[str, Any] = {"render_s": t_render, "surface_s": t_surf, "epochs": {}}
+    for k in range(1, epochs):
+        rep, t = sw("pipeline", "change", "--site", site, "--reference", str(surf[0]), "--epoch", str(surf[k]),
+                    "--out", str(base / f"change_{k:03d}"))
+        out["epochs"][k] = {"report": rep, "change_s": t, "folder": str(base / f"change_{k:03d}"),
+                            "truth": str(twin / "truth" / f"{k:03d}")}
+    return out
+
+
+def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
+    """Errors of a matcher's world vectors against the twin's Lagrangian displacement."""
+    doc = json.loads(truth_stem.with_suffix(".json").read_text())
+    arr = np.load(truth_stem.with_suffix(".npz"))
+    fr = doc["slope_frame"]
+    origin, axes = np.array(fr["origin_world_m"]), np.array(fr["axes_rows_world"])
+    c = read_vectors_csv(folder / f"vectors_{name}.csv")
+    s_w = np.column_stack([c["x1_m"], c["y1_m"], c["z1_m"]])
+    e_w = np.column_stack([c["x2_m"], c["y2_m"], c["z2_m"]])
+    s = (s_w - origin) @ axes.T
+    meas = (e_w - s_w) @ axes.T
+    u, v = arr["u_m"], arr["v_m"]
+    u1, v1 = (u[0] if u.ndim == 1 else u[0, :]), (v if v.ndim == 1 else v[:, 0])
+    cols, rows = (s[:, 0] - u1[0]) / (u1[1] - u1[0]), (s[:, 1] - v1[0]) / (v1[1] - v1[0])
+    d = arr["displacement_slope_m"]
+    tr = np.stack([sample_bilinear(d[..., k].astype(float), cols, rows) for k in range(3)], axis=1)
+    ok = np.all(np.isfinite(tr), axis=1)
+    err = np.linalg.norm(meas[ok] - tr[ok], axis=1)
+    mag = np.linalg.norm(tr[ok], axis=1)
+    cosang = np.sum(meas[ok] * tr[ok], axis=1) / np.maximum(np.linalg.norm(meas[ok], axis=1) * mag, 1e-12)
+    ang = np.degrees(np.arccos(np.clip(cosang, -1, 1)))
+    res: dict[str, Any] = {"vectors": int(ok.sum())}
+    for label, lo, hi in (("all", 0.0, 99.0), ("0.1-0.5 m", 0.1, 0.5), ("> 0.5 m", 0.5, 99.0), ("< 0.1 m", 0, 0.1)):
+        sel = (mag >= lo) & (mag < hi)
+        if sel.any():
+            res[label] = {"n": int(sel.sum()), "rms_3d_m": float(np.sqrt(np.mean(err[sel] ** 2))),
+                          "median_3d_m": float(np.median(err[sel])), "direction_median_deg": float(np.median(ang[sel]))}
+    return res
+
+
+def main() -> int:
+    """Run both scenarios and write the report."""
+    OUT.mkdir(parents=True, exist_ok=True)
+    results: dict[str, Any] = {}
+    st = chain("stable", 2, 3)
+    e1 = st["epochs"][1]
+    diff = read_geotiff(Path(e1["folder"]) / "difference.tif").array
+    mask = read_geotiff(Path(e1["folder"]) / "change_mask.tif").array > 0.5
+    ok = np.isfinite(diff)
+    rep = e1["report"]
+    results["stable"] = {
+        "difference_rms_m": float(np.sqrt(np.mean(diff[ok] ** 2))), "difference_mean_m": float(np.mean(diff[ok])),
+        "difference_nmad_m": float(1.4826 * np.median(np.abs(diff[ok] - np.median(diff[ok])))),
+        "false_change_fraction": float(mask[ok].mean()), "stable_before": rep["stable_before"],
+        "stable_after": rep["stable_after"], "coregistration_shift_m": rep["coregistration"]["shift_m"],
+        "icp_after": rep["icp_after_coregistration"], "times_s": {"render": st["render_s"], "surface": st["surface_s"],
+                                                                 "change": e1["change_s"]}}
+    sx = chain("saxe", 3, 3)
+    results["saxe"] = {}
+    for k, e in sx["epochs"].items():
+        results["saxe"][str(k)] = {"stable_after": e["report"]["stable_after"],
+                                   "change_mask": e["report"]["change_mask"],
+                                   "matchers": {n: vector_truth(Path(e["folder"]), Path(e["truth"]), n)
+                                                for n in ("relaxation", "area")}, "change_s": e["change_s"]}
+    report = {"bench": "change_twin_stereo", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+              "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count()},
+              "scale": SCALE, "results": results}
+    REPORTS.mkdir(parents=True, exist_ok=True)
+    (REPORTS / "change_twin_stereo.json").write_text(json.dumps(report, indent=2))
+    (REPORTS / "change_twin_stereo.md").write_text(markdown(report))
+    print(markdown(report))
+    return 0
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    """Human summary."""
+    r = rep["results"]
+    s = r["stable"]
+    lines = ["# Whole chain on rendered twin pictures: render -> surface -> change", "",
+             f"{rep['date_utc']}, {rep['machine']['platform']}, image scale {rep['scale']}; one run.", "",
+             "## Repeatability, `stable` scenario (epoch 1 vs 0; box rotation noise, new image noise)", "",
+             f"Normal difference over the whole grid after co-registration: RMS {s['difference_rms_m'] * 100:.1f} cm, "
+             f"NMAD {s['difference_nmad_m'] * 100:.1f} cm, mean {s['difference_mean_m'] * 1000:.1f} mm; on stable "
+             f"ground before co-registration mean {s['stable_before']['mean'] * 1000:.1f} mm, RMS "
+             f"{s['stable_before']['rms'] * 100:.1f} cm. Shift found (m): {s['coregistration_shift_m']}. "
+             f"False change area: {s['false_change_fraction'] * 100:.2f} %. Timings (s): {s['times_s']}.", "",
+             "## Vectors, `saxe` scenario, against the twin truth", "",
+             "| epoch | matcher | bin | n | RMS 3D | median 3D | direction median |", "|---|---|---|---|---|---|---|"]
+    for k, e in r["saxe"].items():
+        for name, m in e["matchers"].items():
+            for b in ("all", "< 0.1 m", "0.1-0.5 m", "> 0.5 m"):
+                if b in m:
+                    x = m[b]
+                    lines.append(f"| {k} | {name} | {b} | {x['n']} | {x['rms_3d_m'] * 100:.1f} cm | "
+                                 f"{x['median_3d_m'] * 100:.1f} cm | {x['direction_median_deg']:.1f} deg |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
