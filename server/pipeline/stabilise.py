@@ -79,6 +79,8 @@ class Stabilisation:
     coverage: float
     detect_scale: float
     frame: Literal["distorted_px", "undistorted_px"]
+    contrast_ratio: float = float("nan")
+    brightness_ratio: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (the `stabilise --json` output and what the server stores)."""
@@ -263,9 +265,44 @@ def _lk_through_warp(ref: NDArray[np.uint8], img: NDArray[np.uint8], uv_ref: Arr
     return back, ok & inside
 
 
-def _reject_reason(p: StabiliseParams, inliers: int, coverage: float, residual: float) -> str:
+def scene_condition(reference: NDArray[np.uint8], image: NDArray[np.uint8], mask: NDArray[np.uint8] | None,
+                    max_px: int = 700) -> tuple[float, float]:
+    """(contrast, brightness) of the image relative to the reference, over the stable area.
+
+    Contrast is the RMS of the high-pass image (minus a 3 px Gaussian at a ~700 px level): fog and snow
+    flatten it; brightness is the mean grey level: night darkens it. Used to explain rejections.
+    """
+    scale = min(1.0, max_px / max(reference.shape[:2]))
+    size = (max(1, round(reference.shape[1] * scale)), max(1, round(reference.shape[0] * scale)))
+    sel = None
+    if mask is not None:
+        sel = cv2.resize((mask > 0).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+
+    def stats(img: NDArray[np.uint8]) -> tuple[float, float]:
+        f = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        hp = f - cv2.GaussianBlur(f, (0, 0), 3.0)
+        if sel is not None and sel.any():
+            return float(np.sqrt(np.mean(hp[sel] ** 2))), float(f[sel].mean())
+        return float(np.sqrt(np.mean(hp**2))), float(f.mean())
+
+    c_ref, b_ref = stats(reference)
+    c_img, b_img = stats(image)
+    return c_img / max(c_ref, 1e-6), b_img / max(b_ref, 1e-6)
+
+
+def _reject_reason(p: StabiliseParams, inliers: int, coverage: float, residual: float,
+                   condition: tuple[float, float] = (1.0, 1.0)) -> str:
     if inliers < p.min_inliers:
-        return f"too few inliers: {inliers} < {p.min_inliers} (fog, snow, night or a different scene?)"
+        contrast, brightness = condition
+        if brightness < 0.35:
+            why = f"image dark: mean brightness {brightness:.0%} of the reference (night?)"
+        elif contrast < 0.5:
+            why = f"low contrast: texture {contrast:.0%} of the reference's (fog, haze or snow?)"
+        elif brightness > 1.3:
+            why = f"image bright: mean brightness {brightness:.0%} of the reference (snow cover, overexposure?)"
+        else:
+            why = "the scene changed or this is another view"
+        return f"too few inliers: {inliers} < {p.min_inliers}; {why}"
     if coverage < p.min_coverage:
         return f"poor coverage: inliers cover {coverage:.0%} of the stable area < {p.min_coverage:.0%}"
     if residual > p.max_residual_px:
@@ -274,10 +311,10 @@ def _reject_reason(p: StabiliseParams, inliers: int, coverage: float, residual: 
 
 
 def _rejected(model: ModelName, reason: str, matches: int, scale: float, frame: Any,
-              inliers: int = 0, coverage: float = 0.0, residual: float = float("nan")) -> Stabilisation:
+              condition: tuple[float, float], inliers: int = 0) -> Stabilisation:
     nan3 = (float("nan"),) * 3
     return Stabilisation("rejected", reason, model, np.eye(3), np.eye(3), nan3, nan3, 0.0, inliers, matches,
-                         residual, coverage, scale, frame)
+                         float("nan"), 0.0, scale, frame, condition[0], condition[1])
 
 
 def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_model: CameraModel,
@@ -290,13 +327,15 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
     distorted = any(v != 0.0 for v in camera_model.dist_coeffs)
     frame: Literal["distorted_px", "undistorted_px"] = "undistorted_px" if distorted else "distorted_px"
     ref_g, img_g = to_gray(reference), to_gray(image)
+    condition = scene_condition(ref_g, img_g, mask)
     m: Matches = sift_matches(ref_g, img_g, mask, p.max_detect_px, p.max_features, p.ratio)
     n_matches = len(m.uv_ref)
     coarse_thr = p.coarse_threshold_px / m.detect_scale
     coarse = _fit(camera_model, m.uv_ref, m.uv_img, model, coarse_thr, gen)
     if coarse is None or int(coarse.inliers.sum()) < p.min_inliers:
         got = 0 if coarse is None else int(coarse.inliers.sum())
-        return _rejected(model, _reject_reason(p, got, 0.0, 0.0), n_matches, m.detect_scale, frame, got)
+        return _rejected(model, _reject_reason(p, got, 0.0, 0.0, condition), n_matches, m.detect_scale, frame,
+                         condition, got)
     uv_ref, uv_img = m.uv_ref[coarse.inliers], m.uv_img[coarse.inliers]
     thr = coarse_thr
     if p.refine_full_resolution:
@@ -314,18 +353,19 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
             thr = p.fine_threshold_px
     fine = _fit(camera_model, uv_ref, uv_img, model, thr, gen)
     if fine is None:
-        return _rejected(model, _reject_reason(p, 0, 0.0, 0.0), n_matches, m.detect_scale, frame)
+        return _rejected(model, _reject_reason(p, 0, 0.0, 0.0, condition), n_matches, m.detect_scale, frame,
+                         condition)
     n_in = int(fine.inliers.sum())
     rms = float(np.sqrt(np.mean(fine.residuals_px**2))) if n_in else float("nan")
     cov = coverage_fraction(uv_ref[fine.inliers], reference.shape[:2], mask, p.coverage_grid)
-    reason = _reject_reason(p, n_in, cov, rms)
+    reason = _reject_reason(p, n_in, cov, rms, condition)
     sig = np.sqrt(np.clip(np.diag(fine.covariance)[:3], 0.0, None))
     sigma_deg = (float(np.degrees(sig[0])), float(np.degrees(sig[1])), float(np.degrees(sig[2])))
     return Stabilisation(
         verdict="rejected" if reason else "ok", reason=reason, model=model, homography=fine.homography,
         rotation=fine.rotation, rotation_deg=rotation_to_opk_deg(fine.rotation), rotation_sigma_deg=sigma_deg,
         focal_scale=fine.focal_scale, inliers=n_in, matches=n_matches, residual_px=rms, coverage=cov,
-        detect_scale=m.detect_scale, frame=frame,
+        detect_scale=m.detect_scale, frame=frame, contrast_ratio=condition[0], brightness_ratio=condition[1],
     )
 
 

@@ -125,7 +125,8 @@ def test_fog_is_rejected_for_too_few_inliers() -> None:
     fog = 0.04 * img + 0.96 * 215.0 + rng.normal(0.0, 2.0, img.shape)
     res = stabilise(REF, np.clip(fog, 0, 255).astype(np.uint8), CAM, None, "rotation", rng=5)
     assert res.verdict == "rejected"
-    assert res.reason.startswith("too few inliers")
+    assert res.reason.startswith("too few inliers") and "low contrast" in res.reason
+    assert res.contrast_ratio < 0.5
 
 
 def test_mask_limits_features_and_coverage_counts_only_stable_cells() -> None:
@@ -232,3 +233,14 @@ def test_patch_atlas_lk_agrees_with_full_image_lk() -> None:
     diff = np.linalg.norm(fast[both] - slow[both], axis=1)
     assert np.median(diff) < 0.003 and np.percentile(diff, 99) < 0.02  # edges: clamped patches differ
     assert np.sqrt(np.mean(np.sum((fast[both] - truth[both]) ** 2, axis=1))) < 0.03
+
+
+def test_night_and_snow_rejections_name_the_condition() -> None:
+    rng = np.random.default_rng(13)
+    night = np.clip(0.05 * REF.astype(float) + rng.normal(0.0, 1.5, REF.shape), 0, 255).astype(np.uint8)
+    res = stabilise(REF, night, CAM, None, "rotation", rng=13)
+    assert res.verdict == "rejected" and "dark" in res.reason
+    # snow: bright, with new small-scale texture that hides the rock (like fresh snow on scree)
+    snow = np.clip(235.0 + 0.15 * (REF.astype(float) - 128) + texture(H, W, 99) * 0.1, 0, 255).astype(np.uint8)
+    res = stabilise(REF, snow, CAM, None, "rotation", rng=13)
+    assert res.verdict == "rejected" and res.brightness_ratio > 1.3
