@@ -115,7 +115,8 @@ def main() -> int:
     if clean.exists():
         shutil.rmtree(clean)
     make_twin_surfaces(clean, scenario="saxe", seed=5, epochs=4, window=WINDOW, height_noise_m=0.0, image_noise=0.0)
-    frame = SlopeFrame(np.array(info["frame"]["origin_m"]), np.array(info["frame"]["axes"]))
+    fr: Any = info["frame"]
+    frame = SlopeFrame(np.array(fr["origin_m"]), np.array(fr["axes"]))
     from server.pipeline.dem_difference import normal_difference
     h0 = read_geotiff(clean / "epochs" / "000" / "surface_slope.tif").array
     vecs: dict[str, Any] = {}
@@ -137,7 +138,7 @@ def main() -> int:
             "mask_threshold_m": rep["change_mask"]["threshold_m"], "sigma_m": rep["change_mask"]["sigma_m"],
             "stable_after": rep["stable_after"], "seconds": secs}
         vecs[f"epoch_{ep}"] = {name: vector_errors(OUT / f"saxe_change_{ep}", sx / "truth" / f"{ep:03d}.npz",
-                                                    frame, name) for name in ("relaxation", "area")}
+                                                    frame, name) for name in ("relaxation", "area", "icp_voxels")}
         vecs[f"epoch_{ep}"]["matcher_stats"] = rep["matchers"]
     results["vectors"] = vecs
     report = {"bench": "change_twin", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -180,7 +181,7 @@ def markdown(rep: dict[str, Any]) -> str:
               "| epoch | matcher | bin | n | RMS 3D | median 3D | > 5 cm | direction RMS |",
               "|---|---|---|---|---|---|---|---|"]
     for ep in (1, 2):
-        for name in ("relaxation", "area"):
+        for name in ("relaxation", "area", "icp_voxels"):
             v = r["vectors"][f"epoch_{ep}"][name]
             for b in ("all", "< 0.1 m", "0.1-0.5 m", "> 0.5 m"):
                 if b in v:

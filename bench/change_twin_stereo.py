@@ -35,7 +35,8 @@ SCALE = 0.25
 def sw(*args: str) -> tuple[dict[str, Any], float]:
     """Run a slopewatch command with --json; its report and wall time."""
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "shared.cli", *args, "--json"], capture_output=True, text=True,
+    extra = [] if args[0] == "twin" else ["--json"]  # twin render always prints JSON
+    proc = subprocess.run([sys.executable, "-m", "shared.cli", *args, *extra], capture_output=True, text=True,
                           timeout=3600, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(args)}: {proc.stderr.strip()[-2000:]}")
@@ -53,8 +54,8 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
     _, t_render = sw("twin", "render", "--out", str(twin), "--epochs", str(epochs), "--seed", str(seed),
                      "--scenario", scenario, "--scale", str(SCALE))
     site = str(twin / "site.toml")
-    surf = []
-    t_surf = []
+    surf: list[Path] = []
+    t_surf: list[float] = []
     for k in range(epochs):
         e = twin / "epochs" / f"{k:03d}"
         args = ["pipeline", "surface", "--site", site, "--left", str(e / "left.jpg"), "--right", str(e / "right.jpg"),
@@ -126,7 +127,8 @@ def main() -> int:
         results["saxe"][str(k)] = {"stable_after": e["report"]["stable_after"],
                                    "change_mask": e["report"]["change_mask"],
                                    "matchers": {n: vector_truth(Path(e["folder"]), Path(e["truth"]), n)
-                                                for n in ("relaxation", "area")}, "change_s": e["change_s"]}
+                                                for n in ("relaxation", "area", "icp_voxels")},
+                                   "change_s": e["change_s"]}
     report = {"bench": "change_twin_stereo", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count()},
               "scale": SCALE, "results": results}

@@ -19,7 +19,16 @@ from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
 from server.pipeline.dem_difference import DiffStats, diff_stats, normal_difference
 from server.pipeline.grid import BoolArray, FloatArray, shift_bilinear
-from server.pipeline.icp import IcpError, IcpFit, IcpParams, grid_to_points, icp_point_to_plane
+from server.pipeline.icp import (
+    IcpError,
+    IcpFit,
+    IcpParams,
+    VoxelIcpParams,
+    grid_points_indexed,
+    grid_to_points,
+    icp_point_to_plane,
+    voxel_icp_vectors,
+)
 from server.pipeline.nuth_kaab import NuthKaabParams
 
 
@@ -36,6 +45,7 @@ class ChangeParams:
     area: AreaCorrelationParams | None = field(default_factory=AreaCorrelationParams)
     aggregate_cell_m: float = 2.0  # seed 001 sect. 4.2: medians in 2 x 2 m cells
     match_dilation_m: float = 1.0  # features are searched up to 1 m around changed cells
+    voxel_icp: VoxelIcpParams | None = field(default_factory=VoxelIcpParams)
     seed: int = 0
 
 
@@ -69,6 +79,15 @@ def _icp_qc(reference: EpochGrid, aligned: EpochGrid, stable: BoolArray, p: Chan
         src = src[pick]
     cell = min(reference.geometry.pixel_size_m())
     return icp_point_to_plane(src, tgt, normals, IcpParams(max_distance_m=max(3 * cell, 0.5)))
+
+
+def _voxel_vectors(reference: EpochGrid, aligned: EpochGrid, changed: BoolArray, p: VoxelIcpParams) -> Vectors:
+    """Seed 001's ICP-Matching in voxels on the two surfaces' cell points."""
+    ref_pts, ref_n, rows, cols = grid_points_indexed(reference.height, reference.geometry)
+    ep_pts, _ = grid_to_points(aligned.height, aligned.geometry)
+    start, end, rms = voxel_icp_vectors(ref_pts, ref_n, changed[rows, cols], ep_pts, p)
+    return Vectors(start_m=start, end_m=end, quality=rms, probability=np.ones(len(rms)),
+                   residual_m=rms, method="voxel_icp_seed001", stats={"voxels": float(len(rms))})
 
 
 def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, area: BoolArray | None = None,
@@ -107,6 +126,8 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     vectors: dict[str, Vectors] = {"relaxation": match_correspondences(reference, aligned, changed, p.match)}
     if p.area is not None:
         vectors["area"] = area_correlation(reference, aligned, changed, p.area)
+    if p.voxel_icp is not None:
+        vectors["icp_voxels"] = _voxel_vectors(reference, aligned, changed, p.voxel_icp)
     main = vectors["relaxation"]
     a, _b, c, _d, e, f = reference.geometry.transform
     rows, cols = reference.height.shape

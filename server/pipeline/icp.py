@@ -164,6 +164,13 @@ def icp_point_to_plane(source: FloatArray, target: FloatArray, target_normals: F
 def grid_to_points(height: FloatArray, geometry: GridGeometry, region: NDArray[np.bool_] | None = None,
                    ) -> tuple[FloatArray, FloatArray]:
     """Cell centres (x, y, h) in metres of a projected grid's finite cells, with unit surface normals."""
+    pts, normals, _, _ = grid_points_indexed(height, geometry, region)
+    return pts, normals
+
+
+def grid_points_indexed(height: FloatArray, geometry: GridGeometry, region: NDArray[np.bool_] | None = None,
+                        ) -> tuple[FloatArray, FloatArray, NDArray[np.int64], NDArray[np.int64]]:
+    """Like grid_to_points, plus the (row, col) of every point."""
     a, b, c, d, e, f = geometry.transform
     mx, my = geometry.metres_per_unit()
     rows, cols = np.nonzero(np.isfinite(height) & (region if region is not None else True))
@@ -181,4 +188,46 @@ def grid_to_points(height: FloatArray, geometry: GridGeometry, region: NDArray[n
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     pts = np.column_stack([x, y, height[rows, cols]])
     good = np.all(np.isfinite(normals), axis=1)
-    return np.asarray(pts[good], dtype=np.float64), np.asarray(normals[good], dtype=np.float64)
+    return (np.asarray(pts[good], dtype=np.float64), np.asarray(normals[good], dtype=np.float64),
+            rows[good].astype(np.int64), cols[good].astype(np.int64))
+
+
+@dataclass(frozen=True)
+class VoxelIcpParams:
+    """Seed 001 sect. 3.6 ICP-Matching: one vector per voxel of changed ground."""
+
+    voxel_m: float = 10.0  # the seed's 10 x 10 x 10 m voxels
+    min_changed_fraction: float = 0.2  # voxels mostly stable give a null vector, not information
+    min_points: int = 200  # a plane-fit needs far fewer, but a rough-surface lock needs texture in 3D
+    max_distance_m: float = 1.0  # above the largest move between epochs (pairs beyond are not the same ground)
+
+
+def voxel_icp_vectors(ref_points: FloatArray, ref_normals: FloatArray, ref_changed: NDArray[np.bool_],
+                      epoch_points: FloatArray, params: VoxelIcpParams | None = None,
+                      ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(start (N, 3), end (N, 3), rms (N,)) of per-voxel point-to-plane ICP translations, later -> earlier."""
+    p = params or VoxelIcpParams()
+    if len(ref_points) == 0 or len(epoch_points) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+    key_r = np.floor(ref_points[:, :2] / p.voxel_m).astype(np.int64)
+    key_e = np.floor(epoch_points[:, :2] / p.voxel_m).astype(np.int64)
+    starts, ends, rms = [], [], []
+    for kx, ky in {(int(a), int(b)) for a, b in key_r[ref_changed]}:
+        in_r = (key_r[:, 0] == kx) & (key_r[:, 1] == ky)
+        if np.count_nonzero(in_r) < p.min_points or ref_changed[in_r].mean() < p.min_changed_fraction:
+            continue
+        in_e = (key_e[:, 0] == kx) & (key_e[:, 1] == ky)
+        if np.count_nonzero(in_e) < p.min_points:
+            continue
+        try:
+            fit = icp_point_to_plane(epoch_points[in_e], ref_points, ref_normals,
+                                     IcpParams(max_distance_m=p.max_distance_m, estimate_rotation=False,
+                                               min_pairs=p.min_points // 2))
+        except IcpError:
+            continue
+        centre = ref_points[in_r].mean(axis=0)
+        starts.append(centre)
+        ends.append(centre - np.asarray(fit.translation_m))
+        rms.append(fit.rms_after_m)
+    return (np.asarray(starts, dtype=np.float64).reshape(-1, 3), np.asarray(ends, dtype=np.float64).reshape(-1, 3),
+            np.asarray(rms, dtype=np.float64))

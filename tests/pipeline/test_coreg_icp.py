@@ -64,3 +64,27 @@ def test_no_overlap_refused() -> None:
     target, normals = grid_to_points(h, geo)
     with pytest.raises(IcpError, match="pairs"):
         icp_point_to_plane(target + 100.0, target, normals)
+
+
+def test_voxel_icp_vectors_recover_a_moved_block() -> None:
+    from server.pipeline.icp import VoxelIcpParams, grid_points_indexed, voxel_icp_vectors
+
+    n, cell = 160, 0.25
+    rows, cols = np.mgrid[0:n, 0:n].astype(float)
+
+    def rough(e: np.ndarray, nn: np.ndarray) -> np.ndarray:
+        return np.asarray(0.4 * np.sin(e / 1.3) * np.cos(nn / 1.7) + 0.3 * np.sin((e + nn) / 0.9))
+
+    e, nn = cols * cell, -rows * cell
+    ref = rough(e, nn)
+    move = np.array([0.2, -0.1, 0.05])
+    later = rough(e - move[0], nn - move[1]) + move[2]  # the whole 40 x 40 m surface moved
+    geo = GridGeometry(transform=(cell, 0.0, 0.0, 0.0, -cell, 0.0), shape=(n, n))
+    pts, nrm, r_idx, _ = grid_points_indexed(ref, geo)
+    assert len(r_idx) == len(pts)
+    ep, _ = grid_points_indexed(later, geo)[:2]
+    start, end, rms = voxel_icp_vectors(pts, nrm, np.ones(len(pts), dtype=bool), ep, VoxelIcpParams())
+    assert len(start) >= 9
+    inner = (start[:, 0] > 5) & (start[:, 0] < 35) & (start[:, 1] < -5) & (start[:, 1] > -35)
+    np.testing.assert_allclose(np.median(end[inner] - start[inner], axis=0), move, atol=0.01)
+    assert np.all(rms[inner] < 0.01)

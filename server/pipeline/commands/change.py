@@ -8,6 +8,7 @@ into --out (staged beside it, renamed when complete):
   displacement.tif / displacement.png    2 x 2 m grid medians: bands dx, dy, dz, magnitude (grid frame)
   vectors_relaxation.{geojson,csv}       seed 000 matcher, world coordinates (site CRS)
   vectors_area.{geojson,csv}             seed 001 area-correlation matcher (comparison)
+  vectors_icp_voxels.{geojson,csv}       seed 001 ICP-Matching in 10 m voxels (comparison)
   virtual_points.{csv,json}              displacement at the site's virtual points (series rows)
   report.json                            format version, co-registration, statistics, matcher comparison
 """
