@@ -42,7 +42,8 @@ class SurfaceParams:
     match: MatchParams = field(default_factory=MatchParams)
     strip_rows: int = 1024
     strip_overlap_rows: int = 32
-    coarse_max_range_px: float = 96.0
+    coarse_max_range_px: float = 160.0
+    level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
     margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
     cell_m: float | None = None  # None: twice the median ground pixel
@@ -81,20 +82,36 @@ def _texture(img: U8) -> float:
 
 
 def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams) -> tuple[F32, float]:
-    """Predicted full-resolution disparity from a matching pass at reduced scale, and the margin to use."""
-    span = d_hi - d_lo
-    scale = min(1.0, p.coarse_max_range_px / max(span, 1.0))
-    scale = max(scale, 1.0 / 32.0)
+    """Predicted full-resolution disparity from a pyramid (factor 4 per level) and the margin to use.
+
+    The coarsest level, chosen so that the whole range spans at most coarse_max_range_px, searches it all;
+    every finer level searches +- level_margin_px around the level above (16 SGBM disparities).
+    """
+    span = max(d_hi - d_lo, 1.0)
+    levels = 1
+    while span / 4.0 ** levels > p.coarse_max_range_px and levels < 6:
+        levels += 1
     h, w = left.shape[:2]
-    size = (max(16, round(w * scale)), max(16, round(h * scale)))
-    ls = np.asarray(cv2.resize(left, size, interpolation=cv2.INTER_AREA), np.uint8)
-    rs = np.asarray(cv2.resize(right, size, interpolation=cv2.INTER_AREA), np.uint8)
-    sx = size[0] / w
-    coarse_params = replace(p.match, refine=False, fill_holes=True, tile_px=max(p.match.tile_px, 1024))
-    coarse = match_pair(ls, rs, math.floor(d_lo * sx), math.ceil(d_hi * sx), coarse_params)
-    pred = np.asarray(cv2.resize(coarse.disparity_px, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / sx
-    margin = p.margin_px if p.margin_px is not None else max(6.0, 3.0 / sx)
-    return pred, margin
+    pred: F32 | None = None
+    prev_sx = 1.0
+    for k in range(levels, 0, -1):
+        size = (max(16, round(w / 4.0 ** k)), max(16, round(h / 4.0 ** k)))
+        sx = size[0] / w
+        ls = np.asarray(cv2.resize(left, size, interpolation=cv2.INTER_AREA), np.uint8)
+        rs = np.asarray(cv2.resize(right, size, interpolation=cv2.INTER_AREA), np.uint8)
+        level_params = replace(p.match, refine=False, fill_holes=True)
+        lo, hi = math.floor(d_lo * sx) - 1, math.ceil(d_hi * sx) + 1
+        if pred is None:
+            res = match_pair(ls, rs, lo, hi, level_params)
+        else:
+            guess = np.asarray(cv2.resize(pred, size, interpolation=cv2.INTER_LINEAR), np.float32) * (sx / prev_sx)
+            res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px)
+        pred = res.disparity_px
+        prev_sx = sx
+    assert pred is not None
+    full = np.asarray(cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / prev_sx
+    margin = p.margin_px if p.margin_px is not None else p.level_margin_px
+    return full, margin
 
 
 def _band_from_reference(rect: Rectification, ref: ReferenceSurface, p: SurfaceParams) -> tuple[F32, float]:

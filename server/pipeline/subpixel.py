@@ -15,8 +15,8 @@ a closed form per pixel made of weighted window means (box filters), so one pass
 iteration. Weights w_q are 0 on pixels without a disparity. The a-posteriori precision is
 sigma_d^2 = s0^2 / sum_q w_q (g_q - mean g)^2, s0^2 the residual variance with n - 2 degrees of freedom
 (standard least-squares error propagation); it is the matching precision that triangulation propagates.
-Sums are in float64 (disparities of thousands of pixels times squared gradients) and the image is
-processed in row chunks so that memory stays bounded.
+The image is processed in chunks with chunk-local coordinates and disparities relative to the chunk's
+median, so that float32 window sums stay precise and memory stays bounded.
 """
 
 from __future__ import annotations
@@ -35,19 +35,20 @@ F64 = NDArray[np.float64]
 class SubpixelParams:
     """Window and iteration settings of the least-squares refinement."""
 
-    window_px: int = 9
+    window_px: int = 7
     iterations: int = 3
     max_step_px: float = 1.0
     chunk_rows: int = 256
+    chunk_cols: int = 512
     affine: bool = True  # also estimate the disparity's slopes along x and y in the window
 
 
-def _box(img: F64, size: int) -> F64:
-    return np.asarray(cv2.boxFilter(img, cv2.CV_64F, (size, size), normalize=True,
-                                    borderType=cv2.BORDER_REFLECT), np.float64)
+def _box(img: F32, size: int) -> F32:
+    return np.asarray(cv2.boxFilter(img, cv2.CV_32F, (size, size), normalize=True,
+                                    borderType=cv2.BORDER_REFLECT), np.float32)
 
 
-def _solve3(s: list[list[F64]], b: list[F64]) -> tuple[F64, F64, F64, F64]:
+def _solve3(s: list[list[F32]], b: list[F32]) -> tuple[F32, F32, F32, F32]:
     """Per-pixel 3x3 symmetric solve by Cramer's rule: (theta_0, theta_1, theta_2, (S^-1)_00)."""
     a00, a01, a02 = s[0]
     a11, a12, a22 = s[1][1], s[1][2], s[2][2]
@@ -55,41 +56,50 @@ def _solve3(s: list[list[F64]], b: list[F64]) -> tuple[F64, F64, F64, F64]:
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     det = a00 * c00 + a01 * c01 + a02 * c02
-    good = np.abs(det) > 1e-12 * np.maximum(np.abs(a00 * a11 * a22), 1e-30)
-    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan)
+    good = np.abs(det) > 1e-6 * np.maximum(np.abs(a00 * a11 * a22), 1e-30)
+    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan).astype(np.float32)
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
     t0 = (c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv_det
     t1 = (c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv_det
     t2 = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det
-    return t0, t1, t2, c00 * inv_det
+    f32 = np.float32
+    return (np.asarray(t0, f32), np.asarray(t1, f32), np.asarray(t2, f32), np.asarray(c00 * inv_det, f32))
 
 
-def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, ys: F32, p: SubpixelParams) -> tuple[F32, F32]:
+def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams) -> tuple[F32, F32]:
+    """Refine one chunk: left/d_in are the chunk, right/grad the same rows at full width, x0 its first column.
+
+    Coordinates inside the window sums are chunk-local and disparities are taken relative to the chunk's
+    median, so that float32 sums keep their precision.
+    """
     h, w = left.shape
     valid = np.isfinite(d_in)
-    wgt = valid.astype(np.float64)
-    d0 = np.where(valid, d_in, 0.0).astype(np.float64)
+    if not valid.any():
+        return d_in.copy(), np.full((h, w), np.nan, np.float32)
+    wgt = valid.astype(np.float32)
+    d_ref = float(np.round(np.median(d_in[valid])))
+    d0 = np.where(valid, d_in - d_ref, 0.0).astype(np.float32)
     d = d0.copy()
-    xs = np.broadcast_to(np.arange(w, dtype=np.float64)[None, :], (h, w))
-    yv = ys.astype(np.float64)
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w)))
+    yv = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
+    x_abs = xs + np.float32(x0 - d_ref)
     n = p.window_px
-    lf = left.astype(np.float64)
     ok = valid.copy()
-    sigma = np.full((h, w), np.nan)
+    sigma = np.full((h, w), np.nan, np.float32)
     n_par = 4.0 if p.affine else 2.0
     for _ in range(p.iterations):
-        mapx = np.ascontiguousarray(xs - d, dtype=np.float32)
-        warped = np.asarray(cv2.remap(right, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
-                            np.float64)
-        g = np.asarray(cv2.remap(grad, mapx, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float64)
-        rho = (lf - warped) - g * d
+        mapx = x_abs - d
+        warped = np.asarray(cv2.remap(right, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
+                            np.float32)
+        g = np.asarray(cv2.remap(grad, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
+        rho = (left - warped) - g * d
         wsum = _box(wgt, n)
         with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.where(wsum > 0, 1.0 / wsum, 0.0)
+            inv = np.where(wsum > 0, 1.0 / wsum, 0.0).astype(np.float32)
 
-            def mean(f: F64) -> F64:
+            def mean(f: F32) -> F32:
                 return _box(wgt * f, n) * inv  # noqa: B023 - used within this iteration only
 
             mu, mr = mean(g), mean(rho)
@@ -98,8 +108,8 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, ys: F32, p: Subpi
             suu = m1 - mu * mu
             sur = r1 - mu * mr
             srr = mean(rho * rho) - mr * mr
-            count = wsum * n * n
-            dof = np.maximum(count - n_par, 1.0)
+            count = wsum * np.float32(n * n)
+            dof = np.maximum(count - np.float32(n_par), 1.0)
             if p.affine:
                 # the disparity may vary linearly inside the window (slanted surfaces):
                 # d + a (x_q - x_p) + b (y_q - y_p); features g, g dx, g dy, centred in the window
@@ -124,11 +134,11 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, ys: F32, p: Subpi
                 resid = srr - sur * sur / np.where(good, suu, np.inf)
                 var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
             s0 = np.maximum(resid, 0.0) * count / dof
-            sigma = np.sqrt(s0 * var_dd / count)
+            sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
-        d = np.where(ok, d_new, d0)
-    out = np.where(valid, np.where(ok, d, d0), np.nan).astype(np.float32)
+        d = np.where(ok, d_new, d0).astype(np.float32)
+    out = np.where(valid, np.where(ok, d, d0) + np.float32(d_ref), np.nan).astype(np.float32)
     sig = np.where(valid & ok, sigma, np.nan).astype(np.float32)
     return out, sig
 
@@ -138,7 +148,7 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
     """Refine a left-image disparity (NaN = invalid) on grayscale float images; returns (disparity, sigma_px).
 
     Pixels whose refinement diverges (total change > max_step_px or flat texture) keep their input value and
-    get sigma = NaN.
+    get sigma = NaN. Works in chunks (with a halo covering the iterations' reach) to bound memory.
     """
     left = np.asarray(left, np.float32)
     right = np.asarray(right, np.float32)
@@ -146,15 +156,17 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
     grad = np.asarray(cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
-    halo = params.window_px * (params.iterations + 1)
+    halo = (params.window_px // 2 + 1) * params.iterations
     for r0 in range(0, h, params.chunk_rows):
         r1 = min(h, r0 + params.chunk_rows)
         a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
-        # remap reads rows of the right image at the same y: give it the chunk with its own row coordinates
-        ys = np.ascontiguousarray(np.broadcast_to(np.arange(a1 - a0, dtype=np.float32)[:, None], (a1 - a0, w)))
-        d, s = _refine_chunk(left[a0:a1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1], ys, params)
-        out[r0:r1] = d[r0 - a0:r1 - a0]
-        sigma[r0:r1] = s[r0 - a0:r1 - a0]
+        for c0 in range(0, w, params.chunk_cols):
+            c1 = min(w, c0 + params.chunk_cols)
+            b0, b1 = max(0, c0 - halo), min(w, c1 + halo)
+            d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
+                                 b0, params)
+            out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+            sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
     return out, sigma
 
 

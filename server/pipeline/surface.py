@@ -111,13 +111,28 @@ def grid_spec_for(u: Array, v: Array, cell_m: float, rows_down_v: bool = True,
 
 
 def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
-    """Unique keys, the median of values per key and the count per key."""
-    order = np.lexsort((values, keys))
+    """Unique keys, the median of values per key and the count per key.
+
+    One argsort of a float64 composite key * span + (value - min) orders by key, then value (much faster
+    than lexsort); span exceeds the value range, so the order is exact up to ~1e-16 relative to the key.
+    """
+    vmin = float(values.min())
+    span = float(values.max()) - vmin + 1.0
+    order = np.argsort(keys.astype(np.float64) * span + (values - vmin), kind="quicksort")
     k, vals = keys[order], values[order]
-    uniq, start, counts = np.unique(k, return_index=True, return_counts=True)
-    lo = start + (counts - 1) // 2
-    hi = start + counts // 2
+    starts = np.flatnonzero(np.concatenate(([True], k[1:] != k[:-1])))
+    counts = np.diff(np.append(starts, len(k)))
+    uniq = k[starts]
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
     return uniq, 0.5 * (vals[lo] + vals[hi]), counts
+
+
+def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
+    """World points (N, 3) to slope coordinates, column by column (faster than a (N, 3) @ (3, 3) product)."""
+    a = frame.axes
+    d = [xyz_m[:, i] - frame.origin_m[i] for i in range(3)]
+    return np.column_stack([a[r, 0] * d[0] + a[r, 1] * d[1] + a[r, 2] * d[2] for r in range(3)])
 
 
 def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSpec,
@@ -154,7 +169,7 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
 def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], frame: SlopeFrame, cell_m: float,
                   spec: GridSpec | None = None) -> SurfaceGrid:
     """Surface model in the slope frame (height along Ze); spec fixes the grid (e.g. the reference's)."""
-    uvw = frame.to_slope(xyz_m)
+    uvw = to_frame(frame, xyz_m)
     spec = spec or grid_spec_for(uvw[:, 0], uvw[:, 1], cell_m, rows_down_v=True)
     return grid_points(uvw, sigma_m, rgb, spec, frame)
 
