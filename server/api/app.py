@@ -13,6 +13,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from server.api.deps import ReadDep, SessionDep, TokenCache, require_read
+from server.api.fastpath import LatestCache, LatestFastPath
 from server.api.routes import alerts, epochs, stations
 from server.api.schemas import ErrorResponse, HealthOut
 from server.context import ServerContext, now_utc
@@ -28,14 +29,15 @@ def _error(status: int, reason: str, detail: Any = None, headers: dict[str, str]
                         headers=headers)
 
 
-def create_app(ctx: ServerContext) -> FastAPI:
-    """The API bound to a server context."""
+def create_app(ctx: ServerContext) -> LatestFastPath:
+    """The API bound to a server context (FastAPI, behind the fast path for displacement/latest)."""
     app = FastAPI(title="slopewatch", version=__version__,
                   description="Landslide monitoring by fixed-base stereo photogrammetry: displacement, epochs, "
                               "stations, series and alerts. Send `Authorization: Bearer <token>`.",
                   responses={422: {"model": ErrorResponse}, 500: {"model": ErrorResponse}})
     app.state.ctx = ctx
     app.state.tokens = TokenCache()
+    app.state.latest = LatestCache(lambda: epochs.latest_body(ctx), epochs.LATEST_TTL_S, 10 * epochs.LATEST_TTL_S)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -85,7 +87,7 @@ def create_app(ctx: ServerContext) -> FastAPI:
         """Prometheus text exposition: counts of captures, epochs, jobs, quarantined inputs, alerts, mail."""
         return PlainTextResponse(render_metrics(session), media_type="text/plain; version=0.0.4")
 
-    return app
+    return LatestFastPath(app)
 
 
 def _line(name: str, value: float, labels: dict[str, str] | None = None) -> str:

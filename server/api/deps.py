@@ -36,6 +36,13 @@ class TokenCache:
     def __init__(self) -> None:
         self._entries: dict[str, tuple[float, str | None]] = {}
 
+    def cached_role(self, key: str) -> str | None:
+        """The role of a token hash seen within the cache time, without touching the database."""
+        hit = self._entries.get(key)
+        if hit is None or time.monotonic() - hit[0] >= TOKEN_CACHE_S:
+            return None
+        return hit[1]
+
     async def role(self, ctx: ServerContext, token: str) -> str | None:
         """The token's role, from the cache or (in a worker thread) the database."""
         key = hash_token(token)

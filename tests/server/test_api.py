@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
@@ -141,3 +142,51 @@ def test_metrics_and_openapi(served: tuple[ServerContext, httpx.Client, str, str
                  "/health", "/metrics"):
         assert path in schema["paths"], path
     assert "HTTPBearer" in schema["components"]["securitySchemes"]
+
+
+def test_latest_cache_builds_once_and_revalidates_in_the_background() -> None:
+    import asyncio
+
+    from server.api.fastpath import LatestCache
+
+    builds: list[int] = []
+
+    def build() -> bytes:
+        builds.append(1)
+        time.sleep(0.05)
+        return f'{{"n": {len(builds)}}}'.encode()
+
+    async def scenario() -> None:
+        cache = LatestCache(build, ttl_s=0.2, max_stale_s=5.0)
+        assert cache.peek() is None
+        entries = await asyncio.gather(*(cache.get() for _ in range(50)))
+        assert len(builds) == 1 and {e.body for e in entries} == {b'{"n": 1}'}
+        await asyncio.sleep(0.25)
+        stale = cache.peek()
+        assert stale is not None and stale.body == b'{"n": 1}'  # served stale while rebuilding
+        for _ in range(20):
+            cache.peek()
+        await asyncio.sleep(0.2)
+        assert len(builds) == 2 and cache.entry is not None and cache.entry.body == b'{"n": 2}'
+        assert cache.entry.etag != entries[0].etag
+
+    asyncio.run(scenario())
+
+
+def test_latest_follows_new_epochs(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
+    ctx, client, read, _ = served
+    first = client.get("/api/v1/displacement/latest", headers=h(read))
+    assert first.json()["epoch_id"] == 3
+    assert client.get("/api/v1/displacement/latest",
+                      headers={**h(read), "If-None-Match": first.headers["etag"]}).status_code == 304
+    upload_pair(ctx, T0 + timedelta(hours=9), 9)
+    InboxWatcher(ctx).run_once()
+    pair_pending(ctx)
+    assert process_available(ctx) == ["done"]
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        doc = client.get("/api/v1/displacement/latest", headers=h(read)).json()
+        if doc["epoch_id"] == 4:
+            break
+        time.sleep(0.2)
+    assert doc["epoch_id"] == 4

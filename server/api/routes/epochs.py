@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
-import time
 from email.utils import format_datetime, parsedate_to_datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
 from sqlalchemy import func, select
-from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import AdminDep, CtxDep, ReadDep, SessionDep
 from server.api.schemas import (
@@ -127,7 +124,7 @@ def get_product(epoch_id: int, name: str, request: Request, session: SessionDep,
 LATEST_TTL_S = 1.0
 
 
-def _latest_body(ctx: ServerContext) -> bytes | None:
+def latest_body(ctx: ServerContext) -> bytes | None:
     """The JSON of the newest processed epoch, or None when nothing was processed yet."""
     with ctx.sessions() as session:
         e = session.scalar(select(Epoch).where(Epoch.state == "done").order_by(Epoch.t_utc.desc()).limit(1))
@@ -157,24 +154,18 @@ def _latest_body(ctx: ServerContext) -> bytes | None:
 
 @router.get("/displacement/latest", response_model=LatestDisplacement,
             responses={**NOT_FOUND, 304: {"description": "not modified"}})
-async def latest_displacement(request: Request, ctx: CtxDep, _: ReadDep) -> Response:
+async def latest_displacement(request: Request, _: ReadDep) -> Response:
     """The newest processed epoch: time, statistics, point values and links to GeoTIFF, PNG and GeoJSON.
 
-    The document is rebuilt at most once per second (hazard dashboards poll it) and carries an ETag.
+    Rebuilt at most once per second (hazard dashboards poll it); carries an ETag.
     """
-    cached: tuple[float, bytes | None, str] | None = getattr(request.app.state, "latest", None)
-    now = time.monotonic()
-    if cached is None or now - cached[0] > LATEST_TTL_S:
-        body = await run_in_threadpool(_latest_body, ctx)
-        cached = (now, body, f'"{hashlib.sha256(body).hexdigest()[:32]}"' if body else "")
-        request.app.state.latest = cached
-    body, etag = cached[1], cached[2]
-    if body is None:
+    entry = await request.app.state.latest.get()
+    if entry.body is None:
         raise HTTPException(404, "no epoch has been processed yet")
-    headers = {"ETag": etag, "Cache-Control": f"private, max-age={LATEST_TTL_S:g}"}
-    if request.headers.get("if-none-match") == etag:
+    headers = {"ETag": entry.etag, "Cache-Control": f"private, max-age={LATEST_TTL_S:g}"}
+    if request.headers.get("if-none-match") == entry.etag:
         return Response(status_code=304, headers=headers)
-    return Response(body, media_type="application/json", headers=headers)
+    return Response(entry.body, media_type="application/json", headers=headers)
 
 
 @router.post("/epochs/{epoch_id}/reference", response_model=ReferenceOut,

@@ -1,0 +1,161 @@
+"""REST API latency under load: GET /api/v1/displacement/latest at 100 concurrent clients on loopback.
+
+    /work/venv/bin/python bench/server_api.py [--duration-s 10] [--runs 3]
+
+Side by side in the same run: the cached /displacement/latest, an uncached epoch detail (database on every
+request) and /health. Load from `wrk` (apt package wrk; C, little CPU) when present, else an httpx client.
+The server is uvicorn in its own process, one worker, SQLite, as `slopewatch server serve` runs it.
+Writes bench/reports/server_api.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from server.ingest.watcher import InboxWatcher  # noqa: E402
+from server.pairing import pair_pending  # noqa: E402
+from server.processing.worker import process_available  # noqa: E402
+from server.tokens import create_token  # noqa: E402
+from tests.server.factory import T0, make_server, upload_pair  # noqa: E402
+
+SERVE = """
+import sys, uvicorn
+from server.api.app import create_app
+from server.context import ServerContext
+ctx = ServerContext.open(sys.argv[1], read_only_engine=True)
+uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning", access_log=False)
+"""
+
+
+def _port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _wrk_ms(text: str, label: str) -> float:
+    m = re.search(rf"^\s+{label}%?\s+([\d.]+)(us|ms|s)\s*$", text, re.M)
+    if not m:
+        raise RuntimeError(f"no {label} in wrk output:\n{text}")
+    value, unit = float(m.group(1)), m.group(2)
+    return value / 1000.0 if unit == "us" else value * 1000.0 if unit == "s" else value
+
+
+def run_wrk(url: str, token: str, clients: int, duration_s: float) -> dict[str, float]:
+    out = subprocess.run(["wrk", "-t2", f"-c{clients}", f"-d{duration_s:g}s", "--latency", "-H",
+                          f"Authorization: Bearer {token}", url], capture_output=True, text=True, check=True).stdout
+    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    return {"p50_ms": _wrk_ms(out, "50"), "p90_ms": _wrk_ms(out, "90"), "p99_ms": _wrk_ms(out, "99"),
+            "requests_per_s": rps, "non_2xx": float(errors.group(1)) if errors else 0.0}
+
+
+def run_httpx(url: str, token: str, clients: int, duration_s: float) -> dict[str, float]:
+    import asyncio
+
+    import httpx
+
+    async def main() -> list[float]:
+        lat: list[float] = []
+        end = time.monotonic() + duration_s
+        async with httpx.AsyncClient(headers={"Authorization": f"Bearer {token}"},
+                                     limits=httpx.Limits(max_connections=clients)) as client:
+            async def one() -> None:
+                while time.monotonic() < end:
+                    t0 = time.perf_counter()
+                    (await client.get(url)).raise_for_status()
+                    lat.append((time.perf_counter() - t0) * 1000.0)
+            await asyncio.gather(*(one() for _ in range(clients)))
+        return lat
+
+    lat = sorted(asyncio.run(main()))
+    q = statistics.quantiles(lat, n=100)
+    return {"p50_ms": q[49], "p90_ms": q[89], "p99_ms": q[98], "requests_per_s": len(lat) / duration_s,
+            "non_2xx": 0.0}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--duration-s", type=float, default=10.0)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--clients", type=int, default=100)
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="sw-bench-api-"))
+    ctx = make_server(tmp, f"sqlite:///{tmp / 'server.db'}")
+    for i in range(20):
+        upload_pair(ctx, T0 + timedelta(hours=i), i)
+    InboxWatcher(ctx).run_once()
+    pair_pending(ctx)
+    process_available(ctx)
+    token = create_token(ctx, "bench", "read")
+    ctx.close()
+    port = _port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    server = subprocess.Popen([sys.executable, "-c", SERVE, str(tmp / "server.toml"), str(port)], env=env)
+    tool = "wrk" if shutil.which("wrk") else "httpx"
+    runner = run_wrk if tool == "wrk" else run_httpx
+    base = f"http://127.0.0.1:{port}"
+    targets = {"displacement_latest": f"{base}/api/v1/displacement/latest",
+               "epoch_detail_uncached": f"{base}/api/v1/epochs/10", "health": f"{base}/health"}
+    results: dict[str, Any] = {}
+    try:
+        import httpx
+        for _ in range(100):
+            try:
+                httpx.get(f"{base}/health", timeout=1).raise_for_status()
+                break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        for name, url in targets.items():
+            runs = [runner(url, token, args.clients, args.duration_s) for _ in range(args.runs)]
+            results[name] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+            results[name]["runs"] = runs
+            print(name, {k: round(v, 2) for k, v in results[name].items() if k != "runs"}, flush=True)
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
+    report = {"benchmark": "server_api", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                                                     "python": platform.python_version()},
+              "load_tool": tool, "clients": args.clients, "duration_s": args.duration_s, "runs": args.runs,
+              "server": "uvicorn (h11), 1 process, SQLite WAL; 20 processed epochs", "results": results,
+              "target": {"displacement_latest_p99_ms": 20.0},
+              "meets_target": results["displacement_latest"]["p99_ms"] <= 20.0}
+    out = ROOT / "bench" / "reports"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "server_api.json").write_text(json.dumps(report, indent=2) + "\n")
+    lines = ["# REST API under load", "",
+             f"{args.clients} concurrent clients ({tool}), {args.duration_s:g} s per run, median of {args.runs} runs, "
+             f"loopback, {os.cpu_count()} CPUs shared with other work. Server: {report['server']}.", "",
+             "| endpoint | p50 ms | p90 ms | p99 ms | requests/s | non-2xx |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p99_ms']:.1f} | "
+                     f"{r['requests_per_s']:.0f} | {r['non_2xx']:.0f} |")
+    lines += ["", f"Target p99 <= 20 ms for displacement/latest: {'met' if report['meets_target'] else 'NOT met'}."]
+    (out / "server_api.md").write_text("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
