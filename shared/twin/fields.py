@@ -22,10 +22,10 @@ def band_noise(rng: np.random.Generator, shape: tuple[int, int], cell_m: float, 
                max_wavelength_m: float, beta: float = 1.0) -> F32:
     """Gaussian noise with power ~ f**-(2*beta) between two wavelengths, zero mean, unit std.
 
-    Periodic over the raster when min_wavelength_m < 12 cells; otherwise generated on a coarser lattice
-    (6 samples per shortest wavelength) and upsampled bicubically, which is much cheaper.
+    Periodic over the raster when min_wavelength_m < 6 cells; otherwise generated on a coarser lattice
+    (3 samples per shortest wavelength) and upsampled bicubically, which is much cheaper.
     """
-    k = max(1, int(min_wavelength_m / (6.0 * cell_m)))
+    k = max(1, int(min_wavelength_m / (3.0 * cell_m)))
     if k > 1:
         coarse_shape = (shape[0] // k + 4, shape[1] // k + 4)
         coarse = band_noise(rng, coarse_shape, cell_m * k, min_wavelength_m, max_wavelength_m, beta)

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.twin.fields import F32, GridField
-from shared.twin.raytrace import MIN_STRIDE, Hits, Surface, coarse_depth, interpolate_depth, intersect_pixels
+from shared.twin.raytrace import MIN_STRIDE, Hits, Surface, coarse_depth, intersect_pixels, nearest_depth
 from shared.twin.scene import CAMERA_KEYS, Scene, _rng
 
 BAND_PIXELS = 1 << 19
@@ -191,7 +191,7 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
     for r0 in range(0, h, band_rows):
         r = np.arange(r0, min(h, r0 + band_rows))
         vv, uu = np.meshgrid(r.astype(np.float32), np.arange(w, dtype=np.float32), indexing="ij")
-        guess = interpolate_depth(coarse, rows, cols, r, w).ravel() if stride > 1 else None
+        guess = nearest_depth(coarse, rows, cols, r, w).ravel() if stride > 1 else None
         hits = intersect_pixels(cam, axes, centre, surface, uu.ravel(), vv.ravel(), guess)
         ok_count += int(hits.converged.sum())
         mu, mv = hits.material_u, hits.material_v

@@ -12,8 +12,10 @@ occluding edge) or did not converge are marched individually.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -23,8 +25,10 @@ from shared.twin.fields import F32, GridField
 DISP_INVERSION_ITERATIONS = 6
 POLISH_ITERATIONS = 3
 MIN_STRIDE = 4
-MARCH_STEP_M = 0.6
-NEWTON_TOL_M = 1e-4
+MARCH_STEP_M = 0.4
+MAX_MARCH_STEPS = 80
+SAFE_CLOSE_M = 0.25
+NEWTON_TOL_M = 5e-4
 
 
 def undistorted_normalised(model: CameraModel, u: F32, v: F32, iterations: int = 6) -> tuple[F32, F32]:
@@ -45,6 +49,48 @@ def undistorted_normalised(model: CameraModel, u: F32, v: F32, iterations: int =
     return x.astype(np.float32), y.astype(np.float32)
 
 
+def _max_slope(values: F32, cell_m: float) -> float:
+    """An upper bound of the gradient norm of the bilinear interpolant of a grid."""
+    gu = float(np.abs(np.diff(values, axis=1)).max()) / cell_m if values.shape[1] > 1 else 0.0
+    gv = float(np.abs(np.diff(values, axis=0)).max()) / cell_m if values.shape[0] > 1 else 0.0
+    return float(np.hypot(gu, gv))
+
+
+LIP_BLOCK_CELLS = 16
+
+
+def _block_slopes(values: F32, cell_m: float, block: int, dilate: int) -> F32:
+    """Per block of block x block cells: a bound of the gradient norm anywhere within `dilate` blocks."""
+    gu = np.abs(np.diff(values, axis=1)) / cell_m
+    gv = np.abs(np.diff(values, axis=0)) / cell_m
+    ny, nx = values.shape
+    by, bx = -(-ny // block), -(-nx // block)
+    pad_u = np.zeros((by * block, bx * block), np.float32)
+    pad_v = np.zeros((by * block, bx * block), np.float32)
+    pad_u[: ny, : nx - 1] = gu
+    pad_u[: ny, 1: nx] = np.maximum(pad_u[: ny, 1: nx], gu)
+    pad_v[: ny - 1, : nx] = gv
+    pad_v[1: ny, : nx] = np.maximum(pad_v[1: ny, : nx], gv)
+    mu = pad_u.reshape(by, block, bx, block).max(axis=(1, 3))
+    mv = pad_v.reshape(by, block, bx, block).max(axis=(1, 3))
+    g = np.hypot(mu, mv).astype(np.float32)
+    k = 2 * dilate + 1
+    return np.asarray(cv2.dilate(g, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE), np.float32)
+
+
+def _block_max(values: F32, block: int, dilate: int) -> F32:
+    """Per block: the highest value within `dilate` blocks (an upper envelope of the surface)."""
+    ny, nx = values.shape
+    by, bx = -(-ny // block), -(-nx // block)
+    pad = np.full((by * block, bx * block), -np.inf, np.float32)
+    pad[:ny, :nx] = values
+    pad[:ny, nx:] = values[:, -1:]
+    pad[ny:, :] = pad[ny - 1:ny, :]
+    m = pad.reshape(by, block, bx, block).max(axis=(1, 3))
+    k = 2 * dilate + 1
+    return np.asarray(cv2.dilate(m, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE), np.float32)
+
+
 @dataclass(frozen=True)
 class Surface:
     """The surface of one epoch: reference height field, displacement grid and its inverse offset."""
@@ -54,11 +100,37 @@ class Surface:
     inverse_offset: GridField | None
     h_min_m: float
     h_max_m: float
+    lipschitz: float
+    block_slopes: F32 | None = None
+    block_envelope: F32 | None = None
+    block_m: float = 0.0
+
+    def _block_index(self, pu: F32, pv: F32, shape: tuple[int, ...]) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+        j = np.clip(((pu - self.height.u0_m) / self.block_m).astype(np.intp), 0, shape[1] - 1)
+        i = np.clip(((pv - self.height.v0_m) / self.block_m).astype(np.intp), 0, shape[0] - 1)
+        return i, j
+
+    def local_lipschitz(self, pu: F32, pv: F32) -> F32:
+        """A slope bound valid within block_m (in the slope plane) of each point."""
+        if self.block_slopes is None:
+            return np.full(pu.shape, self.lipschitz, np.float32)
+        i, j = self._block_index(pu, pv, self.block_slopes.shape)
+        return np.asarray(self.block_slopes[i, j], np.float32)
+
+    def local_envelope(self, pu: F32, pv: F32) -> F32:
+        """An upper bound of the surface height within block_m (in the slope plane) of each point."""
+        if self.block_envelope is None:
+            return np.full(pu.shape, self.h_max_m, np.float32)
+        i, j = self._block_index(pu, pv, self.block_envelope.shape)
+        return np.asarray(self.block_envelope[i, j], np.float32)
 
     @classmethod
     def of(cls, height: GridField, displacement: GridField | None) -> Surface:
         """Bundle a height field and displacement with the height bounds the march needs."""
         lo, hi = float(height.values.min()), float(height.values.max())
+        slope = _max_slope(height.values, height.cell_m)
+        block_m = LIP_BLOCK_CELLS * height.cell_m
+        disp_factor, disp_add, reach_m = 1.0, 0.0, 0.0
         inverse = None
         if displacement is not None:
             dw = displacement.values[..., 2]
@@ -71,7 +143,20 @@ class Surface:
                 mu, mv = pu - d[:, 0], pv - d[:, 1]
             off = np.stack([pu - mu, pv - mv], axis=-1).reshape(len(gv), len(gu), 2)
             inverse = GridField(displacement.u0_m, displacement.v0_m, displacement.cell_m, off.astype(np.float32))
-        return cls(height, displacement, inverse, lo - 0.05, hi + 0.05)
+            d_uv = max(_max_slope(displacement.values[..., 0], displacement.cell_m),
+                       _max_slope(displacement.values[..., 1], displacement.cell_m))
+            if d_uv >= 0.5:
+                raise ValueError(f"displacement gradient {d_uv:.2f} too large: the ground would fold over")
+            disp_add = _max_slope(displacement.values[..., 2], displacement.cell_m)
+            disp_factor = 1.0 / (1.0 - 2.0 * d_uv)
+            reach_m = float(np.abs(displacement.values[..., :2]).max())
+            slope = (slope + disp_add) * disp_factor
+        dilate = 1 + math.ceil(reach_m / block_m)
+        blocks = (_block_slopes(height.values, height.cell_m, LIP_BLOCK_CELLS, dilate) + disp_add) * disp_factor
+        up = 0.0 if displacement is None else max(0.0, float(displacement.values[..., 2].max()))
+        envelope = _block_max(height.values, LIP_BLOCK_CELLS, dilate) + np.float32(up + 0.01)
+        return cls(height, displacement, inverse, lo - 0.05, hi + 0.05, 1.05 * slope + 1e-3,
+                   (1.05 * blocks + 1e-3).astype(np.float32), envelope, block_m)
 
     def material(self, pu: F32, pv: F32) -> tuple[F32, F32, F32]:
         """Material point (mu, mv) under slope-plane point p, and the normal displacement there.
@@ -124,84 +209,131 @@ def _rays_slope(camera: Camera, axes: NDArray[np.float64], u: F32, v: F32) -> tu
     return du.astype(np.float32), dv.astype(np.float32), dw.astype(np.float32)
 
 
-def _newton(surface: Surface, c: NDArray[np.float32], du: F32, dv: F32, dw: F32, t: F32,
-            iterations: int) -> tuple[F32, F32]:
-    """Newton on f(t) = w(t) - H(u(t), v(t)); returns t and the last |f|."""
-    f = np.zeros_like(t)
+Base = tuple[F32, F32, F32]
+
+
+def _base(c: NDArray[np.float64], du: F32, dv: F32, dw: F32, t0: F32) -> Base:
+    """Ray points at t0, computed in float64 so that offsets along the ray stay precise in float32."""
+    t = t0.astype(np.float64)
+    return ((c[0] + t * du).astype(np.float32), (c[1] + t * dv).astype(np.float32),
+            (c[2] + t * dw).astype(np.float32))
+
+
+def _newton(surface: Surface, b: Base, du: F32, dv: F32, dw: F32, s: F32,
+            iterations: int, lo: F32 | None = None, hi: F32 | None = None) -> tuple[F32, F32]:
+    """Safeguarded Newton on f(s) = w(s) - H(u(s), v(s)) along rays b + s d; returns s and the last |f|.
+
+    Each pixel keeps a bracket (last s above, last s below the surface); a Newton step that leaves it is
+    replaced by bisection, so the kinks of the bilinear surface cannot make it cycle. Converged pixels
+    leave the working set.
+    """
+    s = s.copy()
+    res = np.full_like(s, np.inf)
+    lo = np.full_like(s, -np.inf) if lo is None else lo.copy()
+    hi = np.full_like(s, np.inf) if hi is None else hi.copy()
+    act: NDArray[np.intp] | None = None  # None: all pixels
+    bu, bv, bw, cu, cv, cw = b[0], b[1], b[2], du, dv, dw
+    sa, la, ha = s, lo, hi
     for _ in range(iterations):
-        pu, pv, pw = c[0] + t * du, c[1] + t * dv, c[2] + t * dw
-        h, hu, hv, _, _ = surface.evaluate(pu, pv)
-        f = pw - h
-        fp = dw - hu * du - hv * dv
-        fp = np.minimum(fp, np.float32(-0.05))
-        t = t - f / fp
-    return t, np.abs(f)
-
-
-def _march(surface: Surface, c: NDArray[np.float32], du: F32, dv: F32, dw: F32,
-           t_start: F32, t_end: F32) -> tuple[F32, NDArray[np.bool_]]:
-    """First sign change of f along each ray between t_start and t_end, refined by Newton."""
-    n = t_start.shape[0]
-    step = (np.float32(MARCH_STEP_M) / np.maximum(np.sqrt(du * du + dv * dv), 0.05)).astype(np.float32)
-    t_lo = t_start.copy()
-    t_hi = t_end.copy()
-    found = np.zeros(n, bool)
-    active = np.arange(n)
-    t_cur = t_start.copy()
-    f_prev = None
-    while active.size:
-        tc = t_cur[active]
-        pu, pv, pw = c[0] + tc * du[active], c[1] + tc * dv[active], c[2] + tc * dw[active]
-        h, _, _, _, _ = surface.evaluate(pu, pv)
-        f = pw - h
-        if f_prev is not None:
-            hit = f <= 0.0
-            idx = active[hit]
-            found[idx] = True
-            t_hi[idx] = tc[hit]
-            t_lo[idx] = tc[hit] - step[idx]
-            keep = ~hit & (tc < t_end[active])
+        h, hu, hv, _, _ = surface.evaluate(bu + sa * cu, bv + sa * cv)
+        f = bw + sa * cw - h
+        la = np.where(f > 0, sa, la)
+        ha = np.where(f < 0, sa, ha)
+        fp = np.minimum(cw - hu * cu - hv * cv, np.float32(-0.05))
+        step = sa - f / fp
+        inside = (step >= la) & (step <= ha)
+        bounded = np.isfinite(la) & np.isfinite(ha)
+        mid = 0.5 * (np.where(bounded, la, 0.0) + np.where(bounded, ha, 0.0))
+        sa = np.where(inside | ~bounded, step, mid).astype(np.float32)
+        af = np.abs(f)
+        if act is None:
+            s, res, lo, hi = sa, af, la, ha
         else:
-            keep = f > 0.0
-            found[active[~keep]] = True  # already below the surface at the start: take the start
-            t_hi[active[~keep]] = tc[~keep]
-            t_lo[active[~keep]] = tc[~keep]
-        active = active[keep]
-        f_prev = f[keep]
-        t_cur[active] += step[active]
-    # bisect the bracket a few times, then Newton
-    for _ in range(4):
-        mid = 0.5 * (t_lo + t_hi)
-        pu, pv, pw = c[0] + mid * du, c[1] + mid * dv, c[2] + mid * dw
+            s[act], res[act], lo[act], hi[act] = sa, af, la, ha
+        keep = af >= np.float32(NEWTON_TOL_M / 8)
+        if keep.all():
+            continue
+        act = np.flatnonzero(keep) if act is None else act[keep]
+        if not act.size:
+            break
+        bu, bv, bw, cu, cv, cw = b[0][act], b[1][act], b[2][act], du[act], dv[act], dw[act]
+        sa, la, ha = s[act], lo[act], hi[act]
+    return s, res
+
+
+def _march(surface: Surface, b: Base, du: F32, dv: F32, dw: F32,
+           t_end: F32) -> tuple[F32, NDArray[np.bool_]]:
+    """First intersection along each ray b + s d after s = 0 (up to t_end), refined by Newton.
+
+    Steps are the larger of two safe steps and a fixed one: down to the local upper envelope of the surface
+    (block maxima), and f / (|d_w| + L |d_uv|) with L a local slope bound (the surface cannot rise faster);
+    the fixed step (MARCH_STEP_M in the slope plane) only skips features smaller than itself. A ray stops
+    when it is within SAFE_CLOSE_M above the surface or has crossed it (then the last two points bracket
+    the root for the safeguarded Newton).
+    """
+    n = t_end.shape[0]
+    c = b
+    duv = np.sqrt(du * du + dv * dv)
+    max_step = (np.float32(surface.block_m) / np.maximum(duv, 1e-3)).astype(np.float32)
+    fixed = (np.float32(MARCH_STEP_M) / np.maximum(duv, 1e-3)).astype(np.float32)
+    t = np.zeros(n, np.float32)
+    lo = np.full(n, -np.inf, np.float32)
+    hi = np.full(n, np.inf, np.float32)
+    prev = np.zeros(n, np.float32)
+    active = np.arange(n)
+    for _ in range(MAX_MARCH_STEPS):
+        ta = t[active]
+        pu, pv = c[0][active] + ta * du[active], c[1][active] + ta * dv[active]
+        pw = c[2][active] + ta * dw[active]
         h, _, _, _, _ = surface.evaluate(pu, pv)
-        above = (pw - h) > 0.0
-        t_lo = np.where(above, mid, t_lo)
-        t_hi = np.where(above, t_hi, mid)
-    t, res = _newton(surface, c, du, dv, dw, (0.5 * (t_lo + t_hi)).astype(np.float32), 4)
-    return t, found & (res < NEWTON_TOL_M)
+        f = pw - h
+        crossed = f < 0.0
+        close = ~crossed & (f < SAFE_CLOSE_M)
+        done = crossed | close | (ta > t_end[active])
+        idx = active[crossed]
+        lo[idx], hi[idx] = prev[idx], ta[crossed]
+        t[idx] = 0.5 * (prev[idx] + ta[crossed])
+        lo[active[close]] = ta[close]
+        keep = ~done
+        active, ta, f, pu, pv, pw = active[keep], ta[keep], f[keep], pu[keep], pv[keep], pw[keep]
+        if not active.size:
+            break
+        denom = -dw[active] + surface.local_lipschitz(pu, pv) * duv[active]
+        gap = np.maximum(pw - surface.local_envelope(pu, pv), 0.0) / -dw[active]
+        step = np.minimum(np.maximum(np.maximum(f / denom, gap), fixed[active]), max_step[active])
+        prev[active] = ta
+        t[active] = ta + step
+    s, res = _newton(surface, c, du, dv, dw, t, 8, lo, hi)
+    return s, (res < NEWTON_TOL_M) & (s <= t_end + 1.0)
 
 
 def intersect_pixels(camera: Camera, axes: NDArray[np.float64], centre_slope: NDArray[np.float64],
                      surface: Surface, u: F32, v: F32, t_guess: F32 | None = None) -> Hits:
     """First surface hit of the rays of pixels (u, v) (1-D arrays); marched unless a guess is given."""
-    c = centre_slope.astype(np.float32)
+    c = np.asarray(centre_slope, np.float64)
     du, dv, dw = _rays_slope(camera, axes, u, v)
     if np.any(dw >= 0.0):
         raise ValueError("a pixel ray points away from the slope")
-    t_top = ((np.float32(surface.h_max_m) - c[2]) / dw).astype(np.float32)
-    t_bot = ((np.float32(surface.h_min_m) - c[2]) / dw).astype(np.float32)
+    t_top = ((surface.h_max_m - c[2]) / dw).astype(np.float32)
+    t_bot = ((surface.h_min_m - c[2]) / dw).astype(np.float32)
     if t_guess is None:
-        t, ok = _march(surface, c, du, dv, dw, t_top, t_bot)
+        t0 = t_top
+        s, ok = _march(surface, _base(c, du, dv, dw, t0), du, dv, dw, t_bot - t0)
     else:
-        t, res = _newton(surface, c, du, dv, dw, t_guess, 4)
-        ok = (res < NEWTON_TOL_M) & (np.abs(t - t_guess) < 0.5)
+        t0 = t_guess.astype(np.float32)
+        s, res = _newton(surface, _base(c, du, dv, dw, t0), du, dv, dw, np.zeros_like(t0), 6)
+        ok = (res < NEWTON_TOL_M) & (np.abs(s) < 5.0)
         bad = np.flatnonzero(~ok)
         if bad.size:
-            tb, okb = _march(surface, c, du[bad], dv[bad], dw[bad], t_top[bad], t_bot[bad])
-            t[bad], ok[bad] = tb, okb
-    pu, pv, pw = c[0] + t * du, c[1] + t * dv, c[2] + t * dw
+            t0 = t0.copy()
+            t0[bad] = t_top[bad]
+            sb, okb = _march(surface, _base(c, du[bad], dv[bad], dw[bad], t_top[bad]), du[bad], dv[bad], dw[bad],
+                             t_bot[bad] - t_top[bad])
+            s[bad], ok[bad] = sb, okb
+    b = _base(c, du, dv, dw, t0)
+    pu, pv, pw = b[0] + s * du, b[1] + s * dv, b[2] + s * dw
     mu, mv, _ = surface.material(pu, pv)
-    return Hits(t, np.stack([pu, pv, pw], axis=-1), mu, mv, ok)
+    return Hits((t0 + s).astype(np.float32), np.stack([pu, pv, pw], axis=-1), mu, mv, ok)
 
 
 def coarse_depth(camera: Camera, axes: NDArray[np.float64], centre_slope: NDArray[np.float64],
@@ -215,14 +347,16 @@ def coarse_depth(camera: Camera, axes: NDArray[np.float64], centre_slope: NDArra
     return hits.range_m.reshape(uu.shape), rows, cols
 
 
-def interpolate_depth(coarse: F32, rows: NDArray[np.intp], cols: NDArray[np.intp],
-                      r: NDArray[np.intp], width: int) -> F32:
-    """Bilinear interpolation of the coarse range lattice at image rows r, all columns (shape (len(r), width))."""
+def nearest_depth(coarse: F32, rows: NDArray[np.intp], cols: NDArray[np.intp],
+                  r: NDArray[np.intp], width: int) -> F32:
+    """The smallest of the four coarse ranges around each pixel of rows r (shape (len(r), width)).
+
+    Starting Newton from the nearest neighbouring surface keeps pixels next to an occluding edge on the
+    occluder rather than on the hidden ground behind it.
+    """
     ri = np.clip(np.searchsorted(rows, r, side="right") - 1, 0, len(rows) - 2)
-    ar = ((r - rows[ri]) / (rows[ri + 1] - rows[ri])).astype(np.float32)
     c = np.arange(width)
     ci = np.clip(np.searchsorted(cols, c, side="right") - 1, 0, len(cols) - 2)
-    ac = ((c - cols[ci]) / (cols[ci + 1] - cols[ci])).astype(np.float32)
-    top = coarse[ri][:, ci] * (1 - ac) + coarse[ri][:, ci + 1] * ac
-    bot = coarse[ri + 1][:, ci] * (1 - ac) + coarse[ri + 1][:, ci + 1] * ac
-    return (top * (1 - ar[:, None]) + bot * ar[:, None]).astype(np.float32)
+    top = np.minimum(coarse[ri][:, ci], coarse[ri][:, ci + 1])
+    bot = np.minimum(coarse[ri + 1][:, ci], coarse[ri + 1][:, ci + 1])
+    return np.minimum(top, bot).astype(np.float32)

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 
+import cv2
 import numpy as np
 
 from shared.geometry.camera import Camera, CameraModel, Pose
@@ -196,56 +197,69 @@ def _domain(cfg: TwinConfig, frame: SlopeFrame, cameras: dict[str, Camera]) -> t
             math.floor(v0 / snap) * snap, math.ceil(v1 / snap) * snap)
 
 
-def _relief(cfg: TwinConfig, uu: F64, vv: F64) -> tuple[F32, F32]:
-    """Reference height field (metres along Ze) and a 'rockiness' map, both on the grid uu, vv."""
+def _boulders(rng: np.random.Generator, shape: tuple[int, int], density_per_100m2: float) -> F32:
+    """Smooth boulder bumps (profile (1 - d^2/r^2)^1.5) in three size classes, splatted by convolution."""
+    out = np.zeros(shape, np.float32)
+    n_total = int(shape[0] * shape[1] * HEIGHT_CELL_M**2 * density_per_100m2 / 100.0)
+    for radius, share in ((0.9, 0.55), (1.6, 0.3), (2.6, 0.15)):
+        n = int(n_total * share)
+        if n == 0:
+            continue
+        impulses = np.zeros(shape, np.float32)
+        ii = rng.integers(0, shape[0], n)
+        jj = rng.integers(0, shape[1], n)
+        np.add.at(impulses, (ii, jj), (radius * rng.uniform(0.3, 0.7, n)).astype(np.float32))
+        half = int(np.ceil(radius / HEIGHT_CELL_M))
+        y, x = np.mgrid[-half:half + 1, -half:half + 1] * HEIGHT_CELL_M
+        kernel = np.clip(1.0 - (x * x + y * y) / radius**2, 0.0, None) ** 1.5
+        out += cv2.filter2D(impulses, -1, kernel.astype(np.float32), borderType=cv2.BORDER_CONSTANT)
+    return out
+
+
+def _relief(cfg: TwinConfig, u: F64, v: F64) -> tuple[F32, F32]:
+    """Reference height field (metres along Ze) and a 'rockiness' map over the grid u (1, nx) x v (ny, 1)."""
     rng = _rng(cfg, 11)
-    shape = uu.shape
-    s = cfg.relief_scale
-    h = 4.0 * band_noise(rng, shape, HEIGHT_CELL_M, 40.0, 600.0, 1.2).astype(np.float64)
-    h += cfg.roughness_m * band_noise(rng, shape, HEIGHT_CELL_M, 1.5, 25.0, 1.0)
+    shape = (v.shape[0], u.shape[1])
+    uf, vf = u.astype(np.float32), v.astype(np.float32)
+    h = 5.0 * band_noise(rng, shape, HEIGHT_CELL_M, 40.0, 600.0, 1.2)
+    if cfg.roughness_m > 0:
+        h += np.float32(cfg.roughness_m) * band_noise(rng, shape, HEIGHT_CELL_M, 1.5, 25.0, 1.0)
+    rock = band_noise(rng, shape, HEIGHT_CELL_M, 4.0, 120.0, 1.0)
+    # bedrock ledges along strike where the ground is rocky
+    wobble = 6.0 * band_noise(rng, shape, HEIGHT_CELL_M, 20.0, 200.0, 1.0)
+    phase = (vf + wobble) / np.float32(14.0)
+    floor = np.floor(phase)
+    staircase = floor + smoothstep(0.7, 0.95, (phase - floor).astype(np.float32)) - phase  # continuous
+    h -= 1.6 * staircase * smoothstep(0.0, 0.8, rock)
     # gullies running down the dip with meandering axes
-    for _ in range(4):
-        u_axis = rng.uniform(-170.0, 170.0)
+    for _ in range(5):
+        u_axis = rng.uniform(-200.0, 200.0)
         amp, lam, ph = rng.uniform(5.0, 18.0), rng.uniform(120.0, 300.0), rng.uniform(0, 2 * np.pi)
-        width, depth = rng.uniform(6.0, 14.0), rng.uniform(2.0, 5.0)
-        axis = u_axis + amp * np.sin(2 * np.pi * vv / lam + ph)
-        h -= depth * np.exp(-(((uu - axis) / width) ** 2))
+        width, depth = rng.uniform(5.0, 12.0), rng.uniform(3.0, 7.0)
+        axis = (u_axis + amp * np.sin(2 * np.pi * v / lam + ph)).astype(np.float32)
+        h -= np.float32(depth) * np.exp(-(((uf - axis) / np.float32(width)) ** 2))
     # lobe morphology: head scarp (step down), bulging body and toe
     for lobe in cfg.lobes:
         head = lobe.centre_v_m - lobe.half_length_v_m * 0.85
-        lat = np.exp(-(((uu - lobe.centre_u_m) / (lobe.half_length_u_m * 0.8)) ** 4))
-        h -= 4.0 * lat / (1.0 + np.exp(-(vv - head) / 2.5))
-        h += 4.0 * lat * np.exp(-(((vv - lobe.centre_v_m - lobe.half_length_v_m * 0.9) / 18.0) ** 2))
-        h += 2.5 * lobe_shape(lobe, uu, vv)
-    # boulders: smooth bumps
-    u0, v0 = float(uu[0, 0]), float(vv[0, 0])
-    ny, nx = shape
-    n_boulders = int(uu.size * HEIGHT_CELL_M**2 * cfg.boulders_per_100m2 / 100.0)
-    bu = rng.uniform(u0, u0 + nx * HEIGHT_CELL_M, n_boulders)
-    bv = rng.uniform(v0, v0 + ny * HEIGHT_CELL_M, n_boulders)
-    br = rng.uniform(0.8, 3.0, n_boulders)
-    bh = br * rng.uniform(0.3, 0.7, n_boulders)
-    for cu, cv, r, hb in zip(bu, bv, br, bh, strict=True):
-        j0, j1 = int((cu - r * 1.5 - u0) / HEIGHT_CELL_M), int((cu + r * 1.5 - u0) / HEIGHT_CELL_M) + 2
-        i0, i1 = int((cv - r * 1.5 - v0) / HEIGHT_CELL_M), int((cv + r * 1.5 - v0) / HEIGHT_CELL_M) + 2
-        j0, i0, j1, i1 = max(j0, 0), max(i0, 0), min(j1, nx), min(i1, ny)
-        if j1 <= j0 or i1 <= i0:
-            continue
-        d2 = ((uu[i0:i1, j0:j1] - cu) ** 2 + (vv[i0:i1, j0:j1] - cv) ** 2) / (r * r)
-        h[i0:i1, j0:j1] += hb * np.clip(1.0 - d2, 0.0, None) ** 1.5
-    rock = band_noise(rng, shape, HEIGHT_CELL_M, 4.0, 120.0, 1.0)
-    return (s * h).astype(np.float32), rock
+        lat = np.exp(-(((uf - lobe.centre_u_m) / np.float32(lobe.half_length_u_m * 0.8)) ** 4))
+        h -= 5.0 * lat / (1.0 + np.exp(np.clip(-(vf - np.float32(head)) / np.float32(2.0), -60.0, 60.0)))
+        toe = lobe.centre_v_m + lobe.half_length_v_m * 0.9
+        h += 4.0 * lat * np.exp(-(((vf - np.float32(toe)) / np.float32(18.0)) ** 2))
+        h += 2.5 * lobe_shape(lobe, u, v).astype(np.float32)
+    if cfg.boulders_per_100m2 > 0:
+        h += _boulders(rng, shape, cfg.boulders_per_100m2)
+    return np.asarray(np.float32(cfg.relief_scale) * h, dtype=np.float32), rock
 
 
-def _materials(cfg: TwinConfig, uu: F64, vv: F64, h: F32, rock: F32) -> tuple[F32, F32]:
+def _materials(cfg: TwinConfig, u: F64, v: F64, h: F32, rock: F32) -> tuple[F32, F32]:
     """Linear RGB albedo (ny, nx, 3) and the grass weight (ny, nx) over the height grid."""
     rng = _rng(cfg, 12)
-    shape = uu.shape
+    shape = h.shape
     gy, gx = np.gradient(h, HEIGHT_CELL_M)
     steep = np.sqrt(gx * gx + gy * gy).astype(np.float32)
     moving = np.zeros(shape, np.float32)
     for lobe in cfg.lobes:
-        moving = np.maximum(moving, lobe_shape(lobe, uu, vv).astype(np.float32))
+        moving = np.maximum(moving, lobe_shape(lobe, u, v).astype(np.float32))
     w_rock = smoothstep(-0.2, 0.8, rock + 0.8 * steep)
     grass_noise = band_noise(rng, shape, HEIGHT_CELL_M, 3.0, 60.0, 1.0)
     w_grass = smoothstep(0.3, 0.9, grass_noise - 1.5 * steep - 1.2 * moving) * (1.0 - w_rock)
@@ -301,9 +315,10 @@ def build_scene(cfg_json: str) -> Scene:
     u0, u1, v0, v1 = _domain(cfg, frame, cameras)
     nx = round((u1 - u0) / HEIGHT_CELL_M) + 1
     ny = round((v1 - v0) / HEIGHT_CELL_M) + 1
-    uu, vv = np.meshgrid(u0 + HEIGHT_CELL_M * np.arange(nx), v0 + HEIGHT_CELL_M * np.arange(ny))
-    h, rock = _relief(cfg, uu, vv)
-    albedo, grass = _materials(cfg, uu, vv, h, rock)
+    u_axis = np.asarray(u0 + HEIGHT_CELL_M * np.arange(nx), dtype=np.float64)[None, :]
+    v_axis = np.asarray(v0 + HEIGHT_CELL_M * np.arange(ny), dtype=np.float64)[:, None]
+    h, rock = _relief(cfg, u_axis, v_axis)
+    albedo, grass = _materials(cfg, u_axis, v_axis, h, rock)
     height = GridField(u0, v0, HEIGHT_CELL_M, h)
     lobe_units: list[GridField] = []
     if cfg.lobes:

@@ -1,0 +1,147 @@
+"""The twin folder is in the project's own formats, reproducible, and refuses bad requests cleanly."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import timedelta
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.cli import main as slopewatch
+from shared.config import load_config
+from shared.config.site import SiteConfig
+from shared.twin.api import load_truth, load_twin_config, render_capture, render_scene
+from shared.twin.config import scenario_config
+from shared.twin.scene import CAMERA_KEYS, scene_for
+from shared.wire import load_sidecar
+
+
+def test_folder_layout_and_formats(saxe_dir: Path) -> None:
+    cfg = load_twin_config(saxe_dir)
+    site = load_config(saxe_dir / "site.toml", SiteConfig)
+    assert set(site.cameras) == {"left", "right"}
+    for key, cam in site.cameras.items():
+        assert cam.station_id == key
+        assert (cam.width_px, cam.height_px) == (round(5616 * cfg.scale), round(3744 * cfg.scale))
+        assert cam.fx_px == pytest.approx(7800.3 * cfg.scale, rel=0.01)
+        assert cam.orientation is not None
+        assert {p.camera for p in site.stable_areas} == {"left", "right"}
+    assert {p.name for p in site.areas_of_interest} >= {"slope", "lobe-1"}
+    assert {vp.zone for vp in site.virtual_points} == {"lobe-1", "stable"}
+    assert len(site.control_points) == cfg.control_targets
+    near, far = site.depth_range_m
+    assert 300 < near < 600 < far < 1500
+    for epoch in range(cfg.epochs):
+        edir = saxe_dir / "epochs" / f"{epoch:03d}"
+        times = {}
+        for key in CAMERA_KEYS:
+            jpg = edir / f"{key}.jpg"
+            sc = load_sidecar((edir / f"{key}.jpg.json").read_bytes())
+            data = jpg.read_bytes()
+            assert sc.image.sha256 == hashlib.sha256(data).hexdigest()
+            assert sc.image.byte_size == len(data)
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            assert (sc.image.width_px, sc.image.height_px) == (img.shape[1], img.shape[0])
+            assert sc.station_id == key
+            times[key] = sc.captured_at_utc
+        assert abs(times["left"] - times["right"]) <= timedelta(seconds=2 * cfg.time_jitter_s)
+        arrays, doc = load_truth(saxe_dir, epoch)
+        assert doc["format_version"] == 1 and int(arrays["format_version"]) == 1
+        nv, nu = len(arrays["v_m"]), len(arrays["u_m"])
+        assert arrays["surface_world_m"].shape == (nv, nu, 3)
+        assert arrays["dem_w_m"].shape == (nv, nu)
+        lagr = arrays["surface_slope_m"]
+        uu, vv = np.meshgrid(arrays["u_m"], arrays["v_m"])
+        d = arrays["displacement_slope_m"]
+        assert np.allclose(lagr[..., 0], uu + d[..., 0], atol=1e-3)
+        assert np.allclose(lagr[..., 1], vv + d[..., 1], atol=1e-3)
+        assert np.allclose(lagr[..., 2], arrays["reference_w_m"] + d[..., 2], atol=1e-4)
+        assert (np.linalg.norm(d, axis=-1)[arrays["moving_weight"] == 0] == 0).all()
+        if epoch == 0:
+            assert all(doc["rotations"][k][a] == 0.0 for k in CAMERA_KEYS for a in ("omega_deg", "phi_deg"))
+            assert doc["max_displacement_m"] == 0.0
+    last = load_truth(saxe_dir, cfg.epochs - 1)[1]
+    assert last["max_displacement_m"] == pytest.approx(cfg.lobes[0].total_m, rel=1e-3)
+
+
+def test_dem_matches_lagrangian_surface_on_stable_ground(saxe_dir: Path) -> None:
+    arrays, _ = load_truth(saxe_dir, 2)
+    stable = arrays["moving_weight"] == 0
+    assert np.allclose(arrays["dem_w_m"][stable], arrays["reference_w_m"][stable], atol=1e-5)
+    moving = arrays["moving_weight"] > 0.99
+    # on the lobe the ground moved: the DEM at a fixed grid point is not the reference height any more
+    assert np.abs(arrays["dem_w_m"][moving] - arrays["reference_w_m"][moving]).max() > 0.05
+
+
+def _tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_same_seed_same_bytes_other_seed_other_scene(tmp_path: Path) -> None:
+    render_scene(scenario_config("saxe", seed=3, epochs=2, scale=0.04), tmp_path / "a")
+    render_scene(scenario_config("saxe", seed=3, epochs=2, scale=0.04), tmp_path / "b")
+    render_scene(scenario_config("saxe", seed=4, epochs=2, scale=0.04), tmp_path / "c")
+    a, b, c = (_tree_bytes(tmp_path / n) for n in "abc")
+    assert a == b
+    assert set(a) == set(c)
+    assert a["epochs/001/left.jpg"] != c["epochs/001/left.jpg"]
+    assert a["site.toml"] != c["site.toml"]
+
+
+def test_render_capture_on_demand_matches_the_folder(saxe_dir: Path) -> None:
+    cap = render_capture(saxe_dir, "right", 1)
+    assert cap.jpeg == (saxe_dir / "epochs" / "001" / "right.jpg").read_bytes()
+    assert cap.sidecar == load_sidecar((saxe_dir / "epochs" / "001" / "right.jpg.json").read_bytes())
+    scene = scene_for(load_twin_config(saxe_dir))
+    when = scene.start_utc() + timedelta(hours=24 * 2 + 3)
+    cap2 = render_capture(saxe_dir, "left", when)
+    assert cap2.epoch == 2 and cap2.sidecar.captured_at_utc == when
+    assert cap2.truth["rotation"] == load_truth(saxe_dir, 2)[1]["rotations"]["left"]
+
+
+def test_scenarios_do_what_they_say() -> None:
+    stable = scene_for(scenario_config("stable", seed=1, epochs=4, scale=0.04))
+    assert all(stable.displacement(k) is None for k in range(4))
+    fog = scene_for(scenario_config("fog", seed=1, epochs=3, scale=0.04))
+    assert [fog.epoch(k).weather for k in range(3)] == ["clear", "fog", "fog"]
+    jump = scene_for(scenario_config("jump", seed=1, epochs=4, scale=0.04))
+    before = np.abs(jump.epoch(1).rotation_deg["left"]).max()
+    after = np.abs(jump.epoch(2).rotation_deg["left"]).max()
+    assert before < 0.05 < 0.1 < after
+
+
+def test_fog_and_snow_flatten_the_picture() -> None:
+    from shared.twin.imaging import render_image
+
+    contrasts = {}
+    for name in ("saxe", "fog", "snow"):
+        scene = scene_for(scenario_config(name, seed=2, epochs=2, scale=0.04))
+        gray = render_image(scene, "left", 1).rgb.mean(axis=2)
+        contrasts[name] = float(gray.std() / gray.mean())
+    assert contrasts["fog"] < 0.5 * contrasts["saxe"]
+    assert contrasts["snow"] < 0.7 * contrasts["saxe"]
+
+
+def test_cli_renders_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    code = slopewatch(["twin", "render", "--out", str(out), "--epochs", "1", "--seed", "5", "--scale", "0.03",
+                       "--scenario", "stable"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["images"] == 2 and (out / "epochs" / "000" / "left.jpg").is_file()
+    # an existing, non-empty folder is refused and left alone
+    before = _tree_bytes(out)
+    assert slopewatch(["twin", "render", "--out", str(out), "--epochs", "1", "--scale", "0.03"]) == 1
+    assert "not an empty folder" in capsys.readouterr().err
+    assert _tree_bytes(out) == before
+    for bad, word in ((["--scenario", "hail"], "scenario"), (["--scale", "2"], "scale"),
+                      (["--epochs", "0"], "epochs"), (["--inclination-deg", "80"], "inclination")):
+        target = tmp_path / f"bad-{word}"
+        assert slopewatch(["twin", "render", "--out", str(target), "--scale", "0.03", *bad]) == 1
+        assert word in capsys.readouterr().err
+        assert not target.exists()
+    assert not list(tmp_path.glob(".*tmp*"))
