@@ -40,6 +40,7 @@ class SurfaceParams:
     """Settings of the epoch surface stage."""
 
     match: MatchParams = field(default_factory=MatchParams)
+    grid_step_px: int = 2  # points on a regular grid of the rectified left image (seed 002 step 4: 2 px)
     strip_rows: int = 1024
     strip_overlap_rows: int = 32
     coarse_max_range_px: float = 160.0
@@ -183,6 +184,10 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
 
     aoi = _aoi_mask(rect, aoi_polygons_px or [])
     keep_mask = inside if aoi is None else inside & aoi
+    if params.grid_step_px > 1:
+        on_grid = np.zeros_like(keep_mask)
+        on_grid[::params.grid_step_px, ::params.grid_step_px] = True
+        keep_mask &= on_grid
     t0 = time.perf_counter()
     h = rect.height_px
     clouds: list[PointCloud] = []

@@ -55,7 +55,7 @@ def test_surface_command_writes_products_that_open(epoch, capsys):
     tmp, site, frame = epoch
     out = tmp / "e000"
     code = main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"),
-                 "--right", str(tmp / "R.jpg"), "--out", str(out), "--json"])
+                 "--right", str(tmp / "R.jpg"), "--out", str(out), "--grid-step-px", "1", "--json"])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert report == json.loads((out / "report.json").read_text())

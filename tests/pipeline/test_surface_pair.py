@@ -65,7 +65,8 @@ def pair():
 
 def test_surface_of_a_plane_matches_truth(pair):
     frame, left, right, il, ir = pair
-    out = surface_from_pair(il, ir, left, right, (450.0, 700.0), replace(SurfaceParams(), strip_rows=128))
+    params = replace(SurfaceParams(), strip_rows=128, grid_step_px=1)
+    out = surface_from_pair(il, ir, left, right, (450.0, 700.0), params)
     dist = frame.to_slope(out.cloud.xyz_m)[:, 2]
     assert len(out.cloud) > 0.6 * il.size
     # 1 px of disparity is ~3.7 m of depth here (f = 700 px, B = 150 m, Z = 550 m)
@@ -86,6 +87,7 @@ def test_surface_of_a_plane_matches_truth(pair):
 def test_reference_band_finds_a_moved_surface(pair):
     frame, left, right, il, ir = pair
     first = surface_from_pair(il, ir, left, right, (450.0, 700.0))
+    assert len(first.cloud) < 0.3 * il.size  # the default 2 px grid
     _, tex, cell = scene()
     il2, ir2 = render(left, frame, tex, cell, bump_m=1.0), render(right, frame, tex, cell, bump_m=1.0)
     ref = ReferenceSurface(first.frame, first.slope_grid)

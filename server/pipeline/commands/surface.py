@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="an earlier surface folder: its slope frame, grid and the search band")
     parser.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
     parser.add_argument("--cell-m", type=float, default=None, help="grid cell, metres (default 2 ground pixels)")
+    parser.add_argument("--grid-step-px", type=int, default=2,
+                        help="measure every N-th pixel of the rectified left image (seed 002: 2)")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
 
 
@@ -72,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     left_img, right_img = _read_image(args.left, "left"), _read_image(args.right, "right")
     reference = read_reference(args.reference, site.site_id) if args.reference is not None else None
     aoi = [np.array(p.vertices_px, float) for p in site.areas_of_interest if p.camera == args.left_camera]
-    params = replace(SurfaceParams(), cell_m=args.cell_m)
+    if not 1 <= args.grid_step_px <= 64:
+        raise SlopewatchError(f"--grid-step-px {args.grid_step_px}: expected 1..64")
+    params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
