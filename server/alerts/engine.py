@@ -98,6 +98,8 @@ def evaluate(ctx: ServerContext, now: datetime | None = None, *, health: bool = 
             epoch.alerts_done = True
         if health:
             rounds.append(health_observations(session, ctx.config.alerts, ctx.site, now))
+        if not rounds:
+            rounds.append([])  # nothing new observed: still a round, so that repeats go out
         notices: list[Notice] = []
         for observations in rounds:
             states, round_notices = decide(observations, states, policy, now)

@@ -63,8 +63,9 @@ z_m = 0.0
 """
 
 
-def site_text(width: int = WIDTH, height: int = HEIGHT) -> str:
-    """The test site.toml."""
+def site_text(width: int | None = None, height: int | None = None) -> str:
+    """The test site.toml (image size WIDTH x HEIGHT unless given)."""
+    width, height = width or WIDTH, height or HEIGHT
     return SITE_TOML.format(w=width, h=height, cx=width / 2, cy=height / 2)
 
 

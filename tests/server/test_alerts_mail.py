@@ -149,7 +149,11 @@ def test_accelerating_lobe_mails_first_and_escalations(tmp_path: Path, db_url: s
         alert = s.scalars(select(Alert)).one()
         assert alert.active and alert.level == "alarm" and alert.value == pytest.approx(0.072)
     assert evaluate(ctx, now + dt.timedelta(minutes=5), health=False) == []
-    assert evaluate(ctx, now + dt.timedelta(hours=3), health=False) == []  # no new epoch, repeat needs a round
+    [repeat] = evaluate(ctx, now + dt.timedelta(hours=2, minutes=1), health=False)
+    with ctx.sessions() as s:
+        row = s.get(Notification, repeat)
+        assert row is not None and row.kind == "repeat" and "ALARM: still active" in row.subject
+    assert evaluate(ctx, now + dt.timedelta(hours=3), health=False) == []
     ctx.close()
 
 
