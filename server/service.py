@@ -129,58 +129,105 @@ class Scheduler:
             self.stop.wait(cfg.ingest.poll_interval_s)
 
 
+class BackgroundServer:
+    """API (uvicorn), scheduler and worker processes in background threads: what `serve` runs.
+
+    In the demo: `with BackgroundServer(config_path) as srv: ...; srv.url`. With workers=0 the scheduler
+    processes epochs itself, so stages registered with register_stage() in this process are found; worker
+    processes (spawned) only find stages named 'module:function' or registered by processing.plugin_modules.
+    """
+
+    def __init__(self, config_path: str | Path, *, workers: int | None = None, api: bool = True) -> None:
+        self.config_path = str(config_path)
+        self.ctx = ServerContext.open(config_path)
+        prepare(self.ctx)
+        self.workers = self.ctx.config.processing.workers if workers is None else workers
+        self.api = api
+        self._spawn = multiprocessing.get_context("spawn")
+        self.procs: list[Any] = []
+        self.scheduler = Scheduler(self.ctx, process_inline=self.workers == 0)
+        self._api_ctx: ServerContext | None = None
+        self._server: Any = None
+        self._api_thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        """Base URL of the API."""
+        return f"http://{self.ctx.config.listen_host}:{self.ctx.config.listen_port}"
+
+    def start(self) -> None:
+        """Start workers, the scheduler and the API; returns once the API listens."""
+        for _ in range(self.workers):
+            self.procs.append(self._start_worker())
+        self.scheduler.thread.start()
+        if self.api:
+            import uvicorn
+
+            from server.api.app import create_app
+            self._api_ctx = ServerContext.open(self.config_path, read_only_engine=True)
+            cfg = self.ctx.config
+            self._server = uvicorn.Server(uvicorn.Config(create_app(self._api_ctx), host=cfg.listen_host,
+                                                         port=cfg.listen_port, log_level=cfg.log_level,
+                                                         access_log=False, lifespan="off"))
+            self._api_thread = threading.Thread(target=self._server.run, name="slopewatch-api", daemon=True)
+            self._api_thread.start()
+            deadline = time.monotonic() + 30
+            while not self._server.started:
+                if not self._api_thread.is_alive() or time.monotonic() > deadline:
+                    raise SlopewatchError(f"the API could not listen on {self.url}")
+                time.sleep(0.02)
+        log.info("serving", url=self.url, workers=self.workers, started=now_utc().isoformat())
+
+    def _start_worker(self) -> Any:
+        proc = self._spawn.Process(target=worker_loop, args=(self.config_path,), daemon=True)
+        proc.start()
+        return proc
+
+    def supervise(self) -> bool:
+        """Replace dead workers (their epochs resume by lease); False when the API thread has ended."""
+        for i, proc in enumerate(self.procs):
+            if not proc.is_alive():
+                log.warning("worker_died", pid=proc.pid, exitcode=proc.exitcode)
+                self.procs[i] = self._start_worker()
+        return self._api_thread is None or self._api_thread.is_alive()
+
+    def stop(self) -> None:
+        """Stop the API, the scheduler (after its current round) and the workers."""
+        log.info("stopping")
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._api_thread is not None:
+            self._api_thread.join(timeout=30)
+        self.scheduler.stop.set()
+        if self.scheduler.thread.is_alive():
+            self.scheduler.thread.join(timeout=60)
+        for proc in self.procs:
+            proc.terminate()
+        for proc in self.procs:
+            proc.join(timeout=30)
+        if self._api_ctx is not None:
+            self._api_ctx.close()
+        self.ctx.close()
+
+    def __enter__(self) -> BackgroundServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 def serve(config_path: str | Path, *, workers: int | None = None) -> int:
     """Run API, ingest, pairing, worker processes, alerts and mail in one process until SIGINT/SIGTERM."""
-    import uvicorn
-
-    from server.api.app import create_app
-
-    ctx = ServerContext.open(config_path)
-    prepare(ctx)
-    n_workers = ctx.config.processing.workers if workers is None else workers
-    spawn = multiprocessing.get_context("spawn")
-    procs: list[Any] = []
-    for _ in range(n_workers):
-        proc = spawn.Process(target=worker_loop, args=(str(config_path),), daemon=True)
-        proc.start()
-        procs.append(proc)
-    scheduler = Scheduler(ctx, process_inline=n_workers == 0)
-    scheduler.thread.start()
-    api_ctx = ServerContext.open(config_path, read_only_engine=True)
-    server = uvicorn.Server(uvicorn.Config(create_app(api_ctx), host=ctx.config.listen_host,
-                                           port=ctx.config.listen_port, log_level=ctx.config.log_level,
-                                           access_log=False))
-    log.info("serving", host=ctx.config.listen_host, port=ctx.config.listen_port, workers=n_workers,
-             started=now_utc().isoformat())
+    runner = BackgroundServer(config_path, workers=workers)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    api_thread = threading.Thread(target=server.run, name="slopewatch-api", daemon=True)
-    api_thread.start()
     try:
-        while not stop.is_set() and api_thread.is_alive():
-            _restart_dead_workers(procs, spawn, str(config_path))
+        runner.start()
+        while not stop.is_set() and runner.supervise():
             stop.wait(1.0)
     finally:
-        log.info("stopping")
-        server.should_exit = True
-        api_thread.join(timeout=30)
-        scheduler.stop.set()
-        scheduler.thread.join(timeout=30)
-        for proc in procs:
-            proc.terminate()
-        for proc in procs:
-            proc.join(timeout=30)
+        runner.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        api_ctx.close()
-        ctx.close()
     return 0
-
-
-def _restart_dead_workers(procs: list[Any], spawn: Any, config_path: str) -> None:
-    """A worker that died (OOM, segfault in a native library) is replaced; its epoch resumes by lease."""
-    for i, proc in enumerate(procs):
-        if not proc.is_alive():
-            log.warning("worker_died", pid=proc.pid, exitcode=proc.exitcode)
-            procs[i] = spawn.Process(target=worker_loop, args=(config_path,), daemon=True)
-            procs[i].start()
