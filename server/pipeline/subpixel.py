@@ -21,6 +21,7 @@ median, so that float32 window sums stay precise and memory stays bounded.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -40,6 +41,7 @@ class SubpixelParams:
     max_step_px: float = 1.0
     chunk_rows: int = 256
     chunk_cols: int = 512
+    threads: int = 2
     affine: bool = True  # also estimate the disparity's slopes along x and y in the window
 
 
@@ -157,16 +159,25 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
     halo = (params.window_px // 2 + 1) * params.iterations
+    jobs = []
     for r0 in range(0, h, params.chunk_rows):
         r1 = min(h, r0 + params.chunk_rows)
         a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
         for c0 in range(0, w, params.chunk_cols):
             c1 = min(w, c0 + params.chunk_cols)
             b0, b1 = max(0, c0 - halo), min(w, c1 + halo)
-            d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
-                                 b0, params)
-            out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
-            sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+            jobs.append((r0, r1, a0, a1, c0, c1, b0, b1))
+
+    def work(job: tuple[int, ...]) -> None:
+        r0, r1, a0, a1, c0, c1, b0, b1 = job
+        d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
+                             b0, params)
+        out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+        sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+
+    # chunks write disjoint parts of the outputs; numpy and OpenCV release the GIL on large arrays
+    with ThreadPoolExecutor(max_workers=max(1, params.threads)) as pool:
+        list(pool.map(work, jobs))
     return out, sigma
 
 

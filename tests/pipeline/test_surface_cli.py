@@ -140,6 +140,19 @@ def test_disparity_command_on_cones(tmp_path, capsys):
     assert np.median(np.abs(d - gt)[ok]) < 0.3
     assert summary["format_version"] == 1 and json.loads((tmp_path / "d.pfm.json").read_text())["qc"]
 
+    # guided by a prediction (here the first result, +inf holes allowed): a narrow band, the same answer
+    guided = tmp_path / "g.pfm"
+    assert main(["pipeline", "disparity", str(CONES / "left.png"), str(CONES / "right.png"), "--range", "0", "64",
+                 "--predicted", str(out), "--margin", "4", "--out", str(guided),
+                 "--sigma-out", str(tmp_path / "s.pfm"), "--confidence-out", str(tmp_path / "c.pfm")]) == 0
+    g = read_pfm(guided)
+    both = np.isfinite(g) & np.isfinite(d)
+    assert both.mean() > 0.75 and np.median(np.abs(g[both] - d[both])) < 0.05
+    conf = read_pfm(tmp_path / "c.pfm")
+    assert conf.min() >= 0 and conf.max() <= 1 and (conf[~np.isfinite(g)] == 0).all()
+    assert np.isfinite(read_pfm(tmp_path / "s.pfm")[np.isfinite(g)]).mean() > 0.9
+    capsys.readouterr()
+
     shutil.copy(CONES / "left.png", tmp_path / "l.png")
     for args, message in [(["--range", "10", "5"], "MIN < MAX"),
                           (["--range", "0", "64", "--out", str(tmp_path / "nodir" / "x.pfm")], "does not exist")]:

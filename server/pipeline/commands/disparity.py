@@ -39,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="predicted disparity (PFM, +inf unknown): search only predicted +- margin")
     parser.add_argument("--margin", type=float, default=8.0, help="band half-width around --predicted, px")
     parser.add_argument("--sigma-out", type=Path, default=None, help="also write the matching precision (PFM)")
+    parser.add_argument("--confidence-out", type=Path, default=None,
+                        help="also write the per-pixel confidence 0..1 (PFM; 0 = not measured)")
     parser.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
 
@@ -99,6 +101,8 @@ def run(args: argparse.Namespace) -> int:
     write_pfm(args.out, disparity)
     if args.sigma_out is not None:
         write_pfm(args.sigma_out, np.where(np.isfinite(result.sigma_px), result.sigma_px, np.inf))
+    if args.confidence_out is not None:
+        write_pfm(args.confidence_out, result.confidence)
     atomic_write_text(args.out.with_name(args.out.name + ".json"), json.dumps(summary, indent=2) + "\n")
     if args.json:
         print_json(summary)
