@@ -47,12 +47,15 @@ def sw(*args: str) -> tuple[dict[str, Any], float]:
 def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
     """Render, build the surfaces (epoch 0 as reference), compare each later epoch."""
     base = OUT / scenario
-    if base.exists():
+    reuse = os.environ.get("REUSE") == "1" and base.exists()  # re-evaluate earlier outputs (timings then 0)
+    if base.exists() and not reuse:
         shutil.rmtree(base)
-    base.mkdir(parents=True)
+    base.mkdir(parents=True, exist_ok=True)
     twin = base / "twin"
-    _, t_render = sw("twin", "render", "--out", str(twin), "--epochs", str(epochs), "--seed", str(seed),
-                     "--scenario", scenario, "--scale", str(SCALE))
+    t_render = 0.0
+    if not reuse:
+        _, t_render = sw("twin", "render", "--out", str(twin), "--epochs", str(epochs), "--seed", str(seed),
+                         "--scenario", scenario, "--scale", str(SCALE))
     site = str(twin / "site.toml")
     surf: list[Path] = []
     t_surf: list[float] = []
@@ -62,11 +65,15 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
                 "--out", str(base / f"surface_{k:03d}")]
         if k:
             args += ["--reference", str(surf[0])]
-        _, t = sw(*args)
+        t = 0.0
+        if not reuse:
+            _, t = sw(*args)
         surf.append(base / f"surface_{k:03d}")
         t_surf.append(t)
     out: dict[str, Any] = {"render_s": t_render, "surface_s": t_surf, "epochs": {}}
     for k in range(1, epochs):
+        if (base / f"change_{k:03d}").exists():
+            shutil.rmtree(base / f"change_{k:03d}")  # the change stage is what this bench measures: always rerun
         rep, t = sw("pipeline", "change", "--site", site, "--reference", str(surf[0]), "--epoch", str(surf[k]),
                     "--out", str(base / f"change_{k:03d}"))
         out["epochs"][k] = {"report": rep, "change_s": t, "folder": str(base / f"change_{k:03d}"),
@@ -86,7 +93,7 @@ def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
     s = (s_w - origin) @ axes.T
     meas = (e_w - s_w) @ axes.T
     u, v = arr["u_m"], arr["v_m"]
-    u1, v1 = (u[0] if u.ndim == 1 else u[0, :]), (v if v.ndim == 1 else v[:, 0])
+    u1, v1 = (u if u.ndim == 1 else u[0, :]), (v if v.ndim == 1 else v[:, 0])
     cols, rows = (s[:, 0] - u1[0]) / (u1[1] - u1[0]), (s[:, 1] - v1[0]) / (v1[1] - v1[0])
     d = arr["displacement_slope_m"]
     tr = np.stack([sample_bilinear(d[..., k].astype(float), cols, rows) for k in range(3)], axis=1)

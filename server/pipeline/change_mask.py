@@ -24,7 +24,7 @@ class ChangeMaskParams:
 
     threshold_m: float = 0.05  # seed 000: "5 cm", also the project's detection requirement
     k_sigma: float = 2.0  # seed 000: "two times the standard deviation"
-    min_area_m2: float = 1.0  # a 1 m^2 patch is 4 cells at 0.5 m; smaller blobs are noise or vegetation
+    min_area_m2: float = 4.0  # one 2 x 2 m output cell (seed 001): on stereo surfaces 1 m^2 let 4 % noise through
     sigma_source: str = "stable"  # "stable" | "cell" | "none"
 
 

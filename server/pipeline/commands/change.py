@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stable mask GeoTIFF on the grid (non-zero = stable) instead of the site polygons")
     parser.add_argument("--threshold-m", type=float, default=0.05, help="change threshold (default 0.05 m)")
     parser.add_argument("--k-sigma", type=float, default=2.0, help="threshold in stable-ground sigmas (default 2)")
-    parser.add_argument("--min-area-m2", type=float, default=1.0, help="smallest changed region kept (m^2)")
+    parser.add_argument("--min-area-m2", type=float, default=4.0,
+                        help="smallest changed region kept (default 4 m^2: one 2 x 2 m output cell)")
     parser.add_argument("--no-coregister", action="store_true", help="skip the stable-ground co-registration")
     parser.add_argument("--no-area-matcher", action="store_true", help="skip the seed 001 comparison matcher")
     parser.add_argument("--max-displacement-m", type=float, default=0.8, help="matcher search radius (m)")
