@@ -15,6 +15,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -27,7 +28,7 @@ from numpy.typing import NDArray
 from shared.errors import FormatError, SlopewatchError
 from shared.fsutil import atomic_write_bytes, atomic_write_text, fsync_dir
 from shared.twin.config import TWIN_FORMAT_VERSION, TwinConfig
-from shared.twin.imaging import RenderOptions
+from shared.twin.imaging import RenderOptions, prepare_epoch
 from shared.twin.products import (
     TRUTH_FORMAT_VERSION,
     Capture,
@@ -76,13 +77,22 @@ def _write_npz(path: Path, arrays: dict[str, NDArray[Any]]) -> None:
     os.replace(tmp, path)
 
 
-def write_epoch(scene: Scene, out_dir: Path, index: int) -> dict[str, Capture]:
+def render_pair(scene: Scene, index: int, workers: int = 1) -> dict[str, Capture]:
+    """Render both cameras of one epoch, in parallel threads when workers > 1 (same bytes either way)."""
+    if workers <= 1:
+        return {key: make_capture(scene, key, index) for key in CAMERA_KEYS}
+    prepare_epoch(scene, index)
+    with ThreadPoolExecutor(max_workers=min(workers, len(CAMERA_KEYS))) as pool:
+        futures = {key: pool.submit(make_capture, scene, key, index) for key in CAMERA_KEYS}
+        return {key: f.result() for key, f in futures.items()}
+
+
+def write_epoch(scene: Scene, out_dir: Path, index: int, workers: int = 1) -> dict[str, Capture]:
     """Render and write one epoch (both cameras, sidecars and truth) into a twin folder."""
     edir = out_dir / "epochs" / f"{index:03d}"
     edir.mkdir(parents=True, exist_ok=True)
     captures: dict[str, Capture] = {}
-    for key in CAMERA_KEYS:
-        cap = make_capture(scene, key, index)
+    for key, cap in render_pair(scene, index, workers).items():
         atomic_write_bytes(edir / cap.file_name, cap.jpeg)
         atomic_write_text(edir / sidecar_name(cap.file_name), dump_sidecar(cap.sidecar))
         captures[key] = cap
@@ -95,7 +105,7 @@ def write_epoch(scene: Scene, out_dir: Path, index: int) -> dict[str, Capture]:
 
 
 def render_scene(config: TwinConfig, out_dir: str | Path,
-                 progress: Callable[[int, float], None] | None = None) -> RenderSummary:
+                 progress: Callable[[int, float], None] | None = None, workers: int = 1) -> RenderSummary:
     """Render every epoch of a config into out_dir (built in a temp folder, renamed when complete)."""
     final = Path(out_dir)
     if final.exists() and (not final.is_dir() or any(final.iterdir())):
@@ -112,7 +122,7 @@ def render_scene(config: TwinConfig, out_dir: str | Path,
         atomic_write_text(tmp / "site.toml", site_toml_text(scene))
         for index in range(config.epochs):
             t0 = time.perf_counter()
-            write_epoch(scene, tmp, index)
+            write_epoch(scene, tmp, index, workers)
             if progress is not None:
                 progress(index, time.perf_counter() - t0)
         if final.exists():

@@ -164,6 +164,14 @@ def _targets_value(scene: Scene, mu: F32, mv: F32, fp: float) -> tuple[F32, F32]
     return None if albedo is None else (albedo, weight)
 
 
+def prepare_epoch(scene: Scene, index: int, options: RenderOptions | None = None) -> None:
+    """Fill the per-scene caches an epoch's renders share (so parallel renders do not race to build them)."""
+    opts = options or RenderOptions()
+    scene.displacement(index)
+    epoch_radiance(scene, index, opts)
+    _tiles(scene)
+
+
 def render_image(scene: Scene, key: str, index: int, options: RenderOptions | None = None) -> RenderedImage:
     """Render camera `key` ('left' or 'right') at epoch `index`."""
     if key not in scene.cameras:

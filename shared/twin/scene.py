@@ -261,14 +261,16 @@ def _materials(cfg: TwinConfig, u: F64, v: F64, h: F32, rock: F32) -> tuple[F32,
     for lobe in cfg.lobes:
         moving = np.maximum(moving, lobe_shape(lobe, u, v).astype(np.float32))
     w_rock = smoothstep(-0.2, 0.8, rock + 0.8 * steep)
-    grass_noise = band_noise(rng, shape, HEIGHT_CELL_M, 3.0, 60.0, 1.0)
-    w_grass = smoothstep(0.3, 0.9, grass_noise - 1.5 * steep - 1.2 * moving) * (1.0 - w_rock)
-    w_soil = smoothstep(0.2, 0.6, moving) * (1.0 - w_grass)
+    meadow = band_noise(rng, shape, HEIGHT_CELL_M, 8.0, 150.0, 1.1)
+    speckle = band_noise(rng, shape, HEIGHT_CELL_M, 1.5, 8.0, 0.8)
+    w_grass = smoothstep(0.25, 0.75, meadow + 0.35 * speckle - 1.3 * steep - 2.0 * moving) * (1.0 - w_rock)
+    disturbed = band_noise(rng, shape, HEIGHT_CELL_M, 2.0, 40.0, 0.9)
+    w_soil = 0.9 * smoothstep(0.15, 0.7, moving) * smoothstep(-1.0, 0.8, disturbed) * (1.0 - w_grass)
     tone = 1.0 + 0.18 * band_noise(rng, shape, HEIGHT_CELL_M, 1.0, 30.0, 0.8)
-    rock_c = np.array([0.30, 0.29, 0.27], np.float32)
-    scree_c = np.array([0.42, 0.41, 0.38], np.float32)
-    soil_c = np.array([0.33, 0.27, 0.21], np.float32)
-    grass_c = np.array([0.13, 0.21, 0.08], np.float32)
+    rock_c = np.array([0.27, 0.265, 0.25], np.float32)
+    scree_c = np.array([0.42, 0.41, 0.39], np.float32)
+    soil_c = np.array([0.36, 0.30, 0.24], np.float32)
+    grass_c = np.array([0.14, 0.20, 0.09], np.float32)
     base = scree_c + (rock_c - scree_c) * w_rock[..., None]
     base = base + (soil_c - base) * w_soil[..., None]
     base = base + (grass_c - base) * w_grass[..., None]

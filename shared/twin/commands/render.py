@@ -21,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="saxe", help="saxe (default), stable, fog, snow or jump")
     parser.add_argument("--inclination-deg", type=float, default=None, help="slope inclination, 30-60 deg")
     parser.add_argument("--time-jitter-s", type=float, default=None, help="max camera time offset, seconds")
+    parser.add_argument("--workers", type=int, default=2, help="threads, one camera each (default 2)")
     parser.add_argument("--interval-h", type=float, default=None, help="hours between epochs (default 24)")
 
 
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"epoch {index:03d} rendered in {seconds:.2f} s", file=sys.stderr)
 
     try:
-        summary = render_scene(cfg, args.out, progress=progress)
+        summary = render_scene(cfg, args.out, progress=progress, workers=max(1, args.workers))
     except ValueError as exc:
         raise SlopewatchError(f"cannot render the scene: {exc}") from None
     print_json({**summary.as_json(), "scenario": cfg.scenario, "seed": cfg.seed, "scale": cfg.scale})
