@@ -107,11 +107,13 @@ def soak(peer: SshdPeer, base: Path, captures: int, image_bytes: int, seed: int)
                 proc.wait()
                 kills += 1
                 proc = start(config)
-        deadline = time.monotonic() + 300
+        requests_done = time.monotonic()
+        deadline = time.monotonic() + 600
         while time.monotonic() < deadline:
             time.sleep(0.5)
             pending = [n for n in os.listdir(queue) if not n.startswith(".")] if queue.is_dir() else []
-            requests = [n for n in os.listdir(paths.requests) if not n.endswith(".result.json")]
+            requests = [n for n in os.listdir(paths.requests)
+                        if not n.endswith(".result.json") and not n.startswith(".")]
             if not pending and not requests:
                 break
         proc.send_signal(signal.SIGTERM)
@@ -139,8 +141,11 @@ def soak(peer: SshdPeer, base: Path, captures: int, image_bytes: int, seed: int)
         "lost": len(observed - set(archived)), "corrupt": corrupt,
         "duplicated_on_server": len(list(archive.glob("*.jpg"))) - len(archived),
         "duplicate_deliveries_receipted": receipts.get("duplicate", 0), "receipts": receipts,
-        "orphans_kept": orphans, "requests_lost_to_kills": requested - len(observed),
+        "orphans_kept": orphans,
         "seconds": round(time.monotonic() - started, 1),
+        "request_phase_s": round(requests_done - started, 1),
+        "extra_captures_from_rerun_requests": max(0, len(observed) - requested),
+        "requests_never_captured": max(0, requested - len(observed)),
     }
 
 
@@ -233,7 +238,9 @@ def main() -> int:
         f"| {s['captures_requested']} | {s['kills']} | {s['link_cuts']} | {s['captures_stored_on_server']} | "
         f"{s['lost']} | {s['duplicated_on_server']} | {s['corrupt']} | {s['duplicate_deliveries_receipted']} | "
         f"{s['orphans_kept']} |", "",
-        f"Requests that died with a killed daemon before a shot (never captured): {s['requests_lost_to_kills']}.",
+        f"Operator requests survive kill -9 until answered, so a request whose shot was stored but not yet "
+        f"answered runs again: {s['extra_captures_from_rerun_requests']} extra captures; requests never captured: "
+        f"{s['requests_never_captured']}. Wall time {s['seconds']} s (request phase {s['request_phase_s']} s).",
         "", "## Bytes handed to the link / payload", "",
         "| link | payload bytes | bytes sent | ratio | cuts | intact | seconds |", "|---|---|---|---|---|---|---|",
         *[f"| {'no cuts' if x['cut_every_bytes'] is None else 'cut every 2 MiB'} | {x['payload_bytes']} | "

@@ -29,6 +29,16 @@ class Paths:
         """Create the folders."""
         self.requests.mkdir(parents=True, exist_ok=True)
 
+    def drop_temp_files(self) -> int:
+        """Remove temp files a crash left in state_dir and requests/ (daemon start)."""
+        dropped = 0
+        for folder in (self.root, self.requests):
+            for path in folder.glob(".*.tmp-*"):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+                    dropped += 1
+        return dropped
+
 
 def daemon_pid(paths: Paths) -> int | None:
     """The running daemon's pid, or None when none is running."""

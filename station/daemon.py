@@ -114,6 +114,7 @@ class Daemon:
     def run(self) -> int:
         """Run until SIGTERM/SIGINT; return the exit code."""
         self.paths.ensure()
+        self.paths.drop_temp_files()
         self._add_file_log()
         atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
         self.spool.recover()
