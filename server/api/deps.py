@@ -6,7 +6,7 @@ import time
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
@@ -82,6 +82,9 @@ async def require_admin(request: Request,
     return role
 
 
+SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
+IdPath = Annotated[str, Path(pattern=SAFE_NAME, max_length=64, description="station or virtual point id")]
+ProductName = Annotated[str, Path(pattern=SAFE_NAME, max_length=128, description="product file name")]
 SessionDep = Annotated[Session, Depends(get_session)]
 CtxDep = Annotated[ServerContext, Depends(get_ctx)]
 ReadDep = Annotated[str, Depends(require_read)]

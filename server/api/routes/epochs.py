@@ -5,11 +5,11 @@ from __future__ import annotations
 from email.utils import format_datetime, parsedate_to_datetime
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Path, Query, Request
 from fastapi.responses import FileResponse, Response
 from sqlalchemy import func, select
 
-from server.api.deps import AdminDep, CtxDep, ReadDep, SessionDep
+from server.api.deps import AdminDep, CtxDep, ProductName, ReadDep, SessionDep
 from server.api.schemas import (
     CaptureOut,
     EpochDetail,
@@ -33,6 +33,7 @@ from shared.errors import SlopewatchError
 router = APIRouter(prefix="/api/v1", tags=["epochs"],
                    responses={401: {"model": ErrorResponse}, 403: {"model": ErrorResponse}})
 PREFIX = "/api/v1"
+EpochId = Annotated[int, Path(ge=1, le=2**62, description="epoch id")]
 NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorResponse}}
 
 
@@ -74,7 +75,7 @@ def list_epochs(session: SessionDep, ctx: CtxDep, _: ReadDep,
 
 
 @router.get("/epochs/{epoch_id}", response_model=EpochDetail, responses=NOT_FOUND)
-def get_epoch(epoch_id: int, session: SessionDep, _: ReadDep) -> EpochDetail:
+def get_epoch(epoch_id: EpochId, session: SessionDep, _: ReadDep) -> EpochDetail:
     """One epoch: pictures, stage runs with timings and QC, and product download links."""
     e = session.get(Epoch, epoch_id)
     if e is None:
@@ -95,7 +96,7 @@ def get_epoch(epoch_id: int, session: SessionDep, _: ReadDep) -> EpochDetail:
 
 @router.get("/epochs/{epoch_id}/products/{name}", responses={**NOT_FOUND, 304: {"description": "not modified"},
                                                               200: {"content": {"application/octet-stream": {}}}})
-def get_product(epoch_id: int, name: str, request: Request, session: SessionDep, ctx: CtxDep,
+def get_product(epoch_id: EpochId, name: ProductName, request: Request, session: SessionDep, ctx: CtxDep,
                 _: ReadDep) -> Response:
     """Download a product; ETag is its SHA-256, Last-Modified its creation time (conditional GET: 304)."""
     p = session.scalar(select(Product).where(Product.epoch_id == epoch_id, Product.name == name))
@@ -170,7 +171,7 @@ async def latest_displacement(request: Request, _: ReadDep) -> Response:
 
 @router.post("/epochs/{epoch_id}/reference", response_model=ReferenceOut,
              responses={**NOT_FOUND, 409: {"model": ErrorResponse}})
-def promote(epoch_id: int, ctx: CtxDep, _: AdminDep, reprocess_later: bool = False) -> ReferenceOut:
+def promote(epoch_id: EpochId, ctx: CtxDep, _: AdminDep, reprocess_later: bool = False) -> ReferenceOut:
     """Make this epoch the reference (admin)."""
     try:
         requeued = promote_reference(ctx, epoch_id, reprocess_later=reprocess_later)
@@ -180,7 +181,7 @@ def promote(epoch_id: int, ctx: CtxDep, _: AdminDep, reprocess_later: bool = Fal
 
 
 @router.post("/epochs/{epoch_id}/reprocess", response_model=QueuedOut, responses=NOT_FOUND)
-def reprocess(epoch_id: int, ctx: CtxDep, _: AdminDep) -> QueuedOut:
+def reprocess(epoch_id: EpochId, ctx: CtxDep, _: AdminDep) -> QueuedOut:
     """Run every stage of this epoch again (admin)."""
     with transaction(ctx.sessions) as session:
         e = session.get(Epoch, epoch_id)
