@@ -10,7 +10,7 @@ from rasterio.errors import CRSError
 from rasterio.transform import Affine
 from rasterio.warp import Resampling, reproject
 
-from server.pipeline.grid import FloatArray, GridGeometry
+from server.pipeline.grid import FloatArray, GridGeometry, sample_bilinear
 
 
 class GridMismatchError(ValueError):
@@ -46,6 +46,8 @@ def resample_onto(
             crs = target_crs
     if crs == target_crs and transform == target_transform and array.shape == target_shape:
         return np.array(array, dtype=np.float64)  # same grid: nothing to warp
+    if crs == target_crs and method == "bilinear" and _same_pixels(transform, target_transform):
+        return _offset_bilinear(array, transform, target_transform, target_shape)
     src_crs = crs if crs is not None else CRS.from_epsg(3857)  # both missing: treat as one local metric plane
     dst_crs = target_crs if target_crs is not None else src_crs
     out = np.full(target_shape, np.nan, dtype=np.float64)
@@ -57,3 +59,23 @@ def resample_onto(
     except (CRSError, ValueError, RuntimeError) as exc:
         raise GridMismatchError(f"cannot transform between {crs} and {target_crs}: {exc}") from exc
     return out
+
+
+def _same_pixels(a: Affine, b: Affine) -> bool:
+    """Same pixel size and orientation (grids differ by a translation only)."""
+    return all(abs(x - y) <= 1e-9 * max(abs(x), abs(y), 1e-12) for x, y in
+               ((a.a, b.a), (a.b, b.b), (a.d, b.d), (a.e, b.e)))
+
+
+def _offset_bilinear(array: FloatArray, transform: Affine, target_transform: Affine,
+                     target_shape: tuple[int, int]) -> FloatArray:
+    """Bilinear resampling between grids that differ by a translation (what GDAL's bilinear gives there)."""
+    inv = ~transform
+    col0, row0 = inv @ (target_transform.c, target_transform.f)  # target corner in source pixel coordinates
+    rows, cols = target_shape
+    src = np.asarray(array, dtype=np.float64)
+    # the centre of target column j sits at source pixel coordinate col0 + j + 0.5, i.e. sample index col0 + j
+    c = np.arange(cols, dtype=np.float64) + col0
+    r = np.arange(rows, dtype=np.float64) + row0
+    cc, rr = np.meshgrid(c, r)
+    return sample_bilinear(src, cc, rr)

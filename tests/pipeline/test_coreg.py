@@ -136,3 +136,24 @@ def test_cli_different_grids_projected(tmp_path: Path) -> None:
     assert rep["after"]["nmad"] < rep["before"]["nmad"]
     aligned = read_geotiff(out)
     assert aligned.shape == (140, 140) and aligned.crs is not None and aligned.crs.to_epsg() == 32632
+
+
+def test_offset_grid_fast_path_matches_gdal_bilinear() -> None:
+    from rasterio.crs import CRS
+    from rasterio.warp import Resampling, reproject
+
+    from server.pipeline.resample import resample_onto
+
+    rng = np.random.default_rng(0)
+    a = np.cumsum(np.cumsum(rng.normal(size=(60, 70)), 0), 1)
+    a[10, 10] = np.nan
+    t1 = Affine(1.0, 0, 600000.0, 0, -1.0, 5100000.0)
+    t2 = Affine(1.0, 0, 600003.3, 0, -1.0, 5099998.6)
+    crs = CRS.from_epsg(32632)
+    fast = resample_onto(a, t1, crs, t2, (50, 55), crs)
+    gdal = np.full((50, 55), np.nan)
+    reproject(a, gdal, src_transform=t1, src_crs=crs, src_nodata=np.nan, dst_transform=t2, dst_crs=crs,
+              dst_nodata=np.nan, resampling=Resampling.bilinear)
+    both = np.isfinite(fast) & np.isfinite(gdal)
+    assert both.sum() > 2500
+    np.testing.assert_allclose(fast[both], gdal[both], atol=1e-9)
