@@ -24,6 +24,14 @@ from server.db.models import Capture, Quarantined, Station, Telemetry
 from server.db.session import transaction
 from server.ingest.imagecheck import ImageRefused, read_header
 from server.ingest.store import RECEIPT_DIR, archive_file, archive_path, quarantine_files, write_receipt
+from server.ingest.telemetry import (
+    MAX_BYTES,
+    TELEMETRY_DIR,
+    TelemetryRefused,
+    keep,
+    parse_telemetry,
+    record_telemetry,
+)
 from shared.errors import FormatError
 from shared.fsutil import fsync_dir, sha256_file
 from shared.log import get_logger
@@ -42,11 +50,12 @@ class IngestReport:
     duplicates: list[str] = field(default_factory=list)
     quarantined: list[dict[str, str]] = field(default_factory=list)
     waiting: int = 0
+    telemetry: int = 0
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready summary."""
         return {"stored": self.stored, "duplicates": self.duplicates, "quarantined": self.quarantined,
-                "waiting": self.waiting}
+                "waiting": self.waiting, "telemetry": self.telemetry}
 
 
 class Refused(Exception):
@@ -93,6 +102,9 @@ class InboxWatcher:
             st = os.lstat(path)
             if name == RECEIPT_DIR and stat.S_ISDIR(st.st_mode):
                 continue
+            if name == TELEMETRY_DIR and stat.S_ISDIR(st.st_mode):
+                self._take_telemetry(station, path, report, at)
+                continue
             if not stat.S_ISREG(st.st_mode):
                 self._quarantine(report, station, [path], "not_regular",
                                  f"{name!r} is not a regular file (symlink, folder or device)", None, None, at)
@@ -137,6 +149,29 @@ class InboxWatcher:
                                  f"picture {name!r} without a sidecar", None, None, at)
             else:
                 report.waiting += 1
+
+    def _take_telemetry(self, station: str, folder: Path, report: IngestReport, at: datetime | None) -> None:
+        """Record every complete telemetry document of a known station."""
+        if station not in self.ctx.stations:
+            return  # its pictures are refused as unknown_station; telemetry waits for the operator
+        store = self.ctx.paths.data_dir / "telemetry" / station
+        for name in sorted(os.listdir(folder)):
+            path = folder / name
+            if name.endswith(".part") or name.startswith("."):
+                continue
+            st = os.lstat(path)
+            try:
+                if not stat.S_ISREG(st.st_mode):
+                    raise TelemetryRefused("not a regular file")
+                if st.st_size > MAX_BYTES:
+                    raise TelemetryRefused(f"{st.st_size} bytes, over {MAX_BYTES}")
+                fields = parse_telemetry(path.read_bytes(), station, name)
+            except TelemetryRefused as exc:
+                self._quarantine(report, station, [path], "bad_telemetry", str(exc), None, None, at)
+                continue
+            if record_telemetry(self.ctx.sessions, station, fields):
+                report.telemetry += 1
+            keep(path, store)
 
     def _take_pair(self, station: str, folder: Path, image: str, sidecar_name: str, report: IngestReport,
                    at: datetime | None) -> None:

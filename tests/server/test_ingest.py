@@ -377,3 +377,36 @@ def test_jpeg_header_skips_exif_thumbnail() -> None:
     assert (header.width_px, header.height_px) == (640, 480)
     with pytest.raises(ImageRefused, match="end-of-image"):
         jpeg_header(data[:-10], data[-74:-10])
+
+
+def _telemetry_doc(station: str, stamp: str, battery: float) -> dict[str, Any]:
+    """A status document as the station daemon writes it (station/daemon.py telemetry_job)."""
+    return {"kind": "telemetry", "station_id": station, "updated_at_utc": stamp, "running": True,
+            "sensors": {"battery_v": battery, "box_temperature_c": 21.5, "camera_temperature_c": 24.0,
+                        "humidity_pct": 55.0, "ok": True, "error": None},
+            "modem": {"ok": True, "csq": 17, "rssi_dbm": -79, "registration": "home"},
+            "clock": {"offset_s": 0.012, "synced": True, "source": "pool.ntp.org", "error": None},
+            "queue": {"count": 0}, "evictions": 0}
+
+
+def test_station_telemetry_documents_become_rows(tmp_path: Path, db_url: str) -> None:
+    ctx = make_server(tmp_path, db_url)
+    folder = ctx.paths.station_inbox(LEFT) / "telemetry"
+    folder.mkdir()
+    good = folder / f"telemetry-{LEFT}-20260501T121500Z.json"
+    good.write_text(json.dumps(_telemetry_doc(LEFT, "2026-05-01T12:15:00.000Z", 11.9)))
+    (folder / f"telemetry-{LEFT}-20260501T123000Z.json.part").write_text("{")
+    bad = folder / f"telemetry-{LEFT}-20260501T124500Z.json"
+    bad.write_text(json.dumps({**_telemetry_doc(LEFT, "2026-05-01T12:45:00Z", 12.0), "kind": "other"}))
+    report = InboxWatcher(ctx).run_once()
+    assert report.telemetry == 1 and [q["code"] for q in report.quarantined] == ["bad_telemetry"]
+    assert not good.exists() and (ctx.paths.data_dir / "telemetry" / LEFT / good.name).is_file()
+    # the same document again (a station resend) adds nothing
+    good.write_text(json.dumps(_telemetry_doc(LEFT, "2026-05-01T12:15:00.000Z", 11.9)))
+    assert InboxWatcher(ctx).run_once().telemetry == 0
+    with ctx.sessions() as s:
+        rows = s.scalars(select(Telemetry).where(Telemetry.source == "telemetry")).all()
+        assert len(rows) == 1 and rows[0].battery_v == 11.9 and rows[0].signal_csq == 17
+        assert rows[0].clock_offset_s == pytest.approx(0.012)
+    assert sorted(os.listdir(folder)) == [f"telemetry-{LEFT}-20260501T123000Z.json.part"]
+    ctx.close()
