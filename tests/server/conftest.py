@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,7 +13,7 @@ from sqlalchemy.exc import OperationalError
 
 from tests.support.peers import require_peer
 
-PG_BASE = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+PG_BASE = os.environ.get("SLOPEWATCH_TEST_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 
 
 def _pg_available() -> bool:
