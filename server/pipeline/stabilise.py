@@ -27,7 +27,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
-from server.pipeline.stabilise_features import Matches, lk_refine, lk_refine_patches, sift_matches, to_gray
+from server.pipeline.stabilise_features import (
+    Matches,
+    lk_refine,
+    lk_refine_patches,
+    sift_matches,
+    stable_corners,
+    to_gray,
+)
 from server.pipeline.undistort import remap, resample_maps
 from shared.geometry.camera import CameraModel
 from shared.geometry.rotation import matrix_to_opk
@@ -55,6 +62,7 @@ class StabiliseParams:
     lk_fb_error_px: float = 0.1
     lk_normalise: bool = True
     refine_full_resolution: bool = True
+    extra_corners: int = 1500
     min_inliers: int = 30
     min_coverage: float = 0.25
     max_residual_px: float = 0.8
@@ -278,8 +286,10 @@ def scene_condition(reference: NDArray[np.uint8], image: NDArray[np.uint8], mask
     if mask is not None:
         sel = cv2.resize((mask > 0).astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
 
+    step = max(1, int(1.0 / scale) // 2)  # decimate cheaply first; INTER_AREA then sees <= 2x reduction
+
     def stats(img: NDArray[np.uint8]) -> tuple[float, float]:
-        f = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+        f = cv2.resize(img[::step, ::step], size, interpolation=cv2.INTER_AREA).astype(np.float32)
         hp = f - cv2.GaussianBlur(f, (0, 0), 3.0)
         if sel is not None and sel.any():
             return float(np.sqrt(np.mean(hp[sel] ** 2))), float(f[sel].mean())
@@ -339,17 +349,29 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
     uv_ref, uv_img = m.uv_ref[coarse.inliers], m.uv_img[coarse.inliers]
     thr = coarse_thr
     if p.refine_full_resolution:
+        start = uv_ref
+        extra = stable_corners(ref_g, mask, p.max_detect_px, p.extra_corners)
+        if len(extra):
+            h_, w_ = ref_g.shape
+            b = p.lk_window_px  # a window that reaches the frame edge sees content the other image lacks
+            keep = (extra[:, 0] > b) & (extra[:, 1] > b) & (extra[:, 0] < w_ - 1 - b) & (extra[:, 1] < h_ - 1 - b)
+            # corners sit on pixel centres: a random sub-pixel offset keeps LK's interpolation bias, which
+            # depends on the sub-pixel phase, from adding up coherently over thousands of points
+            jitter = gen.uniform(-0.5, 0.5, size=(int(keep.sum()), 2))
+            start = np.vstack([uv_ref, extra[keep] + jitter])
         # predict where each reference point lies in the image, then re-measure it at full resolution
-        ur = _undistorted_px(camera_model, uv_ref)
+        ur = _undistorted_px(camera_model, start)
         pred_u = _transform(ur, np.linalg.inv(coarse.homography))
         pred = _distorted_from_undistorted(camera_model, pred_u)
-        if not distorted and _needs_warp(coarse.homography, uv_ref, p.lk_window_px):
-            tracked, ok = _lk_through_warp(ref_g, img_g, uv_ref, coarse.homography, p)
-        else:
-            tracked, ok = lk_refine_patches(ref_g, img_g, uv_ref, pred, p.lk_window_px, p.lk_fb_error_px,
+        if not distorted and _needs_warp(coarse.homography, start, p.lk_window_px):
+            tracked, ok = _lk_through_warp(ref_g, img_g, start, coarse.homography, p)
+        elif len(start) * (p.lk_window_px + 24) ** 2 < ref_g.size:  # the atlas is smaller than the frame
+            tracked, ok = lk_refine_patches(ref_g, img_g, start, pred, p.lk_window_px, p.lk_fb_error_px,
                                             p.lk_normalise)
+        else:
+            tracked, ok = lk_refine(ref_g, img_g, start, pred, p.lk_window_px, p.lk_fb_error_px, p.lk_normalise)
         if ok.sum() >= p.min_inliers:
-            uv_ref, uv_img = uv_ref[ok], tracked[ok]
+            uv_ref, uv_img = start[ok], tracked[ok]
             thr = p.fine_threshold_px
     fine = _fit(camera_model, uv_ref, uv_img, model, thr, gen)
     if fine is None:

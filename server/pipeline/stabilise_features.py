@@ -80,7 +80,7 @@ def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1
     return Matches(full_r, full_i, scale, len(kr), len(ki))
 
 
-def local_contrast(image: Gray | NDArray[np.float32], sigma_px: float = 4.0) -> Gray:
+def local_contrast(image: Gray | NDArray[np.float32], sigma_px: float = 3.0) -> Gray:
     """Gain- and offset-invariant image: (I - local mean) / local sd, mapped back to 8 bits."""
     f = image.astype(np.float32)
     mean = cv2.GaussianBlur(f, (0, 0), sigma_px)
@@ -159,13 +159,13 @@ def _atlas(patches: NDArray[np.float32], cols: int) -> NDArray[np.float32]:
 
 
 def lk_refine_patches(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, window_px: int = 21,
-                      max_fb_error_px: float = 0.1, normalise: bool = True, margin_px: int = 16,
+                      max_fb_error_px: float = 0.1, normalise: bool = True, margin_px: int = 12,
                       ) -> tuple[Array, NDArray[np.bool_]]:
     """Fast path of `lk_refine`: the same LK, run once on an atlas of small per-point patches.
 
     Each point gets a patch around it in both images; all patches are tiled into one image pair so that a
     single pyramidal LK call tracks every point, and the local-contrast filter (shift-invariant, so both
-    images see the same filter) runs on the atlas. The margin keeps the filter (3 sigma = 12 px) from mixing
+    images see the same filter) runs on the atlas. The margin keeps the filter (3 sigma = 9 px) from mixing
     neighbouring patches into the window. Cost grows with the number of points, not with the 21 MP frame.
     Predictions must be within a few pixels of the truth.
     """
@@ -202,3 +202,25 @@ def lk_refine_patches(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, w
     inside = (out[:, 0] >= 0) & (out[:, 1] >= 0) & (out[:, 0] <= w - 1) & (out[:, 1] <= h - 1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < max_fb_error_px) & inside_patch & inside
     return out, ok
+
+
+def stable_corners(ref: Gray, mask: Gray | None, max_detect_px: int, count: int,
+                   min_distance_px: float = 7.0) -> Array:
+    """Shi-Tomasi corners of the reference (inside the mask) on the reduced level, in full-res pixels.
+
+    They densify the LK refinement beyond the SIFT inliers: more, better-spread points measure the rotation
+    (and kappa, which needs points far from the centre) more precisely for nearly no cost.
+    """
+    if count <= 0:
+        return np.empty((0, 2))
+    scale = detect_scale_for(ref.shape, max_detect_px)
+    small = _reduce(ref, scale)
+    m = None
+    if mask is not None:
+        m = _reduce(np.where(mask > 0, 255, 0).astype(np.uint8), scale)
+        m = np.where(m >= 128, 255, 0).astype(np.uint8)
+    pts = cv2.goodFeaturesToTrack(small, count, 0.01, min_distance_px, mask=m, blockSize=5)
+    if pts is None:
+        return np.empty((0, 2))
+    out: Array = (np.asarray(pts, np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
+    return out

@@ -77,7 +77,7 @@ def test_rotation_model_recovers_known_rotation(angles: tuple[float, float, floa
 
 def test_rotation_with_lens_distortion_recovered() -> None:
     cam = CameraModel(W, H, 2000.0, 2000.0, 453.0, 295.0, k1=-0.12, k2=0.05, p1=2e-4, p2=-3e-4)
-    angles = (0.1, -0.05, 0.08)
+    angles = (0.6, -0.4, 0.3)  # large enough that ignoring the distortion shows in the residuals
     img = rotate_view(REF, cam, opk(angles))
     res = stabilise(REF, img, cam, None, "rotation", rng=2)
     assert res.verdict == "ok"
@@ -85,7 +85,7 @@ def test_rotation_with_lens_distortion_recovered() -> None:
     assert np.abs(np.array(res.rotation_deg) - angles).max() < 2e-4
     # the same pair read without the distortion model cannot be a pure rotation to this precision
     wrong = stabilise(REF, img, focal_camera(W, H, 2000.0), None, "rotation", rng=2)
-    assert wrong.verdict == "rejected" or np.abs(np.array(wrong.rotation_deg) - angles).max() > 3e-4
+    assert wrong.verdict == "rejected" or wrong.residual_px > 3 * res.residual_px
 
 
 def test_focal_model_recovers_principal_distance_drift() -> None:
