@@ -229,3 +229,31 @@ def test_six_field_cron_fires_every_few_seconds(tmp_path: Path,
     names = sorted(p.name for p in (tmp_path / "inbox").glob("*.jpg.json"))
     seconds = [int(n[13:15]) for n in names]  # YYYYMMDDTHHMMSS: both shots on even seconds
     assert all(s % 2 == 0 for s in seconds)
+
+
+def test_kill_9_during_a_hung_shot_leaves_no_process_and_a_clean_spool(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path, camera={"type": "fake", "faults": ["hang"], "hang_s": 60,
+                                            "capture_timeout_s": 60, "image_bytes": 1000})
+    proc = start_daemon(config)
+    cli(config, "capture-now")
+    queue = tmp_path / "spool" / "queue"
+    wait_for(lambda: any(p.name.endswith(".hang-pid") for p in queue.iterdir()))
+    marker = next(p for p in queue.iterdir() if p.name.endswith(".hang-pid"))
+    wait_for(lambda: marker.read_text() != "")
+    shot_pid = int(marker.read_text())
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    def shot_gone() -> bool:
+        try:
+            stat = Path(f"/proc/{shot_pid}/stat").read_text()
+        except FileNotFoundError:
+            return True
+        return stat.rsplit(")", 1)[1].split()[0] == "Z"
+
+    wait_for(shot_gone, timeout_s=10)
+    start_daemon(config)  # the request survived the kill and runs again; the fault script restarts: hangs
+    wait_for(lambda: not marker.exists())  # crash leftovers are dropped on start
+    status = json.loads(cli(config, "status").stdout)
+    assert status["queue"]["count"] == 0 and status["queue"]["orphans"] == 0

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import multiprocessing
+import os
+import signal
 import struct
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -69,7 +73,34 @@ class Camera(ABC):
         """Release helper processes or ports."""
 
 
+def die_with_parent() -> None:
+    """Linux: SIGKILL this process when its parent dies, so a hung shot never outlives a killed daemon."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+
+
+def _release_forkserver() -> None:
+    """Close the forkserver's keep-alive fd that every forked child inherits.
+
+    Without this a hung shot keeps the forkserver alive after the daemon died, and the forkserver keeps
+    the shot alive: with it, the forkserver exits with the daemon and the shot dies with the forkserver.
+    """
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    fd = getattr(server, "_forkserver_alive_fd", None)
+    if isinstance(fd, int):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+        server._forkserver_alive_fd = None  # type: ignore[union-attr]
+
+
 def _child_main(conn: Any, target: Callable[..., dict[str, Any]], args: tuple[Any, ...]) -> None:
+    die_with_parent()
+    _release_forkserver()
     try:
         conn.send(("ok", target(*args)))
     except CameraFault as exc:
@@ -80,6 +111,7 @@ def _child_main(conn: Any, target: Callable[..., dict[str, Any]], args: tuple[An
         conn.close()
 
 
+PR_SET_PDEATHSIG = 1
 _CONTEXT: Any = None
 
 
@@ -88,7 +120,8 @@ def _context() -> Any:
     global _CONTEXT
     if _CONTEXT is None:
         _CONTEXT = multiprocessing.get_context("forkserver")
-        _CONTEXT.set_forkserver_preload(["station.hardware.camera.base"])
+        _CONTEXT.set_forkserver_preload(["station.hardware.camera.base", "station.hardware.camera.fake",
+                                         "station.hardware.camera.gphoto2"])
     return _CONTEXT
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import random
 import time
 import zlib
@@ -25,6 +26,8 @@ def fake_jpeg(width: int, height: int, size: int, seed: int) -> bytes:
 
 def _shot(cfg: FakeCameraConfig, out_path: str, outcome: str, seed: int) -> dict[str, Any]:
     if outcome == "hang":
+        with open(out_path + ".hang-pid", "w") as marker:  # lets fault tests find the hung process
+            marker.write(str(os.getpid()))
         time.sleep(cfg.hang_s)
     if outcome in _FAULT_MESSAGES:
         kind, code = _FAULT_MESSAGES[outcome]

@@ -19,7 +19,7 @@ from typing import Any
 from shared.config.station import TwinCamera as TwinConfig
 from shared.log import get_logger
 from shared.wire import Exposure
-from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, jpeg_size
+from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, die_with_parent, jpeg_size
 
 log = get_logger("station.camera.twin")
 
@@ -40,6 +40,8 @@ def twin_api_available() -> bool:
 def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None) -> None:
     """Child process: render on request until the pipe closes."""
     import importlib
+
+    die_with_parent()
 
     api = importlib.import_module("shared.twin.api")  # numpy, cv2 load only here
     epochs = api.load_twin_config(twin_dir).epochs
