@@ -37,11 +37,15 @@ def band_noise(rng: np.random.Generator, shape: tuple[int, int], cell_m: float, 
         spec = sp_fft.rfft2(white)
         fy = np.fft.fftfreq(fshape[0], d=cell_m).astype(np.float32)[:, None]
         fx = np.fft.rfftfreq(fshape[1], d=cell_m).astype(np.float32)[None, :]
-        f = np.sqrt(fx * fx + fy * fy)
-        f_lo, f_hi = np.float32(1.0 / max_wavelength_m), np.float32(1.0 / min_wavelength_m)
-        amp = np.power(np.maximum(f, f_lo), np.float32(-beta))
-        # smooth band edges avoid ringing
-        amp *= 1.0 / (1.0 + (f / f_hi) ** 8) * (1.0 - 1.0 / (1.0 + (f / f_lo) ** 4))
+        f2 = fy * fy + fx * fx
+        f_lo2, f_hi2 = np.float32(1.0 / max_wavelength_m**2), np.float32(1.0 / min_wavelength_m**2)
+        amp = np.power(np.maximum(f2, f_lo2), np.float32(-beta / 2.0))
+        # smooth band edges avoid ringing: 1 / (1 + (f/f_hi)^8) and 1 - 1 / (1 + (f/f_lo)^4)
+        x = f2 / f_hi2
+        x *= x
+        amp /= 1.0 + x * x
+        y = f2 / f_lo2
+        amp *= 1.0 - 1.0 / (1.0 + y * y)
         amp[0, 0] = 0.0
         full = sp_fft.irfft2(spec * amp, s=fshape)
         out = np.ascontiguousarray(full[: shape[0], : shape[1]], dtype=np.float32)

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from shared.twin.fields import F32, GridField
-from shared.twin.raytrace import MIN_STRIDE, Hits, Surface, coarse_depth, intersect_pixels, nearest_depth
+from shared.twin.raytrace import MIN_STRIDE, Hits, coarse_depth, intersect_pixels, nearest_depth
 from shared.twin.scene import CAMERA_KEYS, Scene, _rng
 
 BAND_PIXELS = 1 << 19
@@ -180,7 +181,7 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
     cfg = scene.config
     state = scene.epoch(index)
     cam = scene.camera_at(key, index)
-    surface = Surface.of(scene.height, scene.displacement(index))
+    surface = scene.surface(index)
     axes = scene.frame.axes
     centre = scene.frame.to_slope(cam.pose.centre_m)
     stride = max(MIN_STRIDE, round(8 * cfg.scale))
@@ -251,10 +252,10 @@ def encode_jpeg(rgb: NDArray[np.uint8], quality: int) -> bytes:
     return bytes(buf.tobytes())
 
 
-def trace_pixels(scene: Scene, key: str, index: int, u: F32, v: F32) -> Hits:
+def trace_pixels(scene: Scene, key: str, index: int, u: NDArray[Any], v: NDArray[Any]) -> Hits:
     """First surface hits of the rays of pixels (u, v) of camera `key` at epoch `index` (marched, exact)."""
     cam = scene.camera_at(key, index)
-    surface = Surface.of(scene.height, scene.displacement(index))
+    surface = scene.surface(index)
     centre = scene.frame.to_slope(cam.pose.centre_m)
     return intersect_pixels(cam, scene.frame.axes, centre, surface, np.asarray(u, np.float32).ravel(),
                             np.asarray(v, np.float32).ravel())

@@ -224,7 +224,7 @@ def truth_arrays(scene: Scene, index: int) -> dict[str, NDArray[Any]]:
     disp = scene.displacement(index)
     d = np.zeros((uf.size, 3), np.float32) if disp is None else disp.sample(uf, vf)
     lagr = np.stack([uf + d[:, 0], vf + d[:, 1], w0 + d[:, 2]], axis=-1)
-    surface = Surface.of(g, disp)
+    surface = scene.surface(index)
     dem, _, _, _, _ = surface.evaluate(uf, vf)
     weight = np.zeros(uf.size)
     for lobe in cfg.lobes:

@@ -22,6 +22,7 @@ from shared.geometry.rotation import look_at_r_cw, small_rotation_cam
 from shared.geometry.slope_frame import SlopeFrame
 from shared.twin.config import Lobe, TwinConfig
 from shared.twin.fields import F32, F64, GridField, band_noise, smoothstep
+from shared.twin.raytrace import Surface
 
 CAMERA_KEYS = ("left", "right")
 HEIGHT_CELL_M = 0.5
@@ -95,6 +96,13 @@ class Scene:
         cam = self.cameras[key]
         o, p, k = (math.radians(a) for a in self.epoch(index).rotation_deg[key])
         return Camera(cam.model, Pose(cam.pose.centre_m, cam.pose.r_cw @ small_rotation_cam(o, p, k)))
+
+    def surface(self, index: int) -> Surface:
+        """The ray-tracing surface of an epoch (cached)."""
+        cache: dict[int, Surface] = self.__dict__.setdefault("_surface_cache", {})
+        if index not in cache:
+            cache[index] = Surface.of(self.height, self.displacement(index))
+        return cache[index]
 
     def displacement(self, index: int) -> GridField | None:
         """The displacement grid of an epoch relative to epoch 0 (slope frame, metres), None if nothing moves."""
@@ -308,7 +316,7 @@ def _tiles(cfg: TwinConfig) -> tuple[F32, F32]:
     return medium, fine
 
 
-@functools.lru_cache(maxsize=4)
+@functools.lru_cache(maxsize=6)
 def build_scene(cfg_json: str) -> Scene:
     """Build the scene of a config given as JSON (cached: the same config is built once per process)."""
     cfg = TwinConfig.model_validate_json(cfg_json)

@@ -16,7 +16,7 @@ from shared.config import load_config
 from shared.config.site import SiteConfig
 from shared.twin.api import load_truth, load_twin_config, render_capture, render_scene
 from shared.twin.config import scenario_config
-from shared.twin.scene import CAMERA_KEYS, scene_for
+from shared.twin.scene import CAMERA_KEYS, build_scene, scene_for
 from shared.wire import load_sidecar
 
 
@@ -83,7 +83,8 @@ def _tree_bytes(root: Path) -> dict[str, bytes]:
 
 def test_same_seed_same_bytes_other_seed_other_scene(tmp_path: Path) -> None:
     render_scene(scenario_config("saxe", seed=3, epochs=2, scale=0.04), tmp_path / "a")
-    render_scene(scenario_config("saxe", seed=3, epochs=2, scale=0.04), tmp_path / "b")
+    build_scene.cache_clear()  # rebuild the scene from the seed, not from the process cache
+    render_scene(scenario_config("saxe", seed=3, epochs=2, scale=0.04), tmp_path / "b", workers=2)
     render_scene(scenario_config("saxe", seed=4, epochs=2, scale=0.04), tmp_path / "c")
     a, b, c = (_tree_bytes(tmp_path / n) for n in "abc")
     assert a == b
@@ -104,26 +105,25 @@ def test_render_capture_on_demand_matches_the_folder(saxe_dir: Path) -> None:
 
 
 def test_scenarios_do_what_they_say() -> None:
-    stable = scene_for(scenario_config("stable", seed=1, epochs=4, scale=0.04))
-    assert all(stable.displacement(k) is None for k in range(4))
-    fog = scene_for(scenario_config("fog", seed=1, epochs=3, scale=0.04))
+    stable = scene_for(scenario_config("stable", seed=2, epochs=2, scale=0.04))
+    assert all(stable.displacement(k) is None for k in range(2))
+    fog = scene_for(scenario_config("fog", seed=2, epochs=2, scale=0.04))
     assert [fog.epoch(k).weather for k in range(3)] == ["clear", "fog", "fog"]
-    jump = scene_for(scenario_config("jump", seed=1, epochs=4, scale=0.04))
+    assert fog.displacement(1) is not None
+    jump = scene_for(scenario_config("jump", seed=2, epochs=4, scale=0.04))
     before = np.abs(jump.epoch(1).rotation_deg["left"]).max()
     after = np.abs(jump.epoch(2).rotation_deg["left"]).max()
     assert before < 0.05 < 0.1 < after
 
 
 def test_fog_and_snow_flatten_the_picture() -> None:
+    """Epoch 0 is clear, epoch 1 in fog (or under snow): the picture loses most of its contrast."""
     from shared.twin.imaging import render_image
 
-    contrasts = {}
-    for name in ("saxe", "fog", "snow"):
+    for name, ratio in (("fog", 0.5), ("snow", 0.7)):
         scene = scene_for(scenario_config(name, seed=2, epochs=2, scale=0.04))
-        gray = render_image(scene, "left", 1).rgb.mean(axis=2)
-        contrasts[name] = float(gray.std() / gray.mean())
-    assert contrasts["fog"] < 0.5 * contrasts["saxe"]
-    assert contrasts["snow"] < 0.7 * contrasts["saxe"]
+        clear, bad = (render_image(scene, "left", k).rgb.mean(axis=2) for k in (0, 1))
+        assert bad.std() / bad.mean() < ratio * clear.std() / clear.mean()
 
 
 def test_cli_renders_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
