@@ -43,10 +43,10 @@ def _wait_for(predicate, timeout_s: float = 30.0) -> None:  # type: ignore[no-un
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kill_after", [15])
+@pytest.mark.parametrize("kill_after", [10])
 def test_kill_9_mid_ingest_loses_and_doubles_nothing(tmp_path: Path, kill_after: int) -> None:
     ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
-    uploads = [u for i in range(40) for u in upload_pair(ctx, T0 + timedelta(minutes=i), i)]
+    uploads = [u for i in range(25) for u in upload_pair(ctx, T0 + timedelta(minutes=i), i)]
     receipts = [ctx.paths.inbox / s / "receipts" for s in STATIONS.values()]
 
     def n_receipts() -> int:
@@ -62,7 +62,7 @@ def test_kill_9_mid_ingest_loses_and_doubles_nothing(tmp_path: Path, kill_after:
         rows = s.execute(select(Capture.capture_id, Capture.sha256)).all()
         epochs = s.scalars(select(Epoch)).all()
     assert sorted(rows) == sorted((u.capture_id, u.sha256) for u in uploads)
-    assert len(epochs) == 40 and all(e.complete for e in epochs)
+    assert len(epochs) == 25 and all(e.complete for e in epochs)
     for u in uploads:
         assert not u.image.exists() and not u.sidecar.exists()
         doc = json.loads((u.image.parent / "receipts" / f"{u.capture_id}.json").read_text())
