@@ -27,6 +27,7 @@ class AreaCorrelationParams:
     max_displacement_m: float = 0.8  # same search radius as the correspondence matcher
     min_rho: float = 0.6  # IMCORR-style acceptance: weaker peaks are mostly wrong on natural texture
     source: str = "ortho"  # "ortho" or "shaded" (hillshade of the surface, seed 001's ALS/TLS case)
+    min_valid: float = 0.9  # stereo grids have holes: a chip may miss up to 10 % of its cells
 
 
 def hillshade(height: FloatArray, cell_m: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0,
@@ -68,8 +69,8 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     starts, ends, quality = [], [], []
     for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
         chip = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
-        if chip.std() <= 0 or not np.isfinite(img1[r - hw : r + hw + 1, c - hw : c + hw + 1]).all():
-            continue
+        if chip.std() <= 0 or np.isfinite(img1[r - hw : r + hw + 1, c - hw : c + hw + 1]).mean() < p.min_valid:
+            continue  # holes are filled with the mean; a chip that is mostly holes has no texture to match
         win = i2[r - hw - s : r + hw + s + 1, c - hw - s : c + hw + s + 1]
         rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED).astype(np.float64)
         pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)

@@ -46,6 +46,7 @@ class ChangeParams:
     aggregate_cell_m: float = 2.0  # seed 001 sect. 4.2: medians in 2 x 2 m cells
     match_dilation_m: float = 1.0  # features are searched up to 1 m around changed cells
     voxel_icp: VoxelIcpParams | None = field(default_factory=VoxelIcpParams)
+    point_radius_m: float = 2.0  # virtual points: vectors within 2 m (one 2 x 2 m cell's reach)
     seed: int = 0
 
 
@@ -90,8 +91,30 @@ def _voxel_vectors(reference: EpochGrid, aligned: EpochGrid, changed: BoolArray,
                    residual_m=rms, method="voxel_icp_seed001", stats={"voxels": float(len(rms))})
 
 
+def point_vectors(reference: EpochGrid, aligned: EpochGrid, points_xy: FloatArray, radius_m: float,
+                  params: AreaCorrelationParams | None = None) -> Vectors:
+    """Area-correlation vectors on a dense grid inside discs around given plane points (virtual points).
+
+    Independent of the change mask: a landslide block translating along its own surface barely changes the
+    surface height, yet its virtual points must still get a displacement every epoch.
+    """
+    p = params or AreaCorrelationParams()
+    rows, cols = reference.height.shape
+    a, b, c, d, e, f = reference.geometry.transform
+    rr, cc = np.mgrid[0:rows, 0:cols]
+    x = a * (cc + 0.5) + b * (rr + 0.5) + c
+    y = d * (cc + 0.5) + e * (rr + 0.5) + f
+    region = np.zeros((rows, cols), dtype=bool)
+    for px, py in points_xy:
+        region |= (x - px) ** 2 + (y - py) ** 2 <= radius_m * radius_m
+    # denser chips, and a lower acceptance: a virtual point's few chips are medianed (displacement_at)
+    dense = AreaCorrelationParams(**{**p.__dict__, "spacing_px": max(1, p.spacing_px // 3),
+                                     "min_rho": min(p.min_rho, 0.5)})
+    return area_correlation(reference, aligned, region, dense)
+
+
 def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, area: BoolArray | None = None,
-                   params: ChangeParams | None = None) -> ChangeResult:
+                   params: ChangeParams | None = None, points_xy: FloatArray | None = None) -> ChangeResult:
     """Compare epoch with reference (same grid); stable cells drive co-registration and sigma."""
     p = params or ChangeParams()
     if reference.height.shape != epoch.height.shape:
@@ -128,6 +151,8 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         vectors["area"] = area_correlation(reference, aligned, changed, p.area)
     if p.voxel_icp is not None:
         vectors["icp_voxels"] = _voxel_vectors(reference, aligned, changed, p.voxel_icp)
+    if points_xy is not None and len(points_xy):
+        vectors["virtual_points"] = point_vectors(reference, aligned, points_xy, p.point_radius_m, p.area)
     main = vectors["relaxation"]
     a, _b, c, _d, e, f = reference.geometry.transform
     rows, cols = reference.height.shape

@@ -169,11 +169,17 @@ def run(args: argparse.Namespace) -> int:
         match=MatchParams(max_displacement_m=args.max_displacement_m),
         area=None if args.no_area_matcher else ChangeParams().area,
     )
+    points_xy = None
+    if site.virtual_points:
+        vp = np.array([[v.x_m, v.y_m, v.z_m] for v in site.virtual_points])
+        points_xy = (frame.to_slope(vp) if args.frame == "slope" and frame is not None else vp)[:, :2]
     try:
-        result = measure_change(reference, epoch, stable, area, params)
+        result = measure_change(reference, epoch, stable, area, params, points_xy)
     except (CoregistrationError, ValueError) as exc:
         raise SlopewatchError(f"cannot compare {args.epoch} with {args.reference}: {exc}") from exc
+    epoch_time, time_source = _epoch_time(args.epoch, ep_meta)
     report = {"format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
+              "epoch_time_utc": epoch_time, "epoch_time_source": time_source,
               "frame": args.frame, "reference": str(args.reference), "epoch": str(args.epoch),
               "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
               "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()),
@@ -199,6 +205,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _epoch_time(folder: Path, meta: dict[str, Any]) -> tuple[str | None, str]:
+    """When the epoch was taken: surface.json, else the left picture's capture sidecar named in report.json."""
+    for key in ("time_utc", "captured_at_utc"):
+        if isinstance(meta.get(key), str):
+            return meta[key], f"surface.json {key}"
+    try:
+        rep = json.loads((folder / "report.json").read_text())
+        left = Path(rep["inputs"]["left"])
+        for cand in (left, folder / left, Path.cwd() / left):
+            side = cand.with_name(cand.name + ".json")
+            if side.is_file():
+                return str(json.loads(side.read_text())["captured_at_utc"]), f"sidecar {side.name}"
+    except (OSError, KeyError, TypeError, ValueError):
+        pass
+    return None, "unknown (products dated by their creation time)"
+
+
 def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any, ep_meta: dict[str, Any],
                     report: dict[str, Any]) -> list[dict[str, Any]]:
     """Write every product into the staging folder; returns the virtual-point rows."""
@@ -218,16 +241,19 @@ def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any,
     bands = np.concatenate([g.components_m, g.magnitude_m[None]], axis=0)
     write_geotiff(stage / "displacement.tif", bands, g.transform, crs, tags=tags,
                   band_names=("d1_m", "d2_m", "d3_m", "magnitude_m"))
-    date = str(ep_meta.get("time_utc") or ep_meta.get("captured_at_utc") or report["created_utc"])
+    date = str(report["epoch_time_utc"] or report["created_utc"])
     labels = ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)", "Northing (m)")
     write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
                   "Surface change along the slope normal", date, units="m", axis_labels=labels)
     main = result.vectors["relaxation"]
+    at_points = result.vectors.get("virtual_points", main)
     write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
                   date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
                   vectors=(main.start_m[:, :2], main.delta_m[:, :2]))
     epsg = site.crs_epsg
     for name, v in result.vectors.items():
+        if name == "virtual_points":
+            continue
         start, end = v.start_m, v.end_m
         if frame is not None and len(v):
             start, end = frame.to_world(start), frame.to_world(end)
@@ -237,7 +263,7 @@ def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any,
     for vp in site.virtual_points:
         xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
         loc = frame.to_slope(xyz)[0] if frame is not None else xyz[0]
-        pd = displacement_at(main.start_m, main.delta_m, (float(loc[0]), float(loc[1])), radius_m=2.0)
+        pd = displacement_at(at_points.start_m, at_points.delta_m, (float(loc[0]), float(loc[1])), radius_m=2.0)
         delta = np.array(pd.delta_m)
         if frame is not None and np.all(np.isfinite(delta)):
             delta = frame.vectors_to_world(delta[None])[0]
