@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from datetime import datetime
 from typing import Literal
 
 from pydantic import Field, field_validator
@@ -48,6 +49,10 @@ class TwinCamera(ConfigModel):
         default=None, gt=0.0,
         description="demo clock: render epoch floor(unix_time / this) mod the twin's epochs (same on both "
                     "boxes for the same slot); None = the twin's own schedule for the capture time")
+    epoch_zero_utc: datetime | None = Field(
+        default=None,
+        description="demo clock: with epoch_every_s, the slot starting at this UTC time renders epoch 0 and "
+                    "later slots count up to the twin's last epoch (then stay there)")
 
 
 class FakeCamera(ConfigModel):

@@ -37,7 +37,15 @@ def twin_api_available() -> bool:
         return False
 
 
-def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None) -> None:
+def demo_epoch(when: datetime, epoch_every_s: float, epochs: int, zero: datetime | None) -> int:
+    """Which twin epoch the demo clock shows at a capture time."""
+    if zero is None:
+        return int(when.timestamp() // epoch_every_s) % epochs
+    return max(0, min(epochs - 1, int((when - zero).total_seconds() // epoch_every_s)))
+
+
+def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None,
+            zero: datetime | None = None) -> None:
     """Child process: render on request until the pipe closes."""
     import importlib
 
@@ -56,7 +64,7 @@ def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None) 
         when_iso, out_path = request
         try:
             when = datetime.fromisoformat(when_iso)
-            target: Any = when if epoch_every_s is None else int(when.timestamp() // epoch_every_s) % epochs
+            target: Any = when if epoch_every_s is None else demo_epoch(when, epoch_every_s, epochs, zero)
             cap = api.render_capture(twin_dir, camera, target)
             with open(out_path, "wb") as handle:
                 handle.write(cap.jpeg)
@@ -89,7 +97,7 @@ class TwinCameraAdapter(Camera):
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
         self._proc = ctx.Process(target=_worker, args=(child, self.cfg.twin_dir, self.cfg.camera,
-                                                       self.cfg.epoch_every_s), daemon=True)
+                                                       self.cfg.epoch_every_s, self.cfg.epoch_zero_utc), daemon=True)
         self._proc.start()
         child.close()
         self._conn = parent
