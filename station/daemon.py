@@ -29,7 +29,7 @@ from shared.config import ConfigError, load_config
 from shared.config.station import StationConfig
 from shared.fsutil import atomic_write_text
 from shared.log import KeyValueFormatter, get_logger
-from shared.wire import format_utc
+from shared.wire import SensorReadings, format_utc
 from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
@@ -85,14 +85,14 @@ class Daemon:
         self.modem = make_modem(cfg.modem)
         self.link = self._make_link(cfg)
         retries, delay = camera_retries(cfg)
-        self.supervisor = CaptureSupervisor(make_camera(cfg), retries, delay, sleep=self.stop.wait)
+        self.supervisor = CaptureSupervisor(make_camera(cfg), retries, delay, stop=self.stop)
         self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules)
         self.uploader = Uploader(self.spool, lambda: make_transport(self.cfg), cfg.upload, stop=self.stop) \
             if cfg.upload.transport is not None else None
         self.device_lock = threading.Lock()
         self.capture_lock = threading.Lock()
         self.last_capture: CaptureOutcome | None = None
-        self.last_sensors = SensorStatus(readings=self.sensors.read().readings, ok=False, error="not read yet")
+        self.last_sensors = SensorStatus(readings=SensorReadings(), ok=False, error="not read yet")
         self.last_modem: dict[str, Any] | None = None
         self.skips: collections.Counter[str] = collections.Counter()
         self.captures_stored = 0

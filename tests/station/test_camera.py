@@ -121,3 +121,13 @@ def test_twin_adapter_renders_through_the_twin_api_in_a_worker(tmp_path: Path) -
         camera.close()
     assert jpeg_size(tmp_path / "a.jpg") == (info.width_px, info.height_px) == (again.width_px, again.height_px)
     assert info.exposure.focal_length_mm > 0
+
+
+def test_a_stopping_daemon_gives_up_instead_of_escalating(tmp_path: Path) -> None:
+    import threading
+
+    stop = threading.Event()
+    stop.set()
+    camera = fake(["busy", "busy"])
+    report = CaptureSupervisor(camera, retries=2, retry_delay_s=0, stop=stop).shoot(tmp_path / "a.img")
+    assert not report.ok and report.steps == ["shot"] and camera.resets == []

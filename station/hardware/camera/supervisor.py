@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,11 +48,11 @@ class CaptureSupervisor:
     """Wraps a Camera; logs once when the camera is lost and once when it is back."""
 
     def __init__(self, camera: Camera, retries: int, retry_delay_s: float,
-                 sleep: Callable[[float], bool] | None = None) -> None:
+                 stop: threading.Event | None = None) -> None:
         self.camera = camera
         self.retries = retries
         self.retry_delay_s = retry_delay_s
-        self._sleep = sleep or threading.Event().wait
+        self.stop = stop or threading.Event()
         self.lost = False
 
     def shoot(self, out_path: Path) -> ShotReport:
@@ -72,11 +71,14 @@ class CaptureSupervisor:
                 return report
             except CameraFault as fault:
                 report.faults.append(fault.kind)
-                nxt = plan_next(fault.kind, retries_left, reset_done, cycle_done)
+                nxt = "give_up" if self.stop.is_set() else plan_next(fault.kind, retries_left, reset_done,
+                                                                      cycle_done)
                 log.warning("shot_failed", kind=fault.kind, code=fault.code, next=nxt, message=fault.message)
             if nxt == "retry":
                 retries_left -= 1
-                self._sleep(self.retry_delay_s)
+                if self.stop.wait(self.retry_delay_s):
+                    report.steps.append("stopping")
+                    return report
             elif nxt == "usb_reset":
                 reset_done = True
                 self.camera.usb_reset()
