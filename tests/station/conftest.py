@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
+from tests.station.helpers import daemon_starter
 from tests.station.sshd_peer import SshdPeer, start_sshd, why_unavailable
 from tests.support.peers import require_peer
 
@@ -28,3 +29,9 @@ def sshd() -> Iterator[SshdPeer]:
         raise
     yield peer
     peer.stop()
+
+
+@pytest.fixture
+def start_daemon() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
+    """Start `slopewatch station run` subprocesses (waits for pid and status); all are killed at teardown."""
+    yield from daemon_starter()

@@ -2,92 +2,20 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import os
 import signal
 import socket
 import subprocess
-import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
-import tomli_w
 
-from shared import cli as shared_cli
 from shared.fsutil import sha256_file
 from shared.wire import load_sidecar
 from station.sim.receipt_writer import process_inbox
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def write_config(base: Path, **overrides: object) -> Path:
-    cfg: dict[str, object] = {
-        "station_id": "left", "spool_dir": str(base / "spool"), "state_dir": str(base / "state"),
-        "camera": {"type": "fake", "image_bytes": 50_000, "capture_timeout_s": 20},
-        "schedule": {"capture_cron": "0 0 1 1 *"},
-        "clock": {"enabled": False},
-        "sensors": {"type": "fake"},
-        "upload": {"poll_interval_s": 0.2, "receipt_wait_s": 3600,
-                   "transport": {"type": "folder", "path": str(base / "inbox")}},
-    }
-    for key, value in overrides.items():
-        section, _, name = key.partition("__")
-        if name:
-            cfg.setdefault(section, {})[name] = value  # type: ignore[index]
-        else:
-            cfg[section] = value
-    (base / "inbox").mkdir(exist_ok=True)
-    path = base / "station.toml"
-    path.write_text(tomli_w.dumps(cfg))
-    return path
-
-
-def cli(config: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
-    """Run one `slopewatch station` command in this process (the daemon is the only subprocess)."""
-    out, err = io.StringIO(), io.StringIO()
-    argv = ["station", *args[:1], "--config", str(config), *args[1:]]
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = shared_cli.main(argv)
-        except SystemExit as exc:  # argparse errors
-            code = int(exc.code or 0)
-    done = subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
-    if check:
-        assert done.returncode == 0, done.stderr
-    return done
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError("condition not reached in time")
-
-
-@pytest.fixture
-def start_daemon() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
-    procs: list[subprocess.Popen[bytes]] = []
-
-    def start(config: Path, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen([sys.executable, "-m", "shared.cli", "station", "run", "--config", str(config)],
-                                cwd=ROOT, stderr=subprocess.DEVNULL, env={**os.environ, **(env or {})})
-        procs.append(proc)
-        state = Path(json.loads(cli(config, "config", "show").stdout)["state_dir"])
-        wait_for(lambda: (state / "daemon.pid").exists() and (state / "status.json").exists())
-        return proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+from tests.station.helpers import cli, wait_for, write_config
 
 
 def test_capture_now_upload_receipt_and_clean_stop(tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]

@@ -2,21 +2,25 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from shared.config.station import SftpTransportConfig, SpoolSection, UploadSection
 from shared.fsutil import sha256_file
+from shared.wire import load_sidecar
 from station.sim.cutproxy import CutProxy
 from station.sim.receipt_writer import process_inbox
 from station.spool import Spool
 from station.transport import TransportError
 from station.transport_sftp import MAX_IN_FLIGHT, SftpTransport
 from station.uploader import RateLimiter, Uploader, send_file
-from tests.station.helpers import store_fake_capture
+from tests.station.helpers import cli, store_fake_capture, wait_for, write_config
 from tests.station.sshd_peer import USER, SshdPeer
 
 pytestmark = pytest.mark.sshd
@@ -105,3 +109,18 @@ def test_server_unreachable_backs_off_and_keeps_the_capture(clean_inbox: SshdPee
     assert uploader.failures == 3
     assert uploader.backoff_s() == 4.0
     assert len(spool.captures()) == 1
+
+
+def test_daemon_uploads_over_sftp_and_deletes_after_the_receipt(
+        clean_inbox: SshdPeer, tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    transport = sftp_config(clean_inbox).model_dump()
+    config = write_config(tmp_path, upload={"poll_interval_s": 0.2, "transport": transport})
+    start_daemon(config)
+    out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+    sidecar = clean_inbox.inbox / f"{out['capture_id']}.jpg.json"
+    wait_for(sidecar.exists)
+    assert (clean_inbox.inbox / f"{out['capture_id']}.jpg").stat().st_uid != 0  # written as the station user
+    process_inbox(clean_inbox.inbox, tmp_path / "archive")
+    wait_for(lambda: json.loads(cli(config, "queue", "list").stdout)["count"] == 0)
+    assert sha256_file(tmp_path / "archive" / f"{out['capture_id']}.jpg") == load_sidecar(
+        (tmp_path / "archive" / f"{out['capture_id']}.jpg.json").read_bytes()).image.sha256
