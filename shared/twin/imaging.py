@@ -200,8 +200,8 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
     for r0 in range(0, h, band_rows):
         r = np.arange(r0, min(h, r0 + band_rows))
         vv, uu = np.meshgrid(r.astype(np.float32), np.arange(w, dtype=np.float32), indexing="ij")
-        guess = nearest_depth(coarse, rows, cols, r, w).ravel() if stride > 1 else None
-        hits = intersect_pixels(cam, axes, centre, surface, uu.ravel(), vv.ravel(), guess)
+        t_near, t_far = nearest_depth(coarse, rows, cols, r, w)
+        hits = intersect_pixels(cam, axes, centre, surface, uu.ravel(), vv.ravel(), t_near.ravel(), t_far.ravel())
         ok_count += int(hits.converged.sum())
         mu, mv = hits.material_u, hits.material_v
         shape2 = (len(r), w)

@@ -308,8 +308,13 @@ def _march(surface: Surface, b: Base, du: F32, dv: F32, dw: F32,
 
 
 def intersect_pixels(camera: Camera, axes: NDArray[np.float64], centre_slope: NDArray[np.float64],
-                     surface: Surface, u: F32, v: F32, t_guess: F32 | None = None) -> Hits:
-    """First surface hit of the rays of pixels (u, v) (1-D arrays); marched unless a guess is given."""
+                     surface: Surface, u: F32, v: F32, t_guess: F32 | None = None,
+                     t_limit: F32 | None = None) -> Hits:
+    """First surface hit of the rays of pixels (u, v) (1-D arrays); marched unless a guess is given.
+
+    With a guess (the nearest coarse range), Newton starts there; results not converged, or beyond t_limit
+    (the farthest coarse range around the pixel) by more than a metre, are marched instead.
+    """
     c = np.asarray(centre_slope, np.float64)
     du, dv, dw = _rays_slope(camera, axes, u, v)
     if np.any(dw >= 0.0):
@@ -321,8 +326,9 @@ def intersect_pixels(camera: Camera, axes: NDArray[np.float64], centre_slope: ND
         s, ok = _march(surface, _base(c, du, dv, dw, t0), du, dv, dw, t_bot - t0)
     else:
         t0 = t_guess.astype(np.float32)
-        s, res = _newton(surface, _base(c, du, dv, dw, t0), du, dv, dw, np.zeros_like(t0), 6)
-        ok = (res < NEWTON_TOL_M) & (np.abs(s) < 5.0)
+        s, res = _newton(surface, _base(c, du, dv, dw, t0), du, dv, dw, np.zeros_like(t0), 10)
+        limit = t0 + 5.0 if t_limit is None else t_limit
+        ok = (res < NEWTON_TOL_M) & (s > -1.0) & (t0 + s < limit + 1.0)
         bad = np.flatnonzero(~ok)
         if bad.size:
             t0 = t0.copy()
@@ -348,15 +354,17 @@ def coarse_depth(camera: Camera, axes: NDArray[np.float64], centre_slope: NDArra
 
 
 def nearest_depth(coarse: F32, rows: NDArray[np.intp], cols: NDArray[np.intp],
-                  r: NDArray[np.intp], width: int) -> F32:
-    """The smallest of the four coarse ranges around each pixel of rows r (shape (len(r), width)).
+                  r: NDArray[np.intp], width: int) -> tuple[F32, F32]:
+    """The smallest and largest of the four coarse ranges around each pixel of rows r ((len(r), width) each).
 
     Starting Newton from the nearest neighbouring surface keeps pixels next to an occluding edge on the
-    occluder rather than on the hidden ground behind it.
+    occluder rather than on the hidden ground behind it; a result beyond the largest is not trusted.
     """
     ri = np.clip(np.searchsorted(rows, r, side="right") - 1, 0, len(rows) - 2)
     c = np.arange(width)
     ci = np.clip(np.searchsorted(cols, c, side="right") - 1, 0, len(cols) - 2)
-    top = np.minimum(coarse[ri][:, ci], coarse[ri][:, ci + 1])
-    bot = np.minimum(coarse[ri + 1][:, ci], coarse[ri + 1][:, ci + 1])
-    return np.minimum(top, bot).astype(np.float32)
+    a, b = coarse[ri][:, ci], coarse[ri][:, ci + 1]
+    cc, d = coarse[ri + 1][:, ci], coarse[ri + 1][:, ci + 1]
+    lo = np.minimum(np.minimum(a, b), np.minimum(cc, d)).astype(np.float32)
+    hi = np.maximum(np.maximum(a, b), np.maximum(cc, d)).astype(np.float32)
+    return lo, hi
