@@ -44,6 +44,13 @@ uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level=
 """
 
 
+def _impl() -> str:
+    import importlib.util
+    http = "httptools" if importlib.util.find_spec("httptools") else "h11"
+    loop = "uvloop" if importlib.util.find_spec("uvloop") else "asyncio"
+    return f"{http}, {loop}"
+
+
 def _port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -128,6 +135,11 @@ def main() -> int:
             results[name] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
             results[name]["runs"] = runs
             print(name, {k: round(v, 2) for k, v in results[name].items() if k != "runs"}, flush=True)
+        runs = [runner(targets["displacement_latest"], token, 10, args.duration_s) for _ in range(args.runs)]
+        results["displacement_latest_10_clients"] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+        results["displacement_latest_10_clients"]["runs"] = runs
+        print("latest at 10 clients", {k: round(v, 2) for k, v in results["displacement_latest_10_clients"].items()
+                                       if k != "runs"}, flush=True)
     finally:
         server.terminate()
         try:
@@ -139,7 +151,8 @@ def main() -> int:
     report = {"benchmark": "server_api", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                                      "python": platform.python_version()},
               "load_tool": tool, "clients": args.clients, "duration_s": args.duration_s, "runs": args.runs,
-              "server": "uvicorn (h11), 1 process, SQLite WAL; 20 processed epochs", "results": results,
+              "server": f"uvicorn ({_impl()}), 1 process, SQLite WAL; 20 processed epochs", "results": results,
+              "load_avg_1m": os.getloadavg()[0],
               "target": {"displacement_latest_p99_ms": 20.0},
               "meets_target": results["displacement_latest"]["p99_ms"] <= 20.0}
     out = ROOT / "bench" / "reports"
@@ -147,7 +160,9 @@ def main() -> int:
     (out / "server_api.json").write_text(json.dumps(report, indent=2) + "\n")
     lines = ["# REST API under load", "",
              f"{args.clients} concurrent clients ({tool}), {args.duration_s:g} s per run, median of {args.runs} runs, "
-             f"loopback, {os.cpu_count()} CPUs shared with other work. Server: {report['server']}.", "",
+             f"loopback, {os.cpu_count()} CPUs shared with other work (1-min load {report['load_avg_1m']:.1f}). "
+             f"Server: {report['server']}. Closed loop: each client asks again as soon as it has its answer; "
+             "the last row is the same endpoint at 10 clients (service time without the queue).", "",
              "| endpoint | p50 ms | p90 ms | p99 ms | requests/s | non-2xx |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
         lines.append(f"| {name} | {r['p50_ms']:.1f} | {r['p90_ms']:.1f} | {r['p99_ms']:.1f} | "
