@@ -205,6 +205,18 @@ class HealthOut(BaseModel):
     last_capture_at: datetime | None = None
 
 
+class QuarantinedOut(BaseModel):
+    """An input refused by ingest."""
+
+    id: int
+    station_folder: str
+    files: str
+    code: str
+    reason: str
+    path: str
+    at_utc: datetime
+
+
 class ReferenceOut(BaseModel):
     """Result of promoting a reference epoch."""
 

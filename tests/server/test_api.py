@@ -125,6 +125,8 @@ def test_latest_series_stations_alerts(served: tuple[ServerContext, httpx.Client
     assert r.status_code == 200 and r.json() == {"reference_epoch_id": 2, "requeued": []}
     assert client.get("/api/v1/epochs/2", headers=h(read)).json()["is_reference"] is True
     assert client.post("/api/v1/epochs/77/reference", headers=h(admin)).status_code == 404
+    assert client.get("/api/v1/quarantine", headers=h(read)).status_code == 403
+    assert client.get("/api/v1/quarantine", headers=h(admin)).json() == []
     re = client.post("/api/v1/epochs/3/reprocess", headers=h(admin))
     assert re.status_code == 200 and re.json()["state"] == "queued"
 

@@ -7,9 +7,9 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from sqlalchemy import select
 
-from server.api.deps import ReadDep, SessionDep
-from server.api.schemas import AlertOut, AlertsOut, ErrorResponse, NotificationOut
-from server.db.models import Alert, Notification
+from server.api.deps import AdminDep, ReadDep, SessionDep
+from server.api.schemas import AlertOut, AlertsOut, ErrorResponse, NotificationOut, QuarantinedOut
+from server.db.models import Alert, Notification, Quarantined
 
 router = APIRouter(prefix="/api/v1", tags=["alerts"], responses={401: {"model": ErrorResponse}})
 
@@ -30,3 +30,16 @@ def list_alerts(session: SessionDep, _: ReadDep, active: bool | None = None,
         notifications=[NotificationOut(id=n.id, group=n.group, kind=n.kind, subject=n.subject,
                                        created_at=n.created_at, sent_at=n.sent_at, attempts=n.attempts,
                                        last_error=n.last_error) for n in notes])
+
+
+@router.get("/quarantine", response_model=list[QuarantinedOut], tags=["operations"],
+            responses={403: {"model": ErrorResponse}})
+def list_quarantine(session: SessionDep, _: AdminDep, code: Annotated[str | None, Query(max_length=32)] = None,
+                    limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[QuarantinedOut]:
+    """Refused inputs, newest first, with their reason and where they are kept (admin)."""
+    query = select(Quarantined)
+    if code is not None:
+        query = query.where(Quarantined.code == code)
+    rows = session.scalars(query.order_by(Quarantined.id.desc()).limit(limit)).all()
+    return [QuarantinedOut(id=q.id, station_folder=q.station_id, files=q.file_name, code=q.code, reason=q.reason,
+                           path=q.path, at_utc=q.at_utc) for q in rows]
