@@ -23,6 +23,12 @@ def test_example_station_toml_is_valid_and_complete() -> None:
     cron_trigger(cfg.schedule.capture_cron)
 
 
+def test_demo_station_toml_is_valid() -> None:
+    cfg = load_config(DEPLOY / "station.demo.toml", StationConfig)
+    assert cfg.camera.type == "twin" and cfg.upload.transport is not None
+    cron_trigger(cfg.schedule.capture_cron)
+
+
 def test_unit_runs_the_daemon_in_the_foreground_with_notify() -> None:
     unit = (DEPLOY / "slopewatch-station.service").read_text()
     assert "Type=notify" in unit and "station run --config /etc/slopewatch/station.toml" in unit
