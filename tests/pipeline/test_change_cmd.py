@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import subprocess
 import sys
@@ -15,6 +17,7 @@ import pytest
 from server.pipeline.grid import sample_bilinear
 from server.products.geotiff import read_geotiff, write_geotiff
 from server.products.vectors import read_vectors_csv
+from shared import cli as shared_cli
 from shared.config import load_config
 from shared.config.site import SiteConfig
 from shared.geometry.slope_frame import SlopeFrame
@@ -42,10 +45,17 @@ def twin(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return info
 
 
+def slopewatch(*args: str) -> subprocess.CompletedProcess[str]:
+    """Run the slopewatch console script's main in this process, capturing its output."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = shared_cli.main(list(args))
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
+
+
 def run_change(twin: dict[str, Any], out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-m", "shared.cli", "pipeline", "change", "--site", twin["site"],
-           "--reference", twin["epochs"][0], "--epoch", twin["epochs"][1], "--out", str(out), "--json", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    return slopewatch("pipeline", "change", "--site", twin["site"], "--reference", twin["epochs"][0],
+                      "--epoch", twin["epochs"][1], "--out", str(out), "--json", *extra)
 
 
 def test_change_end_to_end_against_twin_truth(twin: dict[str, Any], tmp_path: Path) -> None:
@@ -112,10 +122,10 @@ def test_refuses_nonempty_out_wrong_site_and_no_stable(twin: dict[str, Any], tmp
         (bad / f.name).write_bytes(f.read_bytes())
     meta = json.loads((bad / "surface.json").read_text())
     (bad / "surface.json").write_text(json.dumps({**meta, "format_version": 7}))
-    cmd = [sys.executable, "-m", "shared.cli", "pipeline", "change", "--site", twin["site"], "--reference",
-           str(bad), "--epoch", twin["epochs"][1], "--out", str(tmp_path / "o3")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+    cmd = ["pipeline", "change", "--site", twin["site"], "--reference", str(bad), "--epoch", twin["epochs"][1],
+           "--out", str(tmp_path / "o3")]
+    proc = slopewatch(*cmd)
     assert proc.returncode == 1 and "newer" in proc.stderr and not (tmp_path / "o3").exists()
     (bad / "surface.json").write_text(json.dumps({**meta, "site_id": "elsewhere"}))
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+    proc = slopewatch(*cmd)
     assert proc.returncode == 1 and "elsewhere" in proc.stderr

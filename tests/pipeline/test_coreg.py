@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from server.pipeline.coregister import CoregistrationError, coregister_dem
 from server.pipeline.grid import GridGeometry, sample_bilinear, shift_bilinear
 from server.pipeline.nuth_kaab import fit_nuth_kaab
 from server.products.geotiff import read_geotiff, write_geotiff
+from shared import cli as shared_cli
 
 
 def terrain(e: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -109,8 +111,11 @@ def test_refuses_all_nodata_and_no_stable() -> None:
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "shared.cli", "pipeline", "coregister", *args],
-                          capture_output=True, text=True, timeout=120, check=False)
+    """Run `slopewatch pipeline coregister ARGS` in this process (the console script's own main)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = shared_cli.main(["pipeline", "coregister", *args])
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def test_cli_different_grids_projected(tmp_path: Path) -> None:

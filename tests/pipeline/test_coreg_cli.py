@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,13 +14,17 @@ import pytest
 from rasterio.transform import Affine
 
 from server.products.geotiff import read_geotiff, write_geotiff
+from shared import cli as shared_cli
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "copernicus-crop"
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "shared.cli", "pipeline", "coregister", *args],
-                          capture_output=True, text=True, timeout=120, check=False)
+    """Run `slopewatch pipeline coregister ARGS` in this process (the console script's own main)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = shared_cli.main(["pipeline", "coregister", *args])
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def hills(lon: np.ndarray, lat: np.ndarray) -> np.ndarray:
