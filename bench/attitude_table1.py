@@ -69,7 +69,7 @@ def main() -> int:
     default = saxe_geometry()
     e = monte_carlo(default, SEED_002_SIGMA_DEG, 1000, 0, "left", "world-opk")
     default_stats = table_statistics(e, default.distances_m)
-    rep = {"date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    rep: dict[str, Any] = {"date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count()},
            "seconds": time.time() - t0, "grid_top10": grid[:10], "best_per_mode": best,
            "command_default": {"table": default_stats, "comparison": compare_with_seed(default_stats)}}
