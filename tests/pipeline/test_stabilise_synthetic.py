@@ -244,3 +244,17 @@ def test_night_and_snow_rejections_name_the_condition() -> None:
     snow = np.clip(235.0 + 0.15 * (REF.astype(float) - 128) + texture(H, W, 99) * 0.1, 0, 255).astype(np.uint8)
     res = stabilise(REF, snow, CAM, None, "rotation", rng=13)
     assert res.verdict == "rejected" and res.brightness_ratio > 1.3
+
+
+def test_apply_with_distortion_equals_undistorted_reference() -> None:
+    from server.pipeline.undistort import remap, undistortion_maps
+
+    cam = CameraModel(W, H, 2000.0, 2000.0, 453.0, 295.0, k1=-0.12, k2=0.05, p1=2e-4, p2=-3e-4)
+    img = rotate_view(REF, cam, opk((0.3, -0.2, 0.2)))
+    res = stabilise(REF, img, cam, None, "rotation", rng=14)
+    corrected = apply(img, cam, res)  # undistortion and attitude in one remap
+    ref_undistorted = remap(REF, undistortion_maps(cam))
+    inner = (slice(50, H - 50), slice(50, W - 50))
+    diff = np.abs(corrected.astype(float) - ref_undistorted)[inner]
+    assert diff.mean() < 3.0
+    assert diff.mean() < 0.2 * np.abs(img.astype(float) - REF)[inner].mean()
