@@ -144,10 +144,13 @@ class Daemon:
                 if self.reload_requested:
                     self.reload_requested = False
                     self.reload()
-                self._handle_requests()
-                if time.monotonic() - last_status >= STATUS_EVERY_S:
-                    self.write_status()
-                    last_status = time.monotonic()
+                try:
+                    self._handle_requests()
+                    if time.monotonic() - last_status >= STATUS_EVERY_S:
+                        self.write_status()
+                        last_status = time.monotonic()
+                except Exception:  # keep the main loop (and the watchdog pings) alive
+                    log.error("main_loop_error", exc_info=True)
         finally:
             self._shutdown()
         return 0
@@ -249,7 +252,12 @@ class Daemon:
             with self.device_lock:
                 self.last_sensors = self.sensors.read()
             slot = datetime.now(UTC).replace(second=0, microsecond=0)
-            outcome = self.capturer.capture(slot, self.last_sensors.readings, self.clock.state(), honour_rules)
+            try:
+                outcome = self.capturer.capture(slot, self.last_sensors.readings, self.clock.state(),
+                                                honour_rules)
+            except Exception as exc:  # report and carry on: the next slot tries again
+                log.error("capture_error", exc_info=True)
+                outcome = CaptureOutcome("failed", f"internal: {type(exc).__name__}: {exc}")
         self.last_capture = outcome
         if outcome.result == "skipped" and outcome.reason:
             self.skips[outcome.reason] += 1
@@ -289,16 +297,22 @@ class Daemon:
 
     def _upload_loop(self) -> None:
         while not self.stop.is_set():
-            uploader = self.uploader
-            now = datetime.now(UTC)
-            if uploader is not None and uploader.due(now) and self._has_work():
-                if self.link is None or self.link.ensure_up():
-                    uploader.run_round(now)
-            elif self.link is not None and self.cfg.upload.windows_utc and not in_window(
-                    now, self.cfg.upload.windows_utc) and self.link.state == "up":
-                self.link.bring_down()
+            try:
+                self._upload_step()
+            except Exception:  # the upload thread must outlive any surprise; the next round retries
+                log.error("upload_loop_error", exc_info=True)
             self.wake_upload.wait(self.cfg.upload.poll_interval_s)
             self.wake_upload.clear()
+
+    def _upload_step(self) -> None:
+        uploader = self.uploader
+        now = datetime.now(UTC)
+        if uploader is not None and uploader.due(now) and self._has_work():
+            if self.link is None or self.link.ensure_up():
+                uploader.run_round(now)
+        elif self.link is not None and self.cfg.upload.windows_utc and not in_window(
+                now, self.cfg.upload.windows_utc) and self.link.state == "up":
+            self.link.bring_down()
 
     def _has_work(self) -> bool:
         return bool(self.spool.captures()) or any(self.spool.outbox_dir.glob("*.json"))
