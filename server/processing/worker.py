@@ -15,7 +15,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 
 from server.context import ServerContext, now_utc
 from server.db.models import Capture, Epoch, Job, Product, Stabilisation, StageRun
@@ -151,7 +151,10 @@ def run_job(ctx: ServerContext, job: Job, worker: str) -> str:
             if not heartbeat(session, job.id, worker, started, cfg.lease_s):
                 log.warning("lease_lost", epoch=epoch_id, stage=stage)
                 return "lost"
-            run = StageRun(epoch_id=epoch_id, stage=stage, attempt=attempt, status="running", started_at=started)
+            previous = session.scalar(select(func.max(StageRun.attempt)).where(StageRun.epoch_id == epoch_id,
+                                                                               StageRun.stage == stage))
+            run = StageRun(epoch_id=epoch_id, stage=stage, attempt=(previous or 0) + 1, status="running",
+                           started_at=started)
             session.add(run)
         t0 = time.perf_counter()
         try:

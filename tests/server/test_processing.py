@@ -182,3 +182,24 @@ def test_unknown_stage_names_are_refused() -> None:
         resolve_stage("no.such.module:fn")
     with pytest.raises(SlopewatchError, match="cannot be loaded"):
         resolve_stage("/no/such/file.py:fn")
+
+
+def test_promoting_a_reference_reprocesses_later_epochs_against_it(tmp_path: Path) -> None:
+    from server.reference import promote_reference, reference_epoch
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                      processing={"stages": ["verify", "test_displacement"]})
+    _epochs(ctx, 3)
+    assert process_available(ctx) == ["done"] * 3
+    with pytest.raises(SlopewatchError, match="does not exist"):
+        promote_reference(ctx, 99)
+    assert promote_reference(ctx, 1, reprocess_later=True) == [2, 3]
+    assert reference_epoch(ctx) == 1
+    assert process_available(ctx) == ["done", "done"]
+    with ctx.sessions() as s:
+        runs = s.scalars(select(StageRun).where(StageRun.stage == "test_displacement", StageRun.status == "done")
+                         .order_by(StageRun.epoch_id)).all()
+        assert [(r.epoch_id, (r.qc or {}).get("reference")) for r in runs] == [(1, None), (2, 1), (3, 1)]
+        superseded = s.scalars(select(StageRun).where(StageRun.status == "superseded")).all()
+        assert sorted(r.epoch_id for r in superseded) == [2, 2, 3, 3]
+        assert len(s.scalars(select(SeriesValue).where(SeriesValue.point_id == "p1")).all()) == 3
+    ctx.close()
