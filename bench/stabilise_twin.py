@@ -74,7 +74,9 @@ def run_scenario(name: str, epochs: int, scale: float, seed: int, cameras: list[
                              "matches": res.matches, "residual_px": res.residual_px, "coverage": res.coverage,
                              "focal_scale": res.focal_scale, "seconds": el, "render_s": render_s})
                 print(f"{name} {key} {e:3d} {model:14s} {res.verdict:8s} "
-                      f"{'' if err is None else np.round(err, 6).tolist()} {res.inliers} {el:.2f}s {res.reason}",
+                      f"{'' if err is None else np.round(err, 6).tolist()} {res.inliers} {el:.2f}s "
+                      f"(render {render_s:.1f}s) "
+                      f"{res.reason}",
                       flush=True)
     return rows
 
@@ -117,9 +119,11 @@ def write_report(rep: dict[str, Any], tag: str) -> None:
     out = ROOT / "bench" / "reports"
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / f"stabilise_twin_{tag}.json", json.dumps(rep, indent=1, allow_nan=True))
+    load = ", ".join(f"{v:.1f}" for v in rep["load_average_1_5_15"])
     lines = [f"# Stabilisation on the digital twin ({tag})", "",
              f"{rep['date_utc']}, {rep['machine']['platform']}, {rep['machine']['cpus']} CPUs shared with other "
-             f"jobs. Image scale {rep['scale']} ({rep['width_px']} x {rep['height_px']} px, f = "
+             f"jobs (load average {load} at the end: times are inflated accordingly). "
+             f"Image scale {rep['scale']} ({rep['width_px']} x {rep['height_px']} px, f = "
              f"{rep['focal_px']:.1f} px), seed {rep['seed']}, cameras {', '.join(rep['cameras'])}. "
              "Errors: recovered minus true box rotation (omega / phi / kappa, degrees); accepted epochs only.", "",
              "| scenario | model | epochs | accepted | rejected (reason) | RMS error deg | max abs error deg | "
@@ -151,23 +155,30 @@ def main() -> int:
     cameras = args.cameras.split(",")
     models = args.models.split(",")
     rows: list[dict[str, Any]] = []
+    cfg = scenario_config("saxe", seed=args.seed, epochs=2, scale=args.scale)
+    cam = site_config(scene_for(cfg)).cameras[cameras[0]]
+    rep: dict[str, Any] = {}
     for scen in args.scenarios.split(","):
         n = args.weather_epochs if scen in ("fog", "snow") else args.epochs
         rows += run_scenario(scen, n, args.scale, args.seed, cameras, models)
-    cfg = scenario_config("saxe", seed=args.seed, epochs=2, scale=args.scale)
-    cam = site_config(scene_for(cfg)).cameras[cameras[0]]
-    rep = {"date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        rep = report(args, rows, cam, cameras, models)
+        write_report(rep, args.tag)  # after every scenario, so a long run leaves partial results
+    for s in rep["summary"]:
+        print(s["scenario"], s["model"], s["accepted"], "/", s["epochs"], fmt(s["rms_error_deg"]),
+              math.nan if s["median_seconds"] is None else round(s["median_seconds"], 2))
+    return 0
+
+
+def report(args: argparse.Namespace, rows: list[dict[str, Any]], cam: Any, cameras: list[str],
+           models: list[str]) -> dict[str, Any]:
+    return {"date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count(),
                        "opencv": cv2.__version__},
            "scale": args.scale, "width_px": cam.width_px, "height_px": cam.height_px, "focal_px": cam.fx_px,
            "seed": args.seed, "cameras": cameras, "models": models,
            "command": "python " + " ".join(sys.argv),
+           "load_average_1_5_15": list(os.getloadavg()),
            "summary": summarise(rows), "rows": rows}
-    write_report(rep, args.tag)
-    for s in rep["summary"]:
-        print(s["scenario"], s["model"], s["accepted"], "/", s["epochs"], fmt(s["rms_error_deg"]),
-              math.nan if s["median_seconds"] is None else round(s["median_seconds"], 2))
-    return 0
 
 
 if __name__ == "__main__":
