@@ -60,6 +60,7 @@ class ChangeResult:
     difference_m: FloatArray
     stable_before: DiffStats
     stable_after: DiffStats
+    area_after: DiffStats | None
     mask: ChangeMask
     vectors: dict[str, Vectors]
     grid: DisplacementGrid
@@ -166,8 +167,10 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         cubic = fit_cubic_field(main.start_m, main.delta_m)
     else:
         notes.append(f"cubic field (eq. 18) not fitted: {len(main)} vectors < 20")
+    area_after = diff_stats(diff, area) if area is not None else None
     return ChangeResult(aligned=aligned, coreg=coreg, icp=icp, difference_m=diff, stable_before=st_before,
-                        stable_after=st_after, mask=mask, vectors=vectors, grid=grid, cubic=cubic, notes=notes)
+                        stable_after=st_after, area_after=area_after, mask=mask, vectors=vectors, grid=grid,
+                        cubic=cubic, notes=notes)
 
 
 def change_report(result: ChangeResult) -> dict[str, Any]:
@@ -179,6 +182,8 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
                         "threshold_m": float(np.nanmin(result.mask.threshold_m))},
         "notes": result.notes,
     }
+    if result.area_after is not None:
+        rep["area_of_interest_after"] = result.area_after.as_dict()
     if result.coreg is not None:
         rep["coregistration"] = result.coreg.report()
     if result.icp is not None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,8 +61,8 @@ def read_series_json(path: str | Path) -> dict[str, Any]:
     return dict(doc)
 
 
-def write_series_png(path: str | Path, series: dict[str, tuple[Sequence[float], Sequence[float],
-                                                                Sequence[float]]], title: str) -> Path:
+def write_series_png(path: str | Path, series: Mapping[str, tuple[Sequence[float], Sequence[float],
+                                                                   Sequence[float]]], title: str) -> Path:
     """Plot magnitude (dots) and smoothed magnitude (line) against days for each point."""
     fig = Figure(figsize=(8, 4.5), dpi=100)
     FigureCanvasAgg(fig)

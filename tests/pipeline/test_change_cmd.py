@@ -129,3 +129,40 @@ def test_refuses_nonempty_out_wrong_site_and_no_stable(twin: dict[str, Any], tmp
     (bad / "surface.json").write_text(json.dumps({**meta, "site_id": "elsewhere"}))
     proc = slopewatch(*cmd)
     assert proc.returncode == 1 and "elsewhere" in proc.stderr
+
+
+def test_previous_change_folders_extend_the_series(twin: dict[str, Any], tmp_path: Path) -> None:
+    first = tmp_path / "c1"
+    assert run_change(twin, first).returncode == 0
+    proc = slopewatch("pipeline", "change", "--site", twin["site"], "--reference", twin["epochs"][0],
+                      "--epoch", twin["epochs"][2], "--out", str(tmp_path / "c2"), "--previous", str(first), "--json")
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(proc.stdout)
+    n_points = len(rep["virtual_points"])
+    assert rep["series"]["points"] == n_points > 0
+    doc = json.loads((tmp_path / "c2" / "virtual_points_series.json").read_text())
+    assert len(doc["rows"]) == 2 * n_points
+    times = [r["time_utc"] for r in doc["rows"] if r["point"] == doc["rows"][0]["point"]]
+    assert times == sorted(times) and len(set(times)) == 2
+    assert (tmp_path / "c2" / "virtual_points_series.png").read_bytes()[:4] == b"\x89PNG"
+    proc = slopewatch("pipeline", "change", "--site", twin["site"], "--reference", twin["epochs"][0],
+                      "--epoch", twin["epochs"][2], "--out", str(tmp_path / "c3"), "--previous", str(tmp_path))
+    assert proc.returncode == 1 and "not a change folder" in proc.stderr
+
+
+def test_series_of_rows_drops_a_40cm_gross_error(tmp_path: Path) -> None:
+    from server.pipeline.commands.change import _write_series
+
+    rng = np.random.default_rng(4)
+    rows = []
+    for day in range(30):
+        mag = 0.01 * day + rng.normal(0, 0.02)
+        if day == 15:
+            mag -= 0.40
+        rows.append({"time_utc": f"2026-06-{day + 1:02d}T10:00:00Z", "point": "p1", "magnitude_m": mag})
+    summary = _write_series(tmp_path, rows, "twin")
+    assert summary["per_point"]["p1"]["gross_errors"] == 1
+    doc = json.loads((tmp_path / "virtual_points_series.json").read_text())
+    r15 = doc["rows"][15]
+    assert r15["gross_error"] is True and abs(r15["smoothed_m"] - 0.15) < 0.03
+    assert abs(doc["rows"][15]["velocity_m_per_day"] - 0.01) < 0.004

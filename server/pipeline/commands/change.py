@@ -9,7 +9,9 @@ into --out (staged beside it, renamed when complete):
   vectors_relaxation.{geojson,csv}       seed 000 matcher, world coordinates (site CRS)
   vectors_area.{geojson,csv}             seed 001 area-correlation matcher (comparison)
   vectors_icp_voxels.{geojson,csv}       seed 001 ICP-Matching in 10 m voxels (comparison)
-  virtual_points.{csv,json}              displacement at the site's virtual points (series rows)
+  virtual_points.{csv,json}              displacement at the site's virtual points (this epoch's series rows)
+  virtual_points_series.{csv,json,png}   with --previous: all epochs, robust weekly moving average (seed 002),
+                                         velocity and acceleration with uncertainty
   report.json                            format version, co-registration, statistics, matcher comparison
 """
 
@@ -48,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-coregister", action="store_true", help="skip the stable-ground co-registration")
     parser.add_argument("--no-area-matcher", action="store_true", help="skip the seed 001 comparison matcher")
     parser.add_argument("--max-displacement-m", type=float, default=0.8, help="matcher search radius (m)")
+    parser.add_argument("--previous", type=Path, nargs="*", default=[],
+                        help="earlier change folders (same site): their virtual_points.json rows extend the series")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
 
 
@@ -99,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     if args.min_area_m2 < 0:
         raise SlopewatchError(f"--min-area-m2 {args.min_area_m2}: must be >= 0")
     site = load_config(args.site, SiteConfig)
+    previous_rows = _previous_rows(args.previous, site.site_id)
     ref_meta, ref_s, _ref_prec, ref_grey = _read_folder(args.reference, args.frame)
     ep_meta, ep_s, _ep_prec, ep_grey = _read_folder(args.epoch, args.frame)
     for label, meta in (("--reference", ref_meta), ("--epoch", ep_meta)):
@@ -189,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         report["virtual_points"] = _write_products(stage, result, site, frame if args.frame == "slope" else None,
                                                    ref_s, ep_meta, report)
+        if args.previous:
+            report["series"] = _write_series(stage, previous_rows + report["virtual_points"], site.site_id)
         atomic_write_text(stage / "report.json", json.dumps(jsonable(report), indent=2, allow_nan=False) + "\n")
         publish(stage, args.out)
     except BaseException:
@@ -203,6 +210,60 @@ def run(args: argparse.Namespace) -> int:
               f"{report['change_mask']['changed_area_m2']:.1f} m2, {m['vectors']} vectors "
               f"(median {m['median_magnitude_m']:.3f} m); wrote {args.out}")
     return 0
+
+
+def _previous_rows(folders: list[Path], site_id: str) -> list[dict[str, Any]]:
+    """Series rows of earlier change folders; refuses another site's or a newer format."""
+    from server.products.series_files import read_series_json
+
+    rows: list[dict[str, Any]] = []
+    for folder in folders:
+        path = folder / "virtual_points.json"
+        if not path.is_file():
+            raise SlopewatchError(f"--previous {folder}: no virtual_points.json (not a change folder)")
+        doc = read_series_json(path)
+        if doc.get("meta", {}).get("site_id") != site_id:
+            raise SlopewatchError(f"--previous {folder}: belongs to site {doc.get('meta', {}).get('site_id')!r}")
+        rows += [r for r in doc["rows"] if isinstance(r, dict)]
+    return rows
+
+
+def _write_series(stage: Path, rows: list[dict[str, Any]], site_id: str) -> dict[str, Any]:
+    """Per virtual point: robust moving average, velocity, acceleration of |dF| over all epochs."""
+    from server.pipeline.series import robust_moving_average, velocity_acceleration
+    from server.products.series_files import write_series, write_series_png
+
+    def when(row: dict[str, Any]) -> datetime:
+        return datetime.fromisoformat(str(row["time_utc"]).replace("Z", "+00:00"))
+
+    dated = sorted((r for r in rows if r.get("time_utc")), key=when)
+    if not dated:
+        return {"points": 0}
+    t0 = when(dated[0])
+    out_rows: list[dict[str, Any]] = []
+    plot: dict[str, tuple[list[float], list[float], list[float]]] = {}
+    summary: dict[str, Any] = {}
+    for point in sorted({str(r["point"]) for r in dated}):
+        pr = [dict(r) for r in dated if r["point"] == point]
+        t = np.array([(when(r) - t0).total_seconds() / 86400.0 for r in pr])
+        mag = np.array([np.nan if r.get("magnitude_m") is None else float(r["magnitude_m"]) for r in pr])
+        ma = robust_moving_average(t, mag, window_days=7.0)  # seed 002: weekly
+        kin = velocity_acceleration(t, ma.value, ma.sigma if np.isfinite(ma.sigma).any() else None,
+                                    window_days=14.0, exclude=ma.rejected)
+        for i, r in enumerate(pr):
+            r.update({"smoothed_m": ma.value[i], "smoothed_sigma_m": ma.sigma[i], "gross_error": bool(ma.rejected[i]),
+                      "velocity_m_per_day": kin.velocity[i], "velocity_sigma_m_per_day": kin.velocity_sigma[i],
+                      "acceleration_m_per_day2": kin.acceleration[i],
+                      "acceleration_sigma_m_per_day2": kin.acceleration_sigma[i]})
+        out_rows += pr
+        plot[point] = (t.tolist(), mag.tolist(), ma.value.tolist())
+        summary[point] = {"epochs": len(pr), "gross_errors": int(ma.rejected.sum()),
+                          "latest_smoothed_m": float(ma.value[-1]),
+                          "latest_velocity_m_per_day": float(kin.velocity[-1])}
+    write_series(stage, "virtual_points_series", out_rows, meta={"site_id": site_id, "window_days": 7.0,
+                                                                 "kinematics_window_days": 14.0})
+    write_series_png(stage / "virtual_points_series.png", plot, f"Virtual points, site {site_id}")
+    return {"points": len(summary), "per_point": summary}
 
 
 def _epoch_time(folder: Path, meta: dict[str, Any]) -> tuple[str | None, str]:
