@@ -18,6 +18,7 @@ from typing import Any
 
 from shared.config.station import TwinCamera as TwinConfig
 from shared.log import get_logger
+from shared.twin.democlock import demo_epoch
 from shared.wire import Exposure
 from station.hardware.camera.base import Camera, CameraFault, CaptureInfo, die_with_parent, jpeg_size
 
@@ -35,13 +36,6 @@ def twin_api_available() -> bool:
             importlib.util.find_spec("numpy") is not None
     except (ImportError, ValueError):
         return False
-
-
-def demo_epoch(when: datetime, epoch_every_s: float, epochs: int, zero: datetime | None) -> int:
-    """Which twin epoch the demo clock shows at a capture time."""
-    if zero is None:
-        return int(when.timestamp() // epoch_every_s) % epochs
-    return max(0, min(epochs - 1, int((when - zero).total_seconds() // epoch_every_s)))
 
 
 def _worker(conn: Any, twin_dir: str, camera: str, epoch_every_s: float | None,
