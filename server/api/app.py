@@ -17,7 +17,7 @@ from server.api.fastpath import LatestCache, LatestFastPath
 from server.api.routes import alerts, epochs, stations
 from server.api.schemas import ErrorResponse, HealthOut
 from server.context import ServerContext, now_utc
-from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, Station
+from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, StageRun, Station
 from shared import __version__
 from shared.log import get_logger
 
@@ -123,6 +123,12 @@ def render_metrics(session: Any) -> str:
            [({"level": lv or "none"}, n) for lv, n in session.execute(
                select(Alert.level, func.count()).where(Alert.active.is_(True)).group_by(Alert.level))
             .all()])
+    stage_rows = session.execute(select(StageRun.stage, func.count(), func.sum(StageRun.duration_s))
+                                 .where(StageRun.status == "done").group_by(StageRun.stage)).all()
+    family("slopewatch_stage_duration_seconds_sum", "counter", "Total run time of finished stages.",
+           [({"stage": st}, float(total or 0.0)) for st, _, total in stage_rows])
+    family("slopewatch_stage_duration_seconds_count", "counter", "Finished stage runs.",
+           [({"stage": st}, n) for st, n, _ in stage_rows])
     unsent = session.scalar(select(func.count()).select_from(Notification).where(Notification.sent_at.is_(None)))
     family("slopewatch_notifications_unsent", "gauge", "E-mails waiting in the outbox.", [(None, int(unsent or 0))])
     now = now_utc()

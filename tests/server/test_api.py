@@ -137,6 +137,7 @@ def test_metrics_and_openapi(served: tuple[ServerContext, httpx.Client, str, str
     assert 'slopewatch_captures_total{station="box-left"} 3' in text
     assert 'slopewatch_epochs{state="done"} 3' in text
     assert "# TYPE slopewatch_last_capture_age_seconds gauge" in text
+    assert 'slopewatch_stage_duration_seconds_count{stage="verify"} 3' in text
     schema = client.get("/openapi.json").json()
     for path in ("/api/v1/displacement/latest", "/api/v1/epochs", "/api/v1/epochs/{epoch_id}",
                  "/api/v1/epochs/{epoch_id}/products/{name}", "/api/v1/stations",
