@@ -185,3 +185,22 @@ def test_kill_9_during_a_hung_shot_leaves_no_process_and_a_clean_spool(
     wait_for(lambda: not marker.exists())  # crash leftovers are dropped on start
     status = json.loads(cli(config, "status").stdout)
     assert status["queue"]["count"] == 0 and status["queue"]["orphans"] == 0
+
+
+def test_queue_list_and_retry_clear_a_quarantine_without_a_daemon(tmp_path: Path) -> None:
+    from shared.config.station import SpoolSection
+    from station.spool import Spool
+    from tests.station.helpers import store_fake_capture
+
+    config = write_config(tmp_path)
+    spool = Spool(tmp_path / "spool", SpoolSection())
+    capture = store_fake_capture(spool)
+    (spool.queue_dir / "broken.jpg").write_bytes(b"x")
+    (spool.queue_dir / "broken.jpg.json").write_text("{not json")  # a damaged sidecar is skipped, not fatal
+    spool.set_state(capture.capture_id, quarantined=True, reason="unknown station", attempts=2)
+    listed = json.loads(cli(config, "queue", "list").stdout)
+    assert listed["count"] == 1 and listed["captures"][0]["quarantined"] is True
+    assert listed["captures"][0]["reason"] == "unknown station"
+    retried = json.loads(cli(config, "queue", "retry", capture.capture_id).stdout)
+    assert retried["retried"] == [capture.capture_id]
+    assert spool.state(capture.capture_id)["quarantined"] is False
