@@ -148,3 +148,38 @@ def test_rejected_pair_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixt
     assert code == 0 and d["verdict"] == "rejected" and d["reason"]
     assert d["rotation_deg"]["omega"] is None
     assert not out_img.exists()
+
+
+def _sidecar(station: str, name: str) -> str:
+    from datetime import UTC, datetime
+
+    from shared.wire import (
+        CaptureSidecar,
+        ClockState,
+        Exposure,
+        ImageFile,
+        SensorReadings,
+        dump_sidecar,
+        make_capture_id,
+    )
+
+    when = datetime(2026, 5, 4, 10, 0, tzinfo=UTC)
+    return dump_sidecar(CaptureSidecar(
+        station_id=station, camera_id="cam", captured_at_utc=when,
+        capture_id=make_capture_id(station, "cam", when, 1), monotonic_s=1.0,
+        clock=ClockState(offset_s=0.0, synced=True), exposure=Exposure(iso=100, aperture_f=8.0, shutter_s=0.004,
+                                                                        focal_length_mm=50.0),
+        image=ImageFile(file_name=name, byte_size=1, sha256="0" * 64, width_px=751, height_px=563),
+        sensors=SensorReadings(), software_version="test"))
+
+
+def test_sidecars_of_different_stations_are_refused(pair: tuple[Path, Path],
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    ref, img = pair
+    (ref.parent / "ref.png.json").write_text(_sidecar("left", "ref.png"))
+    (img.parent / "img.png.json").write_text(_sidecar("right", "img.png"))
+    code, out, err = _run(["--reference", str(ref), "--image", str(img), "--focal-px", "650", "--json"], capsys)
+    assert code == 1 and "different cameras" in err and out == ""
+    (img.parent / "img.png.json").write_text(_sidecar("left", "img.png"))
+    code, out, _ = _run(["--reference", str(ref), "--image", str(img), "--focal-px", str(FX), "--json"], capsys)
+    assert code == 0 and json.loads(out)["verdict"] == "ok"

@@ -13,6 +13,7 @@ from shared.config.site import CameraSection, SiteConfig
 from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_bytes
 from shared.geometry.camera import CameraModel
+from shared.wire import CaptureSidecar, load_sidecar, sidecar_name
 
 
 def read_image(path: str | Path, what: str = "image", gray: bool = False) -> NDArray[np.uint8]:
@@ -65,3 +66,23 @@ def write_image(path: str | Path, image: NDArray[np.uint8]) -> None:
     if not ok:
         raise SlopewatchError(f"{p}: cannot encode an image with suffix '{p.suffix}'")
     atomic_write_bytes(p, buf.tobytes())
+
+
+def read_sidecar(image_path: str | Path) -> CaptureSidecar | None:
+    """The capture sidecar beside an image (IMG.jpg.json), if there is one."""
+    p = Path(image_path)
+    side = p.with_name(sidecar_name(p.name))
+    if not side.is_file():
+        return None
+    return load_sidecar(side.read_bytes(), str(side))
+
+
+def check_same_camera(reference: str | Path, image: str | Path) -> None:
+    """Refuse two pictures whose sidecars name different stations or cameras."""
+    a, b = read_sidecar(reference), read_sidecar(image)
+    if a is None or b is None:
+        return
+    if (a.station_id, a.camera_id) != (b.station_id, b.camera_id):
+        raise SlopewatchError(
+            f"images of different cameras: reference {reference} is {a.station_id}/{a.camera_id}, "
+            f"image {image} is {b.station_id}/{b.camera_id} (from their sidecars)")

@@ -10,6 +10,7 @@ import numpy as np
 
 from server.pipeline.commands._stabilise_io import (
     camera_model_of,
+    check_same_camera,
     load_site_camera,
     read_image,
     stable_mask_from_site,
@@ -49,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--focal-px {args.focal_px}: expected a positive number of pixels")
     ref = read_image(args.reference, "reference image")
     img = read_image(args.image, "image")
+    check_same_camera(args.reference, args.image)
     site_r_cw = None
     mask = None
     if args.site is not None:
