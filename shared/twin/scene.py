@@ -80,7 +80,7 @@ class Scene:
     # ---- time and epochs -------------------------------------------------------------------------
     def start_utc(self) -> datetime:
         """Nominal time of epoch 0."""
-        return datetime.fromisoformat(self.config.start_utc.replace("Z", "+00:00")).astimezone(UTC)
+        return start_time(self.config)
 
     def epoch_at(self, when: datetime) -> int:
         """Index of the scheduled epoch nearest to a time (never below 0)."""
@@ -89,7 +89,7 @@ class Scene:
 
     def epoch(self, index: int) -> EpochState:
         """The state of one epoch (works beyond config.epochs: histories extrapolate)."""
-        return _epoch_state(self, index)
+        return epoch_state(self.config, index)
 
     def camera_at(self, key: str, index: int) -> Camera:
         """The camera with the box rotation of an epoch applied: R_cw = R_cw_ref @ small_rotation_cam(o, p, k)."""
@@ -372,11 +372,16 @@ def _jumps(cfg: TwinConfig, key_index: int, key: str, index: int) -> np.ndarray:
     return total
 
 
-def _epoch_state(scene: Scene, index: int) -> EpochState:
-    cfg = scene.config
+def start_time(cfg: TwinConfig) -> datetime:
+    """Nominal UTC time of epoch 0 of a config."""
+    return datetime.fromisoformat(cfg.start_utc.replace("Z", "+00:00")).astimezone(UTC)
+
+
+def epoch_state(cfg: TwinConfig, index: int) -> EpochState:
+    """The state of one epoch of a config (time, rotations, motion, light, weather); no rasters needed."""
     if index < 0:
         raise ValueError(f"epoch index {index} is negative")
-    t = scene.start_utc() + timedelta(hours=cfg.interval_h * index)
+    t = start_time(cfg) + timedelta(hours=cfg.interval_h * index)
     rng = _rng(cfg, 31, index)
     capture: dict[str, datetime] = {}
     rotation: dict[str, tuple[float, float, float]] = {}

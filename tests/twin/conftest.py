@@ -32,7 +32,7 @@ def saxe_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def moving_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A fast lobe on smooth relief, 3 epochs at scale 0.08."""
+    """A fast lobe on a planar slope, 3 epochs at scale 0.08."""
     out = tmp_path_factory.mktemp("twin") / "moving"
     render_scene(moving_config(), out)
     return out

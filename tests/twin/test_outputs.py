@@ -16,7 +16,7 @@ from shared.config import load_config
 from shared.config.site import SiteConfig
 from shared.twin.api import load_truth, load_twin_config, render_capture, render_scene
 from shared.twin.config import scenario_config
-from shared.twin.scene import CAMERA_KEYS, build_scene, scene_for
+from shared.twin.scene import CAMERA_KEYS, build_scene, epoch_state, scene_for
 from shared.wire import load_sidecar
 
 
@@ -105,15 +105,21 @@ def test_render_capture_on_demand_matches_the_folder(saxe_dir: Path) -> None:
 
 
 def test_scenarios_do_what_they_say() -> None:
-    stable = scene_for(scenario_config("stable", seed=2, epochs=2, scale=0.04))
-    assert all(stable.displacement(k) is None for k in range(2))
-    fog = scene_for(scenario_config("fog", seed=2, epochs=2, scale=0.04))
-    assert [fog.epoch(k).weather for k in range(3)] == ["clear", "fog", "fog"]
-    assert fog.displacement(1) is not None
-    jump = scene_for(scenario_config("jump", seed=2, epochs=4, scale=0.04))
-    before = np.abs(jump.epoch(1).rotation_deg["left"]).max()
-    after = np.abs(jump.epoch(2).rotation_deg["left"]).max()
+    stable = scenario_config("stable", seed=2, epochs=3, scale=0.04)
+    assert not stable.lobes
+    assert all(max(epoch_state(stable, k).lobe_amplitude_m, default=0.0) == 0.0 for k in range(3))
+    saxe = scenario_config("saxe", seed=2, epochs=3, scale=0.04)
+    amps = [epoch_state(saxe, k).lobe_amplitude_m[0] for k in range(3)]
+    assert amps[0] == 0.0 < amps[1] < amps[2] == saxe.lobes[0].total_m
+    fog = scenario_config("fog", seed=2, epochs=2, scale=0.04)
+    assert [epoch_state(fog, k).weather for k in range(3)] == ["clear", "fog", "fog"]
+    jump = scenario_config("jump", seed=2, epochs=4, scale=0.04)
+    before = np.abs(epoch_state(jump, 1).rotation_deg["left"]).max()
+    after = np.abs(epoch_state(jump, 2).rotation_deg["left"]).max()
     assert before < 0.05 < 0.1 < after
+    # the rotation noise follows the seed's sigma (omega 0.004, phi 0.0022, kappa 0.007 deg)
+    rot = np.array([epoch_state(stable, k).rotation_deg[c] for k in range(1, 400) for c in CAMERA_KEYS])
+    assert np.allclose(rot.std(axis=0), stable.rotation_sigma_deg, rtol=0.1)
 
 
 def test_fog_and_snow_flatten_the_picture() -> None:
