@@ -28,6 +28,7 @@ class Gphoto2Camera(ConfigModel):
     image_format: str = Field(default="Large Fine JPEG", description="gphoto2 'imageformat' choice label")
     focal_length_mm: float = Field(default=50.0, gt=0.0, description="lens focal length written in sidecars")
     port: str | None = Field(default=None, description="gphoto2 port, e.g. usb:001,004; None = first camera")
+    model: str | None = Field(default=None, description="gphoto2 model name (with port: skips autodetection)")
     retries: int = Field(default=2, ge=0, le=10, description="plain retries before a USB reset")
     retry_delay_s: float = Field(default=5.0, ge=0.0)
     usb_reset_command: list[str] | None = Field(

@@ -131,3 +131,17 @@ def test_a_stopping_daemon_gives_up_instead_of_escalating(tmp_path: Path) -> Non
     camera = fake(["busy", "busy"])
     report = CaptureSupervisor(camera, retries=2, retry_delay_s=0, stop=stop).shoot(tmp_path / "a.img")
     assert not report.ok and report.steps == ["shot"] and camera.resets == []
+
+
+def test_real_libgphoto2_directory_camlib_reaches_the_shot_and_reports_unsupported(tmp_path: Path) -> None:
+    """The 'Directory Browse' camlib opens a folder as a camera: init works, capture/config raise -6."""
+    card = tmp_path / "card"
+    card.mkdir()
+    (card / "IMG_0001.JPG").write_bytes(fake_jpeg(64, 48, 500, seed=2))
+    camera = Gphoto2Camera(Gphoto2Config(type="gphoto2", model="Directory Browse", port=f"disk:{card}",
+                                         capture_timeout_s=30))
+    with pytest.raises(CameraFault) as info:
+        camera.capture(tmp_path / "a.img")
+    assert (info.value.kind, info.value.code) == ("unsupported", -6)
+    report = CaptureSupervisor(camera, retries=2, retry_delay_s=0).shoot(tmp_path / "b.img")
+    assert report.steps == ["shot"] and report.faults == ["unsupported"]  # no point retrying or resetting

@@ -55,6 +55,10 @@ def _gphoto2_shot(cfg: Gphoto2Config, out_path: str) -> dict[str, Any]:
 
     try:
         camera = gp.Camera()
+        if cfg.model:
+            abilities = gp.CameraAbilitiesList()
+            abilities.load()
+            camera.set_abilities(abilities[abilities.lookup_model(cfg.model)])
         if cfg.port:
             ports = gp.PortInfoList()
             ports.load()
