@@ -343,6 +343,7 @@ class Daemon:
     def status(self, running: bool = True) -> dict[str, Any]:
         """Everything `station status` shows."""
         usage = self.spool.usage()
+        evictions = self.spool.evictions()
         job = self.scheduler.get_job("capture") if self.scheduler.running else None
         nxt = format_utc(job.next_run_time) if job is not None and job.next_run_time else None
         clock = self.clock.state()
@@ -354,7 +355,8 @@ class Daemon:
             "skipped": dict(self.skips),
             "queue": {"count": usage.count, "bytes": usage.queued_bytes, "free_bytes": usage.free_bytes,
                       "quota_bytes": usage.quota_bytes, "fraction": round(usage.fraction, 4)},
-            "evictions": len(self.spool.evictions()),
+            "evictions": len(evictions),
+            "evicted_recent": evictions[-20:],
             "sensors": {**self.last_sensors.readings.model_dump(), "ok": self.last_sensors.ok,
                         "error": self.last_sensors.error},
             "modem": self.last_modem,
