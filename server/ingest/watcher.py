@@ -140,7 +140,10 @@ class InboxWatcher:
                     report.waiting += 1
                 continue
             taken.update({image, name})
-            self._take_pair(station, folder, image, name, report, at)
+            try:
+                self._take_pair(station, folder, image, name, report, at)
+            except FileNotFoundError as exc:  # another ingest process took this upload meanwhile
+                log.warning("upload_vanished", station=station, file=name, error=str(exc))
         for name, st in files.items():
             if name in taken:
                 continue

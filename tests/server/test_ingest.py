@@ -410,3 +410,32 @@ def test_station_telemetry_documents_become_rows(tmp_path: Path, db_url: str) ->
         assert rows[0].clock_offset_s == pytest.approx(0.012)
     assert sorted(os.listdir(folder)) == [f"telemetry-{LEFT}-20260501T123000Z.json.part"]
     ctx.close()
+
+
+def test_two_ingesters_at_once_store_each_capture_once(tmp_path: Path) -> None:
+    import threading
+
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
+    ups = [u for i in range(10) for u in upload_pair(ctx, T0 + timedelta(minutes=i), i)]
+    other = ServerContext(ctx.config, ctx.site, ctx.config_path)
+    errors: list[BaseException] = []
+
+    def run(c: ServerContext) -> None:
+        try:
+            InboxWatcher(c).run_once()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(c,)) for c in (ctx, other)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    InboxWatcher(ctx).run_once()
+    with ctx.sessions() as s:
+        rows = s.execute(select(Capture.capture_id)).scalars().all()
+    assert sorted(rows) == sorted(u.capture_id for u in ups)
+    assert _count(ctx, Quarantined) == 0
+    other.close()
+    ctx.close()
