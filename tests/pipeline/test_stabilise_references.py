@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +23,7 @@ from server.pipeline.references import (
     to_master,
 )
 from server.pipeline.rotation_solver import rotvec_to_matrix
+from shared.cli import main
 from shared.errors import FormatError
 from shared.geometry.rotation import small_rotation_cam
 
@@ -125,3 +128,39 @@ def test_serialisation_round_trip_and_newer_format_refused() -> None:
     d["format_version"] = 99
     with pytest.raises(FormatError, match="newer"):
         ReferenceSet.from_dict(d, "refs.json")
+
+
+def test_reference_command_init_promote_show(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d = tmp_path
+    f = d / "left-refs.json"
+    assert main(["pipeline", "reference", "init", "--file", str(f), "--camera", "left", "--id", "e000",
+                 "--captured-utc", "2026-05-01T12:00:00Z"]) == 0
+    capsys.readouterr()
+    r = rot(0.01, -0.02, 0.03)
+    stab = {"verdict": "ok", "rotation": r.tolist(), "inliers": 800,
+            "rotation_sigma_deg": {"omega": 0.0001, "phi": 0.0001, "kappa": 0.0003}}
+    (d / "s.json").write_text(json.dumps(stab))
+    assert main(["pipeline", "reference", "promote", "--file", str(f), "--id", "e040", "--parent", "e000",
+                 "--captured-utc", "2026-06-10T12:05:00Z", "--stabilisation", str(d / "s.json")]) == 0
+    capsys.readouterr()
+    assert main(["pipeline", "reference", "show", "--file", str(f), "--at", "2026-07-01T12:10:00Z",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [x["id"] for x in out["references"]] == ["e000", "e040"]
+    assert out["references"][1]["sigma_deg"][2] == pytest.approx(0.0003)
+    refs = ReferenceSet.from_dict(json.loads(f.read_text()))
+    np.testing.assert_allclose(refs.by_id("e040").rotation_to_master, r)
+    before = f.read_text()
+    # refused: init over an existing file, a rejected stabilisation, an unknown parent, a duplicate id
+    assert main(["pipeline", "reference", "init", "--file", str(f), "--camera", "left", "--id", "x",
+                 "--captured-utc", "2026-05-01T12:00:00Z"]) == 1
+    (d / "bad.json").write_text(json.dumps({**stab, "verdict": "rejected", "reason": "fog"}))
+    assert main(["pipeline", "reference", "promote", "--file", str(f), "--id", "e050", "--parent", "e040",
+                 "--captured-utc", "2026-06-20T12:00:00Z", "--stabilisation", str(d / "bad.json")]) == 1
+    assert main(["pipeline", "reference", "promote", "--file", str(f), "--id", "e050", "--parent", "nope",
+                 "--captured-utc", "2026-06-20T12:00:00Z", "--stabilisation", str(d / "s.json")]) == 1
+    assert main(["pipeline", "reference", "promote", "--file", str(f), "--id", "e040", "--parent", "e000",
+                 "--captured-utc", "2026-06-20T12:00:00Z", "--stabilisation", str(d / "s.json")]) == 1
+    err = capsys.readouterr().err
+    assert "exists already" in err and "fog" in err and "nope" in err and "already exists" in err
+    assert f.read_text() == before
