@@ -151,3 +151,25 @@ def test_cli_renders_and_refuses_bad_input(tmp_path: Path, capsys: pytest.Captur
         assert word in capsys.readouterr().err
         assert not target.exists()
     assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_newer_files_and_bad_requests_are_refused(saxe_dir: Path, tmp_path: Path) -> None:
+    from shared.errors import FormatError, SlopewatchError
+
+    newer = tmp_path / "newer"
+    newer.mkdir()
+    data = json.loads((saxe_dir / "twin.json").read_text())
+    data["format_version"] = 99
+    (newer / "twin.json").write_text(json.dumps(data))
+    with pytest.raises(FormatError, match="format_version"):
+        load_twin_config(newer)
+    (newer / "truth").mkdir()
+    doc = json.loads((saxe_dir / "truth" / "000.json").read_text())
+    doc["format_version"] = 99
+    (newer / "truth" / "000.json").write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="newer"):
+        load_truth(newer, 0)
+    with pytest.raises(SlopewatchError, match="unknown camera"):
+        render_capture(saxe_dir, "middle", 0)
+    with pytest.raises(SlopewatchError, match="negative"):
+        render_capture(saxe_dir, "left", -1)
