@@ -1,0 +1,72 @@
+"""The 'stabilise' adapter: a known box rotation (H = K R K^-1) is found and feeds the rotation-jump rule."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+import tests.server.factory as factory
+from server.alerts.engine import evaluate
+from server.db.models import Alert, Stabilisation
+from server.ingest.watcher import InboxWatcher
+from server.pairing import pair_pending
+from server.processing.worker import process_available
+from server.reference import promote_reference
+
+W, H, F = 320, 240, 200.0
+
+
+def scene(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 255, size=(H // 6, W // 6), dtype=np.uint8)
+    image = cv2.resize(base, (W, H), interpolation=cv2.INTER_CUBIC)
+    return cv2.GaussianBlur(image, (3, 3), 0)
+
+
+def rotated(image: np.ndarray, phi_deg: float) -> np.ndarray:
+    k = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    r = cv2.Rodrigues(np.array([0.0, np.radians(phi_deg), 0.0]))[0]
+    return cv2.warpPerspective(image, k @ r @ np.linalg.inv(k), (W, H), flags=cv2.INTER_CUBIC,
+                               borderMode=cv2.BORDER_REFLECT)
+
+
+def jpeg(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    return bytes(data.tobytes())
+
+
+def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(factory, "WIDTH", W)
+    monkeypatch.setattr(factory, "HEIGHT", H)
+    ctx = factory.make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                              processing={"stages": ["verify", "stabilise"]},
+                              alerts={"health": {"rotation_jump_deg": 0.05}})
+    scenes = {"box-left": scene(1), "box-right": scene(2)}
+    for i, phi in enumerate([0.0, 0.0, 0.3]):
+        for station, image in scenes.items():
+            t = factory.T0 + timedelta(hours=i, seconds=0.3 if "right" in station else 0.0)
+            factory.upload(ctx, station, t, i, data=jpeg(rotated(image, phi) if phi else image))
+        InboxWatcher(ctx).run_once()
+        pair_pending(ctx)
+        assert process_available(ctx) == ["done"]
+        if i == 0:
+            promote_reference(ctx, 1)
+    with ctx.sessions() as s:
+        rows = {(r.epoch_id, r.camera_key): r for r in s.scalars(select(Stabilisation)).all()}
+    assert set(rows) == {(2, "left"), (2, "right"), (3, "left"), (3, "right")}
+    for key in ("left", "right"):
+        still, moved = rows[(2, key)], rows[(3, key)]
+        assert max(abs(still.omega_deg), abs(still.phi_deg), abs(still.kappa_deg)) < 0.01
+        assert abs(abs(moved.phi_deg) - 0.3) < 0.02 and abs(moved.omega_deg) < 0.02 and abs(moved.kappa_deg) < 0.02
+        assert moved.inliers >= 50 and moved.residual_rms_px < 0.8
+    evaluate(ctx, factory.T0 + timedelta(hours=3))
+    with ctx.sessions() as s:
+        active = {a.key for a in s.scalars(select(Alert).where(Alert.active.is_(True))).all()}
+    assert {"rotation_jump/left", "rotation_jump/right"} <= active
+    ctx.close()
