@@ -5,9 +5,10 @@ float32), rotated into the slope frame, and intersected with the epoch's surface
 S_k = {P0(m) + D_k(m)} (shared.twin.scene). The height of S_k above a slope-plane point p is found by
 inverting p = m + D_k,uv(m) for the material point m (fixed point: the displacement gradient is small),
 then h = h0(m) + D_k,w(m). The ray-surface intersection runs in two passes: a march along the rays of a
-coarse pixel lattice finds the first sign change (occlusions), refined by Newton; every pixel then starts
-Newton from the interpolated coarse depth, and pixels whose Newton result is far from that start (near an
-occluding edge) or did not converge are marched individually.
+coarse pixel lattice finds the first crossing (occlusions), refined by a bracketed Newton; every pixel then
+starts Newton from the nearest of its four coarse ranges, and pixels that did not converge, or converged
+beyond the farthest of those ranges, are marched individually. Ray points are offsets from a base point
+computed in float64, so float32 arithmetic keeps ~0.05 mm precision at 600 m.
 """
 
 from __future__ import annotations
