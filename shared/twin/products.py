@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from datetime import datetime
@@ -14,9 +15,8 @@ from shared import __version__
 from shared.config.site import ControlPoint, ImagePolygon, SiteConfig, VirtualPoint
 from shared.geometry.camera import Camera, orientation_from_pose
 from shared.geometry.rotation import small_rotation_cam
-from shared.twin.fields import F32
 from shared.twin.imaging import RenderOptions, encode_jpeg, render_image
-from shared.twin.raytrace import Surface
+from shared.twin.raytrace import Surface, coarse_depth
 from shared.twin.scene import CAMERA_KEYS, Scene, lobe_direction, lobe_shape
 from shared.wire import (
     CaptureSidecar,
@@ -131,11 +131,6 @@ def site_config(scene: Scene) -> SiteConfig:
         x, y, z = tg.world_m
         vps.append(VirtualPoint(id=f"stable-{j + 1}", zone="stable", x_m=x, y_m=y, z_m=z,
                                 description=f"stable ground at control target {tg.id}"))
-    ranges = []
-    for key in CAMERA_KEYS:
-        cam = scene.cameras[key]
-        c = scene.frame.to_slope(cam.pose.centre_m)
-        ranges.append(float(np.linalg.norm(c)))
     near, far = _depth_range(scene)
     return SiteConfig(
         site_id=cfg.site_id, crs_epsg=cfg.crs_epsg, depth_range_m=(near, far),
@@ -149,8 +144,6 @@ def site_config(scene: Scene) -> SiteConfig:
 
 def _depth_range(scene: Scene) -> tuple[float, float]:
     """Nearest and farthest surface range over both reference images (coarse lattice), with 10 % margin."""
-    from shared.twin.raytrace import coarse_depth
-
     lo, hi = math.inf, 0.0
     surface = Surface.of(scene.height, None)
     for key in CAMERA_KEYS:
@@ -186,8 +179,6 @@ def make_capture(scene: Scene, key: str, index: int, when: datetime | None = Non
     jpeg = encode_jpeg(img.rgb, cfg.jpeg_quality)
     captured = when if when is not None else state.capture_utc[key]
     file_name = f"{key}.jpg"
-    import hashlib
-
     offset = (state.capture_utc[key] - state.time_utc).total_seconds()
     sidecar = CaptureSidecar(
         station_id=key, camera_id=CAMERA_ID,
@@ -282,8 +273,3 @@ def truth_document(scene: Scene, index: int, captures: dict[str, Capture] | None
                                "converged_fraction": c.truth["converged_fraction"]}
                            for k, c in captures.items()}
     return doc
-
-
-def as_f32(a: NDArray[Any]) -> F32:
-    """Cast to float32."""
-    return np.asarray(a, dtype=np.float32)
