@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="smallest changed region kept (default 4 m^2: one 2 x 2 m output cell)")
     parser.add_argument("--no-coregister", action="store_true", help="skip the stable-ground co-registration")
     parser.add_argument("--no-area-matcher", action="store_true", help="skip the seed 001 comparison matcher")
-    parser.add_argument("--max-displacement-m", type=float, default=0.8, help="matcher search radius (m)")
+    parser.add_argument("--max-displacement-m", type=float, default=0.8,
+                        help="largest move since the reference that the matchers search for (default 0.8 m)")
     parser.add_argument("--previous", type=Path, nargs="*", default=[],
                         help="earlier change folders (same site): their virtual_points.json rows extend the series")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -83,11 +84,13 @@ def _read_folder(folder: Path, frame: str) -> tuple[dict[str, Any], Any, Any, An
 
 def run(args: argparse.Namespace) -> int:
     """Read, compare, write the products folder, print the report."""
+    from server.pipeline.area_correlation import AreaCorrelationParams
     from server.pipeline.change import ChangeParams, change_report, measure_change
     from server.pipeline.change_mask import ChangeMaskParams
     from server.pipeline.commands._surface_io import discard, jsonable, publish, staging_dir
     from server.pipeline.coregister import CoregistrationError
     from server.pipeline.correspond import EpochGrid, MatchParams
+    from server.pipeline.icp import VoxelIcpParams
     from server.pipeline.resample import GridMismatchError, geometry_of, resample_onto
     from server.pipeline.site_masks import polygon_masks
     from server.products.geotiff import read_geotiff
@@ -172,7 +175,8 @@ def run(args: argparse.Namespace) -> int:
         coregister=not args.no_coregister,
         mask=ChangeMaskParams(threshold_m=args.threshold_m, k_sigma=args.k_sigma, min_area_m2=args.min_area_m2),
         match=MatchParams(max_displacement_m=args.max_displacement_m),
-        area=None if args.no_area_matcher else ChangeParams().area,
+        area=None if args.no_area_matcher else AreaCorrelationParams(max_displacement_m=args.max_displacement_m),
+        voxel_icp=VoxelIcpParams(max_distance_m=max(1.0, args.max_displacement_m)),
     )
     points_xy = None
     if site.virtual_points:
