@@ -84,19 +84,21 @@ def markers(cfg: TwinConfig, epoch: int) -> dict[str, Any]:
     for key in CAMERA_KEYS:
         cam = epoch_camera(scene, key, epoch)
         weight = arrays["moving_weight"]
-        ii, jj = np.nonzero((weight > 0.999) | (weight == 0))
-        uv = cam.project(arrays["surface_world_m"][ii, jj])
-        w, h = cam.model.width_px, cam.model.height_px
-        ok = (uv[:, 0] > 14) & (uv[:, 0] < w - 14) & (uv[:, 1] > 14) & (uv[:, 1] < h - 14)
-        rng = np.random.default_rng(1)
         chosen: list[tuple[int, int]] = []
-        for k in rng.permutation(np.flatnonzero(ok)):
-            i, j = int(ii[k]), int(jj[k])
-            u, v = arrays["u_m"], arrays["v_m"]
-            if all(math.hypot(u[j] - u[b], v[i] - v[a]) > 30 for a, b in chosen):
-                chosen.append((i, j))
-            if len(chosen) == 16:
-                break
+        rng = np.random.default_rng(1)
+        for sel in (weight > 0.999, weight == 0):
+            ii, jj = np.nonzero(sel)
+            uv = cam.project(arrays["surface_world_m"][ii, jj])
+            w, h = cam.model.width_px, cam.model.height_px
+            ok = (uv[:, 0] > 14) & (uv[:, 0] < w - 14) & (uv[:, 1] > 14) & (uv[:, 1] < h - 14)
+            count = len(chosen) + 8
+            for k in rng.permutation(np.flatnonzero(ok)):
+                i, j = int(ii[k]), int(jj[k])
+                u, v = arrays["u_m"], arrays["v_m"]
+                if all(math.hypot(u[j] - u[b], v[i] - v[a]) > 30 for a, b in chosen):
+                    chosen.append((i, j))
+                if len(chosen) == count:
+                    break
         mks = []
         for i, j in chosen:
             xyz = arrays["surface_world_m"][i, j]
