@@ -33,8 +33,7 @@ def api_products(ctx: EpochContext) -> StageResult:
 register_stage("test_api_products", api_products, replace=True)
 
 
-@pytest.fixture
-def served(tmp_path: Path, db_url: str) -> Iterator[tuple[ServerContext, httpx.Client, str, str]]:
+def _serve(tmp_path: Path, db_url: str) -> Iterator[tuple[ServerContext, httpx.Client, str, str]]:
     ctx = make_server(tmp_path, db_url, processing={"stages": ["verify", "test_api_products"]})
     for i in range(3):
         upload_pair(ctx, T0 + timedelta(hours=i), i)
@@ -47,6 +46,12 @@ def served(tmp_path: Path, db_url: str) -> Iterator[tuple[ServerContext, httpx.C
         client.app = app  # type: ignore[attr-defined]
         yield ctx, client, read, admin
     ctx.close()
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[ServerContext, httpx.Client, str, str]]:
+    """The API on SQLite (test_api_on_both_backends covers PostgreSQL)."""
+    yield from _serve(tmp_path, f"sqlite:///{tmp_path / 'server.db'}")
 
 
 def h(token: str) -> dict[str, str]:
@@ -193,3 +198,18 @@ def test_latest_follows_new_epochs(served: tuple[ServerContext, httpx.Client, st
             break
         time.sleep(0.2)
     assert doc["epoch_id"] == 4
+
+
+def test_api_on_both_backends(tmp_path: Path, db_url: str) -> None:
+    for _ctx, client, read, admin in _serve(tmp_path, db_url):
+        page = client.get("/api/v1/epochs?limit=2", headers=h(read)).json()
+        assert page["total"] == 3 and [e["id"] for e in page["items"]] == [3, 2]
+        detail = client.get("/api/v1/epochs/2", headers=h(read)).json()
+        product = next(p for p in detail["products"] if p["name"] == "displacement.geojson")
+        r = client.get(product["url"], headers=h(read))
+        assert r.status_code == 200 and r.headers["etag"] == f'"{product["sha256"]}"'
+        assert client.get("/api/v1/displacement/latest", headers=h(read)).json()["epoch_id"] == 3
+        assert client.get("/api/v1/points/p1/series", headers=h(read)).json()["values"][2]["displacement_m"] == \
+            pytest.approx(0.03)
+        assert client.post("/api/v1/epochs/1/reference", headers=h(admin)).status_code == 200
+        assert "slopewatch_epochs" in client.get("/metrics", headers=h(read)).text

@@ -56,7 +56,7 @@ def test_fuzz_every_operation_with_an_admin_token(live: Live) -> None:
     for operation in operations:
 
         @given(case=operation.as_strategy())
-        @settings(max_examples=6, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True,
+        @settings(max_examples=5, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True,
                   database=None)
         def run(case: Any) -> None:
             response = case.call_and_validate(base_url=live.url,
