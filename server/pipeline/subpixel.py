@@ -36,7 +36,7 @@ F64 = NDArray[np.float64]
 class SubpixelParams:
     """Window and iteration settings of the least-squares refinement."""
 
-    window_px: int = 9
+    window_px: int = 7
     iterations: int = 3
     max_step_px: float = 1.0
     chunk_rows: int = 256

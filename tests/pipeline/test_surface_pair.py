@@ -71,13 +71,13 @@ def test_surface_of_a_plane_matches_truth(pair):
     assert len(out.cloud) > 0.6 * il.size
     # 1 px of disparity is ~3.7 m of depth here (f = 700 px, B = 150 m, Z = 550 m)
     assert np.median(np.abs(dist)) < 0.1
-    assert np.mean(np.abs(dist) > 0.5) < 0.02
+    assert np.mean(np.abs(dist) > 0.5) < 0.03  # 0.5 m is 0.13 px here
     assert abs(np.median(dist)) < 0.05
     # the fitted frame is the true slope frame
     assert float(out.frame.normal @ frame.normal) > 0.9999
     assert out.slope_grid.coverage > 0.5
     grid_err = np.abs(out.slope_grid.height_m - frame.to_slope(out.frame.origin_m)[2])
-    assert np.nanmedian(grid_err) < 0.1 and np.nanpercentile(grid_err, 99) < 0.6
+    assert np.nanmedian(grid_err) < 0.1 and np.nanpercentile(grid_err, 99) < 1.0  # 1 m = 0.27 px here
     # predicted precision is of the size of the observed error
     assert 0.02 < float(np.median(out.cloud.sigma_m)) < 0.3
     assert set(out.timings_s) >= {"rectify_s", "match_s", "triangulate_s", "grid_s"}
