@@ -115,3 +115,32 @@ def test_missing_file_and_output_over_input(tmp_path: Path) -> None:
     assert proc.returncode == 1 and "nope.tif" in proc.stderr
     proc = run_cli(str(ref), str(dem), "--out", str(dem))
     assert proc.returncode == 1 and "overwrite" in proc.stderr
+
+
+def test_reference_and_dem_in_different_crs_are_reconciled(tmp_path: Path) -> None:
+    """The same real pair with the DEM warped to UTM 31N: the metric shift must not change."""
+    from rasterio.crs import CRS
+    from rasterio.warp import Resampling, reproject, transform_bounds
+
+    src = read_geotiff(DATA / "shifted.tif")
+    h, w = src.shape
+    left, top = src.transform.c, src.transform.f
+    right, bottom = left + src.transform.a * w, top + src.transform.e * h
+    utm = CRS.from_epsg(32631)
+    x0, y0, x1, y1 = transform_bounds(src.crs, utm, left, bottom, right, top)
+    width, height = math.ceil((x1 - x0) / 240.0), math.ceil((y1 - y0) / 240.0)
+    tr = Affine(240.0, 0.0, x0, 0.0, -240.0, y1)
+    warped = np.full((height, width), np.nan)
+    reproject(src.array, warped, src_transform=src.transform, src_crs=src.crs, src_nodata=np.nan,
+              dst_transform=tr, dst_crs=utm, dst_nodata=np.nan, resampling=Resampling.bilinear)
+    write_geotiff(tmp_path / "utm.tif", warped, tr, utm)
+    geo = json.loads(run_cli(str(DATA / "reference.tif"), str(DATA / "shifted.tif"), "--out",
+                             str(tmp_path / "a.tif"), "--json").stdout)
+    proc = run_cli(str(DATA / "reference.tif"), str(tmp_path / "utm.tif"), "--out", str(tmp_path / "b.tif"), "--json")
+    assert proc.returncode == 0, proc.stderr
+    rep = json.loads(proc.stdout)
+    assert rep["grid"]["crs"] == "EPSG:32631" and not rep["grid"]["geographic"]
+    # UTM grid north is rotated from true north by the meridian convergence (~0.5 deg here): compare lengths
+    assert math.hypot(rep["shift_m"]["x"], rep["shift_m"]["y"]) == pytest.approx(
+        math.hypot(geo["shift_m"]["x"], geo["shift_m"]["y"]), abs=40.0)  # 40 m = 1/6 of a 240 m pixel
+    assert rep["after"]["nmad"] < 0.3 * rep["before"]["nmad"]
