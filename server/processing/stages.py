@@ -122,14 +122,14 @@ def register_stage(name: str, fn: StageFn, *, replace: bool = False) -> None:
 
 
 def registered_stages() -> list[str]:
-    """Names of the registered stages (and the built-in ones loaded on first use)."""
+    """Names of the registered stages."""
     _load_builtin()
-    return sorted({*_REGISTRY, *LAZY_STAGES})
+    return sorted(_REGISTRY)
 
 
 def resolve_stage(spec: str) -> StageFn:
     """Find a stage by registered name, 'module:function' or '/file.py:function'."""
-    _load_builtin(spec)
+    _load_builtin()
     if spec in _REGISTRY:
         return _REGISTRY[spec]
     if ":" not in spec:
@@ -163,11 +163,6 @@ def load_plugins(modules: list[str]) -> None:
             raise SlopewatchError(f"processing plugin module {name!r} cannot be imported: {exc}") from None
 
 
-LAZY_STAGES = {"stabilise": "server.processing.pipeline_stages"}
-
-
-def _load_builtin(name: str | None = None) -> None:
+def _load_builtin() -> None:
     if "verify" not in _REGISTRY:
         from server.processing import builtin  # noqa: F401 - registers the built-in stages
-    if name in LAZY_STAGES and name not in _REGISTRY:
-        importlib.import_module(LAZY_STAGES[name])

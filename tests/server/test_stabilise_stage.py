@@ -1,4 +1,5 @@
-"""The 'stabilise' adapter: a known box rotation (H = K R K^-1) is found and feeds the rotation-jump rule."""
+"""The 'stabilise' stage (server.processing.photogrammetry) through the queue: a known box rotation
+(H = K R K^-1) lands in the stabilisations table and raises the rotation-jump health alert."""
 
 from __future__ import annotations
 
@@ -45,7 +46,8 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
     monkeypatch.setattr(factory, "WIDTH", W)
     monkeypatch.setattr(factory, "HEIGHT", H)
     ctx = factory.make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
-                              processing={"stages": ["verify", "stabilise"]},
+                              processing={"stages": ["verify", "stabilise"],
+                                          "plugin_modules": ["server.processing.photogrammetry"]},
                               alerts={"health": {"rotation_jump_deg": 0.05}})
     scenes = {"box-left": scene(1), "box-right": scene(2)}
     for i, phi in enumerate([0.0, 0.0, 0.3]):
