@@ -49,6 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="smallest changed region kept (default 4 m^2: one 2 x 2 m output cell)")
     parser.add_argument("--no-coregister", action="store_true", help="skip the stable-ground co-registration")
     parser.add_argument("--no-area-matcher", action="store_true", help="skip the seed 001 comparison matcher")
+    parser.add_argument("--area-source", choices=("ortho", "shaded"), default="ortho",
+                        help="what the seed 001 matcher correlates: orthoimages or shaded relief (default ortho)")
     parser.add_argument("--max-displacement-m", type=float, default=0.8,
                         help="largest move since the reference that the matchers search for (default 0.8 m)")
     parser.add_argument("--previous", type=Path, nargs="*", default=[],
@@ -175,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
         coregister=not args.no_coregister,
         mask=ChangeMaskParams(threshold_m=args.threshold_m, k_sigma=args.k_sigma, min_area_m2=args.min_area_m2),
         match=MatchParams(max_displacement_m=args.max_displacement_m),
-        area=None if args.no_area_matcher else AreaCorrelationParams(max_displacement_m=args.max_displacement_m),
+        area=None if args.no_area_matcher else AreaCorrelationParams(max_displacement_m=args.max_displacement_m,
+                                                                     source=args.area_source),
         voxel_icp=VoxelIcpParams(max_distance_m=max(1.0, args.max_displacement_m)),
     )
     points_xy = None
