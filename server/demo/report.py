@@ -81,7 +81,8 @@ def epoch_rows(ctx: ServerContext, twin_dir: Path, zero: datetime, period_s: flo
             for vp in measured.get("virtual_points", []):
                 if vp["point"] in points and index is not None:
                     true_m = float(np.linalg.norm(_truth_at(scene, index, points[vp["point"]][None])[0]))
-                    prow.append(PointRow(vp["point"], float(vp["magnitude_m"]), true_m))
+                    got = vp.get("magnitude_m")
+                    prow.append(PointRow(vp["point"], float("nan") if got is None else float(got), true_m))
             rows.append(EpochRow(e.id, e.t_utc.strftime("%Y-%m-%d %H:%M:%S"), e.state, e.reason or "", index,
                                  rot_err, prow))
     return rows
@@ -105,9 +106,9 @@ def print_summary(out: Path, ctx: ServerContext, rows: list[EpochRow], url: str,
         for p in moving:
             print(f"    {p.point}: measured {_fmt(p.measured_m)}, true {_fmt(p.true_m)}, "
                   f"error {_fmt(p.measured_m - p.true_m)}")
-        stable = [p for p in r.points if p.point.startswith("stable")]
+        stable = [p.measured_m for p in r.points if p.point.startswith("stable") and np.isfinite(p.measured_m)]
         if stable:
-            print(f"    stable points: largest measured {_fmt(max(p.measured_m for p in stable))}")
+            print(f"    stable points: largest measured {_fmt(max(stable))}")
     print(f"\nproducts:  {ctx.paths.data_dir / 'products'}  (GeoTIFF, PNG maps, GeoJSON/CSV vectors, PLY/LAS)")
     print(f"database:  {ctx.config.database_url}")
     print(f"REST API:  {url}/api/v1/displacement/latest  (the demo's server has stopped; serve it again with")
