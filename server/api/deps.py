@@ -84,7 +84,9 @@ async def require_admin(request: Request,
 
 SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 IdPath = Annotated[str, Path(pattern=SAFE_NAME, max_length=64, description="station or virtual point id")]
-ProductName = Annotated[str, Path(pattern=SAFE_NAME, max_length=128, description="product file name")]
+PRODUCT_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*(/[A-Za-z0-9][A-Za-z0-9._-]*)*$"
+ProductName = Annotated[str, Path(pattern=PRODUCT_NAME, max_length=128,
+                                  description="product name, e.g. change/displacement.png")]
 SessionDep = Annotated[Session, Depends(get_session)]
 CtxDep = Annotated[ServerContext, Depends(get_ctx)]
 ReadDep = Annotated[str, Depends(require_read)]

@@ -26,7 +26,11 @@ def api_products(ctx: EpochContext) -> StageResult:
     ctx.product_dir.mkdir(parents=True, exist_ok=True)
     path = ctx.product_dir / "displacement.geojson"
     atomic_write_text(path, f'{{"type": "FeatureCollection", "features": [], "epoch": {ctx.epoch_id}}}')
-    return StageResult(products=[ProductOut("displacement.geojson", path, "geojson", {"max_m": 0.01})],
+    (ctx.product_dir / "change").mkdir(exist_ok=True)
+    nested = ctx.product_dir / "change" / "vectors.csv"
+    atomic_write_text(nested, "x,y,dx\n0,0,0.01\n")
+    return StageResult(products=[ProductOut("displacement.geojson", path, "geojson", {"max_m": 0.01}),
+                                 ProductOut("change/vectors.csv", nested, "csv")],
                        series=[SeriesOut("p1", 0.01 * ctx.epoch_id, zone="lobe", dx_m=0.01)])
 
 
@@ -90,7 +94,12 @@ def test_epochs_paginate_and_link_products(served: tuple[ServerContext, httpx.Cl
     assert [s["stage"] for s in detail["stages"]] == ["verify", "test_api_products"]
     assert all(s["duration_s"] is not None for s in detail["stages"])
     names = {p["name"]: p for p in detail["products"]}
-    assert set(names) == {"displacement.geojson", "preview_left.png", "preview_right.png"}
+    assert set(names) == {"displacement.geojson", "change/vectors.csv", "preview_left.png", "preview_right.png"}
+    nested = client.get(names["change/vectors.csv"]["url"], headers=h(read))
+    assert nested.status_code == 200 and nested.text.startswith("x,y,dx")
+    assert "text/csv" in nested.headers["content-type"]
+    assert client.get("/api/v1/epochs/1/products/change/other.csv", headers=h(read)).status_code == 404
+    assert client.get("/api/v1/epochs/1/products/change/.hidden", headers=h(read)).status_code == 422
     r = client.get(names["preview_left.png"]["url"], headers=h(read))
     assert r.status_code == 200 and r.content.startswith(b"\x89PNG")
     assert r.headers["etag"] == f'"{names["preview_left.png"]["sha256"]}"'

@@ -94,7 +94,7 @@ def get_epoch(epoch_id: EpochId, session: SessionDep, _: ReadDep) -> EpochDetail
         products=[_product(p) for p in prods])
 
 
-@router.get("/epochs/{epoch_id}/products/{name}", responses={**NOT_FOUND, 304: {"description": "not modified"},
+@router.get("/epochs/{epoch_id}/products/{name:path}", responses={**NOT_FOUND, 304: {"description": "not modified"},
                                                               200: {"content": {"application/octet-stream": {}}}})
 def get_product(epoch_id: EpochId, name: ProductName, request: Request, session: SessionDep, ctx: CtxDep,
                 _: ReadDep) -> Response:
