@@ -93,7 +93,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         s: dict[str, Any] = {
             "scenario": scen, "model": model, "epochs": len(sel), "accepted": len(ok),
             "rejected": len(sel) - len(ok),
-            "reasons": dict(Counter(r["reason"].split(";")[-1].strip() for r in sel if r["verdict"] != "ok")),
+            "reasons": dict(Counter(r["reason"].split(";")[-1].split(":")[0].strip()
+                                    for r in sel if r["verdict"] != "ok")),
             "rms_error_deg": (np.sqrt(np.mean(errs**2, axis=0)).tolist() if len(errs) else None),
             "max_abs_error_deg": (np.abs(errs).max(axis=0).tolist() if len(errs) else None),
             "jump_epochs": len(jumps),
@@ -151,7 +152,14 @@ def main() -> int:
     ap.add_argument("--cameras", default="left,right")
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--tag", default="quarter")
+    ap.add_argument("--resummarise", action="store_true", help="rebuild the report of --tag from its JSON rows")
     args = ap.parse_args()
+    if args.resummarise:
+        path = ROOT / "bench" / "reports" / f"stabilise_twin_{args.tag}.json"
+        old = json.loads(path.read_text())
+        old["summary"] = summarise(old["rows"])
+        write_report(old, args.tag)
+        return 0
     cameras = args.cameras.split(",")
     models = args.models.split(",")
     rows: list[dict[str, Any]] = []
