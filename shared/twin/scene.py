@@ -120,10 +120,13 @@ class Scene:
 
 
 def lobe_amplitude(lobe: Lobe, index: float, epochs: int) -> float:
-    """Displacement magnitude (metres) at the lobe centre at an epoch: 0 at epoch 0, total_m at the last."""
+    """Displacement magnitude (metres) at the lobe centre at an epoch: 0 at epoch 0, total_m at the last.
+
+    After the last configured epoch the ground stays where it is (so a long-running demo stays valid).
+    """
     if epochs <= 1 or index <= 0:
         return 0.0
-    x = index / (epochs - 1)
+    x = min(1.0, index / (epochs - 1))
     if lobe.history == "linear":
         f = x
     elif lobe.history == "accelerating":

@@ -111,6 +111,7 @@ def test_scenarios_do_what_they_say() -> None:
     saxe = scenario_config("saxe", seed=2, epochs=3, scale=0.04)
     amps = [epoch_state(saxe, k).lobe_amplitude_m[0] for k in range(3)]
     assert amps[0] == 0.0 < amps[1] < amps[2] == saxe.lobes[0].total_m
+    assert epoch_state(saxe, 500).lobe_amplitude_m[0] == saxe.lobes[0].total_m  # holds after the series
     fog = scenario_config("fog", seed=2, epochs=2, scale=0.04)
     assert [epoch_state(fog, k).weather for k in range(3)] == ["clear", "fog", "fog"]
     jump = scenario_config("jump", seed=2, epochs=4, scale=0.04)
