@@ -190,8 +190,10 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
     medium, fine = _tiles(scene)
     fp = footprint_m(scene)
     w, h = cam.model.width_px, cam.model.height_px
-    linear = np.empty((h, w, 3), np.float32)
+    linear = np.empty((h, w, 3), np.float32) if opts.keep_linear else None
+    rgb8 = np.empty((h, w, 3), np.uint8)
     ranges = np.empty((h, w), np.float32)
+    noise_rng = _rng(cfg, 41, index, CAMERA_KEYS.index(key)) if opts.noise and cfg.noise_dn > 0 else None
     ok_count = 0
     band_rows = max(1, BAND_PIXELS // w)
     snow = opts.weather and state.weather == "snow"
@@ -232,16 +234,17 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
         if fog:
             trans = np.exp(-hits.range_m / np.float32(cfg.fog_visibility_m))[:, None]
             rgb = rgb * trans + HAZE_LINEAR * (1.0 - trans)
-        linear[r0:r0 + len(r)] = rgb.reshape(len(r), w, 3)
+        if linear is not None:
+            linear[r0:r0 + len(r)] = rgb.reshape(len(r), w, 3)
         ranges[r0:r0 + len(r)] = hits.range_m.reshape(len(r), w)
-    out = 255.0 * np.power(np.clip(linear, 0.0, 1.0), np.float32(1.0 / 2.2))
-    if opts.noise and cfg.noise_dn > 0:
-        rng = _rng(cfg, 41, index, CAMERA_KEYS.index(key))
-        out += np.float32(cfg.noise_dn) * rng.standard_normal(out.shape, dtype=np.float32)
-    rgb8 = np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        # sRGB-like tone curve, sensor noise (one generator per picture, drawn band after band), 8 bits
+        out = 255.0 * np.power(np.clip(rgb, 0.0, 1.0), np.float32(1.0 / 2.2))
+        if noise_rng is not None:
+            out += np.float32(cfg.noise_dn) * noise_rng.standard_normal(out.shape, dtype=np.float32)
+        rgb8[r0:r0 + len(r)] = np.clip(np.rint(out), 0, 255).astype(np.uint8).reshape(len(r), w, 3)
     return RenderedImage(rgb8, ranges, ok_count / float(w * h),
                          {"camera": key, "epoch": index, "weather": state.weather, "gain": float(gain)},
-                         linear if opts.keep_linear else None)
+                         linear)
 
 
 def encode_jpeg(rgb: NDArray[np.uint8], quality: int) -> bytes:
