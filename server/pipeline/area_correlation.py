@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from server.pipeline.correspond import EpochGrid, Vectors, patch_height_change, plane_xy
 from server.pipeline.grid import BoolArray, FloatArray
@@ -28,6 +29,25 @@ class AreaCorrelationParams:
     min_rho: float = 0.6  # IMCORR-style acceptance: weaker peaks are mostly wrong on natural texture
     source: str = "ortho"  # "ortho" or "shaded" (hillshade of the surface, seed 001's ALS/TLS case)
     min_valid: float = 0.9  # stereo grids have holes: a chip may miss up to 10 % of its cells
+
+
+def fill_gaps(values: FloatArray, max_gap_cells: int = 3, sigma_cells: float = 1.0) -> FloatArray:
+    """Small NaN gaps filled by normalised Gaussian convolution of the valid cells; wide holes stay NaN.
+
+    Stereo grids gridded finer than the point spacing have cells without a point on a pattern fixed by the
+    camera rays (the same in every epoch). Left as holes (or mean-filled) that pattern dominates the
+    correlation and locks chips at zero motion or rejects them; interpolated, the ground texture does.
+    """
+    ok = np.isfinite(values)
+    if ok.all() or not ok.any():
+        return np.asarray(values, dtype=np.float64)
+    weight = ndimage.gaussian_filter(ok.astype(np.float64), sigma_cells, mode="constant")
+    total = ndimage.gaussian_filter(np.where(ok, values, 0.0), sigma_cells, mode="constant")
+    near = ndimage.distance_transform_edt(~ok) <= max_gap_cells
+    with np.errstate(invalid="ignore", divide="ignore"):
+        smooth = total / weight
+    fill = ~ok & near & (weight > 1e-3)
+    return np.asarray(np.where(ok, values, np.where(fill, smooth, np.nan)), dtype=np.float64)
 
 
 def hillshade(height: FloatArray, cell_m: float, azimuth_deg: float = 315.0, altitude_deg: float = 45.0,

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
-from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation
+from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation, fill_gaps
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
 from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
@@ -29,7 +29,8 @@ from server.pipeline.icp import (
     icp_point_to_plane,
     voxel_icp_vectors,
 )
-from server.pipeline.nuth_kaab import NuthKaabParams
+from server.pipeline.nuth_kaab import NuthKaabParams, apply_shift
+from server.pipeline.series import PointDisplacement, displacement_at
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,12 @@ class ChangeParams:
     aggregate_cell_m: float = 2.0  # seed 001 sect. 4.2: medians in 2 x 2 m cells
     match_dilation_m: float = 1.0  # features are searched up to 1 m around changed cells
     voxel_icp: VoxelIcpParams | None = field(default_factory=VoxelIcpParams)
-    point_radius_m: float = 2.0  # virtual points: vectors within 2 m (one 2 x 2 m cell's reach)
+    # virtual points: chips within 6 m. The twin's 0.56 m grids hold a point in every other cell; a 2 m disc
+    # gave a handful of chips, a 6 m one ~50 at 2-cell spacing (median error 5 vs 7 cm on /tmp/demo2)
+    point_radius_m: float = 6.0
+    point_min_valid: float = 0.95  # a virtual point's chips must lie on data: stereo holes move unlike ground
+    fill_gap_cells: int = 3  # matchers see grids with gaps <= 3 cells interpolated (fill_gaps); 0 = raw grids
+    grid_min_vectors: int = 20  # the displacement grid takes the relaxation vectors, the area ones below this
     seed: int = 0
 
 
@@ -66,11 +72,13 @@ class ChangeResult:
     grid: DisplacementGrid
     cubic: CubicField | None
     notes: list[str]
+    points: list[PointDisplacement] | None = None  # per virtual point, in the order given (plane frame)
+    grid_source: str = "relaxation"  # matcher whose vectors went into the grid and the cubic field
 
 
-def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult) -> EpochGrid:
+def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArray | None = None) -> EpochGrid:
     ortho = shift_bilinear(epoch.ortho, coreg.fit.x_px, coreg.fit.y_px)
-    return EpochGrid(height=coreg.aligned, ortho=ortho, geometry=epoch.geometry)
+    return EpochGrid(height=coreg.aligned if height is None else height, ortho=ortho, geometry=epoch.geometry)
 
 
 def _icp_qc(reference: EpochGrid, aligned: EpochGrid, stable: BoolArray, p: ChangeParams) -> IcpFit:
@@ -93,7 +101,7 @@ def _voxel_vectors(reference: EpochGrid, aligned: EpochGrid, changed: BoolArray,
 
 
 def point_vectors(reference: EpochGrid, aligned: EpochGrid, points_xy: FloatArray, radius_m: float,
-                  params: AreaCorrelationParams | None = None) -> Vectors:
+                  params: AreaCorrelationParams | None = None, min_valid: float = 0.95) -> Vectors:
     """Area-correlation vectors on a dense grid inside discs around given plane points (virtual points).
 
     Independent of the change mask: a landslide block translating along its own surface barely changes the
@@ -110,8 +118,21 @@ def point_vectors(reference: EpochGrid, aligned: EpochGrid, points_xy: FloatArra
         region |= (x - px) ** 2 + (y - py) ** 2 <= radius_m * radius_m
     # denser chips, and a lower acceptance: a virtual point's few chips are medianed (displacement_at)
     dense = AreaCorrelationParams(**{**p.__dict__, "spacing_px": max(1, p.spacing_px // 3),
-                                     "min_rho": min(p.min_rho, 0.5)})
+                                     "min_rho": min(p.min_rho, 0.5), "min_valid": max(p.min_valid, min_valid)})
     return area_correlation(reference, aligned, region, dense)
+
+
+def point_displacements(vectors: Vectors, points_xy: FloatArray, radius_m: float) -> list[PointDisplacement]:
+    """Robust displacement of each point: component-wise median of the vectors starting within radius_m."""
+    return [displacement_at(vectors.start_m, vectors.delta_m, (float(x), float(y)), radius_m=radius_m)
+            for x, y in points_xy]
+
+
+def _gap_filled(grid: EpochGrid, max_gap_cells: int) -> EpochGrid:
+    if max_gap_cells <= 0:
+        return grid
+    return EpochGrid(height=fill_gaps(grid.height, max_gap_cells), ortho=fill_gaps(grid.ortho, max_gap_cells),
+                     geometry=grid.geometry)
 
 
 def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, area: BoolArray | None = None,
@@ -147,14 +168,32 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         changed = ndimage.binary_dilation(changed, structure=(xx * xx + yy * yy) <= radius * radius)
     if area is not None:
         changed = changed & area
-    vectors: dict[str, Vectors] = {"relaxation": match_correspondences(reference, aligned, changed, p.match)}
+    # matchers work on gap-filled grids (filled before the co-registration shift: bilinear shifting spreads
+    # every hole to its neighbours); differences and statistics stay on the measured cells
+    ref_m, ep_m = _gap_filled(reference, p.fill_gap_cells), aligned
+    if p.fill_gap_cells > 0:
+        ep_m = _gap_filled(epoch, p.fill_gap_cells)
+        if coreg is not None:
+            ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit))
+    vectors: dict[str, Vectors] = {"relaxation": match_correspondences(ref_m, ep_m, changed, p.match)}
     if p.area is not None:
-        vectors["area"] = area_correlation(reference, aligned, changed, p.area)
+        # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
+        # along its own surface barely changes the height along the normal, so the change mask misses it
+        vectors["area"] = area_correlation(ref_m, ep_m, area, p.area)
     if p.voxel_icp is not None:
         vectors["icp_voxels"] = _voxel_vectors(reference, aligned, changed, p.voxel_icp)
+    points = None
     if points_xy is not None and len(points_xy):
-        vectors["virtual_points"] = point_vectors(reference, aligned, points_xy, p.point_radius_m, p.area)
-    main = vectors["relaxation"]
+        vectors["virtual_points"] = point_vectors(ref_m, ep_m, points_xy, p.point_radius_m, p.area,
+                                                  p.point_min_valid)
+        points = point_displacements(vectors["virtual_points"], points_xy, p.point_radius_m)
+    grid_source = "relaxation"
+    if len(vectors["relaxation"]) < p.grid_min_vectors and len(vectors.get("area", vectors["relaxation"])) > len(
+            vectors["relaxation"]):
+        grid_source = "area"
+        notes.append(f"displacement grid from the area matcher: relaxation gave {len(vectors['relaxation'])} "
+                     f"vectors < {p.grid_min_vectors}")
+    main = vectors[grid_source]
     a, _b, c, _d, e, f = reference.geometry.transform
     rows, cols = reference.height.shape
     rows_increase_y = e > 0
@@ -170,7 +209,7 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     area_after = diff_stats(diff, area) if area is not None else None
     return ChangeResult(aligned=aligned, coreg=coreg, icp=icp, difference_m=diff, stable_before=st_before,
                         stable_after=st_after, area_after=area_after, mask=mask, vectors=vectors, grid=grid,
-                        cubic=cubic, notes=notes)
+                        cubic=cubic, notes=notes, points=points, grid_source=grid_source)
 
 
 def change_report(result: ChangeResult) -> dict[str, Any]:
@@ -180,7 +219,7 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
         "change_mask": {"regions": result.mask.regions, "changed_area_m2": result.mask.changed_area_m2,
                         "sigma_m": result.mask.sigma_m,
                         "threshold_m": float(np.nanmin(result.mask.threshold_m))},
-        "notes": result.notes,
+        "notes": result.notes, "grid_source": result.grid_source,
     }
     if result.area_after is not None:
         rep["area_of_interest_after"] = result.area_after.as_dict()

@@ -53,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="what the seed 001 matcher correlates: orthoimages or shaded relief (default ortho)")
     parser.add_argument("--max-displacement-m", type=float, default=0.8,
                         help="largest move since the reference that the matchers search for (default 0.8 m)")
+    parser.add_argument("--area-max-displacement-m", type=float, default=2.0,
+                        help="search radius of the area matcher and the virtual points (default 2 m, or "
+                             "--max-displacement-m when larger): NCC search is cheap and slides outrun 0.8 m")
+    parser.add_argument("--point-radius-m", type=float, default=6.0,
+                        help="virtual points: median of the chips within this distance (default 6 m)")
     parser.add_argument("--previous", type=Path, nargs="*", default=[],
                         help="earlier change folders (same site): their virtual_points.json rows extend the series")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -102,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
     from shared.geometry.slope_frame import SlopeFrame
 
     for name, val in (("--threshold-m", args.threshold_m), ("--k-sigma", args.k_sigma),
-                      ("--max-displacement-m", args.max_displacement_m)):
+                      ("--max-displacement-m", args.max_displacement_m),
+                      ("--area-max-displacement-m", args.area_max_displacement_m),
+                      ("--point-radius-m", args.point_radius_m)):
         if not val > 0:
             raise SlopewatchError(f"{name} {val}: must be > 0")
     if args.min_area_m2 < 0:
@@ -173,13 +180,15 @@ def run(args: argparse.Namespace) -> int:
     if not stable.any():
         raise SlopewatchError("no stable area left inside the overlap of the two surface models")
 
+    area_search = max(args.area_max_displacement_m, args.max_displacement_m)
     params = ChangeParams(
         coregister=not args.no_coregister,
         mask=ChangeMaskParams(threshold_m=args.threshold_m, k_sigma=args.k_sigma, min_area_m2=args.min_area_m2),
         match=MatchParams(max_displacement_m=args.max_displacement_m),
-        area=None if args.no_area_matcher else AreaCorrelationParams(max_displacement_m=args.max_displacement_m,
+        area=None if args.no_area_matcher else AreaCorrelationParams(max_displacement_m=area_search,
                                                                      source=args.area_source),
         voxel_icp=VoxelIcpParams(max_distance_m=max(1.0, args.max_displacement_m)),
+        point_radius_m=args.point_radius_m,
     )
     points_xy = None
     if site.virtual_points:
@@ -196,6 +205,7 @@ def run(args: argparse.Namespace) -> int:
               "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
               "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()),
                        "stable_cells": int(stable.sum())},
+              "virtual_point_radius_m": params.point_radius_m if params.area is not None else 2.0,
               **change_report(result)}
     stage = staging_dir(args.out)
     try:
@@ -314,10 +324,11 @@ def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any,
     write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
                   "Surface change along the slope normal", date, units="m", axis_labels=labels)
     main = result.vectors["relaxation"]
-    at_points = result.vectors.get("virtual_points", main)
+    grid_vectors = result.vectors.get(result.grid_source, main)
+    radius = float(report.get("virtual_point_radius_m", 2.0))
     write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
                   date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
-                  vectors=(main.start_m[:, :2], main.delta_m[:, :2]))
+                  vectors=(grid_vectors.start_m[:, :2], grid_vectors.delta_m[:, :2]))
     epsg = site.crs_epsg
     for name, v in result.vectors.items():
         if name == "virtual_points":
@@ -328,16 +339,19 @@ def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any,
         write_vectors(stage, f"vectors_{name}", start, end, v.quality, v.probability, v.residual_m, epsg,
                       meta={"method": v.method, "site_id": site.site_id})
     rows = []
-    for vp in site.virtual_points:
-        xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
-        loc = frame.to_slope(xyz)[0] if frame is not None else xyz[0]
-        pd = displacement_at(at_points.start_m, at_points.delta_m, (float(loc[0]), float(loc[1])), radius_m=2.0)
+    points = result.points if result.points is not None else [None] * len(site.virtual_points)
+    for vp, pd in zip(site.virtual_points, points, strict=True):
+        if pd is None:  # no area matcher: fall back to the relaxation vectors around the point
+            xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
+            loc = frame.to_slope(xyz)[0] if frame is not None else xyz[0]
+            pd = displacement_at(main.start_m, main.delta_m, (float(loc[0]), float(loc[1])), radius_m=radius)
         delta = np.array(pd.delta_m)
+        sigma = np.array(pd.sigma_m)
         if frame is not None and np.all(np.isfinite(delta)):
             delta = frame.vectors_to_world(delta[None])[0]
         rows.append({"time_utc": date, "point": vp.id, "dx_m": delta[0], "dy_m": delta[1], "dz_m": delta[2],
-                     "magnitude_m": pd.magnitude_m, "sigma_m": float(np.linalg.norm(pd.sigma_m)),
+                     "magnitude_m": pd.magnitude_m, "sigma_m": float(np.linalg.norm(sigma)),
                      "count": pd.count})
     write_series(stage, "virtual_points", rows, meta={"site_id": site.site_id, "components": "world E, N, Up",
-                                                       "radius_m": 2.0})
+                                                       "radius_m": radius})
     return rows
