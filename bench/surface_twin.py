@@ -198,8 +198,8 @@ def main() -> int:
                    "focal_px": cam.fx_px, "depth_range_m": list(site.depth_range_m), "runs": args.runs},
         "results": results,
     }
-    out = ROOT / "bench" / "reports" / f"surface_twin_{tag}"
-    out.with_suffix(".json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    out_json = ROOT / "bench" / "reports" / f"surface_twin_{tag}.json"
+    out_json.write_text(json.dumps(report, indent=2, default=float) + "\n")
     lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
              f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
              "depth error along the left ray vs the twin's exact surface, area of interest 'slope'.", "",
@@ -210,8 +210,8 @@ def main() -> int:
         lines.append(f"| {name} | {r['seconds']:.2f} | {r['points']} | {r['coverage']:.3f} | {e['rms_m']:.3f} | "
                      f"{e['rms_inliers_m']:.3f} | {e['median_m']:+.3f} | {e['nmad_m']:.3f} | "
                      f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
-    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {out}.json/.md")
+    out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out_json} and .md")
     return 0
 
 

@@ -47,7 +47,7 @@ class SurfaceParams:
     level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
     margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
-    cell_m: float | None = None  # None: twice the median ground pixel
+    cell_m: float | None = None  # None: twice the point spacing (median ground pixel x grid step)
     map_cell_m: float | None = None
     min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
     min_measured_fraction: float = 0.05
@@ -218,7 +218,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)
     depth = (cloud.xyz_m - left.pose.centre_m) @ rect.r_cw_rect[:, 2]
     ground_px = float(np.median(depth)) / rect.focal_px
-    cell = params.cell_m if params.cell_m is not None else 2.0 * ground_px
+    # default: twice the spacing of the measured points (ground pixel times the grid step)
+    cell = params.cell_m if params.cell_m is not None else 2.0 * ground_px * params.grid_step_px
     spec: GridSpec | None = None
     if reference is not None and (params.cell_m is None or math.isclose(reference.grid.spec.cell_m, cell)):
         spec = reference.grid.spec  # the same cells as the reference, so that models difference cell by cell
