@@ -1,0 +1,91 @@
+"""Virtual-point displacements of `slopewatch pipeline change` on a finished demo run, against twin truth.
+
+Usage: python bench/change_demo_points.py DEMO_DIR (the folder `slopewatch demo` filled: twin/, server/products/).
+Runs the change command for every non-reference epoch (DB epoch N shows twin epoch N-1) into a temporary
+folder, compares each virtual point's world displacement with the twin's exact field, and writes
+bench/reports/change_demo_points.{json,md}.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(demo: Path) -> int:
+    """Run, score, write the report."""
+    from server.pipeline.commands import change
+    from shared.config import load_config
+    from shared.config.site import SiteConfig
+    from shared.twin.api import load_twin_config
+    from shared.twin.scene import scene_for
+
+    scene = scene_for(load_twin_config(demo / "twin"))
+    site = load_config(demo / "twin" / "site.toml", SiteConfig)
+    products = demo / "server" / "products"
+    epochs = sorted(p for p in products.glob("epoch-*") if (p / "surface" / "surface.json").is_file())
+    reference, later = epochs[0], epochs[1:]
+    rows, runs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for folder in later:
+            db_epoch = int(folder.name.split("-")[1])
+            twin_epoch = db_epoch - 1
+            out = Path(tmp) / folder.name
+            import argparse
+            parser = argparse.ArgumentParser()
+            change.add_arguments(parser)
+            args = parser.parse_args(["--site", str(demo / "twin" / "site.toml"), "--reference",
+                                      str(reference / "surface"), "--epoch", str(folder / "surface"),
+                                      "--out", str(out)])
+            t0 = time.perf_counter()
+            change.run(args)
+            runs.append(time.perf_counter() - t0)
+            rep = json.loads((out / "report.json").read_text())
+            disp = scene.displacement(twin_epoch)
+            area_lobe = rep["matchers"].get("area", {}).get("vectors")
+            for vp, got in zip(site.virtual_points, rep["virtual_points"], strict=True):
+                xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
+                if disp is None:
+                    true = np.zeros(3)
+                else:
+                    s = scene.frame.to_slope(xyz)
+                    d = disp.sample(s[:, 0].astype(np.float32), s[:, 1].astype(np.float32))
+                    true = np.asarray(scene.frame.vectors_to_world(np.asarray(d, np.float64)))[0]
+                meas = np.array([np.nan if got[k] is None else got[k] for k in ("dx_m", "dy_m", "dz_m")])
+                rows.append({"db_epoch": db_epoch, "twin_epoch": twin_epoch, "point": vp.id,
+                             "measured_m": None if got["magnitude_m"] is None else float(got["magnitude_m"]),
+                             "true_m": float(np.linalg.norm(true)),
+                             "vector_error_m": None if not np.all(np.isfinite(meas)) else
+                             float(np.linalg.norm(meas - true)), "count": got["count"],
+                             "area_vectors": area_lobe})
+    doc = {"machine": {"python": sys.version.split()[0], "platform": platform.platform(),
+                       "processor": platform.processor()},
+           "inputs": str(demo), "reference": reference.name, "seconds_per_epoch_median": float(np.median(runs)),
+           "rows": rows}
+    (ROOT / "bench" / "reports").mkdir(parents=True, exist_ok=True)
+    (ROOT / "bench" / "reports" / "change_demo_points.json").write_text(json.dumps(doc, indent=2) + "\n")
+    lines = ["# Virtual points of `pipeline change` on a demo run against twin truth", "",
+             f"Inputs: {demo} (reference {reference.name}); median {doc['seconds_per_epoch_median']:.1f} s per "
+             "epoch (one run each).", "",
+             "| DB epoch | twin epoch | point | measured m | true m | vector error m | chips |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        def f(v: object) -> str:
+            return "-" if v is None else f"{v:.3f}"
+        lines.append(f"| {r['db_epoch']} | {r['twin_epoch']} | {r['point']} | {f(r['measured_m'])} | "
+                     f"{f(r['true_m'])} | {f(r['vector_error_m'])} | {r['count']} |")
+    (ROOT / "bench" / "reports" / "change_demo_points.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/demo2")))
