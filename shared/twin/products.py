@@ -273,3 +273,31 @@ def truth_document(scene: Scene, index: int, captures: dict[str, Capture] | None
                                "converged_fraction": c.truth["converged_fraction"]}
                            for k, c in captures.items()}
     return doc
+
+
+def true_surface_w(scene: Scene, epoch: int, u_m: NDArray[Any], v_m: NDArray[Any]) -> NDArray[np.float64]:
+    """Exact height along Ze of the epoch's surface above slope-plane points (u, v) (Eulerian DEM)."""
+    u = np.asarray(u_m, np.float32).ravel()
+    v = np.asarray(v_m, np.float32).ravel()
+    h, _, _, _, _ = scene.surface(epoch).evaluate(u, v)
+    return h.astype(np.float64).reshape(np.shape(u_m))
+
+
+def true_displacement(scene: Scene, xyz_world: NDArray[Any], epoch_from: int, epoch_to: int) -> NDArray[np.float64]:
+    """Exact 3D world displacement, from epoch_from to epoch_to, of the ground at world points of epoch_from.
+
+    The points should lie on the epoch_from surface (e.g. triangulated there); their slope-plane position
+    identifies the material point m (p = m + D_from(m)), whose motion is D_to(m) - D_from(m).
+    """
+    pts = np.asarray(xyz_world, np.float64).reshape(-1, 3)
+    s = scene.frame.to_slope(pts).astype(np.float32)
+    mu, mv, _ = scene.surface(epoch_from).material(s[:, 0], s[:, 1])
+
+    def d(epoch: int) -> NDArray[np.float64]:
+        disp = scene.displacement(epoch)
+        if disp is None:
+            return np.zeros((len(pts), 3))
+        return disp.sample(mu, mv).astype(np.float64)
+
+    vec = scene.frame.vectors_to_world(d(epoch_to) - d(epoch_from))
+    return vec.reshape(np.shape(xyz_world))

@@ -203,3 +203,21 @@ def test_texture_reappears_at_point_plus_displacement(moving_dir: Path) -> None:
     assert len(nodes) >= 8
     assert float(np.median(residual)) < 0.1, residual
     assert float(np.median(naive)) > 2.0, naive
+
+
+def test_true_displacement_follows_the_ground(moving_dir: Path) -> None:
+    """true_displacement() of epoch-1 surface points equals the truth grid's D2 - D1 (and the DEM agrees)."""
+    from shared.twin.products import true_displacement, true_surface_w
+
+    scene = scene_for(load_twin_config(moving_dir))
+    a1, _ = load_truth(moving_dir, 1)
+    a2, _ = load_truth(moving_dir, 2)
+    moving = np.argwhere(a1["moving_weight"] > 0.5)[::50]
+    xyz1 = a1["surface_world_m"][moving[:, 0], moving[:, 1]]
+    got = true_displacement(scene, xyz1, 1, 2)
+    expected = (a2["displacement_world_m"] - a1["displacement_world_m"])[moving[:, 0], moving[:, 1]]
+    assert len(moving) > 20 and np.abs(expected).max() > 1.0
+    assert np.abs(got - expected).max() < 2e-3
+    uu, vv = np.meshgrid(a2["u_m"], a2["v_m"])
+    w = true_surface_w(scene, 2, uu[::7, ::7], vv[::7, ::7])
+    assert np.abs(w - a2["dem_w_m"][::7, ::7]).max() < 1e-4
