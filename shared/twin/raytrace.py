@@ -24,7 +24,7 @@ from shared.geometry.camera import Camera, CameraModel
 from shared.twin.fields import F32, GridField
 
 DISP_INVERSION_ITERATIONS = 6
-POLISH_ITERATIONS = 3
+POLISH_ITERATIONS = 2
 MIN_STRIDE = 4
 MARCH_STEP_M = 0.4
 MAX_MARCH_STEPS = 80
