@@ -50,6 +50,7 @@ class MatchParams:
     discontinuity_step_px: int = 2
     discontinuity_threshold_px: float = 2.0
     discontinuity_min_agree: float = 0.5
+    post_filter_threshold_px: float | None = 1.0
     subpixel: SubpixelParams = field(default_factory=SubpixelParams)
     refine: bool = True
     fill_holes: bool = False
@@ -337,6 +338,13 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
         d, sigma = refine_disparity(_gray(left), _gray(right), d, params.subpixel)
         too_loose = np.isfinite(d) & ~(sigma <= params.max_sigma_px)
         sigma[too_loose] = np.nan
+        d[too_loose] = np.nan
+        if params.post_filter_threshold_px is not None:
+            # the discontinuity test again on the refined values, between direct neighbours
+            keep2 = discontinuity_filter(d, 1, params.post_filter_threshold_px, params.discontinuity_min_agree)
+            disc_rejected |= np.isfinite(d) & ~keep2
+            d[~keep2] = np.nan
+            sigma[~keep2] = np.nan
     else:
         sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
     measured = np.isfinite(d)
