@@ -136,10 +136,12 @@ def test_fog_and_snow_flatten_the_picture() -> None:
 def test_cli_renders_and_refuses_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
     code = slopewatch(["twin", "render", "--out", str(out), "--epochs", "1", "--seed", "5", "--scale", "0.03",
-                       "--scenario", "stable"])
+                       "--scenario", "stable", "--light", "morning", "--time-jitter-s", "0.5"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["images"] == 2 and (out / "epochs" / "000" / "left.jpg").is_file()
+    written = load_twin_config(out)
+    assert (written.light, written.time_jitter_s, written.scenario) == ("morning", 0.5, "stable")
     # an existing, non-empty folder is refused and left alone
     before = _tree_bytes(out)
     assert slopewatch(["twin", "render", "--out", str(out), "--epochs", "1", "--scale", "0.03"]) == 1

@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="saxe", help="saxe (default), stable, fog, snow or jump")
     parser.add_argument("--inclination-deg", type=float, default=None, help="slope inclination, 30-60 deg")
     parser.add_argument("--time-jitter-s", type=float, default=None, help="max camera time offset, seconds")
+    parser.add_argument("--light", choices=["noon", "morning", "afternoon", "alternating"], default=None,
+                        help="sun position: noon (default), morning, afternoon, or alternating by epoch")
     parser.add_argument("--workers", type=int, default=2, help="threads, one camera each (default 2)")
     parser.add_argument("--interval-h", type=float, default=None, help="hours between epochs (default 24)")
 
@@ -47,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.time_jitter_s = args.time_jitter_s
         if args.interval_h is not None:
             cfg.interval_h = args.interval_h
+        if args.light is not None:
+            cfg.light = args.light
     except ValidationError as exc:
         first = exc.errors()[0]
         raise SlopewatchError(f"--{str(first['loc'][0]).replace('_', '-')}: {first['msg']}") from None
