@@ -6,10 +6,13 @@ Pure: both epochs come in as `EpochGrid`s on one grid (the command resamples and
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
+from numpy.typing import NDArray
 from scipy import ndimage
 
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
@@ -17,7 +20,7 @@ from server.pipeline.area_correlation import AreaCorrelationParams, area_correla
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
 from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
-from server.pipeline.dem_difference import DiffStats, diff_stats, normal_difference
+from server.pipeline.dem_difference import NMAD_SCALE, DiffStats, diff_stats, normal_difference
 from server.pipeline.grid import BoolArray, FloatArray, shift_bilinear
 from server.pipeline.icp import (
     IcpError,
@@ -30,7 +33,9 @@ from server.pipeline.icp import (
     voxel_icp_vectors,
 )
 from server.pipeline.nuth_kaab import NuthKaabParams, apply_shift
-from server.pipeline.series import PointDisplacement, displacement_at
+from server.pipeline.series import MEDIAN_SE, PointDisplacement, displacement_at
+from server.pipeline.similarity import refine_translation, subpixel_peak
+from shared.geometry.camera import Camera
 
 
 @dataclass(frozen=True)
@@ -240,3 +245,88 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
         rep["cubic_field_eq18"] = {"inliers": int(result.cubic.inliers.sum()),
                                    "rms_m": [float(x) for x in result.cubic.rms_m]}
     return rep
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Settings of virtual-point tracking in the pictures; each value and why."""
+
+    template_half_px: int = 12  # 25 x 25 px: ~10 m of ground at the twin's 0.4 m/px, rigid over a lobe
+    search_px: int = 10  # +-10 px: 4 m of slide at 0.4 m/px between the reference and an epoch
+    offsets_px: int = 6  # templates on a 3 x 3 grid 6 px apart: nine estimates for a median and a spread
+    min_rho: float = 0.7  # weaker NCC peaks on natural texture are mostly wrong
+
+
+def _track_one(earlier: NDArray[np.float32], later: NDArray[np.float32], at_earlier: FloatArray,
+               at_later: FloatArray, p: TrackParams) -> FloatArray:
+    """Where the template around at_earlier (x, y) of earlier lies in later, searched around at_later."""
+    hw, s = p.template_half_px, p.search_px
+    size = (2 * hw + 1, 2 * hw + 1)
+    tpl = np.asarray(cv2.getRectSubPix(earlier, size, (float(at_earlier[0]), float(at_earlier[1]))), dtype=np.float32)
+    if float(tpl.std()) <= 1e-6:
+        return np.full(2, np.nan)
+    win = cv2.getRectSubPix(later, (2 * (hw + s) + 1, 2 * (hw + s) + 1), (float(at_later[0]), float(at_later[1])))
+    rho = cv2.matchTemplate(win, tpl, cv2.TM_CCOEFF_NORMED).astype(np.float64)
+    pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)
+    if rho[pr, pc] < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
+        return np.full(2, np.nan)
+    sc, sr = subpixel_peak(rho, int(pr), int(pc))
+    c2, r2, _ = refine_translation(tpl, later, float(at_later[0]) + sc - s, float(at_later[1]) + sr - s)
+    return np.array([c2, r2])
+
+
+def _triangulate(cams: Sequence[Camera], uv: Sequence[FloatArray]) -> FloatArray:
+    """Least-squares intersection of the rays through uv (N, 2) of each camera: (N, 3) world points."""
+    n = len(uv[0])
+    a = np.zeros((n, 3, 3))
+    b = np.zeros((n, 3))
+    for cam, pix in zip(cams, uv, strict=True):
+        d = cam.rays(pix)
+        proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+        a += proj
+        b += proj @ cam.pose.centre_m
+    out = np.full((n, 3), np.nan)
+    ok = np.all(np.isfinite(a.reshape(n, -1)), axis=1) & np.all(np.isfinite(b), axis=1)
+    if ok.any():
+        out[ok] = np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0]
+    return out
+
+
+def track_points(earlier: Mapping[str, NDArray[np.float32]], later: Mapping[str, NDArray[np.float32]],
+                 cams_earlier: Mapping[str, Camera], cams_later: Mapping[str, Camera], points_m: FloatArray,
+                 params: TrackParams | None = None) -> list[PointDisplacement]:
+    """World displacement of each point by NCC tracking in every camera's pictures and re-triangulation.
+
+    The reference pictures show the point at its projection; a 3 x 3 set of templates around it is found in
+    the epoch's pictures (NCC peak, Lucas-Kanade refinement: `similarity`), and each tracked set of image
+    positions is intersected again (least-squares ray intersection). Median and NMAD of the nine
+    displacements give the point's value and sigma; no surface grid is involved, so a slide along its own
+    surface is measured at the pictures' resolution (the seed 000 idea of correspondences, at the points).
+    """
+    p = params or TrackParams()
+    keys = [k for k in cams_earlier if k in cams_later and k in earlier and k in later]
+    if len(keys) < 2:
+        raise ValueError("tracking needs the pictures of at least two cameras in both epochs")
+    grid = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.float64) * p.offsets_px
+    out: list[PointDisplacement] = []
+    nan3 = (math.nan, math.nan, math.nan)
+    for xyz in np.asarray(points_m, dtype=np.float64).reshape(-1, 3):
+        before, after = [], []
+        for k in keys:
+            u0 = cams_earlier[k].project(xyz[None])[0] + grid
+            u0_later = cams_later[k].project(xyz[None])[0] + grid
+            before.append(u0)
+            after.append(np.array([_track_one(earlier[k], later[k], a, b, p) for a, b in zip(u0, u0_later,
+                                                                                              strict=True)]))
+        x0 = _triangulate([cams_earlier[k] for k in keys], before)
+        x1 = _triangulate([cams_later[k] for k in keys], after)
+        d = x1 - x0
+        d = d[np.all(np.isfinite(d), axis=1)]
+        if len(d) < 3:
+            out.append(PointDisplacement(nan3, math.nan, nan3, len(d)))
+            continue
+        med = np.median(d, axis=0)
+        sig = MEDIAN_SE * NMAD_SCALE * np.median(np.abs(d - med), axis=0) / math.sqrt(len(d))
+        out.append(PointDisplacement((float(med[0]), float(med[1]), float(med[2])), float(np.linalg.norm(med)),
+                                     (float(sig[0]), float(sig[1]), float(sig[2])), len(d)))
+    return out

@@ -9,7 +9,9 @@ into --out (staged beside it, renamed when complete):
   vectors_relaxation.{geojson,csv}       seed 000 matcher, world coordinates (site CRS)
   vectors_area.{geojson,csv}             seed 001 area-correlation matcher (comparison)
   vectors_icp_voxels.{geojson,csv}       seed 001 ICP-Matching in 10 m voxels (comparison)
-  virtual_points.{csv,json}              displacement at the site's virtual points (this epoch's series rows)
+  virtual_points.{csv,json}              displacement at the site's virtual points (this epoch's series rows):
+                                         tracked in the stereo pictures when they are at hand (NCC + ray
+                                         intersection), else dense area correlation of the grids within 6 m
   virtual_points_series.{csv,json,png}   with --previous: all epochs, robust weekly moving average (seed 002),
                                          velocity and acceleration with uncertainty
   report.json                            format version, co-registration, statistics, matcher comparison
@@ -58,6 +60,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--max-displacement-m when larger): NCC search is cheap and slides outrun 0.8 m")
     parser.add_argument("--point-radius-m", type=float, default=6.0,
                         help="virtual points: median of the chips within this distance (default 6 m)")
+    parser.add_argument("--pictures", choices=("auto", "off"), default="auto",
+                        help="virtual points tracked in the stereo pictures (auto: the pictures each surface folder's "
+                             "report.json names; off: from the surface grids only)")
+    parser.add_argument("--reference-pictures", type=Path, nargs=2, metavar=("LEFT", "RIGHT"), default=None,
+                        help="the reference epoch's left and right pictures (instead of its report.json inputs)")
+    parser.add_argument("--epoch-pictures", type=Path, nargs=2, metavar=("LEFT", "RIGHT"), default=None,
+                        help="the epoch's left and right pictures (instead of its report.json inputs)")
+    parser.add_argument("--epoch-site", type=Path, default=None,
+                        help="site.toml whose cameras describe the epoch pictures (default: a site.toml beside "
+                             "them, as the stabilise stage writes, else --site)")
     parser.add_argument("--previous", type=Path, nargs="*", default=[],
                         help="earlier change folders (same site): their virtual_points.json rows extend the series")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -198,6 +210,8 @@ def run(args: argparse.Namespace) -> int:
         result = measure_change(reference, epoch, stable, area, params, points_xy)
     except (CoregistrationError, ValueError) as exc:
         raise SlopewatchError(f"cannot compare {args.epoch} with {args.reference}: {exc}") from exc
+    tracks, track_info = _picture_tracks(args, site, [] if points_xy is None else
+                                         [[v.x_m, v.y_m, v.z_m] for v in site.virtual_points])
     epoch_time, time_source = _epoch_time(args.epoch, ep_meta)
     report = {"format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
               "epoch_time_utc": epoch_time, "epoch_time_source": time_source,
@@ -206,11 +220,12 @@ def run(args: argparse.Namespace) -> int:
               "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()),
                        "stable_cells": int(stable.sum())},
               "virtual_point_radius_m": params.point_radius_m if params.area is not None else 2.0,
+              "virtual_points_source": track_info,
               **change_report(result)}
     stage = staging_dir(args.out)
     try:
         report["virtual_points"] = _write_products(stage, result, site, frame if args.frame == "slope" else None,
-                                                   ref_s, ep_meta, report)
+                                                   ref_s, ep_meta, report, tracks)
         if args.previous:
             report["series"] = _write_series(stage, previous_rows + report["virtual_points"], site.site_id)
         atomic_write_text(stage / "report.json", json.dumps(jsonable(report), indent=2, allow_nan=False) + "\n")
@@ -283,6 +298,73 @@ def _write_series(stage: Path, rows: list[dict[str, Any]], site_id: str) -> dict
     return {"points": len(summary), "per_point": summary}
 
 
+def _pictures_of(folder: Path, given: list[Path] | None) -> list[Path] | None:
+    """The left and right pictures of a surface folder: given, else its report.json inputs (None if absent)."""
+    if given is not None:
+        for pic in given:
+            if not pic.is_file():
+                raise SlopewatchError(f"{pic}: no such picture")
+        return list(given)
+    try:
+        inputs = json.loads((folder / "report.json").read_text())["inputs"]
+        pics = [Path(inputs["left"]), Path(inputs["right"])]
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
+    return pics if all(p.is_file() for p in pics) else None
+
+
+def _picture_tracks(args: argparse.Namespace, site: Any, points: list[list[float]]) -> tuple[
+        list[Any] | None, dict[str, Any]]:
+    """Virtual points tracked in the pictures (server.pipeline.change.track_points), or why not."""
+    import cv2
+
+    from server.pipeline.change import track_points
+    from shared.config import load_config
+    from shared.config.site import SiteConfig
+    from shared.geometry.camera import camera_from_site
+
+    info: dict[str, Any] = {"method": "grid_area_ncc"}
+    if not points:
+        return None, info
+    if args.pictures == "off":
+        info["note"] = "--pictures off"
+        return None, info
+    ref_pics = _pictures_of(args.reference, args.reference_pictures)
+    ep_pics = _pictures_of(args.epoch, args.epoch_pictures)
+    if ref_pics is None or ep_pics is None:
+        info["note"] = "pictures not found (surface report.json inputs); measured on the grids"
+        return None, info
+    ep_site_path = args.epoch_site
+    if ep_site_path is None and (ep_pics[0].parent / "site.toml").is_file():
+        ep_site_path = ep_pics[0].parent / "site.toml"
+    ep_site = site if ep_site_path is None else load_config(ep_site_path, SiteConfig)
+    if ep_site.site_id != site.site_id:
+        raise SlopewatchError(f"--epoch-site {ep_site_path}: site {ep_site.site_id!r}, not {site.site_id!r}")
+    keys = ("left", "right")
+    cams, images = [], []
+    for st, pics in ((site, ref_pics), (ep_site, ep_pics)):
+        if not all(k in st.cameras and st.cameras[k].orientation is not None for k in keys):
+            info["note"] = "site has no oriented 'left' and 'right' cameras; measured on the grids"
+            return None, info
+        cams.append({k: camera_from_site(st.cameras[k]) for k in keys})
+        imgs = {}
+        for k, pic in zip(keys, pics, strict=True):
+            img = cv2.imread(str(pic), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise SlopewatchError(f"{pic}: not a picture OpenCV can read")
+            model = st.cameras[k]
+            if img.shape != (model.height_px, model.width_px):
+                raise SlopewatchError(f"{pic}: {img.shape[1]} x {img.shape[0]} px, but camera {k!r} is "
+                                      f"{model.width_px} x {model.height_px} px")
+            imgs[k] = img.astype(np.float32)
+        images.append(imgs)
+    tracks = track_points(images[0], images[1], cams[0], cams[1], np.asarray(points, dtype=np.float64))
+    info = {"method": "picture_tracking", "reference_pictures": [str(p) for p in ref_pics],
+            "epoch_pictures": [str(p) for p in ep_pics],
+            "epoch_site": str(ep_site_path) if ep_site_path is not None else str(args.site)}
+    return tracks, info
+
+
 def _epoch_time(folder: Path, meta: dict[str, Any]) -> tuple[str | None, str]:
     """When the epoch was taken: surface.json, else the left picture's capture sidecar named in report.json."""
     for key in ("time_utc", "captured_at_utc"):
@@ -301,7 +383,7 @@ def _epoch_time(folder: Path, meta: dict[str, Any]) -> tuple[str | None, str]:
 
 
 def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any, ep_meta: dict[str, Any],
-                    report: dict[str, Any]) -> list[dict[str, Any]]:
+                    report: dict[str, Any], tracks: list[Any] | None = None) -> list[dict[str, Any]]:
     """Write every product into the staging folder; returns the virtual-point rows."""
     from server.pipeline.series import displacement_at
     from server.products.geotiff import write_geotiff
@@ -340,7 +422,13 @@ def _write_products(stage: Path, result: Any, site: Any, frame: Any, ref_s: Any,
                       meta={"method": v.method, "site_id": site.site_id})
     rows = []
     points = result.points if result.points is not None else [None] * len(site.virtual_points)
-    for vp, pd in zip(site.virtual_points, points, strict=True):
+    for i, (vp, pd) in enumerate(zip(site.virtual_points, points, strict=True)):
+        if tracks is not None and tracks[i].count >= 3:  # tracked in the pictures: world E, N, Up already
+            tr = tracks[i]
+            rows.append({"time_utc": date, "point": vp.id, "dx_m": tr.delta_m[0], "dy_m": tr.delta_m[1],
+                         "dz_m": tr.delta_m[2], "magnitude_m": tr.magnitude_m,
+                         "sigma_m": float(np.linalg.norm(tr.sigma_m)), "count": tr.count})
+            continue
         if pd is None:  # no area matcher: fall back to the relaxation vectors around the point
             xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
             loc = frame.to_slope(xyz)[0] if frame is not None else xyz[0]
