@@ -12,9 +12,11 @@ import pytest
 from scipy import ndimage
 
 from server.pipeline.area_correlation import fill_gaps
-from server.pipeline.change import ChangeParams, measure_change
+from server.pipeline.change import ChangeParams, TrackParams, measure_change, track_points
 from server.pipeline.correspond import EpochGrid
 from server.pipeline.grid import GridGeometry
+from shared.geometry.camera import Camera, CameraModel, Pose
+from shared.geometry.rotation import look_at_r_cw
 
 CELL = 0.25
 N = 160
@@ -96,3 +98,43 @@ def test_fill_gaps_interpolates_small_holes_only() -> None:
     assert np.isfinite(out[0, 0]) and abs(out[2, 2] - a[2, 2]) < 3.0
     assert np.isnan(out[7, 7]) and np.isfinite(out[4, 4])
     np.testing.assert_array_equal(out[np.isfinite(holey)], holey[np.isfinite(holey)])
+
+
+def _render(cam: Camera, texture: np.ndarray, texel_m: float, move: np.ndarray | None) -> np.ndarray:
+    """Picture of the plane z = -0.5 y with texture(x, y); inside |x|, |y| < 15 m it is moved by move."""
+    h, w = cam.model.height_px, cam.model.width_px
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = cam.rays(np.stack([uu.ravel(), vv.ravel()], axis=1))
+    c = cam.pose.centre_m
+    n = np.array([0.0, 0.5, 1.0])  # plane n . X = 0
+    t = -(c @ n) / (d @ n)
+    x = c + t[:, None] * d
+    if move is not None:
+        block = (np.abs(x[:, 0]) < 15) & (np.abs(x[:, 1]) < 15)
+        x[block] -= move
+    half = texture.shape[0] / 2
+    img = ndimage.map_coordinates(texture, [x[:, 1] / texel_m + half, x[:, 0] / texel_m + half], order=3)
+    return img.reshape(h, w).astype(np.float32)
+
+
+def test_picture_tracking_measures_a_slide_along_the_surface() -> None:
+    rng = np.random.default_rng(5)
+    texel = 0.1
+    texture = ndimage.gaussian_filter(rng.normal(size=(1000, 1000)), 6.0)  # ~2 px: no aliasing
+    texture = 120 + 40 * texture / texture.std()
+    model = CameraModel(360, 260, 700.0, 700.0, 179.5, 129.5)
+    cams = {k: Camera(model, Pose(np.array(c), look_at_r_cw(np.array(c), np.zeros(3))))
+            for k, c in (("left", (-30.0, -140.0, 130.0)), ("right", (30.0, -140.0, 130.0)))}
+    move = np.array([0.05, 0.36, -0.18])  # in the plane z = -0.5 y: no change along its normal
+    before = {k: _render(c, texture, texel, None) for k, c in cams.items()}
+    after = {k: _render(c, texture, texel, move) for k, c in cams.items()}
+    rng_noise = np.random.default_rng(6)
+    after = {k: a + rng_noise.normal(0, 1.0, a.shape).astype(np.float32) for k, a in after.items()}
+    points = np.array([[0.0, 0.0, 0.0], [6.0, -6.0, 3.0], [32.0, 20.0, -10.0]])
+    tracks = track_points(before, after, cams, cams, points, TrackParams(search_px=6))
+    for tr in tracks[:2]:
+        assert tr.count >= 7
+        assert np.linalg.norm(np.array(tr.delta_m) - move) < 0.02, tr
+    assert tracks[2].count >= 7 and tracks[2].magnitude_m < 0.015
+    with pytest.raises(ValueError, match="two cameras"):
+        track_points({"left": before["left"]}, after, cams, cams, points)
