@@ -15,6 +15,7 @@ from shared import __version__
 from shared.config.site import ControlPoint, ImagePolygon, SiteConfig, VirtualPoint
 from shared.geometry.camera import Camera, orientation_from_pose
 from shared.geometry.rotation import small_rotation_cam
+from shared.twin.fields import F32
 from shared.twin.imaging import RenderOptions, encode_jpeg, render_image
 from shared.twin.raytrace import Surface, coarse_depth
 from shared.twin.scene import CAMERA_KEYS, Scene, lobe_direction, lobe_shape
@@ -201,6 +202,30 @@ def make_capture(scene: Scene, key: str, index: int, when: datetime | None = Non
     return Capture(key, index, file_name, jpeg, sidecar, img.rgb, truth)
 
 
+FINE_MARGIN_M = 30.0
+FINE_CELL_M = 0.25
+
+
+def fine_dem(scene: Scene, index: int) -> tuple[NDArray[np.float64], NDArray[np.float64], F32]:
+    """The epoch's slope-frame DEM at 0.25 m over the slope rectangle + 30 m (Eulerian heights along Ze).
+
+    Its nodes include those of the 0.5 m reference height grid, so bilinear interpolation reproduces
+    stable ground exactly; on moved ground it is within ~1 cm RMS of the exact surface (the 2 m grid,
+    which misses boulders, is ~0.24 m RMS off). For exact values anywhere use true_surface_w().
+    """
+    g = scene.height
+    gu, gv = g.axes()
+    half_u = scene.config.slope_size_m[0] / 2.0 + FINE_MARGIN_M
+    half_v = scene.config.slope_size_m[1] / 2.0 + FINE_MARGIN_M
+    j0, j1 = np.searchsorted(gu, -half_u), np.searchsorted(gu, half_u, side="right")
+    i0, i1 = np.searchsorted(gv, -half_v), np.searchsorted(gv, half_v, side="right")
+    u = gu[j0] + FINE_CELL_M * np.arange(round((gu[j1 - 1] - gu[j0]) / FINE_CELL_M) + 1)
+    v = gv[i0] + FINE_CELL_M * np.arange(round((gv[i1 - 1] - gv[i0]) / FINE_CELL_M) + 1)
+    uu, vv = np.meshgrid(u.astype(np.float32), v.astype(np.float32))
+    h, _, _, _, _ = scene.surface(index).evaluate(uu.ravel(), vv.ravel())
+    return u, v, h.reshape(uu.shape).astype(np.float32)
+
+
 def truth_arrays(scene: Scene, index: int) -> dict[str, NDArray[Any]]:
     """The truth grids of one epoch (see shared/twin/README.md for every array)."""
     cfg = scene.config
@@ -222,8 +247,10 @@ def truth_arrays(scene: Scene, index: int) -> dict[str, NDArray[Any]]:
         weight = np.maximum(weight, lobe_shape(lobe, uu.ravel(), vv.ravel()))
     shape = uu.shape
     frame = scene.frame
+    fu, fv, fine = fine_dem(scene, index)
     return {
         "format_version": np.array(TRUTH_FORMAT_VERSION),
+        "fine_u_m": fu, "fine_v_m": fv, "fine_dem_w_m": fine,
         "u_m": u, "v_m": v,
         "reference_w_m": w0.reshape(shape),
         "displacement_slope_m": d.reshape(*shape, 3),

@@ -221,3 +221,6 @@ def test_true_displacement_follows_the_ground(moving_dir: Path) -> None:
     uu, vv = np.meshgrid(a2["u_m"], a2["v_m"])
     w = true_surface_w(scene, 2, uu[::7, ::7], vv[::7, ::7])
     assert np.abs(w - a2["dem_w_m"][::7, ::7]).max() < 1e-4
+    fu, fv = np.meshgrid(a2["fine_u_m"][::13], a2["fine_v_m"][::13])
+    assert np.abs(true_surface_w(scene, 2, fu, fv) - a2["fine_dem_w_m"][::13, ::13]).max() < 1e-4
+    assert a2["fine_u_m"][1] - a2["fine_u_m"][0] == pytest.approx(0.25)
