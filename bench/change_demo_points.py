@@ -34,23 +34,31 @@ def main(demo: Path) -> int:
     epochs = sorted(p for p in products.glob("epoch-*") if (p / "surface" / "surface.json").is_file())
     reference, later = epochs[0], epochs[1:]
     rows, runs = [], []
+    lobe_xy = np.array([[v.x_m, v.y_m] for v in site.virtual_points if v.zone != "stable"])
     with tempfile.TemporaryDirectory() as tmp:
-        for folder in later:
+        for folder, mode in [(f, m) for f in later for m in ("auto", "off")]:
             db_epoch = int(folder.name.split("-")[1])
             twin_epoch = db_epoch - 1
-            out = Path(tmp) / folder.name
+            out = Path(tmp) / f"{folder.name}-{mode}"
             import argparse
             parser = argparse.ArgumentParser()
             change.add_arguments(parser)
             args = parser.parse_args(["--site", str(demo / "twin" / "site.toml"), "--reference",
                                       str(reference / "surface"), "--epoch", str(folder / "surface"),
-                                      "--out", str(out)])
+                                      "--out", str(out), "--pictures", mode])
             t0 = time.perf_counter()
             change.run(args)
             runs.append(time.perf_counter() - t0)
             rep = json.loads((out / "report.json").read_text())
             disp = scene.displacement(twin_epoch)
-            area_lobe = rep["matchers"].get("area", {}).get("vectors")
+            from server.products.vectors import read_vectors_csv
+
+            area = read_vectors_csv(out / "vectors_area.csv")
+            near = np.min(np.hypot(np.asarray(area["x1_m"])[:, None] - lobe_xy[:, 0],
+                                   np.asarray(area["y1_m"])[:, None] - lobe_xy[:, 1]), axis=1) < 15.0
+            area_lobe = {"vectors": len(near), "within_15m_of_lobe_points": int(near.sum()),
+                         "median_magnitude_near_lobe_m": float(np.median(np.asarray(area["magnitude_m"])[near]))
+                         if near.any() else None}
             for vp, got in zip(site.virtual_points, rep["virtual_points"], strict=True):
                 xyz = np.array([[vp.x_m, vp.y_m, vp.z_m]])
                 if disp is None:
@@ -61,6 +69,7 @@ def main(demo: Path) -> int:
                     true = np.asarray(scene.frame.vectors_to_world(np.asarray(d, np.float64)))[0]
                 meas = np.array([np.nan if got[k] is None else got[k] for k in ("dx_m", "dy_m", "dz_m")])
                 rows.append({"db_epoch": db_epoch, "twin_epoch": twin_epoch, "point": vp.id,
+                             "source": rep["virtual_points_source"]["method"],
                              "measured_m": None if got["magnitude_m"] is None else float(got["magnitude_m"]),
                              "true_m": float(np.linalg.norm(true)),
                              "vector_error_m": None if not np.all(np.isfinite(meas)) else
@@ -75,13 +84,23 @@ def main(demo: Path) -> int:
     lines = ["# Virtual points of `pipeline change` on a demo run against twin truth", "",
              f"Inputs: {demo} (reference {reference.name}); median {doc['seconds_per_epoch_median']:.1f} s per "
              "epoch (one run each).", "",
-             "| DB epoch | twin epoch | point | measured m | true m | vector error m | chips |",
-             "|---|---|---|---|---|---|---|"]
+             "picture_tracking = --pictures auto (default); grid_area_ncc = --pictures off (the grid fallback).", "",
+             "| DB epoch | twin epoch | point | source | measured m | true m | vector error m | count |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         def f(v: object) -> str:
             return "-" if v is None else f"{v:.3f}"
-        lines.append(f"| {r['db_epoch']} | {r['twin_epoch']} | {r['point']} | {f(r['measured_m'])} | "
+        lines.append(f"| {r['db_epoch']} | {r['twin_epoch']} | {r['point']} | {r['source']} | {f(r['measured_m'])} | "
                      f"{f(r['true_m'])} | {f(r['vector_error_m'])} | {r['count']} |")
+    lines += ["", "Area matcher (seed 001) over the area of interest, grid fallback runs:", "",
+              "| DB epoch | vectors | within 15 m of lobe points | median magnitude there m |", "|---|---|---|---|"]
+    seen = set()
+    for r in rows:
+        if r["source"] == "grid_area_ncc" and r["db_epoch"] not in seen:
+            seen.add(r["db_epoch"])
+            a = r["area_vectors"]
+            lines.append(f"| {r['db_epoch']} | {a['vectors']} | {a['within_15m_of_lobe_points']} | "
+                         f"{a['median_magnitude_near_lobe_m']:.3f} |")
     (ROOT / "bench" / "reports" / "change_demo_points.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
