@@ -166,3 +166,21 @@ def test_series_of_rows_drops_a_40cm_gross_error(tmp_path: Path) -> None:
     r15 = doc["rows"][15]
     assert r15["gross_error"] is True and abs(r15["smoothed_m"] - 0.15) < 0.03
     assert abs(doc["rows"][15]["velocity_m_per_day"] - 0.01) < 0.004
+
+
+def test_picture_options_refuse_missing_or_wrong_size_pictures(twin: dict[str, Any], tmp_path: Path) -> None:
+    import cv2
+
+    proc = run_change(twin, tmp_path / "grid")
+    assert proc.returncode == 0, proc.stderr
+    src = json.loads(proc.stdout)["virtual_points_source"]
+    assert src["method"] == "grid_area_ncc" and "not found" in src["note"]  # generated surfaces: no pictures
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((20, 30), np.uint8))
+    proc = run_change(twin, tmp_path / "o1", "--reference-pictures", str(tmp_path / "nope.png"), str(small),
+                      "--epoch-pictures", str(small), str(small))
+    assert proc.returncode == 1 and "nope.png: no such picture" in proc.stderr
+    proc = run_change(twin, tmp_path / "o2", "--reference-pictures", str(small), str(small),
+                      "--epoch-pictures", str(small), str(small))
+    assert proc.returncode == 1 and "30 x 20 px, but camera" in proc.stderr
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
