@@ -4,14 +4,18 @@ Convention (Middlebury): a left-image disparity d means left pixel (x, y) matche
 Invalid disparities are NaN inside the pipeline (the PFM writer turns them into +inf).
 
 Steps for one pair (seed 002 sect. 4 step 4-5, DESIGN.md pipeline step 4):
-1. OpenCV SGBM per tile, each tile with its own disparity range: the full range, or the band
-   predicted from a reference surface (predicted disparity +- margin) so that a narrow band costs little.
+1. OpenCV SGBM per tile: the full range, or the band predicted from a reference surface or a coarser
+   pyramid level (predicted disparity +- margin), searched either as a residual on a right image resampled
+   at x - predicted (band_mode "warp", one narrow range everywhere) or per tile with its own range
+   (band_mode "tiles"), so that a narrow band costs little.
    Tiles overlap so SGM's path costs see context; memory stays bounded at 21 MP.
 2. The same on the horizontally flipped pair gives the right-image disparity; the left-right check keeps
    pixels whose two disparities agree within lr_tolerance_px.
 3. The disparity-discontinuity filter (seed 002 sect. 4 step 5): a point is compared with its neighbours on
    the grid; if most of them differ by more than a threshold (a sudden jump in depth), it is discarded.
-4. Least-squares sub-pixel refinement (subpixel.py) and a per-pixel precision sigma_px.
+4. Least-squares sub-pixel refinement (subpixel.py) and a per-pixel precision sigma_px; pixels looser than
+   max_sigma_px are dropped and the discontinuity test is repeated on the refined values between direct
+   neighbours (post_filter_threshold_px). Confidence = 1 / (1 + (sigma_px / 0.1)^2).
 5. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
    (occluded pixels belong to the farther surface, i.e. the smaller disparity), then a median.
 """
