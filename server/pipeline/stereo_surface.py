@@ -51,6 +51,7 @@ class SurfaceParams:
     map_cell_m: float | None = None
     min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
     min_measured_fraction: float = 0.05
+    max_median_sigma_px: float = 0.2  # clear twin and synthetic pairs: 0.03-0.09 px; fog: 0.25 px
     seed: int = 0
 
 
@@ -213,6 +214,10 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     if measured < params.min_measured_fraction:
         raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
                                 "the calibration is wrong or the scene is hidden")
+    median_sigma_px = float(np.nanmedian([q.median_sigma_px for q in qcs]))
+    if not median_sigma_px <= params.max_median_sigma_px:
+        raise SurfaceInputError(f"median matching precision {median_sigma_px:.2f} px exceeds "
+                                f"{params.max_median_sigma_px} px: low contrast (fog, snow, haze, blur)")
 
     t0 = time.perf_counter()
     frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)
@@ -240,7 +245,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "lr_rejected_fraction": frac("lr_rejected_fraction"),
         "discontinuity_rejected_fraction": frac("discontinuity_rejected_fraction"),
         "band_rejected_fraction": frac("band_rejected_fraction"),
-        "median_sigma_px": float(np.nanmedian([q.median_sigma_px for q in qcs])),
+        "median_sigma_px": median_sigma_px,
         "median_point_precision_m": float(np.median(cloud.sigma_m)),
         "band": "reference" if reference is not None else "coarse-to-fine",
         "band_margin_px": margin,

@@ -105,3 +105,15 @@ def test_blank_and_mismatched_inputs_are_refused(pair):
         surface_from_pair(np.full_like(il, 128), ir, left, right, (450.0, 700.0))
     with pytest.raises(SurfaceInputError, match="calibration says"):
         surface_from_pair(il[:-2], ir, left, right, (450.0, 700.0))
+
+
+def test_fogged_pair_is_refused_by_its_matching_precision(pair):
+    _, left, right, il, ir = pair
+    rng = np.random.default_rng(7)
+
+    def fog(img: np.ndarray) -> np.ndarray:
+        low = 150.0 + (img.astype(np.float32) - 128.0) * 0.08 + rng.normal(0.0, 1.5, img.shape)
+        return np.clip(np.round(low), 0, 255).astype(np.uint8)
+
+    with pytest.raises(SurfaceInputError, match="precision"):
+        surface_from_pair(fog(il), fog(ir), left, right, (450.0, 700.0))
