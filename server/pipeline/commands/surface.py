@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cell-m", type=float, default=None, help="grid cell, metres (default 2 ground pixels)")
     parser.add_argument("--grid-step-px", type=int, default=2,
                         help="measure every N-th pixel of the rectified left image (seed 002: 2)")
+    parser.add_argument("--max-median-sigma-px", type=float, default=0.2,
+                        help="refuse the epoch when the median matching precision is worse (fog, snow), px")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
 
 
@@ -76,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
     aoi = [np.array(p.vertices_px, float) for p in site.areas_of_interest if p.camera == args.left_camera]
     if not 1 <= args.grid_step_px <= 64:
         raise SlopewatchError(f"--grid-step-px {args.grid_step_px}: expected 1..64")
-    params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px)
+    if not args.max_median_sigma_px > 0:
+        raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
+    params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px,
+                     max_median_sigma_px=args.max_median_sigma_px)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
