@@ -253,7 +253,11 @@ class TrackParams:
 
     template_half_px: int = 12  # 25 x 25 px: ~10 m of ground at the twin's 0.4 m/px, rigid over a lobe
     search_px: int = 10  # +-10 px: 4 m of slide at 0.4 m/px between the reference and an epoch
-    offsets_px: int = 6  # templates on a 3 x 3 grid 6 px apart: nine estimates for a median and a spread
+    # templates centred on a 5 x 5 grid of ground points 2 m apart on the slope plane around the point (+-4 m:
+    # inside a lobe, yet 25 estimates for a median and a spread; ground metres, not pixels, because a grazing
+    # view stretches a pixel to a metre or more down the dip)
+    spacing_m: float = 2.0
+    grid_n: int = 5
     min_rho: float = 0.7  # weaker NCC peaks on natural texture are mostly wrong
 
 
@@ -294,30 +298,39 @@ def _triangulate(cams: Sequence[Camera], uv: Sequence[FloatArray]) -> FloatArray
 
 def track_points(earlier: Mapping[str, NDArray[np.float32]], later: Mapping[str, NDArray[np.float32]],
                  cams_earlier: Mapping[str, Camera], cams_later: Mapping[str, Camera], points_m: FloatArray,
-                 params: TrackParams | None = None) -> list[PointDisplacement]:
+                 params: TrackParams | None = None, normal: FloatArray | None = None) -> list[PointDisplacement]:
     """World displacement of each point by NCC tracking in every camera's pictures and re-triangulation.
 
-    The reference pictures show the point at its projection; a 3 x 3 set of templates around it is found in
-    the epoch's pictures (NCC peak, Lucas-Kanade refinement: `similarity`), and each tracked set of image
-    positions is intersected again (least-squares ray intersection). Median and NMAD of the nine
-    displacements give the point's value and sigma; no surface grid is involved, so a slide along its own
-    surface is measured at the pictures' resolution (the seed 000 idea of correspondences, at the points).
+    Templates at the projections of ground points around the point (a grid on the plane with the given
+    normal, world up by default) are found in the epoch's pictures (NCC peak, Lucas-Kanade refinement:
+    `similarity`); each template's image motion, applied at the point's own projection in every camera, is
+    intersected again (least-squares rays). Median and NMAD of these displacements give the value and sigma.
+    No surface grid is involved, so a slide along its own surface is measured at the pictures' resolution.
     """
     p = params or TrackParams()
     keys = [k for k in cams_earlier if k in cams_later and k in earlier and k in later]
     if len(keys) < 2:
         raise ValueError("tracking needs the pictures of at least two cameras in both epochs")
-    grid = np.array([(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], dtype=np.float64) * p.offsets_px
+    n_up = np.array([0.0, 0.0, 1.0]) if normal is None else np.asarray(normal, dtype=np.float64)
+    n_up = n_up / np.linalg.norm(n_up)
+    a1 = np.cross(n_up, [1.0, 0.0, 0.0] if abs(n_up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a1 /= np.linalg.norm(a1)
+    a2 = np.cross(n_up, a1)
+    steps = (np.arange(p.grid_n) - (p.grid_n - 1) / 2) * p.spacing_m
+    offsets = np.array([i * a1 + j * a2 for j in steps for i in steps])
     out: list[PointDisplacement] = []
     nan3 = (math.nan, math.nan, math.nan)
     for xyz in np.asarray(points_m, dtype=np.float64).reshape(-1, 3):
         before, after = [], []
         for k in keys:
-            u0 = cams_earlier[k].project(xyz[None])[0] + grid
-            u0_later = cams_later[k].project(xyz[None])[0] + grid
-            before.append(u0)
-            after.append(np.array([_track_one(earlier[k], later[k], a, b, p) for a, b in zip(u0, u0_later,
-                                                                                              strict=True)]))
+            at, at_later = cams_earlier[k].project(xyz[None])[0], cams_later[k].project(xyz[None])[0]
+            u0, u0_later = cams_earlier[k].project(xyz + offsets), cams_later[k].project(xyz + offsets)
+            found = np.array([_track_one(earlier[k], later[k], a, b, p) for a, b in zip(u0, u0_later, strict=True)])
+            # each template's image motion applied at the point itself: the two cameras' rays then pass through
+            # one ground point (templates at equal pixel offsets see different ground in the two cameras, and
+            # intersecting those skew rays before and after a move does not return the move)
+            before.append(np.repeat(at[None], len(offsets), axis=0))
+            after.append(found - (u0_later - at_later))
         x0 = _triangulate([cams_earlier[k] for k in keys], before)
         x1 = _triangulate([cams_later[k] for k in keys], after)
         d = x1 - x0

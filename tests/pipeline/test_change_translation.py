@@ -131,7 +131,7 @@ def test_picture_tracking_measures_a_slide_along_the_surface() -> None:
     rng_noise = np.random.default_rng(6)
     after = {k: a + rng_noise.normal(0, 1.0, a.shape).astype(np.float32) for k, a in after.items()}
     points = np.array([[0.0, 0.0, 0.0], [6.0, -6.0, 3.0], [32.0, 20.0, -10.0]])
-    tracks = track_points(before, after, cams, cams, points, TrackParams(search_px=6))
+    tracks = track_points(before, after, cams, cams, points, TrackParams(search_px=6), normal=np.array([0.0, 0.5, 1.0]))
     for tr in tracks[:2]:
         assert tr.count >= 7
         assert np.linalg.norm(np.array(tr.delta_m) - move) < 0.02, tr

@@ -211,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
     except (CoregistrationError, ValueError) as exc:
         raise SlopewatchError(f"cannot compare {args.epoch} with {args.reference}: {exc}") from exc
     tracks, track_info = _picture_tracks(args, site, [] if points_xy is None else
-                                         [[v.x_m, v.y_m, v.z_m] for v in site.virtual_points])
+                                         [[v.x_m, v.y_m, v.z_m] for v in site.virtual_points],
+                                         None if frame is None else frame.normal)
     epoch_time, time_source = _epoch_time(args.epoch, ep_meta)
     report = {"format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
               "epoch_time_utc": epoch_time, "epoch_time_source": time_source,
@@ -313,8 +314,8 @@ def _pictures_of(folder: Path, given: list[Path] | None) -> list[Path] | None:
     return pics if all(p.is_file() for p in pics) else None
 
 
-def _picture_tracks(args: argparse.Namespace, site: Any, points: list[list[float]]) -> tuple[
-        list[Any] | None, dict[str, Any]]:
+def _picture_tracks(args: argparse.Namespace, site: Any, points: list[list[float]], normal: Any = None,
+                    ) -> tuple[list[Any] | None, dict[str, Any]]:
     """Virtual points tracked in the pictures (server.pipeline.change.track_points), or why not."""
     import cv2
 
@@ -358,7 +359,8 @@ def _picture_tracks(args: argparse.Namespace, site: Any, points: list[list[float
                                       f"{model.width_px} x {model.height_px} px")
             imgs[k] = img.astype(np.float32)
         images.append(imgs)
-    tracks = track_points(images[0], images[1], cams[0], cams[1], np.asarray(points, dtype=np.float64))
+    tracks = track_points(images[0], images[1], cams[0], cams[1], np.asarray(points, dtype=np.float64),
+                          normal=normal)  # template grids on the slope plane when the surfaces have one
     info = {"method": "picture_tracking", "reference_pictures": [str(p) for p in ref_pics],
             "epoch_pictures": [str(p) for p in ep_pics],
             "epoch_site": str(ep_site_path) if ep_site_path is not None else str(args.site)}
