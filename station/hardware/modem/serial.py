@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import subprocess
 import time
 
@@ -10,27 +9,21 @@ import serial
 
 from shared.log import get_logger
 from station.hardware.modem.base import Modem, ModemError, ModemStatus, parse_cclk, parse_cops, parse_creg, parse_csq
+from station.hardware.serial_line import SerialLine
 
 log = get_logger("station.modem")
 _FINAL = ("OK", "ERROR")
 
 
-class AtModem(Modem):
+class AtModem(SerialLine, Modem):
     """AT, ATE0 on open; AT+CSQ, AT+CREG?, AT+COPS?, AT+CCLK? for status; AT+CFUN=1,1 to reset."""
 
     def __init__(self, port: str, baud: int = 115200, timeout_s: float = 2.0) -> None:
-        self.port = port
-        self.baud = baud
-        self.timeout_s = timeout_s
-        self._serial: serial.Serial | None = None
-        self.lost = False
+        super().__init__(port, baud, timeout_s, log, "modem")
 
-    def _open(self) -> serial.Serial:
-        if self._serial is None:
-            self._serial = serial.Serial(self.port, self.baud, timeout=min(0.5, self.timeout_s), exclusive=True)
-            self.command("AT")
-            self.command("ATE0")
-        return self._serial
+    def _on_open(self) -> None:
+        self.command("AT")
+        self.command("ATE0")
 
     def command(self, cmd: str, timeout_s: float | None = None) -> list[str]:
         """Send one command; return the reply lines before OK; raise ModemError on ERROR or silence."""
@@ -70,14 +63,9 @@ class AtModem(Modem):
             except ModemError:
                 clock = None
         except (ModemError, serial.SerialException, OSError) as exc:
-            self.close()
-            if not self.lost:
-                log.warning("modem_lost", port=self.port, error=str(exc))
-                self.lost = True
+            self._failed(exc)
             return ModemStatus(ok=False, error=str(exc))
-        if self.lost:
-            log.info("modem_back", port=self.port)
-            self.lost = False
+        self._succeeded()
         return ModemStatus(ok=True, csq=csq, rssi_dbm=rssi, registration=registration, operator=operator,
                            modem_clock=clock)
 
@@ -91,13 +79,6 @@ class AtModem(Modem):
             ok = False
         self.close()
         return ok
-
-    def close(self) -> None:
-        """Close the port."""
-        if self._serial is not None:
-            with contextlib.suppress(serial.SerialException, OSError):
-                self._serial.close()
-            self._serial = None
 
 
 class LinkManager:

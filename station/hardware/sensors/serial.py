@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import time
 
 import serial
@@ -10,38 +9,25 @@ import serial
 from shared.log import get_logger
 from shared.wire import SensorReadings
 from station.hardware.sensors.base import SensorBoard, SensorError, SensorStatus, parse_line
+from station.hardware.serial_line import SerialLine
 
 log = get_logger("station.sensors")
 
 
-class SerialSensorBoard(SensorBoard):
+class SerialSensorBoard(SerialLine, SensorBoard):
     """Sends READ and skips garbage until a checksummed line arrives; reopens the port after errors."""
 
     def __init__(self, port: str, baud: int = 115200, timeout_s: float = 2.0) -> None:
-        self.port = port
-        self.baud = baud
-        self.timeout_s = timeout_s
-        self._serial: serial.Serial | None = None
-        self.lost = False
-
-    def _open(self) -> serial.Serial:
-        if self._serial is None:
-            self._serial = serial.Serial(self.port, self.baud, timeout=min(0.5, self.timeout_s), exclusive=True)
-        return self._serial
+        super().__init__(port, baud, timeout_s, log, "sensors")
 
     def read(self) -> SensorStatus:
         """One reading within timeout_s."""
         try:
             line = self._request()
         except (SensorError, serial.SerialException, OSError) as exc:
-            self.close()
-            if not self.lost:
-                log.warning("sensors_lost", port=self.port, error=str(exc))
-                self.lost = True
+            self._failed(exc)
             return SensorStatus(SensorReadings(), ok=False, error=str(exc))
-        if self.lost:
-            log.info("sensors_back", port=self.port)
-            self.lost = False
+        self._succeeded()
         return SensorStatus(line, ok=True)
 
     def _request(self) -> SensorReadings:
@@ -60,10 +46,3 @@ class SerialSensorBoard(SensorBoard):
             except SensorError:
                 skipped += 1
         raise SensorError(f"no valid line within {self.timeout_s:g} s ({skipped} garbage lines)")
-
-    def close(self) -> None:
-        """Close the port (reopened on the next read)."""
-        if self._serial is not None:
-            with contextlib.suppress(serial.SerialException, OSError):
-                self._serial.close()
-            self._serial = None
