@@ -130,6 +130,9 @@ def main() -> int:
                 break
             except httpx.HTTPError:
                 time.sleep(0.1)
+        # a dashboard polls a warm server: one request fills the document and token caches
+        httpx.get(targets["displacement_latest"], headers={"Authorization": f"Bearer {token}"},
+                  timeout=10).raise_for_status()
         for name, url in targets.items():
             runs = [runner(url, token, args.clients, args.duration_s) for _ in range(args.runs)]
             results[name] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}

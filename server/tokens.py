@@ -55,8 +55,13 @@ def list_tokens(ctx: ServerContext) -> list[dict[str, str | None]]:
 
 def role_of(ctx: ServerContext, token: str) -> str | None:
     """The role of a valid, unrevoked token, or None."""
+    return role_of_hash(ctx, hash_token(token))
+
+
+def role_of_hash(ctx: ServerContext, token_sha256: str) -> str | None:
+    """The role of the valid, unrevoked token with this hash, or None."""
     with ctx.sessions() as session:
-        row = session.scalar(select(ApiToken).where(ApiToken.token_sha256 == hash_token(token)))
+        row = session.scalar(select(ApiToken).where(ApiToken.token_sha256 == token_sha256))
         if row is None or row.revoked_at is not None:
             return None
         return row.role

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Iterator
 from typing import Annotated
@@ -12,7 +13,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from server.context import ServerContext
-from server.tokens import hash_token, role_of
+from server.tokens import hash_token, role_of_hash
 
 bearer = HTTPBearer(auto_error=False, description="read token (hazard managers) or admin token (operations)")
 TOKEN_CACHE_S = 5.0
@@ -31,30 +32,51 @@ def get_session(ctx: Annotated[ServerContext, Depends(get_ctx)]) -> Iterator[Ses
 
 
 class TokenCache:
-    """Roles of recently seen tokens, by hash, for a few seconds (revocation takes effect within that)."""
+    """Roles of recently seen tokens, by hash, for a few seconds (revocation takes effect within that).
+
+    An entry past half its life is re-read from the database in the background by the next request that
+    uses it, so a token in steady use never expires and its callers never all wait on the database at once.
+    """
 
     def __init__(self) -> None:
         self._entries: dict[str, tuple[float, str | None]] = {}
+        self._refreshing: dict[str, asyncio.Task[str | None]] = {}
 
-    def cached_role(self, key: str) -> str | None:
-        """The role of a token hash seen within the cache time, without touching the database."""
+    def cached_role(self, key: str, ctx: ServerContext | None = None) -> str | None:
+        """The role of a token hash seen within the cache time, without waiting on the database."""
         hit = self._entries.get(key)
-        if hit is None or time.monotonic() - hit[0] >= TOKEN_CACHE_S:
+        if hit is None:
             return None
+        age = time.monotonic() - hit[0]
+        if age >= TOKEN_CACHE_S:
+            return None
+        if ctx is not None and age >= TOKEN_CACHE_S / 2 and key not in self._refreshing:
+            self._refreshing[key] = asyncio.ensure_future(self._load(ctx, key))
         return hit[1]
+
+    async def _load(self, ctx: ServerContext, key: str) -> str | None:
+        try:
+            now = time.monotonic()
+            role = await run_in_threadpool(role_of_hash, ctx, key)
+            if len(self._entries) > 10_000:
+                self._entries.clear()
+            self._entries[key] = (now, role)
+            return role
+        finally:
+            self._refreshing.pop(key, None)
 
     async def role(self, ctx: ServerContext, token: str) -> str | None:
         """The token's role, from the cache or (in a worker thread) the database."""
         key = hash_token(token)
         hit = self._entries.get(key)
-        now = time.monotonic()
-        if hit is not None and now - hit[0] < TOKEN_CACHE_S:
+        if hit is not None and time.monotonic() - hit[0] < TOKEN_CACHE_S:
             return hit[1]
-        role = await run_in_threadpool(role_of, ctx, token)
-        if len(self._entries) > 10_000:
-            self._entries.clear()
-        self._entries[key] = (now, role)
-        return role
+        pending = self._refreshing.get(key)
+        if pending is not None:
+            return await asyncio.shield(pending)
+        task = asyncio.ensure_future(self._load(ctx, key))
+        self._refreshing[key] = task
+        return await asyncio.shield(task)
 
 
 async def _role(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:

@@ -102,7 +102,7 @@ class LatestFastPath:
                 auth = value
         if auth is None or auth[:7].lower() != b"bearer ":
             return None
-        entry = self.app.state.tokens.cached_role(hash_token(auth[7:].decode("latin-1").strip()))
+        entry = self.app.state.tokens.cached_role(hash_token(auth[7:].decode("latin-1").strip()), self.app.state.ctx)
         if entry is None:
             return None
         cache: LatestCache = self.app.state.latest

@@ -82,6 +82,26 @@ def test_auth_is_required_and_errors_are_json(served: tuple[ServerContext, httpx
     assert client.get("/api/v1/epochs", headers=h(read)).status_code == 401
 
 
+def test_revocation_reaches_a_token_in_steady_use(served: tuple[ServerContext, httpx.Client, str, str],
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fast path re-reads a busy token in the background, so a revoked one is refused within the cache time."""
+    import server.api.deps as deps
+
+    ctx, client, read, _ = served
+    monkeypatch.setattr(deps, "TOKEN_CACHE_S", 0.4)
+    assert client.get("/api/v1/displacement/latest", headers=h(read)).status_code == 200
+    revoke_token(ctx, "hazard")
+    codes = []
+    deadline = time.monotonic() + 1.2
+    while time.monotonic() < deadline:
+        codes.append(client.get("/api/v1/displacement/latest", headers=h(read)).status_code)
+        time.sleep(0.02)
+    assert codes[0] == 200  # still cached
+    assert codes[-1] == 401 and set(codes) == {200, 401}
+    first_refused = codes.index(401)
+    assert all(c == 401 for c in codes[first_refused:])  # never accepted again once refused
+
+
 def test_epochs_paginate_and_link_products(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
     _, client, read, _ = served
     page = client.get("/api/v1/epochs?limit=2", headers=h(read)).json()
