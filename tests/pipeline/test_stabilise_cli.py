@@ -183,3 +183,44 @@ def test_sidecars_of_different_stations_are_refused(pair: tuple[Path, Path],
     (img.parent / "img.png.json").write_text(_sidecar("left", "img.png"))
     code, out, _ = _run(["--reference", str(ref), "--image", str(img), "--focal-px", str(FX), "--json"], capsys)
     assert code == 0 and json.loads(out)["verdict"] == "ok"
+
+
+def _with_exif(src: Path, dst: Path, serial: str, lens: str = "EF24mm f/2.8 IS USM") -> Path:
+    """Re-save a picture as JPEG carrying a camera identity in its EXIF (as a DSLR writes it)."""
+    from PIL import Image
+
+    with Image.open(src) as im:
+        exif = Image.Exif()
+        exif[0x010F], exif[0x0110] = "Canon", "Canon EOS 2000D"
+        exif.get_ifd(0x8769).update({0xA431: serial, 0xA434: lens})
+        im.save(dst, quality=95, exif=exif)
+    return dst
+
+
+def test_exif_of_different_cameras_is_refused_and_nothing_written(
+        pair: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ref, img = pair
+    ref_j = _with_exif(ref, tmp_path / "ref.jpg", "233073018221")
+    out_img = tmp_path / "never.png"
+    base = ["--reference", str(ref_j), "--focal-px", str(FX), "--output", str(out_img), "--json"]
+    other = _with_exif(img, tmp_path / "other.jpg", "153072060825")
+    code, out, err = _run([*base, "--image", str(other)], capsys)
+    assert code == 1 and out == "" and "different cameras" in err and "153072060825" in err
+    lens = _with_exif(img, tmp_path / "lens.jpg", "233073018221", "EF35mm f/2 IS USM")
+    code, out, err = _run([*base, "--image", str(lens)], capsys)
+    assert code == 1 and "lens model" in err
+    assert not out_img.exists()
+    same = _with_exif(img, tmp_path / "same.jpg", "233073018221")
+    code, out, _ = _run([*base, "--image", str(same)], capsys)
+    assert code == 0 and json.loads(out)["verdict"] == "ok" and out_img.exists()
+
+
+def test_empty_stable_mask_is_refused(pair: tuple[Path, Path], tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    ref, img = pair
+    mask = tmp_path / "mask.png"
+    cv2.imwrite(str(mask), np.zeros((563, 751), np.uint8))
+    out_img = tmp_path / "never.png"
+    code, out, err = _run(["--reference", str(ref), "--image", str(img), "--focal-px", str(FX), "--mask",
+                           str(mask), "--output", str(out_img), "--json"], capsys)
+    assert code == 1 and out == "" and "no stable" in err and not out_img.exists()

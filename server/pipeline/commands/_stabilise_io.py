@@ -77,12 +77,39 @@ def read_sidecar(image_path: str | Path) -> CaptureSidecar | None:
     return load_sidecar(side.read_bytes(), str(side))
 
 
+# EXIF tags that identify a camera body and lens: (IFD, tag) -> name; 0x8769 is the Exif sub-IFD
+_EXIF_IDENTITY = {(0, 0x010F): "make", (0, 0x0110): "model", (0x8769, 0xA431): "body serial number",
+                  (0x8769, 0xA434): "lens model", (0x8769, 0xA435): "lens serial number"}
+
+
+def exif_identity(path: str | Path) -> dict[str, str]:
+    """Camera make, model, body serial, lens model and serial from a picture's EXIF (what it has of them)."""
+    try:
+        from PIL import Image  # a dependency of matplotlib; only EXIF is read here
+
+        with Image.open(path) as im:
+            exif = im.getexif()
+            ifds = {0: exif, 0x8769: exif.get_ifd(0x8769)}
+    except Exception:  # no or unreadable EXIF: nothing to compare
+        return {}
+    out = {}
+    for (ifd, tag), name in _EXIF_IDENTITY.items():
+        value = ifds[ifd].get(tag)
+        if isinstance(value, bytes):
+            value = value.decode("latin-1")
+        if isinstance(value, str) and value.strip("\x00 "):
+            out[name] = value.strip("\x00 ")
+    return out
+
+
 def check_same_camera(reference: str | Path, image: str | Path) -> None:
-    """Refuse two pictures whose sidecars name different stations or cameras."""
+    """Refuse two pictures whose sidecars name different stations or cameras, or whose EXIF differ."""
     a, b = read_sidecar(reference), read_sidecar(image)
-    if a is None or b is None:
-        return
-    if (a.station_id, a.camera_id) != (b.station_id, b.camera_id):
+    if a is not None and b is not None and (a.station_id, a.camera_id) != (b.station_id, b.camera_id):
         raise SlopewatchError(
             f"images of different cameras: reference {reference} is {a.station_id}/{a.camera_id}, "
             f"image {image} is {b.station_id}/{b.camera_id} (from their sidecars)")
+    ea, eb = exif_identity(reference), exif_identity(image)
+    for name in (n for n in _EXIF_IDENTITY.values() if n in ea and n in eb and ea[n] != eb[n]):
+        raise SlopewatchError(f"images of different cameras: reference {reference} has {name} '{ea[name]}', "
+                              f"image {image} has '{eb[name]}' (EXIF)")

@@ -64,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         camera = focal_camera(ref.shape[1], ref.shape[0], float(args.focal_px))
     if args.mask is not None:
         mask = read_image(args.mask, "mask", gray=True)
+    if mask is not None and mask.shape[:2] == ref.shape[:2] and not mask.any():
+        raise SlopewatchError(f"stable-area mask {args.mask or 'of the site'} has no stable (non-zero) pixel")
     t0 = time.perf_counter()
     try:
         result = stabilise(ref, img, camera, mask, args.model, args.seed)
