@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import re
 import signal
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -14,7 +18,7 @@ from shared.clitools import print_json
 from shared.config import ConfigError, parse_config
 from shared.config.station import StationConfig
 from shared.errors import SlopewatchError
-from shared.fsutil import atomic_write_bytes
+from shared.fsutil import atomic_writer
 from station.commands._common import add_config
 from station.control import Paths, signal_daemon
 
@@ -81,7 +85,9 @@ def run(args: argparse.Namespace) -> int:
     set_key(data, args.key, parse_value(args.value))
     new = parse_config(data, StationConfig, f"{path} (after setting {args.key})")
     check_cron(new, f"{path} (after setting {args.key})")
-    atomic_write_bytes(path, tomli_w.dumps(data).encode("utf-8"))
+    text = path.read_text(encoding="utf-8")
+    edited = edit_in_place(text, args.key, data_value(data, args.key))
+    write_keeping_owner(path, edited if _parses_to(edited, data) else tomli_w.dumps(data))
     reloaded = signal_daemon(Paths(new.state_dir), signal.SIGHUP)
     print_json({"set": args.key, "value": data_value(data, args.key), "path": str(path),
                 "daemon_reloaded": reloaded})
@@ -105,3 +111,57 @@ def data_value(data: dict[str, Any], key: str) -> Any:
     for part in key.split("."):
         node = node[part]
     return node
+
+
+def edit_in_place(text: str, key: str, value: Any) -> str:
+    """The file with KEY's `name = value` line changed, or added under its table, comments and layout kept.
+
+    A plain line edit: the caller checks that the result parses to the intended data, else rewrites the file.
+    """
+    *tables, name = key.split(".")
+    table, current = ".".join(tables), ""
+    literal = toml_literal(value)
+    lines = [line if line.endswith("\n") else line + "\n" for line in text.splitlines()]
+    insert_at: int | None = None
+    for i, line in enumerate(lines):
+        header = re.match(r"^\s*(\[+)\s*([^\[\]#]*?)\s*\]+\s*(#.*)?$", line)
+        if header:  # [[array]] tables never match a dotted key
+            if not table and insert_at is None:
+                insert_at = i  # a top-level key goes before the first table
+            current = ("[[" if len(header.group(1)) > 1 else "") + re.sub(r"\s*\.\s*", ".", header.group(2))
+            if current == table:
+                insert_at = i + 1
+            continue
+        match = re.match(rf"^(\s*{re.escape(name)}\s*=\s*)(.*?)(\s+#.*)?$", line.rstrip("\r\n"))
+        if match and current == table:
+            lines[i] = match.group(1) + literal + (match.group(3) or "") + "\n"
+            return "".join(lines)
+    if insert_at is None:
+        lines += ["\n", f"[{table}]\n"] if table else []
+        insert_at = len(lines)
+    lines.insert(insert_at, f"{name} = {literal}\n")
+    return "".join(lines)
+
+
+def toml_literal(value: Any) -> str:
+    """A value as TOML text on one line where it can be (arrays of plain values stay inline)."""
+    if isinstance(value, list) and not any(isinstance(item, dict | list) for item in value):
+        return "[" + ", ".join(toml_literal(item) for item in value) + "]"
+    return tomli_w.dumps({"v": value})[len("v = "):].rstrip("\n")
+
+
+def _parses_to(text: str, data: dict[str, Any]) -> bool:
+    try:
+        return tomllib.loads(text) == data
+    except tomllib.TOMLDecodeError:
+        return False
+
+
+def write_keeping_owner(path: Path, text: str) -> None:
+    """Atomic replace that keeps the file's mode, owner and group (station.toml is 0640 root:slopewatch)."""
+    before = path.stat()
+    with atomic_writer(path) as handle:
+        handle.write(text.encode("utf-8"))
+        with contextlib.suppress(PermissionError):  # a non-root operator cannot give the file away
+            os.fchown(handle.fileno(), before.st_uid, before.st_gid)
+        os.fchmod(handle.fileno(), stat.S_IMODE(before.st_mode))
