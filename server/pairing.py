@@ -18,10 +18,16 @@ log = get_logger("server.pairing")
 
 @dataclass(frozen=True)
 class Shot:
-    """A capture waiting for its partner."""
+    """A capture waiting for its partner; received_utc (when ingested) starts its timeout, else t_utc does."""
 
     id: int
     t_utc: datetime
+    received_utc: datetime | None = None
+
+    @property
+    def waiting_since(self) -> datetime:
+        """When the wait for a partner began: a backlog uploaded after an outage waits from its arrival."""
+        return max(self.t_utc, self.received_utc) if self.received_utc is not None else self.t_utc
 
 
 @dataclass(frozen=True)
@@ -44,8 +50,9 @@ def pair_shots(lefts: list[Shot], rights: list[Shot], tolerance_s: float, timeou
                now: datetime) -> list[PairDecision]:
     """Join left and right shots whose times differ by at most tolerance_s, nearest first.
 
-    A shot left without a partner becomes an incomplete epoch once it is older than timeout_s; younger
-    ones wait for the next call. Pure: same inputs, same decisions.
+    A shot left without a partner becomes an incomplete epoch once it has waited timeout_s since it was
+    received (a station's backlog may arrive long after capture, before its partner's); younger ones wait
+    for the next call. Pure: same inputs, same decisions.
     """
     candidates = sorted(
         (abs((r.t_utc - left.t_utc).total_seconds()), left.t_utc, left.id, r.id)
@@ -66,11 +73,11 @@ def pair_shots(lefts: list[Shot], rights: list[Shot], tolerance_s: float, timeou
         decisions.append(PairDecision(lid, rid, lt + (rt - lt) / 2, (rt - lt).total_seconds(), None))
     limit = timedelta(seconds=timeout_s)
     for shot in lefts:
-        if shot.id not in used_left and now - shot.t_utc > limit:
+        if shot.id not in used_left and now - shot.waiting_since > limit:
             decisions.append(PairDecision(shot.id, None, shot.t_utc, None,
                                           f"no right picture within {tolerance_s:g} s after {timeout_s:g} s"))
     for shot in rights:
-        if shot.id not in used_right and now - shot.t_utc > limit:
+        if shot.id not in used_right and now - shot.waiting_since > limit:
             decisions.append(PairDecision(None, shot.id, shot.t_utc, None,
                                           f"no left picture within {tolerance_s:g} s after {timeout_s:g} s"))
     return sorted(decisions, key=lambda d: d.t_utc)
@@ -84,8 +91,9 @@ def pair_pending(ctx: ServerContext, now: datetime | None = None) -> list[int]:
     with transaction(ctx.sessions) as session:
         rows = session.scalars(select(Capture).where(
             Capture.epoch_id.is_(None), Capture.camera_key.in_([cfg.left_camera, cfg.right_camera]))).all()
-        lefts = [Shot(c.id, c.captured_at_utc) for c in rows if c.camera_key == cfg.left_camera]
-        rights = [Shot(c.id, c.captured_at_utc) for c in rows if c.camera_key == cfg.right_camera]
+        shots = {c.id: Shot(c.id, c.captured_at_utc, c.received_at_utc) for c in rows}
+        lefts = [shots[c.id] for c in rows if c.camera_key == cfg.left_camera]
+        rights = [shots[c.id] for c in rows if c.camera_key == cfg.right_camera]
         by_id = {c.id: c for c in rows}
         for decision in pair_shots(lefts, rights, cfg.tolerance_s, cfg.timeout_s, now):
             epoch = Epoch(t_utc=decision.t_utc, complete=decision.complete, reason=decision.reason,
