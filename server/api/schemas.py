@@ -112,10 +112,12 @@ class PointValue(BaseModel):
 
 
 class LatestDisplacement(BaseModel):
-    """The newest processed epoch with displacement products."""
+    """The newest processed epoch with displacement products (epoch and time as named in the API contract)."""
 
-    epoch_id: int
-    t_utc: datetime
+    epoch: int = Field(description="id of the epoch (GET /api/v1/epochs/{epoch})")
+    time: datetime = Field(description="UTC time of the epoch (mid-time of its picture pair)")
+    epoch_id: int = Field(description="same as epoch")
+    t_utc: datetime = Field(description="same as time")
     statistics: dict[str, Any]
     points: list[PointValue]
     links: dict[str, str]

@@ -137,7 +137,9 @@ def test_epochs_paginate_and_link_products(served: tuple[ServerContext, httpx.Cl
 def test_latest_series_stations_alerts(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
     _, client, read, admin = served
     latest = client.get("/api/v1/displacement/latest", headers=h(read)).json()
-    assert latest["epoch_id"] == 3
+    assert latest["epoch_id"] == 3 and latest["epoch"] == 3
+    assert latest["time"] == latest["t_utc"] == "2026-05-01T14:00:00.150000Z"
+    assert set(latest["statistics"]) >= {"displacement.geojson", "points"}
     assert latest["links"]["geojson"] == "/api/v1/epochs/3/products/displacement.geojson"
     assert latest["points"][0]["displacement_m"] == pytest.approx(0.03)
     assert latest["statistics"]["points"]["max_abs_displacement_m"] == pytest.approx(0.03)

@@ -147,7 +147,7 @@ def latest_body(ctx: ServerContext) -> bytes | None:
         if points:
             values = [abs(v.displacement_m) for v in points]
             stats["points"] = {"count": len(values), "max_abs_displacement_m": max(values)}
-        latest = LatestDisplacement(epoch_id=e.id, t_utc=e.t_utc, statistics=stats,
+        latest = LatestDisplacement(epoch=e.id, time=e.t_utc, epoch_id=e.id, t_utc=e.t_utc, statistics=stats,
                                     points=[_point(v) for v in points], links=links,
                                     products=[_product(p) for p in prods])
         return latest.model_dump_json().encode()
