@@ -8,16 +8,15 @@ from datetime import timedelta
 from typing import Any
 
 import pytest
+import schemathesis  # a dev dependency: missing, this test errors instead of skipping quietly
+from hypothesis import HealthCheck, settings
 
-schemathesis = pytest.importorskip("schemathesis")
-from hypothesis import HealthCheck, settings  # noqa: E402
-
-from server.api.app import create_app  # noqa: E402
-from server.ingest.watcher import InboxWatcher  # noqa: E402
-from server.pairing import pair_pending  # noqa: E402
-from server.processing.worker import process_available  # noqa: E402
-from server.tokens import create_token  # noqa: E402
-from tests.server.factory import T0, LiveServer, make_server, upload_pair  # noqa: E402
+from server.api.app import create_app
+from server.ingest.watcher import InboxWatcher
+from server.pairing import pair_pending
+from server.processing.worker import process_available
+from server.tokens import create_token
+from tests.server.factory import T0, LiveServer, make_server, upload_pair
 
 
 @dataclass
