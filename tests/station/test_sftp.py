@@ -96,19 +96,27 @@ def test_link_cut_every_256k_resumes_without_resending(clean_inbox: SshdPeer, tm
 
 def test_server_unreachable_backs_off_and_keeps_the_capture(clean_inbox: SshdPeer, tmp_path: Path) -> None:
     spool = Spool(tmp_path / "spool", SpoolSection())
-    store_fake_capture(spool, size=1000)
+    capture = store_fake_capture(spool, size=1000)
     proxy = CutProxy(clean_inbox.port)
     proxy.down = True
     try:
-        cfg = UploadSection(transport=sftp_config(clean_inbox, port=proxy.port), backoff_initial_s=1.0)
+        cfg = UploadSection(transport=sftp_config(clean_inbox, port=proxy.port), backoff_initial_s=1.0,
+                            backoff_max_s=60.0)
         uploader = Uploader(spool, lambda: SftpTransport(cfg.transport), cfg)  # type: ignore[arg-type]
         for _ in range(3):
             assert uploader.run_round().error is not None
+        assert uploader.failures == 3
+        assert uploader.backoff_s() == 4.0
+        for _ in range(6):  # a long outage: the delay stops growing at backoff_max_s
+            assert uploader.run_round().error is not None
+        assert uploader.backoff_s() == 60.0
+        assert len(spool.captures()) == 1
+        proxy.down = False  # the server is back: the next round delivers and the backoff resets
+        assert uploader.run_round().uploaded == [capture.capture_id]
+        assert uploader.failures == 0 and uploader.backoff_s() == 0.0
     finally:
         proxy.close()
-    assert uploader.failures == 3
-    assert uploader.backoff_s() == 4.0
-    assert len(spool.captures()) == 1
+    assert sha256_file(clean_inbox.inbox / capture.file_name) == capture.sha256
 
 
 def test_daemon_uploads_over_sftp_and_deletes_after_the_receipt(
