@@ -148,10 +148,13 @@ def test_cli_renders_and_refuses_bad_input(tmp_path: Path, capsys: pytest.Captur
     assert "not an empty folder" in capsys.readouterr().err
     assert _tree_bytes(out) == before
     for bad, word in ((["--scenario", "hail"], "scenario"), (["--scale", "2"], "scale"),
-                      (["--epochs", "0"], "epochs"), (["--inclination-deg", "80"], "inclination")):
+                      (["--scale", "-0.5"], "scale"), (["--epochs", "0"], "epochs"),
+                      (["--epochs", "-3"], "epochs"), (["--inclination-deg", "80"], "inclination"),
+                      (["--time-jitter-s", "-1"], "jitter"), (["--scenario", "jump", "--epochs", "1"], "jump")):
         target = tmp_path / f"bad-{word}"
         assert slopewatch(["twin", "render", "--out", str(target), "--scale", "0.03", *bad]) == 1
-        assert word in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert word in err and bad[-1].lstrip("-") in err, err  # names the option and the bad value
         assert not target.exists()
     assert not list(tmp_path.glob(".*tmp*"))
 
@@ -176,3 +179,59 @@ def test_newer_files_and_bad_requests_are_refused(saxe_dir: Path, tmp_path: Path
         render_capture(saxe_dir, "middle", 0)
     with pytest.raises(SlopewatchError, match="negative"):
         render_capture(saxe_dir, "left", -1)
+
+
+def test_random_box_jumps_are_persistent_and_in_range() -> None:
+    """Without noise every jump is a persistent step of 0.02-0.2 deg; the stable scenario never jumps."""
+    cfg = scenario_config("saxe", seed=5, epochs=60, scale=0.04)
+    cfg.rotation_sigma_deg = (0.0, 0.0, 0.0)
+    cfg.jump_probability = 1.0
+    for key in CAMERA_KEYS:
+        rot = np.array([epoch_state(cfg, k).rotation_deg[key] for k in range(60)])
+        steps = np.linalg.norm(np.diff(rot, axis=0), axis=1)
+        assert (steps >= cfg.jump_range_deg[0] - 1e-12).all() and (steps <= cfg.jump_range_deg[1] + 1e-12).all()
+        assert steps.max() - steps.min() > 0.1  # magnitudes are drawn, not fixed
+    stable = scenario_config("stable", seed=5, epochs=60, scale=0.04)
+    stable.rotation_sigma_deg = (0.0, 0.0, 0.0)
+    assert all(epoch_state(stable, k).rotation_deg[c] == (0.0, 0.0, 0.0) for k in range(60) for c in CAMERA_KEYS)
+
+
+def test_vegetation_changes_between_epochs_only_where_grass_grows() -> None:
+    """At scale 1 the radiance grid is unblurred: grass albedo differs between epochs, rock and scree do not."""
+    from shared.twin.imaging import RenderOptions, epoch_radiance
+
+    opts = RenderOptions(shading=False, weather=False)
+    for name in ("saxe", "stable"):
+        scene = scene_for(scenario_config(name, seed=2, epochs=3, scale=1.0))
+        grass = scene.grass.values
+        r0, r1, r2 = (epoch_radiance(scene, k, opts)[0].values for k in range(3))
+        if name == "stable":
+            assert np.array_equal(r0, r1) and np.array_equal(r1, r2)
+            continue
+        assert np.array_equal(r1[grass == 0], r0[grass == 0])
+        lush = grass > 0.8
+        assert lush.sum() > 1000
+        for a, b in ((r0, r1), (r1, r2)):
+            change = np.abs(b[lush] / a[lush] - 1.0)
+            assert 0.005 < float(np.mean(change)) < 0.3  # "a little" vegetation change
+
+
+def test_light_and_exposure_vary() -> None:
+    """Morning and afternoon suns light the slope differently; the cameras' exposures differ."""
+    from shared.twin.imaging import _irradiance
+
+    cfg = scenario_config("saxe", seed=2, epochs=6, scale=0.04)
+    cfg.light = "morning"
+    morning = epoch_state(cfg, 1)
+    cfg.light = "afternoon"
+    afternoon = epoch_state(cfg, 1)
+    assert afternoon.sun_azimuth_deg - morning.sun_azimuth_deg > 100.0
+    scene = scene_for(cfg)
+    irr_m = _irradiance(scene, morning.sun_azimuth_deg, morning.sun_elevation_deg)
+    irr_a = _irradiance(scene, afternoon.sun_azimuth_deg, afternoon.sun_elevation_deg)
+    assert float(np.mean(np.abs(irr_m - irr_a))) > 0.05
+    cfg.light = "alternating"
+    assert [epoch_state(cfg, k).sun_azimuth_deg > 180.0 for k in range(4)] == [False, True, False, True]
+    gains = np.array([[epoch_state(cfg, k).gain[c] for c in CAMERA_KEYS] for k in range(6)])
+    assert (gains[:, 0] != gains[:, 1]).all() and gains.std() > 0.005
+    assert (np.abs(np.log(gains)) < 6 * cfg.exposure_sigma).all()

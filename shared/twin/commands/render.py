@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--epochs {args.epochs}: expected 1..9999")
     if not 0.01 <= args.scale <= 1.0:
         raise SlopewatchError(f"--scale {args.scale}: expected 0.01..1.0")
+    if args.scenario == "jump" and args.epochs < 2:
+        raise SlopewatchError(f"--epochs {args.epochs}: scenario 'jump' needs at least 2 (the jump is at epoch N // 2)")
     if args.seed < 0:
         raise SlopewatchError(f"--seed {args.seed}: expected a non-negative integer")
     try:
@@ -53,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.light = args.light
     except ValidationError as exc:
         first = exc.errors()[0]
-        raise SlopewatchError(f"--{str(first['loc'][0]).replace('_', '-')}: {first['msg']}") from None
+        option = str(first["loc"][0]).replace("_", "-")
+        raise SlopewatchError(f"--{option} {first.get('input')!r}: {first['msg']}") from None
 
     from shared.twin.api import render_scene
 
