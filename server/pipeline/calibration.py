@@ -1,4 +1,4 @@
-"""Interior orientation from chessboard images: corners, single-camera and stereo calibration (OpenCV model).
+"""Interior orientation from chessboard or ChArUco images: corners, single-camera and stereo calibration.
 
 Seed 002 sect. 2.3 calibrates each box (camera behind its protective glass) with a bundle over ~20 images;
 here the same Brown model (k1 k2 k3 p1 p2) is estimated with OpenCV from a planar chessboard.
@@ -34,6 +34,31 @@ def find_board_corners(gray: NDArray[np.uint8], cols: int, rows: int) -> NDArray
     refined = cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), crit)
     out: NDArray[np.float32] = np.asarray(refined, np.float32).reshape(-1, 2)
     return out
+
+
+def charuco_board(squares: tuple[int, int], square_m: float, marker_m: float,
+                  dictionary: str = "DICT_5X5_100") -> cv2.aruco.CharucoBoard:
+    """A ChArUco board: squares (COLS, ROWS), square and marker sides in metres, an OpenCV ArUco dictionary."""
+    code = getattr(cv2.aruco, dictionary, None) if dictionary.startswith("DICT_") else None
+    if not isinstance(code, int):
+        raise ValueError(f"unknown ArUco dictionary '{dictionary}' (e.g. DICT_5X5_100, DICT_4X4_50)")
+    if not 0 < marker_m < square_m:
+        raise ValueError(f"marker side {marker_m} m must be positive and smaller than the square {square_m} m")
+    return cv2.aruco.CharucoBoard(squares, square_m, marker_m, cv2.aruco.getPredefinedDictionary(code))
+
+
+def find_charuco_corners(gray: NDArray[np.uint8], board: cv2.aruco.CharucoBoard, min_corners: int = 6,
+                         ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int32]] | None:
+    """ChArUco corners seen in an image: board points (N, 3) m, image points (N, 2), corner ids (N,).
+
+    A partly hidden board still gives its identified corners; None when fewer than min_corners are seen.
+    """
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(gray)
+    if ids is None or len(ids) < min_corners:
+        return None
+    obj, img = board.matchImagePoints(corners, ids)  # type: ignore[call-overload]  # (N,1,2) array
+    return (np.asarray(obj, np.float32).reshape(-1, 3), np.asarray(img, np.float32).reshape(-1, 2),
+            np.asarray(ids, np.int32).ravel())
 
 
 @dataclass(frozen=True)

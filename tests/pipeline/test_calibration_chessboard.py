@@ -108,3 +108,48 @@ def test_calibrate_bad_input_writes_nothing(tmp_path: Path, capsys: pytest.Captu
     assert code == 1 and "station-id" in capsys.readouterr().err
     assert site.read_text() == text
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blank.png", "site.toml"]
+
+
+def _charuco_views(tmp_path: Path, k: np.ndarray, dist: np.ndarray) -> list[str]:
+    """A 7x5 ChArUco board (4 cm squares, 3 cm markers) seen from 10 poses by a camera K, dist; PNG paths."""
+    from server.pipeline.calibration import charuco_board
+
+    board = charuco_board((7, 5), 0.04, 0.03)
+    sheet = board.generateImage((1400, 1000), marginSize=0)
+    s = np.diag([0.28 / 1400, 0.20 / 1000, 1.0])  # sheet pixel -> board metres
+    paths = []
+    tilts = [(0, 0), (28, 0), (-28, 0), (0, 28), (0, -28), (22, 22), (-22, 18), (18, -22), (-15, -15), (30, 10)]
+    for i, (ax, ay) in enumerate(tilts):
+        r, _ = cv2.Rodrigues(np.radians([ax, ay, 4.0 * i - 15.0]))
+        t = np.array([-0.14, -0.10, 0.55 + 0.02 * i])
+        # board plane -> undistorted pixels, then the Brown model through a remap of every output pixel
+        h = k @ np.column_stack([r[:, 0], r[:, 1], t]) @ s
+        uu, vv = np.meshgrid(np.arange(640.0), np.arange(480.0))
+        pts = np.stack([uu.ravel(), vv.ravel()], axis=1).reshape(-1, 1, 2)
+        und = cv2.undistortPoints(pts, k, dist, P=k).reshape(-1, 2)  # distorted output px -> ideal px
+        src = cv2.perspectiveTransform(und.reshape(-1, 1, 2), np.linalg.inv(h)).reshape(480, 640, 2)
+        view = cv2.remap(sheet, src[..., 0].astype(np.float32), src[..., 1].astype(np.float32), cv2.INTER_AREA,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+        p = tmp_path / f"charuco{i:02d}.png"
+        cv2.imwrite(str(p), view)
+        paths.append(str(p))
+    return paths
+
+
+def test_charuco_calibration_recovers_the_rendering_camera(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    k = np.array([[812.0, 0.0, 327.0], [0.0, 812.0, 236.0], [0.0, 0.0, 1.0]])
+    dist = np.array([-0.12, 0.05, 0.0, 0.0, 0.0])
+    views = _charuco_views(tmp_path, k, dist)
+    code = main(["pipeline", "calibrate", "--images", *views, "--board", "7x5", "--square-m", "0.04",
+                 "--charuco-marker-m", "0.03", "--zero-tangential", "--fix-k3", "--json"])
+    assert code == 0
+    d = json.loads(capsys.readouterr().out)
+    cam = d["left"]["camera"]
+    assert d["target"] == "charuco" and d["left"]["views"] >= 8 and d["left"]["rms_px"] < 0.5
+    assert cam["fx_px"] == pytest.approx(812.0, rel=0.01)
+    assert abs(cam["cx_px"] - 327.0) < 5 and abs(cam["cy_px"] - 236.0) < 5
+    assert cam["k1"] == pytest.approx(-0.12, abs=0.03)
+    code = main(["pipeline", "calibrate", "--images", *views, "--board", "7x5", "--square-m", "0.04",
+                 "--charuco-marker-m", "0.05"])
+    assert code == 1 and "smaller than the square" in capsys.readouterr().err

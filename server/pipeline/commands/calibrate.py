@@ -1,9 +1,10 @@
-"""`slopewatch pipeline calibrate`: camera intrinsics (and a stereo pair) from chessboard images."""
+"""`slopewatch pipeline calibrate`: camera intrinsics (and a stereo pair) from chessboard or ChArUco images."""
 
 from __future__ import annotations
 
 import argparse
 import re
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -13,7 +14,9 @@ from server.pipeline.calibration import (
     IntrinsicCalibration,
     board_object_points,
     calibrate_intrinsics,
+    charuco_board,
     find_board_corners,
+    find_charuco_corners,
     stereo_calibrate,
 )
 from server.pipeline.commands._calibration_io import update_site_camera
@@ -23,7 +26,7 @@ from shared.errors import SlopewatchError
 from shared.geometry.camera import CameraModel
 
 NAME = "calibrate"
-HELP = "intrinsics from chessboard images (stereo when --right-images is given); optionally into site.toml"
+HELP = "intrinsics from chessboard or ChArUco images (stereo when --right-images is given); optionally into site.toml"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--right-images", nargs="+", help="simultaneous images of the right camera (stereo)")
     parser.add_argument("--board", default="9x6", help="inner corners COLSxROWS (default 9x6)")
     parser.add_argument("--square-m", type=float, required=True, help="chessboard square size, metres")
+    parser.add_argument("--charuco-marker-m", type=float,
+                        help="a ChArUco board with this marker side, metres (--board then counts squares)")
+    parser.add_argument("--dictionary", default="DICT_5X5_100", help="ArUco dictionary of the ChArUco board")
     parser.add_argument("--free-aspect", action="store_true", help="estimate fx and fy separately")
     parser.add_argument("--zero-tangential", action="store_true", help="hold p1 = p2 = 0")
     parser.add_argument("--fix-k3", action="store_true", help="hold k3 = 0")
@@ -49,7 +55,20 @@ def _board(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def _corners(paths: list[str], cols: int, rows: int) -> tuple[list[Any], tuple[int, int], list[str]]:
+View = tuple[Any, Any, Any]  # board points (N, 3), image points (N, 2), corner ids (N,)
+
+
+def _common(a: View, b: View) -> View | None:
+    """The corners both cameras saw: (board points, left points, right points), None when under 6."""
+    ia, ib = {int(i): k for k, i in enumerate(a[2])}, {int(i): k for k, i in enumerate(b[2])}
+    both = sorted(set(ia) & set(ib))
+    if len(both) < 6:
+        return None
+    ka, kb = [ia[i] for i in both], [ib[i] for i in both]
+    return a[0][ka], a[1][ka], b[1][kb]
+
+
+def _corners(paths: list[str], detect: Callable[[Any], View | None]) -> tuple[list[Any], tuple[int, int], list[str]]:
     found: list[Any] = []
     skipped = []
     size: tuple[int, int] | None = None
@@ -60,7 +79,7 @@ def _corners(paths: list[str], cols: int, rows: int) -> tuple[list[Any], tuple[i
             size = s
         elif s != size:
             raise SlopewatchError(f"{path}: {s[0]}x{s[1]} px but the first image is {size[0]}x{size[1]} px")
-        c = find_board_corners(gray, cols, rows)
+        c = detect(gray)
         found.append(c)
         if c is None:
             skipped.append(path)
@@ -89,30 +108,45 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError("--right-camera needs --right-images")
     opts = CalibrationOptions(fix_aspect_ratio=not args.free_aspect, zero_tangential=args.zero_tangential,
                               fix_k3=args.fix_k3)
-    obj = board_object_points(cols, rows, args.square_m)
-    left, size, skipped_l = _corners(args.images, cols, rows)
+    if args.charuco_marker_m is not None:
+        try:
+            board = charuco_board((cols, rows), args.square_m, args.charuco_marker_m, args.dictionary)
+        except ValueError as exc:
+            raise SlopewatchError(f"ChArUco board: {exc}") from None
+
+        def detect(gray: Any) -> View | None:
+            return find_charuco_corners(gray, board)
+    else:
+        obj, ids = board_object_points(cols, rows, args.square_m), np.arange(cols * rows)
+
+        def detect(gray: Any) -> View | None:
+            c = find_board_corners(gray, cols, rows)
+            return None if c is None else (obj, c, ids)
+    left, size, skipped_l = _corners(args.images, detect)
     views_l = [c for c in left if c is not None]
     try:
-        cal_l = calibrate_intrinsics([obj] * len(views_l), views_l, size, opts)
+        cal_l = calibrate_intrinsics([v[0] for v in views_l], [v[1] for v in views_l], size, opts)
     except ValueError as exc:
         raise SlopewatchError(f"left camera: {exc} (board {cols}x{rows} not found in the others)") from None
-    out: dict[str, Any] = {"board": [cols, rows], "square_m": args.square_m, "left": _report(cal_l, skipped_l)}
+    out: dict[str, Any] = {"board": [cols, rows], "square_m": args.square_m, "left": _report(cal_l, skipped_l),
+                           "target": "chessboard" if args.charuco_marker_m is None else "charuco"}
     cal_r = None
     if args.right_images:
         if len(args.right_images) != len(args.images):
             raise SlopewatchError(f"{len(args.images)} left but {len(args.right_images)} right images: "
                                   "give them in pairs, same order")
-        right, size_r, skipped_r = _corners(args.right_images, cols, rows)
+        right, size_r, skipped_r = _corners(args.right_images, detect)
         if size_r != size:
             raise SlopewatchError(f"right images are {size_r[0]}x{size_r[1]} px, left {size[0]}x{size[1]} px")
         views_r = [c for c in right if c is not None]
         try:
-            cal_r = calibrate_intrinsics([obj] * len(views_r), views_r, size, opts)
+            cal_r = calibrate_intrinsics([v[0] for v in views_r], [v[1] for v in views_r], size, opts)
         except ValueError as exc:
             raise SlopewatchError(f"right camera: {exc}") from None
-        pairs = [(a, b) for a, b in zip(left, right, strict=True) if a is not None and b is not None]
+        pairs = [p for a, b in zip(left, right, strict=True) if a is not None and b is not None
+                 and (p := _common(a, b)) is not None]
         try:
-            st = stereo_calibrate([obj] * len(pairs), [a for a, _ in pairs], [b for _, b in pairs], size,
+            st = stereo_calibrate([p[0] for p in pairs], [p[1] for p in pairs], [p[2] for p in pairs], size,
                                   cal_l.model, cal_r.model)
         except ValueError as exc:
             raise SlopewatchError(f"stereo: {exc}") from None
