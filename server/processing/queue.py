@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from datetime import datetime, timedelta
 
 from sqlalchemy import or_, select, update
@@ -72,3 +73,28 @@ def fail(session: Session, job: Job, error: str, now: datetime, max_attempts: in
         job.state = "queued"
         job.next_run_at = now + timedelta(seconds=retry_delay_s(job.attempts, backoff_s))
     return job.state
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # a process of another user holds that pid
+    return True
+
+
+def release_dead_local(session: Session, host: str, now: datetime) -> list[int]:
+    """End the lease of running jobs whose worker (host:pid) was on this host and is dead; their ids.
+
+    After kill -9 and a restart the epoch resumes at once instead of after lease_s; a worker on another
+    host, or a live pid, keeps its lease.
+    """
+    released = []
+    for job in session.scalars(select(Job).where(Job.state == "running", Job.lease_until >= now)).all():
+        worker_host, _, pid = (job.worker or "").rpartition(":")
+        if worker_host == host and pid.isdigit() and not _pid_alive(int(pid)):
+            job.lease_until = now - timedelta(microseconds=1)
+            released.append(job.id)
+    return released

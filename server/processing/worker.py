@@ -20,7 +20,7 @@ from sqlalchemy import func, select, update
 from server.context import ServerContext, now_utc
 from server.db.models import Capture, Epoch, Job, Product, Stabilisation, StageRun
 from server.db.session import transaction
-from server.processing.queue import claim, fail, heartbeat
+from server.processing.queue import claim, fail, heartbeat, release_dead_local
 from server.processing.stages import (
     CaptureInfo,
     EpochContext,
@@ -218,7 +218,10 @@ def process_available(ctx: ServerContext, max_jobs: int | None = None, worker: s
     outcomes: list[str] = []
     while max_jobs is None or len(outcomes) < max_jobs:
         with transaction(ctx.sessions) as session:
-            job = claim(session, name, now_utc(), cfg.lease_s)
+            now = now_utc()
+            for job_id in release_dead_local(session, socket.gethostname(), now):
+                log.warning("dead_worker_lease_released", job=job_id)
+            job = claim(session, name, now, cfg.lease_s)
         if job is None:
             break
         outcomes.append(run_job(ctx, job, name))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -172,6 +173,30 @@ def test_a_lost_lease_is_taken_over(tmp_path: Path) -> None:
     with transaction(ctx.sessions) as s:
         job = claim(s, "other", now + timedelta(seconds=61), 60.0)
         assert job is not None and job.worker == "other" and job.attempts == 2
+    ctx.close()
+
+
+def test_a_dead_local_worker_is_resumed_at_once_not_after_its_lease(tmp_path: Path) -> None:
+    """After kill -9 and a restart, the epoch a dead worker on this host held resumes without waiting lease_s."""
+    import socket
+    import subprocess
+    import sys
+
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", processing={"lease_s": 1800.0})
+    _epochs(ctx, 2)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    host = socket.gethostname()
+    now = now_utc()
+    with transaction(ctx.sessions) as s:
+        held_by_dead = claim(s, f"{host}:{int(dead.stdout)}", now, 1800.0)
+        held_by_live = claim(s, f"{host}:{os.getpid()}", now, 1800.0)
+        assert held_by_dead is not None and held_by_live is not None
+        dead_epoch, live_epoch = held_by_dead.epoch_id, held_by_live.epoch_id
+    assert process_available(ctx) == ["done"]
+    with ctx.sessions() as s:
+        states = {j.epoch_id: (j.state, j.attempts) for j in s.scalars(select(Job)).all()}
+    assert states == {dead_epoch: ("done", 2), live_epoch: ("running", 1)}
     ctx.close()
 
 
