@@ -10,7 +10,7 @@ from email.message import EmailMessage
 from email.utils import format_datetime
 from pathlib import Path
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from server.context import ServerContext, now_utc
 from server.db.models import Notification
@@ -20,6 +20,7 @@ from shared.errors import SlopewatchError
 from shared.log import get_logger
 
 log = get_logger("server.mail")
+CLAIM_S = 300.0  # a sender that died mid-pass leaves its messages claimed this long, then they are retried
 
 
 @dataclass
@@ -83,11 +84,19 @@ def send_pending(ctx: ServerContext, now: datetime | None = None) -> SendReport:
     now = now or now_utc()
     cfg = ctx.config.alerts.smtp
     report = SendReport()
-    with ctx.sessions() as session:
-        due = session.scalars(select(Notification).where(Notification.sent_at.is_(None),
-                                                         Notification.next_attempt_at <= now)
-                              .order_by(Notification.id)).all()
-    due = [row for row in due if row.recipients.get("to")]
+    due = []
+    with transaction(ctx.sessions) as session:  # claim: a second sender (serve + `server alerts`) skips these
+        for row in session.scalars(select(Notification).where(Notification.sent_at.is_(None),
+                                                              Notification.next_attempt_at <= now)
+                                   .order_by(Notification.id)).all():
+            if not row.recipients.get("to"):
+                continue
+            claimed = session.execute(update(Notification).where(
+                Notification.id == row.id, Notification.sent_at.is_(None),
+                Notification.next_attempt_at == row.next_attempt_at).values(
+                next_attempt_at=now + timedelta(seconds=CLAIM_S + cfg.timeout_s)))
+            if claimed.rowcount == 1:  # type: ignore[attr-defined]
+                due.append(row)
     if not due:
         return report
     client: smtplib.SMTP | None = None

@@ -180,6 +180,49 @@ def test_mail_waits_while_smtp_is_down_and_goes_out_exactly_once(tmp_path: Path,
     ctx.close()
 
 
+class SlowInbox(Inbox):
+    """Takes a while to accept each message, as a busy relay does."""
+
+    async def handle_DATA(self, server: Any, session: Any, envelope: Any) -> str:
+        import asyncio
+        await asyncio.sleep(0.3)
+        return await super().handle_DATA(server, session, envelope)
+
+
+def test_two_senders_at_once_send_each_message_once(tmp_path: Path, db_url: str, smtp_port: int) -> None:
+    """serve's scheduler and an operator's `slopewatch server alerts` may send at the same moment."""
+    import threading
+
+    ctx = _server(tmp_path, db_url, smtp_port)
+    _run_epochs(ctx, 6)
+    now = T0 + dt.timedelta(hours=31)
+    queued = evaluate(ctx, now, health=False)
+    assert len(queued) == 3
+    inbox = SlowInbox()
+    controller = Controller(inbox, hostname="127.0.0.1", port=smtp_port, authenticator=_auth,
+                            auth_require_tls=False)
+    controller.start()
+    start = threading.Barrier(3)
+    reports: list[Any] = []
+
+    def sender() -> None:
+        start.wait()
+        reports.append(send_pending(ctx, now))
+
+    try:
+        threads = [threading.Thread(target=sender) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=60)
+    finally:
+        controller.stop()
+    assert sorted(i for r in reports for i in r.sent) == sorted(queued)
+    assert sorted(m["Message-ID"] for m in inbox.messages) == sorted(set(m["Message-ID"] for m in inbox.messages))
+    assert len(inbox.messages) == 3
+    ctx.close()
+
+
 def test_wrong_password_keeps_the_message(tmp_path: Path, smtp_port: int, mail_server: Inbox) -> None:
     ctx = _server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", smtp_port)
     (tmp_path / "smtp-password").write_text("wrong")
