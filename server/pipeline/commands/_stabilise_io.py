@@ -85,7 +85,7 @@ _EXIF_IDENTITY = {(0, 0x010F): "make", (0, 0x0110): "model", (0x8769, 0xA431): "
 def exif_identity(path: str | Path) -> dict[str, str]:
     """Camera make, model, body serial, lens model and serial from a picture's EXIF (what it has of them)."""
     try:
-        from PIL import Image  # a dependency of matplotlib; only EXIF is read here
+        from PIL import Image  # only EXIF is read here
 
         with Image.open(path) as im:
             exif = im.getexif()
