@@ -5,11 +5,17 @@ the change stage on its real input): repeatability on the `stable` scenario (dif
 grid after stable-ground co-registration, false change area) and the vectors of the `saxe` scenario
 against the twin's truth (world coordinates mapped into the twin's slope frame).
 
-Run: /work/venv/bin/python bench/change_twin_stereo.py  -> bench/reports/change_twin_stereo.{json,md}
+Each later epoch is first stabilised against epoch 0 (`pipeline stabilise`, 3-DoF rotation, undistorted
+output with a zero-distortion copy of site.toml), as the server's processing queue does, unless
+--no-stabilise.
+
+Run: /work/venv/bin/python bench/change_twin_stereo.py [--scale 1.0] [--no-stabilise]
+     -> bench/reports/change_twin_stereo{_x1.0}.{json,md}  (no suffix at the default scale 0.25)
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -30,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out" / "change_stereo"
 REPORTS = ROOT / "bench" / "reports"
 SCALE = 0.25
+STABILISE = True
 
 
 def sw(*args: str) -> tuple[dict[str, Any], float]:
@@ -61,7 +68,13 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
     t_surf: list[float] = []
     for k in range(epochs):
         e = twin / "epochs" / f"{k:03d}"
-        args = ["pipeline", "surface", "--site", site, "--left", str(e / "left.jpg"), "--right", str(e / "right.jpg"),
+        pics, pair_site = {c: str(e / f"{c}.jpg") for c in ("left", "right")}, site
+        if k and STABILISE and not reuse:
+            pics, pair_site = stabilise_epoch(twin, k, base / f"stabilised_{k:03d}")
+        elif k and STABILISE:
+            st = base / f"stabilised_{k:03d}"
+            pics, pair_site = {c: str(st / f"{c}.png") for c in ("left", "right")}, str(st / "site.toml")
+        args = ["pipeline", "surface", "--site", pair_site, "--left", pics["left"], "--right", pics["right"],
                 "--out", str(base / f"surface_{k:03d}")]
         if k:
             args += ["--reference", str(surf[0])]
@@ -80,6 +93,29 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
         out["epochs"][k] = {"report": rep, "change_s": t, "folder": str(base / f"change_{k:03d}"),
                             "truth": str(twin / "truth" / f"{k:03d}")}
     return out
+
+
+def stabilise_epoch(twin: Path, k: int, out: Path) -> tuple[dict[str, str], str]:
+    """Both pictures of epoch k resampled to epoch 0's attitude, and the zero-distortion site they need."""
+    import tomllib
+
+    import tomli_w
+
+    out.mkdir(parents=True, exist_ok=True)
+    site = twin / "site.toml"
+    pics = {}
+    for cam in ("left", "right"):
+        pics[cam] = str(out / f"{cam}.png")
+        ref, img = (twin / "epochs" / f"{e:03d}" / f"{cam}.jpg" for e in (0, k))
+        rep, _ = sw("pipeline", "stabilise", "--site", str(site), "--camera", cam, "--reference", str(ref),
+                    "--image", str(img), "--output", pics[cam])
+        if rep.get("verdict") != "ok":
+            raise RuntimeError(f"epoch {k} {cam} not stabilised: {rep.get('reason')}")
+    doc = tomllib.loads(site.read_text())
+    for cam in doc["cameras"].values():
+        cam.update(k1=0.0, k2=0.0, k3=0.0, p1=0.0, p2=0.0)
+    (out / "site.toml").write_text(tomli_w.dumps(doc))
+    return pics, str(out / "site.toml")
 
 
 def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
@@ -114,6 +150,14 @@ def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
 
 def main() -> int:
     """Run both scenarios and write the report."""
+    global SCALE, STABILISE, OUT
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--scale", type=float, default=SCALE, help="twin picture scale (1.0 = 21 MP)")
+    parser.add_argument("--no-stabilise", action="store_true", help="feed the raw pictures to the surface stage")
+    args = parser.parse_args()
+    SCALE, STABILISE = args.scale, not args.no_stabilise
+    suffix = "" if SCALE == 0.25 else f"_x{SCALE:g}"
+    OUT = OUT.with_name(OUT.name + suffix)
     OUT.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {}
     st = chain("stable", 2, 3)
@@ -140,10 +184,10 @@ def main() -> int:
                                    "change_s": e["change_s"]}
     report = {"bench": "change_twin_stereo", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count()},
-              "scale": SCALE, "results": results}
+              "scale": SCALE, "stabilised": STABILISE, "results": results}
     REPORTS.mkdir(parents=True, exist_ok=True)
-    (REPORTS / "change_twin_stereo.json").write_text(json.dumps(report, indent=2))
-    (REPORTS / "change_twin_stereo.md").write_text(markdown(report))
+    (REPORTS / f"change_twin_stereo{suffix}.json").write_text(json.dumps(report, indent=2))
+    (REPORTS / f"change_twin_stereo{suffix}.md").write_text(markdown(report))
     print(markdown(report))
     return 0
 
@@ -160,7 +204,8 @@ def markdown(rep: dict[str, Any]) -> str:
     r = rep["results"]
     s = r["stable"]
     lines = ["# Whole chain on rendered twin pictures: render -> surface -> change", "",
-             f"{rep['date_utc']}, {rep['machine']['platform']}, image scale {rep['scale']}; one run.", "",
+             f"{rep['date_utc']}, {rep['machine']['platform']}, image scale {rep['scale']}; later epochs "
+             f"{'stabilised against epoch 0 first' if rep.get('stabilised') else 'NOT stabilised'}; one run.", "",
              "## Repeatability, `stable` scenario (epoch 1 vs 0; box rotation noise, new image noise)", "",
              f"Normal difference over the whole grid after co-registration: RMS {s['difference_rms_m'] * 100:.1f} cm, "
              f"NMAD {s['difference_nmad_m'] * 100:.1f} cm, mean {s['difference_mean_m'] * 1000:.1f} mm; on stable "
