@@ -33,7 +33,7 @@ from shared.wire import SensorReadings, format_utc
 from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
-from station.control import Paths, pending_requests, write_result, write_status
+from station.control import Paths, pending_requests, read_status, write_result, write_status
 from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
 from station.hardware.camera.supervisor import CaptureSupervisor
 from station.hardware.modem.serial import LinkManager
@@ -64,6 +64,15 @@ def next_capture_utc(expr: str, now: datetime | None = None) -> str | None:
     """The next instant of a crontab expression after now, as ISO UTC."""
     nxt = cron_trigger(expr).get_next_fire_time(None, now or datetime.now(UTC))
     return format_utc(nxt) if nxt else None
+
+
+def previous_capture(status: dict[str, Any] | None) -> CaptureOutcome | None:
+    """The last capture a previous run reported, so `station status` still shows it after a restart."""
+    last = (status or {}).get("last_capture")
+    try:
+        return CaptureOutcome(**last) if isinstance(last, dict) else None
+    except TypeError:  # written by another version
+        return None
 
 
 class Daemon:
@@ -116,6 +125,7 @@ class Daemon:
         self.paths.ensure()
         self.paths.drop_temp_files()
         self._add_file_log()
+        self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
         atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
         self.spool.recover()
         signal.signal(signal.SIGTERM, self._on_stop)

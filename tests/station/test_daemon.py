@@ -204,3 +204,18 @@ def test_queue_list_and_retry_clear_a_quarantine_without_a_daemon(tmp_path: Path
     retried = json.loads(cli(config, "queue", "retry", capture.capture_id).stdout)
     assert retried["retried"] == [capture.capture_id]
     assert spool.state(capture.capture_id)["quarantined"] is False
+
+
+def test_status_keeps_the_last_capture_across_a_kill_9_and_restart(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+    config = write_config(tmp_path)
+    proc = start_daemon(config)
+    shot = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
+    wait_for(lambda: (json.loads((tmp_path / "state" / "status.json").read_text()).get("last_capture") or {})
+             .get("capture_id") == shot["capture_id"])
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    restarted = start_daemon(config)
+    wait_for(lambda: json.loads((tmp_path / "state" / "status.json").read_text())["pid"] == restarted.pid)
+    last = json.loads(cli(config, "status").stdout)["last_capture"]
+    assert last["capture_id"] == shot["capture_id"] and last["result"] == "stored"
