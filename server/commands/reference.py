@@ -6,11 +6,12 @@ import argparse
 
 from server.commands._common import add_config, open_ctx
 from server.reference import promote_reference, reference_epoch
+from server.reference_proposal import reference_proposal
 from shared.clitools import print_json
 from shared.errors import SlopewatchError
 
 NAME = "reference"
-HELP = "show the reference epoch, or promote a processed complete epoch to be the reference"
+HELP = "show the reference epoch and any proposed newer one, or promote a processed complete epoch to be it"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +27,9 @@ def run(args: argparse.Namespace) -> int:
     ctx = open_ctx(args)
     try:
         if args.action == "show":
-            print_json({"reference_epoch_id": reference_epoch(ctx)})
+            decision = reference_proposal(ctx)
+            print_json({"reference_epoch_id": reference_epoch(ctx), "proposed_reference": decision.epoch_id,
+                        "proposal": decision.reason})
             return 0
         if args.epoch is None:
             raise SlopewatchError("reference promote: --epoch is required")

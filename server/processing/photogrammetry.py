@@ -95,7 +95,7 @@ def stabilise_stage(ctx: EpochContext) -> StageResult:
     assert ctx.reference is not None
     out = ctx.product_dir / "stabilised"
     out.mkdir(parents=True, exist_ok=True)
-    qc: dict[str, Any] = {"model": STABILISE_MODEL}
+    qc: dict[str, Any] = {"model": STABILISE_MODEL, "reference_epoch_id": ctx.reference.epoch_id}
     stabilisations = []
     site_doc = ctx.site.model_dump(mode="json", exclude_none=True)
     for key, cap in sorted(ctx.captures.items()):

@@ -18,6 +18,7 @@ from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from server.processing.worker import process_available
 from server.reference import promote_reference
+from server.reference_proposal import load_history
 
 W, H, F = 320, 240, 200.0
 
@@ -62,6 +63,9 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
     with ctx.sessions() as s:
         rows = {(r.epoch_id, r.camera_key): r for r in s.scalars(select(Stabilisation)).all()}
     assert set(rows) == {(2, "left"), (2, "right"), (3, "left"), (3, "right")}
+    with ctx.sessions() as s:
+        history = {h.epoch_id: dict(h.inliers) for h in load_history(s, 1)}
+    assert history == {e: {k: rows[(e, k)].inliers for k in ("left", "right")} for e in (2, 3)}
     for key in ("left", "right"):
         still, moved = rows[(2, key)], rows[(3, key)]
         assert max(abs(still.omega_deg), abs(still.phi_deg), abs(still.kappa_deg)) < 0.01
