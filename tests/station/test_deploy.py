@@ -23,6 +23,24 @@ def test_example_station_toml_is_valid_and_complete() -> None:
     cron_trigger(cfg.schedule.capture_cron)
 
 
+@pytest.mark.skipif(not Path("/bin/ip").exists() or shutil.which("unshare") is None, reason="needs iproute2, unshare")
+def test_example_link_check_says_up_only_for_an_interface_that_is_up_with_an_address() -> None:
+    from station.hardware.modem.base import NoModem
+    from station.hardware.modem.serial import LinkManager
+
+    check = load_config(DEPLOY / "station.example.toml", StationConfig).modem.link_check_command
+    assert check is not None
+
+    def up(device: str, prefix: tuple[str, ...] = ()) -> bool:
+        argv = [*prefix, *(a.replace("ppp0", device) for a in check)]
+        return LinkManager(NoModem(), None, None, argv, 1.0, 1.0).is_up()
+
+    if subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode != 0:
+        pytest.skip("unshare -n not permitted here")
+    # in a fresh network namespace lo exists but is down: a check that only asks "does it exist" says up
+    assert up("lo") and not up("lo", ("unshare", "-n")) and not up("swnosuch0")
+
+
 def test_demo_station_toml_is_valid() -> None:
     cfg = load_config(DEPLOY / "station.demo.toml", StationConfig)
     assert cfg.camera.type == "twin" and cfg.upload.transport is not None
