@@ -5,9 +5,8 @@ the change stage on its real input): repeatability on the `stable` scenario (dif
 grid after stable-ground co-registration, false change area) and the vectors of the `saxe` scenario
 against the twin's truth (world coordinates mapped into the twin's slope frame).
 
-Each later epoch is first stabilised against epoch 0 (`pipeline stabilise`, 3-DoF rotation, undistorted
-output with a zero-distortion copy of site.toml), as the server's processing queue does, unless
---no-stabilise.
+Each later epoch is first stabilised against epoch 0 (`pipeline stabilise`, 3-DoF rotation) and its box
+rotations folded into a copy of site.toml, as the server's processing queue does, unless --no-stabilise.
 
 Run: /work/venv/bin/python bench/change_twin_stereo.py [--scale 1.0] [--no-stabilise]
      -> bench/reports/change_twin_stereo{_x1.0}.{json,md}  (no suffix at the default scale 0.25)
@@ -72,8 +71,7 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
         if k and STABILISE and not reuse:
             pics, pair_site = stabilise_epoch(twin, k, base / f"stabilised_{k:03d}")
         elif k and STABILISE:
-            st = base / f"stabilised_{k:03d}"
-            pics, pair_site = {c: str(st / f"{c}.png") for c in ("left", "right")}, str(st / "site.toml")
+            pair_site = str(base / f"stabilised_{k:03d}" / "site.toml")
         args = ["pipeline", "surface", "--site", pair_site, "--left", pics["left"], "--right", pics["right"],
                 "--out", str(base / f"surface_{k:03d}")]
         if k:
@@ -96,24 +94,26 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
 
 
 def stabilise_epoch(twin: Path, k: int, out: Path) -> tuple[dict[str, str], str]:
-    """Both pictures of epoch k resampled to epoch 0's attitude, and the zero-distortion site they need."""
+    """Epoch k's box rotations against epoch 0, folded into a copy of site.toml (as the processing queue does)."""
     import tomllib
 
     import tomli_w
 
+    from server.processing.photogrammetry import corrected_orientation
+
     out.mkdir(parents=True, exist_ok=True)
     site = twin / "site.toml"
+    doc = tomllib.loads(site.read_text())
     pics = {}
     for cam in ("left", "right"):
-        pics[cam] = str(out / f"{cam}.png")
         ref, img = (twin / "epochs" / f"{e:03d}" / f"{cam}.jpg" for e in (0, k))
         rep, _ = sw("pipeline", "stabilise", "--site", str(site), "--camera", cam, "--reference", str(ref),
-                    "--image", str(img), "--output", pics[cam])
+                    "--image", str(img))
         if rep.get("verdict") != "ok":
             raise RuntimeError(f"epoch {k} {cam} not stabilised: {rep.get('reason')}")
-    doc = tomllib.loads(site.read_text())
-    for cam in doc["cameras"].values():
-        cam.update(k1=0.0, k2=0.0, k3=0.0, p1=0.0, p2=0.0)
+        doc["cameras"][cam]["orientation"] = corrected_orientation(doc["cameras"][cam]["orientation"],
+                                                                   np.array(rep["rotation"]))
+        pics[cam] = str(img)
     (out / "site.toml").write_text(tomli_w.dumps(doc))
     return pics, str(out / "site.toml")
 

@@ -4,9 +4,14 @@ Each adapter reads the files named in the EpochContext, calls the pipeline comma
 files (so the queue and `slopewatch pipeline ...` run the very same code), and reports QC and products.
 Products of one epoch live under its product folder:
 
-    stabilised/{camera}.png + stabilised/site.toml   pictures resampled to the reference attitude
-    surface/                                         `slopewatch pipeline surface` output
-    change/                                          `slopewatch pipeline change` output
+    stabilised/site.toml   the site with each camera's orientation corrected by its box rotation
+    surface/               `slopewatch pipeline surface` output (original pictures + stabilised/site.toml)
+    change/                `slopewatch pipeline change` output
+
+The box rotation is folded into the epoch's exterior orientation rather than into resampled pictures, so
+the pictures are resampled once, by rectification (undistortion, attitude and epipolar geometry in one
+remap): a second bicubic resampling blurs the sub-pixel texture the matcher needs (full-resolution twin:
+median matching precision 0.24 px on resampled pictures, above the 0.2 px fog threshold).
 
 The reference epoch itself is not stabilised (it defines the attitude) and has no change products.
 """
@@ -87,8 +92,8 @@ def _products(folder: Path, prefix: str) -> list[ProductOut]:
 
 
 def stabilise_stage(ctx: EpochContext) -> StageResult:
-    """Rotation of each box against its reference picture (seed 002 sect. 3.1), then resampled to it."""
-    from server.pipeline.stabilise import apply, stabilise
+    """Rotation of each box against its reference picture (seed 002 sect. 3.1), folded into its orientation."""
+    from server.pipeline.stabilise import stabilise
 
     if _is_reference(ctx):
         return StageResult(qc={"skipped": "reference epoch: it defines the attitude"})
@@ -109,16 +114,26 @@ def stabilise_stage(ctx: EpochContext) -> StageResult:
         qc[key] = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
         if result.verdict != "ok":
             raise EpochRejected(f"camera {key!r} not stabilised: {result.reason}")
-        ok, png = cv2.imencode(".png", apply(image, model, result))
-        if not ok:
-            raise RuntimeError("PNG encoding failed")
-        atomic_write_bytes(out / f"{key}.png", png.tobytes())
-        # the resampled picture is an ideal pinhole picture taken at the reference attitude
-        site_doc["cameras"][key].update(k1=0.0, k2=0.0, k3=0.0, p1=0.0, p2=0.0)
+        orientation = site_doc["cameras"][key].get("orientation")
+        if orientation is not None:
+            site_doc["cameras"][key]["orientation"] = corrected_orientation(orientation, result.rotation)
         omega, phi, kappa = result.rotation_deg
         stabilisations.append(StabilisationOut(key, omega, phi, kappa, result.inliers, result.residual_px))
     atomic_write_bytes(out / "site.toml", tomli_w.dumps(site_doc).encode())
     return StageResult(qc=qc, stabilisations=stabilisations, products=_products(out, "stabilised"))
+
+
+def corrected_orientation(orientation: dict[str, Any], rotation: NDArray[np.float64]) -> dict[str, Any]:
+    """The site.toml orientation of a camera whose box turned by `rotation` since the reference picture.
+
+    The stabilisation H = K R K^-1 takes image pixels to reference pixels, so camera directions map as
+    d_ref = R d_img; with camera-to-world rotations, R_cw(epoch) = R_cw(reference) R (seed 002 eq. 4).
+    """
+    from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
+
+    r_ref = opk_deg_to_r_cw(orientation["omega_deg"], orientation["phi_deg"], orientation["kappa_deg"])
+    omega, phi, kappa = r_cw_to_opk_deg(r_ref @ np.asarray(rotation, np.float64))
+    return {**orientation, "omega_deg": omega, "phi_deg": phi, "kappa_deg": kappa}
 
 
 def surface_stage(ctx: EpochContext) -> StageResult:
@@ -127,13 +142,8 @@ def surface_stage(ctx: EpochContext) -> StageResult:
 
     if set(ctx.captures) < {"left", "right"}:
         raise EpochRejected("a surface needs both the left and the right picture")
-    stabilised = ctx.product_dir / "stabilised"
-    if _is_reference(ctx):
-        site_file = Path(ctx.config.site_file)
-        left, right = ctx.captures["left"].path, ctx.captures["right"].path
-    else:
-        site_file = stabilised / "site.toml"
-        left, right = stabilised / "left.png", stabilised / "right.png"
+    site_file = _epoch_site(ctx)
+    left, right = ctx.captures["left"].path, ctx.captures["right"].path
     out = ctx.product_dir / "surface"
     argv = ["--site", str(site_file), "--left", str(left), "--right", str(right), "--out", str(out)]
     if not _is_reference(ctx):
@@ -155,7 +165,7 @@ def change_stage(ctx: EpochContext) -> StageResult:
     out = ctx.product_dir / "change"
     _run_command(change, ["--site", str(ctx.config.site_file), "--reference",
                           str(ctx.reference.product_dir / "surface"), "--epoch", str(ctx.product_dir / "surface"),
-                          "--out", str(out)])
+                          "--epoch-site", str(_epoch_site(ctx)), "--out", str(out)])
     report = json.loads((out / "report.json").read_text())
     zones = {vp.id: vp.zone for vp in ctx.site.virtual_points}
     series = []
@@ -171,6 +181,11 @@ def change_stage(ctx: EpochContext) -> StageResult:
     # the API's "latest displacement" links take the first product of each kind: displacement first
     products.sort(key=lambda p: (not p.name.startswith("change/displacement"), p.name))
     return StageResult(qc=qc, series=series, products=products)
+
+
+def _epoch_site(ctx: EpochContext) -> Path:
+    """The site.toml that holds this epoch's camera orientations (stabilised unless it is the reference)."""
+    return Path(ctx.config.site_file) if _is_reference(ctx) else ctx.product_dir / "stabilised" / "site.toml"
 
 
 def _finite_or_none(value: Any) -> float | None:

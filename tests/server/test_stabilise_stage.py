@@ -76,3 +76,29 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
         active = {a.key for a in s.scalars(select(Alert).where(Alert.active.is_(True))).all()}
     assert {"rotation_jump/left", "rotation_jump/right"} <= active
     ctx.close()
+
+
+def test_corrected_orientation_reproduces_the_box_rotation_homography() -> None:
+    """A world point seen by the corrected camera lands where H = K R K^-1 sends it in the reference picture."""
+    from server.processing.photogrammetry import corrected_orientation
+    from shared.geometry.camera import Camera, CameraModel, Pose
+    from shared.geometry.rotation import opk_deg_to_r_cw
+
+    model = CameraModel(1400, 900, 1950.0, 1950.0, 702.0, 451.0)
+    orientation = {"x_m": 10.0, "y_m": -20.0, "z_m": 300.0, "omega_deg": 80.0, "phi_deg": -12.0, "kappa_deg": 3.0}
+    r_box = cv2.Rodrigues(np.radians([0.02, -0.05, 0.11]))[0]
+    corrected = corrected_orientation(orientation, r_box)
+    centre = np.array([orientation["x_m"], orientation["y_m"], orientation["z_m"]])
+    cams = [Camera(model, Pose(centre, opk_deg_to_r_cw(o["omega_deg"], o["phi_deg"], o["kappa_deg"])))
+            for o in (orientation, corrected)]
+    ref_cam, img_cam = cams
+    rng = np.random.default_rng(3)
+    # points in front of the reference camera, 400-700 m along its rays
+    rays = ref_cam.rays(np.column_stack([rng.uniform(0, 1400, 20), rng.uniform(0, 900, 20)]))
+    points = centre + rays * rng.uniform(400, 700, (20, 1))
+    u_ref, u_img = ref_cam.project(points), img_cam.project(points)
+    k = model.k_matrix
+    mapped = cv2.perspectiveTransform(u_img.reshape(-1, 1, 2), k @ r_box @ np.linalg.inv(k)).reshape(-1, 2)
+    assert np.abs(mapped - u_ref).max() < 1e-6
+    assert np.abs(u_img - u_ref).max() > 1.0  # the rotation does move the points
+    assert corrected["x_m"] == orientation["x_m"]
