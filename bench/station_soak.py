@@ -175,12 +175,41 @@ def cut_ratio(peer: SshdPeer, base: Path, files: int, file_bytes: int, cut_bytes
             "seconds": round(seconds, 2)}
 
 
+def _tree_rss_kb(pid: int) -> tuple[int, int]:
+    """VmRSS of a process and the sum over it and all its descendants (kB), with the descendant count."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    tree, frontier = {pid}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        for child, p in parents.items():
+            if p == parent and child not in tree:
+                tree.add(child)
+                frontier.append(child)
+    total = 0
+    for member in tree:
+        try:
+            with open(f"/proc/{member}/status") as handle:
+                total += next(int(line.split()[1]) for line in handle if line.startswith("VmRSS"))
+        except (OSError, StopIteration):
+            continue
+    return total, len(tree) - 1
+
+
 def idle(base: Path, peer: SshdPeer, seconds: float, windows: int) -> dict[str, Any]:
-    """RSS and CPU share of an idle daemon (no captures due, empty queue)."""
+    """RSS (the daemon and its children) and CPU share of an idle daemon, after one shot was taken and uploaded."""
     (base / "idle").mkdir()
     config = station_config(base / "idle", peer, peer.port, 1000)
     proc = start(config)
     time.sleep(5.0)
+    shot = subprocess.run([sys.executable, "-m", "shared.cli", "station", "capture-now", "--config", str(config),
+                           "--wait-s", "30"], cwd=ROOT, capture_output=True, text=True, check=False)
+    time.sleep(5.0)  # the upload and its receipt
     tick = os.sysconf("SC_CLK_TCK")
     cpu = []
     for _ in range(windows):
@@ -193,9 +222,11 @@ def idle(base: Path, peer: SshdPeer, seconds: float, windows: int) -> dict[str, 
         cpu.append((int(fields[11]) + int(fields[12]) - before) / tick / (time.monotonic() - t0) * 100)
     with open(f"/proc/{proc.pid}/status") as handle:
         rss_kb = next(int(line.split()[1]) for line in handle if line.startswith("VmRSS"))
+    tree_kb, children = _tree_rss_kb(proc.pid)
     proc.send_signal(signal.SIGTERM)
     proc.wait(30)
-    return {"rss_mb": round(rss_kb / 1024, 1), "cpu_pct_median": round(statistics.median(cpu), 3),
+    return {"rss_mb": round(rss_kb / 1024, 1), "tree_rss_mb": round(tree_kb / 1024, 1), "children": children,
+            "shot_before_idle": shot.returncode == 0, "cpu_pct_median": round(statistics.median(cpu), 3),
             "cpu_pct_windows": [round(c, 3) for c in cpu], "window_s": seconds}
 
 
@@ -208,7 +239,17 @@ def main() -> int:
     parser.add_argument("--idle-window-s", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--out", default=str(ROOT / "bench" / "reports" / "station_soak"))
+    parser.add_argument("--idle-only", action="store_true", help="measure the idle daemon only (printed, no report)")
     args = parser.parse_args()
+    if args.idle_only:
+        base = Path(tempfile.mkdtemp(prefix="sw-soak-"))
+        base.chmod(0o755)
+        peer = start_sshd(base / "peer")
+        try:
+            print(json.dumps(idle(base, peer, args.idle_window_s, 3), indent=2))
+        finally:
+            peer.stop()
+        return 0
     base = Path(tempfile.mkdtemp(prefix="sw-soak-"))
     base.chmod(0o755)
     peer = start_sshd(base / "peer")
@@ -246,7 +287,9 @@ def main() -> int:
         *[f"| {'no cuts' if x['cut_every_bytes'] is None else 'cut every 2 MiB'} | {x['payload_bytes']} | "
           f"{x['bytes_sent']} | {x['ratio']} | {x['cuts']} | {x['intact']} | {x['seconds']} |" for x in r],
         "", "## Idle daemon", "",
-        f"RSS {i['rss_mb']} MB; CPU median {i['cpu_pct_median']} % over {len(i['cpu_pct_windows'])} windows of "
+        f"After one shot taken and uploaded (ok: {i['shot_before_idle']}): RSS {i['rss_mb']} MB, "
+        f"{i['tree_rss_mb']} MB with its {i['children']} child processes; "
+        f"CPU median {i['cpu_pct_median']} % over {len(i['cpu_pct_windows'])} windows of "
         f"{i['window_s']} s ({i['cpu_pct_windows']}).", "",
     ]
     out.with_suffix(".md").write_text("\n".join(md))

@@ -69,6 +69,31 @@ def test_hanging_shot_is_killed_by_the_hard_timeout(tmp_path: Path) -> None:
     assert (tmp_path / "b.img").stat().st_size == 500
 
 
+def _children() -> list[str]:
+    """Command lines of this process's live child processes."""
+    import os
+
+    out = []
+    for entry in Path("/proc").iterdir():
+        try:
+            stat = (entry / "stat").read_text()
+            if entry.name.isdigit() and int(stat.rsplit(")", 1)[1].split()[1]) == os.getpid() \
+                    and stat.rsplit(")", 1)[1].split()[0] != "Z":
+                out.append((entry / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def test_no_helper_process_stays_between_shots(tmp_path: Path) -> None:
+    """An idle box holds no forkserver or resource tracker (~47 MB RSS) between shots; shots still work."""
+    camera = FakeCamera(FakeCameraConfig(type="fake", image_bytes=700))
+    for name in ("a.img", "b.img"):
+        camera.capture(tmp_path / name)
+        assert (tmp_path / name).stat().st_size == 700
+        assert not [c for c in _children() if "multiprocessing" in c], _children()
+
+
 def test_real_libgphoto2_without_a_camera_is_classified(tmp_path: Path) -> None:
     camera = Gphoto2Camera(Gphoto2Config(type="gphoto2", capture_timeout_s=30))
     with pytest.raises(CameraFault) as info:

@@ -125,6 +125,17 @@ def _context() -> Any:
     return _CONTEXT
 
 
+def _stop_helpers() -> None:
+    """Stop the forkserver and resource tracker between shots (~47 MB RSS idle; the next shot restarts them)."""
+    from multiprocessing import forkserver, resource_tracker
+
+    for helper in (getattr(forkserver, "_forkserver", None), getattr(resource_tracker, "_resource_tracker", None)):
+        stop = getattr(helper, "_stop", None)
+        if stop is not None:
+            with contextlib.suppress(Exception):
+                stop()
+
+
 def run_in_child(target: Callable[..., dict[str, Any]], args: tuple[Any, ...], timeout_s: float) -> dict[str, Any]:
     """Run target(*args) in a fresh process; kill it after timeout_s and raise CameraFault('timeout')."""
     ctx = _context()
@@ -146,6 +157,7 @@ def run_in_child(target: Callable[..., dict[str, Any]], args: tuple[Any, ...], t
             proc.kill()
             proc.join()
         parent.close()
+        _stop_helpers()
     if message[0] == "ok":
         result: dict[str, Any] = message[1]
         return result
