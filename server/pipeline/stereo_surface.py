@@ -193,6 +193,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     h = rect.height_px
     clouds: list[PointCloud] = []
     qcs: list[MatchQC] = []
+    kept_sigma: list[F32] = []  # precision of the pixels that become points (the area of interest)
     t_tri = 0.0
     for s0 in range(0, h, params.strip_rows):
         s1 = min(h, s0 + params.strip_rows)
@@ -201,6 +202,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
                          predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin)
         qcs.append(res.qc)
         core = slice(s0 - a0, s1 - a0)
+        kept_sigma.append(res.sigma_px[core][res.measured[core] & keep_mask[s0:s1]])
         disp = np.where(res.measured[core], res.disparity_px[core], np.nan).astype(np.float32)
         t1 = time.perf_counter()
         c = triangulate(rect, disp, res.sigma_px[core], rl, mask=keep_mask, row0=s0)
@@ -214,7 +216,11 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     if measured < params.min_measured_fraction:
         raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
                                 "the calibration is wrong or the scene is hidden")
-    median_sigma_px = float(np.nanmedian([q.median_sigma_px for q in qcs]))
+    # judged where points are kept: outside the area of interest (sky, foreground, ground the reference
+    # surface does not cover) the band is a guess and its matches are discarded anyway
+    sigma_kept = np.concatenate(kept_sigma) if kept_sigma else np.empty(0, np.float32)
+    median_sigma_px = (float(np.nanmedian(sigma_kept)) if np.isfinite(sigma_kept).any()
+                       else float(np.nanmedian([q.median_sigma_px for q in qcs])))
     if not median_sigma_px <= params.max_median_sigma_px:
         raise SurfaceInputError(f"median matching precision {median_sigma_px:.2f} px exceeds "
                                 f"{params.max_median_sigma_px} px: low contrast (fog, snow, haze, blur)")
