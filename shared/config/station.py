@@ -26,6 +26,9 @@ class Gphoto2Camera(ConfigModel):
     shutter_s: float | None = Field(default=None, gt=0.0, description="None lets the camera choose")
     capture_timeout_s: float = Field(default=60.0, gt=0.0)
     image_format: str = Field(default="Large Fine JPEG", description="gphoto2 'imageformat' choice label")
+    image_quality: str | None = Field(
+        default=None, description="gphoto2 'imagequality' (or 'jpegquality') choice label, e.g. 'Fine'; None keeps "
+        "the camera's; on bodies with no 'imageformat' (Nikon) image_format goes to 'imagequality' instead")
     focal_length_mm: float = Field(default=50.0, gt=0.0, description="lens focal length written in sidecars")
     port: str | None = Field(default=None, description="gphoto2 port, e.g. usb:001,004; None = first camera")
     model: str | None = Field(default=None, description="gphoto2 model name (with port: skips autodetection)")

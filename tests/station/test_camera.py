@@ -170,3 +170,81 @@ def test_real_libgphoto2_directory_camlib_reaches_the_shot_and_reports_unsupport
     assert (info.value.kind, info.value.code) == ("unsupported", -6)
     report = CaptureSupervisor(camera, retries=2, retry_delay_s=0).shoot(tmp_path / "b.img")
     assert report.steps == ["shot"] and report.faults == ["unsupported"]  # no point retrying or resetting
+
+
+class _FakeGp:
+    """Stands in for the gphoto2 module (there is no DSLR here): a widget tree that records what is set."""
+
+    GP_CAPTURE_IMAGE = 0
+    GP_FILE_TYPE_NORMAL = 1
+
+    class GPhoto2Error(Exception):
+        code = -1
+
+    def __init__(self, widgets: list[str], jpeg: bytes) -> None:
+        self.values: dict[str, str] = {}
+        self.widgets, self.jpeg = widgets, jpeg
+        gp = self
+
+        class Widget:
+            def __init__(self, name: str) -> None:
+                self.name = name
+
+            def set_value(self, value: str) -> None:
+                gp.values[self.name] = value
+
+            def get_value(self) -> str:
+                return gp.values.get(self.name, "1/250")
+
+        class Config:
+            def get_child_by_name(self, name: str) -> Widget:
+                if name not in gp.widgets:
+                    raise gp.GPhoto2Error(name)
+                return Widget(name)
+
+        class Path:
+            folder, name = "/store", "IMG_0001.JPG"
+
+        class File:
+            def save(self, path: str) -> None:
+                Path_(path).write_bytes(gp.jpeg)
+
+        class Info:
+            class file:  # the gphoto2 attribute name
+                size = len(gp.jpeg)
+
+        class Camera:
+            def init(self) -> None: ...
+            def exit(self) -> None: ...
+            def get_config(self) -> Config: return Config()
+            def set_config(self, config: Config) -> None: gp.values["_applied"] = "yes"
+            def capture(self, kind: int) -> type[Path]: return Path
+            def file_get(self, folder: str, name: str, kind: int) -> File: return File()
+            def file_get_info(self, folder: str, name: str) -> type[Info]: return Info
+            def file_delete(self, folder: str, name: str) -> None: gp.values["_deleted"] = name
+
+        Path_ = __import__("pathlib").Path
+        self.Camera = Camera
+
+
+@pytest.mark.parametrize(("widgets", "quality", "expected"), [
+    (["iso", "aperture", "imageformat", "imagequality"], "Fine",
+     {"iso": "100", "aperture": "8", "imageformat": "Large Fine JPEG", "imagequality": "Fine"}),
+    (["iso", "f-number", "imagequality"], None, {"iso": "100", "f-number": "8", "imagequality": "Large Fine JPEG"}),
+    (["iso", "aperture", "imageformat", "jpegquality"], "Normal",
+     {"iso": "100", "aperture": "8", "imageformat": "Large Fine JPEG", "jpegquality": "Normal"}),
+])
+def test_gphoto2_shot_applies_the_configured_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                      widgets: list[str], quality: str | None,
+                                                      expected: dict[str, str]) -> None:
+    import sys
+
+    from station.hardware.camera.gphoto2 import _gphoto2_shot
+
+    gp = _FakeGp(widgets, fake_jpeg(640, 480, 3000, 1))
+    monkeypatch.setitem(sys.modules, "gphoto2", gp)  # type: ignore[arg-type]
+    cfg = Gphoto2Config(type="gphoto2", image_quality=quality)
+    result = _gphoto2_shot(cfg, str(tmp_path / "shot.jpg"))
+    assert {k: v for k, v in gp.values.items() if not k.startswith("_")} == expected
+    assert gp.values["_applied"] == "yes" and gp.values["_deleted"] == "IMG_0001.JPG"
+    assert (tmp_path / "shot.jpg").read_bytes() == gp.jpeg and result["media_type"] == "image/jpeg"

@@ -71,6 +71,8 @@ def _gphoto2_shot(cfg: Gphoto2Config, out_path: str) -> dict[str, Any]:
             if cfg.shutter_s is not None:
                 _set_choice(gp, config, ("shutterspeed", "shutterspeed2"), _shutter_label(cfg.shutter_s))
             _set_choice(gp, config, ("imageformat", "imagequality"), cfg.image_format)
+            if cfg.image_quality is not None:
+                _set_choice(gp, config, ("imagequality", "jpegquality"), cfg.image_quality)
             camera.set_config(config)
             path = camera.capture(gp.GP_CAPTURE_IMAGE)
             camera_file = camera.file_get(path.folder, path.name, gp.GP_FILE_TYPE_NORMAL)
