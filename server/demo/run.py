@@ -22,6 +22,7 @@ from server.alerts.rules import MOVEMENT_GROUP
 from server.context import ServerContext
 from server.demo.mailsink import MailSink, free_port
 from server.demo.report import epoch_rows, print_summary
+from server.demo.sftp import LocalSshd, start_local_sshd
 from server.reference import promote_reference, reference_epoch
 from server.service import BackgroundServer, init_server
 from server.tokens import create_token
@@ -86,8 +87,8 @@ def _write_twin(folder: Path, epochs: int, scale: float, seed: int, period_s: fl
     atomic_write_text(folder / "site.toml", site_toml_text(scene_for(config)))
 
 
-def _station_config(out: Path, key: str, inbox: Path, twin_dir: Path, period_s: float, zero: datetime,
-                    sntp_port: int) -> Path:
+def _station_config(out: Path, key: str, transport: dict[str, Any], twin_dir: Path, period_s: float,
+                    zero: datetime, sntp_port: int) -> Path:
     folder = out / "stations" / key
     folder.mkdir(parents=True, exist_ok=True)
     doc: dict[str, Any] = {
@@ -96,7 +97,7 @@ def _station_config(out: Path, key: str, inbox: Path, twin_dir: Path, period_s: 
                    "epoch_zero_utc": zero, "capture_timeout_s": 300.0},
         "schedule": {"capture_cron": f"*/{int(period_s)} * * * * *", "misfire_grace_s": int(period_s),
                      "telemetry_interval_min": 1.0, "clock_check_interval_min": 1.0},
-        "upload": {"transport": {"type": "folder", "path": str(inbox)}, "poll_interval_s": 1.0,
+        "upload": {"transport": transport, "poll_interval_s": 1.0,
                    "receipt_wait_s": 120.0, "backoff_initial_s": 1.0, "backoff_max_s": 5.0},
         "clock": {"enabled": True, "sntp_server": "127.0.0.1", "sntp_port": sntp_port, "timeout_s": 2.0},
         "sensors": {"type": "fake"}, "modem": {"type": "none"},
@@ -143,6 +144,7 @@ def run_demo(o: DemoOptions) -> int:
     _write_twin(twin_dir, o.epochs, o.scale, o.seed, period_s)
 
     children: list[subprocess.Popen[bytes]] = []
+    local_sshd: list[LocalSshd] = []
     (out / "logs").mkdir()
     sntp = subprocess.Popen([sys.executable, "-c", SNTP_CHILD], stdout=subprocess.PIPE, start_new_session=True)
     children.append(sntp)
@@ -170,14 +172,19 @@ def run_demo(o: DemoOptions) -> int:
             with BackgroundServer(config_path) as server:
                 say(f"server up: REST API {server.url}, SQLite {ctx.config.database_url}, "
                     f"processing inline (stages verify, stabilise, surface, change)")
+                sshd, how = start_local_sshd(out / "sshd", ctx.paths.station_inbox(STATIONS[0]))
+                if sshd is None:
+                    how = f"folder transport into the server inboxes ({how})"
+                else:
+                    local_sshd.append(sshd)
                 zero = _next_slot(period_s, datetime.now(UTC) + timedelta(seconds=8))
                 for key in STATIONS:
-                    cfg = _station_config(out, key, ctx.paths.station_inbox(key), twin_dir, period_s, zero,
-                                          sntp_port)
+                    inbox = ctx.paths.station_inbox(key)
+                    transport = {"type": "folder", "path": str(inbox)} if sshd is None else sshd.transport(inbox)
+                    cfg = _station_config(out, key, transport, twin_dir, period_s, zero, sntp_port)
                     children.append(_spawn([sys.executable, "-m", "shared.cli", "station", "run", "--config",
                                             str(cfg)], out / "logs" / f"station-{key}.log"))
-                say(f"two station daemons (twin camera, folder transport into the server inboxes; no sshd "
-                    f"is started by the demo) capture every {period_s:.0f} s from "
+                say(f"two station daemons (twin camera; upload: {how}) capture every {period_s:.0f} s from "
                     f"{zero.strftime('%H:%M:%S')} UTC; logs in {out / 'logs'}")
                 last_slot_end = zero + timedelta(seconds=period_s * (o.epochs + 1))
                 outcome = _follow(ctx, o.epochs, started, o.timeout_s, children, last_slot_end)
@@ -191,6 +198,8 @@ def run_demo(o: DemoOptions) -> int:
     finally:
         for proc in children:
             _stop(proc, grace_s=5.0)
+        for sshd in local_sshd:
+            sshd.stop()
 
 
 def _follow(ctx: ServerContext, epochs: int, started: float, timeout_s: float,

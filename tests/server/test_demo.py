@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import email
 import re
+import shutil
 import subprocess
 import sys
 from email import policy
@@ -21,6 +22,11 @@ def test_demo_measures_the_lobe_and_mails_the_alert(tmp_path: Path) -> None:
                            "--timeout-s", "800"], capture_output=True, text=True, timeout=880, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "result: ok" in proc.stdout
+    # the upload path is said: SFTP through a local sshd where OpenSSH is installed (CI), else the folder
+    if shutil.which("sshd") or Path("/usr/sbin/sshd").exists():
+        assert "upload: SFTP through a local OpenSSH sshd" in proc.stdout
+    else:
+        assert "upload: folder transport" in proc.stdout
 
     # the last epoch's lobe points, measured by the server, against the twin's true displacement
     last = proc.stdout.split("epoch 4 at ")[1]
