@@ -41,7 +41,7 @@ from tests.station.helpers import store_fake_capture  # noqa: E402
 from tests.station.sshd_peer import USER, SshdPeer, start_sshd  # noqa: E402
 
 
-def station_config(base: Path, peer: SshdPeer, port: int, image_bytes: int) -> Path:
+def station_config(base: Path, peer: SshdPeer, port: int, image_bytes: int, fast_poll: bool = True) -> Path:
     cfg = {
         "station_id": "left", "spool_dir": str(base / "spool"), "state_dir": str(base / "state"),
         "camera": {"type": "fake", "image_bytes": image_bytes, "capture_timeout_s": 20},
@@ -52,6 +52,8 @@ def station_config(base: Path, peer: SshdPeer, port: int, image_bytes: int) -> P
                                  "known_hosts_file": str(peer.known_hosts(port)), "remote_dir": "inbox",
                                  "timeout_s": 5.0}},
     }
+    if not fast_poll:  # the production poll interval
+        del cfg["upload"]["poll_interval_s"]
     path = base / "station.toml"
     path.write_text(tomli_w.dumps(cfg))
     return path
@@ -204,12 +206,19 @@ def _tree_rss_kb(pid: int) -> tuple[int, int]:
 def idle(base: Path, peer: SshdPeer, seconds: float, windows: int) -> dict[str, Any]:
     """RSS (the daemon and its children) and CPU share of an idle daemon, after one shot was taken and uploaded."""
     (base / "idle").mkdir()
-    config = station_config(base / "idle", peer, peer.port, 1000)
+    config = station_config(base / "idle", peer, peer.port, 1000, fast_poll=False)
     proc = start(config)
     time.sleep(5.0)
     shot = subprocess.run([sys.executable, "-m", "shared.cli", "station", "capture-now", "--config", str(config),
                            "--wait-s", "30"], cwd=ROOT, capture_output=True, text=True, check=False)
-    time.sleep(5.0)  # the upload and its receipt
+    queue = base / "idle" / "spool" / "queue"
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline:  # the server's part: receipts for what arrived, until the spool is empty
+        process_inbox(peer.inbox, base / "idle" / "archive")
+        if queue.is_dir() and not [n for n in os.listdir(queue) if not n.startswith(".")]:
+            break
+        time.sleep(0.5)
+    time.sleep(5.0)
     tick = os.sysconf("SC_CLK_TCK")
     cpu = []
     for _ in range(windows):
