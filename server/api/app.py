@@ -7,7 +7,7 @@ from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from sqlalchemy import func, select, text
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -29,6 +29,20 @@ def _error(status: int, reason: str, detail: Any = None, headers: dict[str, str]
                         headers=headers)
 
 
+HEALTH_TTL_S = 1.0
+HEALTH_MAX_AGE_S = 3.0  # a dead database shows as 503 within this
+
+
+def health_body(ctx: ServerContext) -> bytes:
+    """The /health document from the database (raises SQLAlchemyError when it is unreachable)."""
+    with ctx.sessions() as session:
+        session.execute(text("select 1"))
+        queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
+        last = session.scalar(select(func.max(Station.last_capture_at)))
+    return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
+                     last_capture_at=last).model_dump_json().encode()
+
+
 def create_app(ctx: ServerContext) -> LatestFastPath:
     """The API bound to a server context (FastAPI, behind the fast path for displacement/latest)."""
     app = FastAPI(title="slopewatch", version=__version__,
@@ -38,6 +52,7 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
     app.state.ctx = ctx
     app.state.tokens = TokenCache()
     app.state.latest = LatestCache(lambda: epochs.latest_body(ctx), epochs.LATEST_TTL_S, 10 * epochs.LATEST_TTL_S)
+    app.state.health = LatestCache(lambda: health_body(ctx), HEALTH_TTL_S, HEALTH_MAX_AGE_S)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -70,16 +85,17 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
 
     @app.get("/health", response_model=HealthOut, tags=["operations"], dependencies=health_auth,
              responses={503: {"model": ErrorResponse}})
-    def health(session: SessionDep) -> HealthOut:
-        """Liveness: database reachable, queue depth, newest picture (public unless configured otherwise)."""
+    async def health(request: Request) -> Response:
+        """Liveness: database reachable, queue depth, newest picture (public unless configured otherwise).
+
+        Read from the database at most once per second (a snapshot at most HEALTH_MAX_AGE_S old), so a
+        flood of probes costs the database nothing more.
+        """
         try:
-            session.execute(text("select 1"))
+            entry = await request.app.state.health.get()
         except SQLAlchemyError:
             raise HTTPException(503, "database unreachable") from None
-        queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
-        last = session.scalar(select(func.max(Station.last_capture_at)))
-        return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
-                         last_capture_at=last)
+        return Response(entry.body, media_type="application/json")
 
     @app.get("/metrics", response_class=PlainTextResponse, tags=["operations"],
              responses={200: {"content": {"text/plain": {}}}, 401: {"model": ErrorResponse}})

@@ -52,6 +52,8 @@ class LatestCache:
     def _start_refresh(self) -> asyncio.Task[Entry]:
         if self._task is None or self._task.done():
             self._task = asyncio.ensure_future(self._refresh())
+            # a failed background refresh is seen by the next get(); retrieve it so asyncio does not warn
+            self._task.add_done_callback(lambda t: t.cancelled() or t.exception())
         return self._task
 
     def peek(self) -> Entry | None:

@@ -102,6 +102,32 @@ def test_revocation_reaches_a_token_in_steady_use(served: tuple[ServerContext, h
     assert all(c == 401 for c in codes[first_refused:])  # never accepted again once refused
 
 
+def test_health_turns_503_when_the_database_goes_and_ok_when_it_is_back(
+        served: tuple[ServerContext, httpx.Client, str, str], monkeypatch: pytest.MonkeyPatch) -> None:
+    """/health is a snapshot at most HEALTH_MAX_AGE_S old: an outage shows within that, and so does recovery."""
+    from sqlalchemy.exc import OperationalError
+
+    import server.api.app as app_module
+
+    _, client, _, _ = served
+    assert client.get("/health").json()["database"] == "ok"
+
+    def unreachable(ctx: ServerContext) -> bytes:
+        raise OperationalError("select 1", {}, Exception("connection refused"))
+
+    real = app_module.health_body
+    monkeypatch.setattr(app_module, "health_body", unreachable)
+    deadline = time.monotonic() + app_module.HEALTH_MAX_AGE_S + 2.0
+    while (r := client.get("/health")).status_code == 200 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert r.status_code == 503 and r.json()["error"]["reason"] == "database unreachable"
+    monkeypatch.setattr(app_module, "health_body", real)
+    deadline = time.monotonic() + 3.0
+    while (r := client.get("/health")).status_code != 200 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+
+
 def test_epochs_paginate_and_link_products(served: tuple[ServerContext, httpx.Client, str, str]) -> None:
     _, client, read, _ = served
     page = client.get("/api/v1/epochs?limit=2", headers=h(read)).json()
