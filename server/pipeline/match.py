@@ -276,8 +276,13 @@ def _lr_pass(left: U8, right: U8, lo: F32, hi: F32, lo_r: F32, hi_r: F32,
     return d, raw_valid, band_rejected, lr_rejected, n_tiles + n_r, evals + evals_r
 
 
+def _only_roi(band: F32, roi: BoolA | None) -> F32:
+    """The band with no range (NaN) outside the pixels of interest: tiles without any are not matched."""
+    return band if roi is None else np.where(roi, band, np.nan).astype(np.float32)
+
+
 def _match_banded(left: U8, right: U8, predicted_px: F32 | None, d_min: float, d_max: float, margin_px: float,
-                  p: MatchParams) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+                  p: MatchParams, roi: BoolA | None = None) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
     """Direct search: every tile searches the union of its pixels' bands (the full range without a prediction)."""
     h, w = left.shape[:2]
     if predicted_px is None:
@@ -287,12 +292,13 @@ def _match_banded(left: U8, right: U8, predicted_px: F32 | None, d_min: float, d
         has = np.isfinite(predicted_px)
         lo = np.where(has, np.maximum(predicted_px - margin_px, d_min), d_min).astype(np.float32)
         hi = np.where(has, np.minimum(predicted_px + margin_px, d_max), d_max).astype(np.float32)
-    lo_r, hi_r = right_band(lo, hi)
+    lo, hi = _only_roi(lo, roi), _only_roi(hi, roi)
+    lo_r, hi_r = right_band(lo, hi)  # where the pixels of interest land in the right image, and their bands
     return _lr_pass(left, right, lo, hi, lo_r, hi_r, p)
 
 
 def _match_residual(left: U8, right: U8, predicted_px: F32, d_min: float, d_max: float, margin_px: float,
-                    p: MatchParams) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+                    p: MatchParams, roi: BoolA | None = None) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
     """Guided search in the residual domain: the right image is first resampled at x - predicted(x, y), so
     that SGBM searches only the residual r in [-margin, margin] everywhere (one narrow constant range, however
     much the prediction varies across a tile); d = predicted + r. Unknown predictions are filled from the
@@ -305,12 +311,19 @@ def _match_residual(left: U8, right: U8, predicted_px: F32, d_min: float, d_max:
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.uint8)
     m = float(math.ceil(margin_px))
     band = np.full((h, w), m, np.float32)
-    r, raw_valid, band_rejected, lr_rejected, tiles, evals = _lr_pass(left, warped, -band, band, -band, band, p)
+    if roi is not None:  # the warped right image is aligned with the left one: the same pixels, +- the margin
+        reach = 2 * int(m) + 3
+        band_r = _only_roi(band, cv2.dilate(roi.astype(np.uint8), np.ones((1, reach), np.uint8)) > 0)
+        band = _only_roi(band, roi)
+    else:
+        band_r = band
+    r, raw_valid, band_rejected, lr_rejected, tiles, evals = _lr_pass(left, warped, -band, band, -band_r, band_r,
+                                                                      p)
     return (pred + r).astype(np.float32), raw_valid, band_rejected, lr_rejected, tiles, evals
 
 
 def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchParams = MatchParams(),
-               predicted_px: F32 | None = None, margin_px: float = 8.0) -> Disparity:
+               predicted_px: F32 | None = None, margin_px: float = 8.0, roi: BoolA | None = None) -> Disparity:
     """Dense left-image disparity of a rectified pair (uint8 grey or BGR images of the same size).
 
     Without predicted_px the search range is [d_min, d_max] everywhere. With predicted_px (a disparity
@@ -318,6 +331,10 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
     predicted +- margin_px, clipped to [d_min, d_max]: in band_mode "warp" through a resampled right image
     (unknown predictions filled from their neighbours), in "tiles" per tile (pixels without a prediction
     search the whole range).
+
+    roi (optional) marks the pixels whose disparity is wanted: SGBM tiles and refinement chunks without any
+    are skipped and stay NaN, and the QC fractions count roi pixels only. Give it a margin of some pixels
+    around the points to keep, for the neighbourhood filters.
     """
     if left.shape != right.shape:
         raise ValueError(f"left {left.shape} and right {right.shape} images differ in size")
@@ -326,12 +343,16 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
     h, w = left.shape[:2]
     if predicted_px is not None and predicted_px.shape != (h, w):
         raise ValueError(f"predicted disparity {predicted_px.shape} does not match the image {(h, w)}")
+    if roi is not None and roi.shape != (h, w):
+        raise ValueError(f"roi {roi.shape} does not match the image {(h, w)}")
     if predicted_px is not None and params.band_mode == "warp" and np.isfinite(predicted_px).any():
         d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_residual(
-            left, right, predicted_px, d_min, d_max, margin_px, params)
+            left, right, predicted_px, d_min, d_max, margin_px, params, roi)
     else:
         d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_banded(
-            left, right, predicted_px, d_min, d_max, margin_px, params)
+            left, right, predicted_px, d_min, d_max, margin_px, params, roi)
+    if roi is not None:
+        d[~roi] = np.nan
 
     keep = discontinuity_filter(d, params.discontinuity_step_px, params.discontinuity_threshold_px,
                                 params.discontinuity_min_agree)
@@ -360,14 +381,15 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
         med = np.asarray(cv2.medianBlur(np.nan_to_num(f, nan=0.0).astype(np.float32), 5), np.float32)
         d = np.where(measured, d, np.where(np.isfinite(f), med, np.nan)).astype(np.float32)
         filled_fraction = float((np.isfinite(d) & ~measured).mean())
-    n = h * w
+    sel = np.ones((h, w), bool) if roi is None else roi
+    n = max(int(sel.sum()), 1)
     qc = MatchQC(
         pixels=n,
-        raw_valid_fraction=float(raw_valid.mean()),
-        lr_rejected_fraction=float(lr_rejected.sum() / n),
-        discontinuity_rejected_fraction=float(disc_rejected.sum() / n),
-        band_rejected_fraction=float(band_rejected.sum() / n),
-        measured_fraction=float(measured.mean()),
+        raw_valid_fraction=float(raw_valid[sel].sum() / n),
+        lr_rejected_fraction=float(lr_rejected[sel].sum() / n),
+        discontinuity_rejected_fraction=float(disc_rejected[sel].sum() / n),
+        band_rejected_fraction=float(band_rejected[sel].sum() / n),
+        measured_fraction=float(measured[sel].sum() / n),
         filled_fraction=filled_fraction,
         median_sigma_px=float(np.nanmedian(sigma)) if np.isfinite(sigma).any() else float("nan"),
         tiles=n_tiles,

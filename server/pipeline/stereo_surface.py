@@ -185,6 +185,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
 
     aoi = _aoi_mask(rect, aoi_polygons_px or [])
     keep_mask = inside if aoi is None else inside & aoi
+    # matched pixels: the points to keep and a margin for the neighbourhood filters (nothing far outside)
+    roi = None if aoi is None else cv2.dilate(keep_mask.astype(np.uint8), np.ones((33, 33), np.uint8)) > 0
     if params.grid_step_px > 1:
         on_grid = np.zeros_like(keep_mask)
         on_grid[::params.grid_step_px, ::params.grid_step_px] = True
@@ -199,7 +201,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         s1 = min(h, s0 + params.strip_rows)
         a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
         res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
-                         predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin)
+                         predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin,
+                         roi=None if roi is None else roi[a0:a1])
         qcs.append(res.qc)
         core = slice(s0 - a0, s1 - a0)
         kept_sigma.append(res.sigma_px[core][res.measured[core] & keep_mask[s0:s1]])

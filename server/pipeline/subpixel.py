@@ -165,6 +165,8 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
         a0, a1 = max(0, r0 - halo), min(h, r1 + halo)
         for c0 in range(0, w, params.chunk_cols):
             c1 = min(w, c0 + params.chunk_cols)
+            if not np.isfinite(disparity_px[r0:r1, c0:c1]).any():
+                continue  # nothing to refine: the outputs stay NaN
             b0, b1 = max(0, c0 - halo), min(w, c1 + halo)
             jobs.append((r0, r1, a0, a1, c0, c1, b0, b1))
 

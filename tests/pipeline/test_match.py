@@ -107,6 +107,32 @@ def test_band_mode_matches_full_range_with_fewer_evaluations(mode):
     assert band.qc.disparity_evaluations * 2 < full.qc.disparity_evaluations
 
 
+@pytest.mark.parametrize("mode", ["warp", "tiles"])
+def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode):
+    """Pixels of interest in one corner: fewer SGBM evaluations, the same disparities there, NaN elsewhere."""
+    h, w = 192, 384
+    yy, xx = np.mgrid[0:h, 0:w]
+    true_d = (30.0 + 0.03 * xx + 0.02 * yy).astype(np.float32)
+    left, right = _pair(true_d, seed=7, pad=80)
+    params = replace(MatchParams(), tile_px=64, tile_overlap_px=16, band_mode=mode)
+    predicted = (true_d + 1.0).astype(np.float32)
+    roi = np.zeros((h, w), bool)
+    roi[20:90, 40:150] = True
+    whole = match_pair(left, right, 0, 64, params, predicted_px=predicted, margin_px=6.0)
+    part = match_pair(left, right, 0, 64, params, predicted_px=predicted, margin_px=6.0, roi=roi)
+    assert part.qc.disparity_evaluations * 2 < whole.qc.disparity_evaluations
+    assert not np.isfinite(part.disparity_px[~roi]).any()
+    inner = np.zeros_like(roi)
+    inner[30:80, 50:140] = True  # away from the roi's edge, where the neighbourhood filters see the same
+    a, b = whole.disparity_px[inner], part.disparity_px[inner]
+    assert np.isfinite(b).mean() > 0.9
+    both = np.isfinite(a) & np.isfinite(b)
+    assert both.mean() > 0.9 and np.abs(a[both] - b[both]).max() < 1e-3
+    assert np.nanmean(np.abs(b - true_d[inner])) < 0.15
+    with pytest.raises(ValueError, match="roi"):
+        match_pair(left, right, 0, 64, params, roi=roi[:10])
+
+
 def test_bad_input_is_refused():
     img = np.zeros((10, 20), np.uint8)
     with pytest.raises(ValueError, match="differ in size"):
