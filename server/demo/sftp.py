@@ -17,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from server.demo.mailsink import free_port
+
 
 @dataclass
 class LocalSshd:
@@ -46,12 +48,6 @@ class LocalSshd:
 
 
 SSHD_FALLBACK = Path("/usr/sbin/sshd")  # Debian's sshd is not on a normal user's PATH
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _check(sshd: LocalSshd, inbox: Path) -> None:
@@ -89,7 +85,7 @@ def start_local_sshd(folder: Path, inbox: Path) -> tuple[LocalSshd | None, str]:
     authorized = folder / "authorized_keys"
     shutil.copyfile(f"{client_key}.pub", authorized)
     authorized.chmod(0o600)
-    port = _free_port()
+    port = free_port()
     kind, blob = Path(f"{host_key}.pub").read_text().split()[:2]
     known_hosts = folder / "known_hosts"
     known_hosts.write_text(f"[127.0.0.1]:{port} {kind} {blob}\n")
