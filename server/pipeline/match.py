@@ -236,6 +236,8 @@ def fill_background(d: F32) -> F32:
     """Fill NaN runs along each row with the smaller (farther) of the disparities at the run's two ends."""
     h, w = d.shape
     valid = np.isfinite(d)
+    if valid.all():
+        return d.astype(np.float32, copy=True)
     idx = np.broadcast_to(np.arange(w)[None, :], (h, w))
     left_i = np.maximum.accumulate(np.where(valid, idx, -1), axis=1)
     right_i = np.minimum.accumulate(np.where(valid, idx, w)[:, ::-1], axis=1)[:, ::-1]
@@ -298,14 +300,16 @@ def _match_banded(left: U8, right: U8, predicted_px: F32 | None, d_min: float, d
 
 
 def _match_residual(left: U8, right: U8, predicted_px: F32, d_min: float, d_max: float, margin_px: float,
-                    p: MatchParams, roi: BoolA | None = None) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
+                    p: MatchParams, roi: BoolA | None = None,
+                    col0: int = 0) -> tuple[F32, BoolA, BoolA, BoolA, int, int]:
     """Guided search in the residual domain: the right image is first resampled at x - predicted(x, y), so
     that SGBM searches only the residual r in [-margin, margin] everywhere (one narrow constant range, however
     much the prediction varies across a tile); d = predicted + r. Unknown predictions are filled from the
-    nearest known ones along the row (the farther side)."""
+    nearest known ones along the row (the farther side). left may be a window of columns starting at the
+    right image's column col0."""
     h, w = left.shape[:2]
     pred = np.clip(fill_background(np.asarray(predicted_px, np.float32)), d_min, d_max).astype(np.float32)
-    xs = np.arange(w, dtype=np.float32)[None, :] - pred
+    xs = np.arange(col0, col0 + w, dtype=np.float32)[None, :] - pred
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
     warped = np.asarray(cv2.remap(right, np.ascontiguousarray(xs), ys, cv2.INTER_CUBIC,
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0), np.uint8)
@@ -345,9 +349,47 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
         raise ValueError(f"predicted disparity {predicted_px.shape} does not match the image {(h, w)}")
     if roi is not None and roi.shape != (h, w):
         raise ValueError(f"roi {roi.shape} does not match the image {(h, w)}")
-    if predicted_px is not None and params.band_mode == "warp" and np.isfinite(predicted_px).any():
+    residual = predicted_px is not None and params.band_mode == "warp" and bool(np.isfinite(predicted_px).any())
+    if roi is None:
+        return _match_window(left, right, d_min, d_max, params, predicted_px, margin_px, None, 0, residual)
+    rows, cols = np.flatnonzero(roi.any(axis=1)), np.flatnonzero(roi.any(axis=0))
+    if rows.size == 0:
+        return _nothing_to_match(h, w)
+    # the window holding the roi (plus the SGBM tile overlap): rows always; columns in the residual domain,
+    # where the right image is resampled into the left one's columns anyway
+    halo = params.tile_overlap_px
+    r0, r1 = max(0, int(rows[0]) - halo), min(h, int(rows[-1]) + 1 + halo)
+    c0, c1 = (max(0, int(cols[0]) - halo), min(w, int(cols[-1]) + 1 + halo)) if residual else (0, w)
+    if (r0, r1, c0, c1) == (0, h, 0, w):
+        return _match_window(left, right, d_min, d_max, params, predicted_px, margin_px, roi, 0, residual)
+    pred = None if predicted_px is None else predicted_px[r0:r1, c0:c1]
+    part = _match_window(left[r0:r1, c0:c1], right[r0:r1], d_min, d_max, params, pred, margin_px,
+                         roi[r0:r1, c0:c1], c0, residual)
+    out = [np.full((h, w), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
+           np.zeros((h, w), np.float32), np.zeros((h, w), bool)]
+    for full, win in zip(out, (part.disparity_px, part.sigma_px, part.confidence, part.measured), strict=True):
+        full[r0:r1, c0:c1] = win
+    return Disparity(out[0], out[1], out[2], out[3], part.qc)
+
+
+def _nothing_to_match(h: int, w: int) -> Disparity:
+    """The answer for an empty roi: no disparity anywhere."""
+    nan = np.full((h, w), np.nan, np.float32)
+    qc = MatchQC(pixels=0, raw_valid_fraction=0.0, lr_rejected_fraction=0.0, discontinuity_rejected_fraction=0.0,
+                 band_rejected_fraction=0.0, measured_fraction=0.0, filled_fraction=0.0,
+                 median_sigma_px=float("nan"), tiles=0, disparity_evaluations=0)
+    return Disparity(nan, nan.copy(), np.zeros((h, w), np.float32), np.zeros((h, w), bool), qc)
+
+
+def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: MatchParams,
+                  predicted_px: F32 | None, margin_px: float, roi: BoolA | None, col0: int,
+                  residual: bool) -> Disparity:
+    """match_pair on left (a window of columns starting at right's column col0 in the residual domain)."""
+    h, w = left.shape[:2]
+    if residual:
+        assert predicted_px is not None
         d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_residual(
-            left, right, predicted_px, d_min, d_max, margin_px, params, roi)
+            left, right, predicted_px, d_min, d_max, margin_px, params, roi, col0)
     else:
         d, raw_valid, band_rejected, lr_rejected, n_tiles, evals = _match_banded(
             left, right, predicted_px, d_min, d_max, margin_px, params, roi)
@@ -360,7 +402,7 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
     d[~keep] = np.nan
 
     if params.refine:
-        d, sigma = refine_disparity(_gray(left), _gray(right), d, params.subpixel)
+        d, sigma = refine_disparity(_gray(left), _gray(right), d, params.subpixel, col0)
         too_loose = np.isfinite(d) & ~(sigma <= params.max_sigma_px)
         sigma[too_loose] = np.nan
         d[too_loose] = np.nan

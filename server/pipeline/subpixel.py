@@ -145,16 +145,19 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
     return out, sig
 
 
-def refine_disparity(left: F32, right: F32, disparity_px: F32,
-                     params: SubpixelParams = SubpixelParams()) -> tuple[F32, F32]:
+def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelParams = SubpixelParams(),
+                     col0: int = 0) -> tuple[F32, F32]:
     """Refine a left-image disparity (NaN = invalid) on grayscale float images; returns (disparity, sigma_px).
 
     Pixels whose refinement diverges (total change > max_step_px or flat texture) keep their input value and
-    get sigma = NaN. Works in chunks (with a halo covering the iterations' reach) to bound memory.
+    get sigma = NaN. Works in chunks (with a halo covering the iterations' reach) to bound memory. left (and
+    the disparity) may be a window of columns starting at right's column col0, with the same rows.
     """
     left = np.asarray(left, np.float32)
     right = np.asarray(right, np.float32)
     h, w = left.shape
+    if right.shape[0] != h or (col0 == 0 and right.shape[1] != w):
+        raise ValueError(f"left {left.shape} and right {right.shape} do not share rows (col0 {col0})")
     grad = np.asarray(cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
@@ -173,7 +176,7 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32,
     def work(job: tuple[int, ...]) -> None:
         r0, r1, a0, a1, c0, c1, b0, b1 = job
         d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
-                             b0, params)
+                             b0 + col0, params)
         out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
         sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
 
