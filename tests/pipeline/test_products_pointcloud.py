@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from server.pipeline.surface import slope_surface
 from server.products import las as las_mod
@@ -14,6 +18,30 @@ from server.products.ply import read_ply, write_points_ply
 from server.products.pointcloud_txt import read_points_txt, sidecar_path, write_points_txt
 from shared.errors import FormatError
 from shared.geometry.slope_frame import SlopeFrame
+
+# coordinates that a millimetre formatter gets wrong first: signs, tiny values, ties (inexact like k + 0.0005 and
+# exact like k + 0.0625), UTM eastings and northings, and values where |v| * 1000 is no longer exact in float64
+# (1e13 + 11 * 2**-9 is ...0.021484375: its product rounds to ...22 mm while "%.3f" gives .021)
+_TRICKY = [0.0, -0.0, 0.0004, -0.0004, 0.0005, -0.0005, 0.0015, 0.0625, -0.0625, 2.675, -2.675, 1.0005, 9.9995,
+           0.9995, 99999.9995, 5e6 + 0.0005, 5_123_456.7895, 1e7, -1e7, 1e7 - 0.0005, 123456789.0125, 4.5e11 + 0.0625,
+           1e12 + 0.0005, 1e13 + 11 * 2**-9, -(1e13 + 11 * 2**-9), 3e14 + 0.9375, 1e-300, 5e-324]
+_HUGE = [1e15, -2e17, 1e300]  # beyond int64 millimetres
+_COORDINATE = st.one_of(
+    st.sampled_from(_TRICKY + _HUGE),
+    st.floats(-1e7, 1e7, allow_nan=False),
+    st.floats(-2e-3, 2e-3, allow_nan=False),
+    st.floats(4e5, 5e5) | st.floats(5.0e6, 5.2e6),
+    st.integers(-10**10, 10**10).map(lambda k: k / 1000 + 0.0005),  # decimal ties, as near as binary gets
+    st.integers(-10**12, 10**12).map(lambda k: (2 * k + 1) / 2000),  # k.5 mm: exact ties where (2k+1) % 125 == 0
+    st.integers(-10**9, 10**9).map(lambda k: k * 125 / 2000),  # always exact binary ties (or whole millimetres)
+)
+
+
+def _savetxt_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
+    """What the writer produced before the vectorised formatter: np.savetxt of the block."""
+    buf = io.StringIO()
+    np.savetxt(buf, np.column_stack([xyz, rgb.astype(np.float64)]), fmt=["%.3f", "%.3f", "%.3f", "%d", "%d", "%d"])
+    return buf.getvalue().encode("ascii")
 
 
 @pytest.fixture
@@ -79,6 +107,59 @@ def test_txt_round_trip_and_sidecar(tmp_path, cloud):
     np.testing.assert_allclose(back_xyz, xyz, atol=0.0006)
     np.testing.assert_array_equal(back_rgb, rgb)
     assert '"format_version": 1' in sidecar_path(tmp_path / "c.txt").read_text()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(points=st.lists(st.tuples(_COORDINATE, _COORDINATE, _COORDINATE, st.integers(0, 255), st.integers(0, 255),
+                                 st.integers(0, 255)), min_size=1, max_size=40),
+       chunk=st.integers(1, 50))
+def test_txt_bytes_match_savetxt(tmp_path, points, chunk):
+    table = np.array(points, dtype=np.float64)
+    xyz, rgb = table[:, :3], table[:, 3:].astype(np.uint8)
+    write_points_txt(tmp_path / "c.txt", xyz, rgb, chunk=chunk)
+    assert (tmp_path / "c.txt").read_bytes() == _savetxt_bytes(xyz, rgb)
+
+
+def test_txt_bytes_match_savetxt_on_a_large_random_cloud(tmp_path):
+    rng = np.random.default_rng(11)
+    n = 120_000
+    xyz = np.column_stack([rng.uniform(4e5, 5e5, n), rng.uniform(5.1e6, 5.2e6, n), rng.uniform(1e3, 3e3, n)])
+    mixed = np.concatenate([
+        rng.uniform(-1e7, 1e7, n), rng.normal(0.0, 1e-3, n), rng.integers(-10**10, 10**10, n) / 1000 + 0.0005,
+        rng.integers(-10**9, 10**9, n) * 125 / 2000, rng.integers(-10**7, 10**7, n) / 2000,
+        np.round(rng.uniform(-1e4, 1e4, n), 3), rng.choice(_TRICKY, n)])
+    xyz = np.concatenate([xyz, rng.permutation(mixed).reshape(-1, 3)])
+    rgb = rng.integers(0, 256, xyz.shape, dtype=np.uint8)
+    write_points_txt(tmp_path / "c.txt", xyz, rgb, chunk=50_000)
+    assert (tmp_path / "c.txt").read_bytes() == _savetxt_bytes(xyz, rgb)
+    write_points_txt(tmp_path / "c.txt", xyz[:1000], rgb[:1000].astype(np.float64))  # integral float colours are fine
+    assert (tmp_path / "c.txt").read_bytes() == _savetxt_bytes(xyz[:1000], rgb[:1000])
+
+
+def test_txt_refuses_non_finite_points_and_leaves_nothing(tmp_path, cloud):
+    xyz, rgb, _ = cloud
+    xyz = xyz.copy()
+    xyz[10, 2] = np.nan
+    xyz[20] = [np.inf, np.nan, 1.0]
+    with pytest.raises(ValueError, match=r"2 of 5000 points have non-finite coordinates"):
+        write_points_txt(tmp_path / "c.txt", xyz, rgb)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("bad_rgb", [256, -1, 12.5, np.nan])
+def test_txt_refuses_colours_outside_uint8(tmp_path, cloud, bad_rgb):
+    xyz, rgb, _ = cloud
+    colours = rgb.astype(np.float64)
+    colours[3, 1] = bad_rgb
+    with pytest.raises(ValueError, match=r"integers 0\.\.255"):
+        write_points_txt(tmp_path / "c.txt", xyz, colours)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_empty_txt_cloud(tmp_path):
+    write_points_txt(tmp_path / "c.txt", np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+    assert (tmp_path / "c.txt").read_bytes() == b""
+    assert '"points": 0' in sidecar_path(tmp_path / "c.txt").read_text()
 
 
 def test_mesh_ply_round_trip(tmp_path):
