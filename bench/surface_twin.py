@@ -9,7 +9,10 @@ memory is per variant):
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
 (exact ray-surface intersection by Newton on the twin's height field). Coverage = measured points / pixels
-of the area of interest 'slope' inside the rectified left image.
+of the area of interest 'slope' inside the rectified left image. Visible coverage (issue #5's target) =
+measured points at pixels whose true ground both cameras see / those pixels: the pixels hidden from the
+right camera (behind ridges, boulders) or outside its image, found by tracing the truth (twin_visibility.py,
+outside the timed part), do not count.
 
 Writes bench/reports/surface_twin_<tag>.json and .md.
 """
@@ -103,6 +106,39 @@ def _stats(err: np.ndarray) -> dict[str, float]:
             "gross_gt_1m_fraction": float(np.mean(a >= 1.0))}
 
 
+def _keep_mask(rect: Any, aoi: list[np.ndarray], grid_step_px: int = 1) -> np.ndarray:
+    """The stage's keep mask: inside the rectified left image and the area of interest (on its grid)."""
+    inside = valid_mask(rect, "left")
+    mask = _aoi_mask(rect, aoi)
+    keep = inside if mask is None else inside & mask
+    if grid_step_px > 1:
+        on_grid = np.zeros_like(keep)
+        on_grid[::grid_step_px, ::grid_step_px] = True
+        keep &= on_grid
+    return keep
+
+
+def _visible_coverage(twin: Path, rect: Any, keep: np.ndarray, cloud: Any, overlap: int) -> dict[str, Any]:
+    """Coverage of the keep pixels whose true ground both cameras see (bench/twin_visibility.py)."""
+    from twin_visibility import visibility  # bench/, the script's folder
+
+    t0 = time.perf_counter()
+    try:
+        vis = visibility(twin, rect, keep)
+    except Exception as exc:  # a failure here must not hang the parent waiting on the queue
+        nan = float("nan")
+        return {"visible_coverage": nan, "visible_pixels": 0, "occluded_fraction": nan, "sampled_fraction": nan,
+                "visibility": {"error": repr(exc)}, "visibility_s": time.perf_counter() - t0}
+    rc = cloud.pixel_rc
+    at_visible = vis.visible[rc[:, 0], rc[:, 1]]
+    n_vis = int(vis.stats["visible_pixels"])
+    return {"visible_coverage": int(at_visible.sum()) / max(n_vis, 1), "visible_pixels": n_vis,
+            "occluded_fraction": vis.stats["occluded_fraction"], "sampled_fraction": vis.stats["sampled_fraction"],
+            "points_at_occluded_pixels": int((~at_visible).sum()),
+            "visibility": {**vis.stats, "keep_matches_overlap": int(vis.stats["keep_pixels"]) == overlap},
+            "visibility_s": time.perf_counter() - t0}
+
+
 def _variant(name: str, twin: str, q: Any) -> None:
     twin_p = Path(twin)
     site, left, right, il, ir, aoi = _load(twin_p, 0)
@@ -116,9 +152,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         t1 = time.perf_counter()
         disp = plain_sgbm(rl, rr, int(np.floor(d_lo)), int(np.ceil(d_hi)))
         t_match = time.perf_counter() - t1
-        inside = valid_mask(rect, "left")
-        mask = _aoi_mask(rect, aoi)
-        keep = inside if mask is None else inside & mask
+        keep = _keep_mask(rect, aoi)
         sigma = np.full(disp.shape, 1.0 / 16.0 / np.sqrt(12.0), np.float32)
         cloud = triangulate(rect, disp, sigma, rl, mask=keep)
         seconds = time.perf_counter() - t0
@@ -138,10 +172,12 @@ def _variant(name: str, twin: str, q: Any) -> None:
         rect = res.rect
         extra = {**res.timings_s, "qc": res.qc}
         overlap = int(res.qc["overlap_pixels"])
+        keep = _keep_mask(rect, aoi, params.grid_step_px)
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # the stage's peak (before the checks)
     err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
-    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    vis = _visible_coverage(twin_p, rect, keep, cloud, overlap)
     q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
-           "peak_rss_mb": rss_mb, "depth_error": _stats(err),
+           **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
            "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
 
 
@@ -186,7 +222,8 @@ def main() -> int:
         best["seconds"] = statistics.median(best["seconds_runs"])
         best["peak_rss_mb"] = max(r["peak_rss_mb"] for r in runs)
         results[name] = best
-        print(f"{name}: {best['seconds']:.2f} s, {best['points']} points, coverage {best['coverage']:.3f}, "
+        print(f"{name}: {best['seconds']:.2f} s, {best['points']} points, coverage {best['coverage']:.3f} "
+              f"(visible {best['visible_coverage']:.3f}, occluded {100 * best['occluded_fraction']:.2f}%), "
               f"depth RMS {best['depth_error']['rms_m']:.3f} m (inliers {best['depth_error']['rms_inliers_m']:.3f}),"
               f" peak {best['peak_rss_mb']:.0f} MB", flush=True)
     tag = args.tag or f"x{args.scale:g}"
@@ -202,12 +239,16 @@ def main() -> int:
     out_json.write_text(json.dumps(report, indent=2, default=float) + "\n")
     lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
              f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
-             "depth error along the left ray vs the twin's exact surface, area of interest 'slope'.", "",
-             "| variant | time s | points | coverage | depth RMS m | RMS <1 m m | median m | NMAD m | >1 m | peak MB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "depth error along the left ray vs the twin's exact surface, area of interest 'slope'; visible cov.: "
+             "points / pixels whose true ground both cameras see (occluded: the area of interest's other pixels).",
+             "",
+             "| variant | time s | points | coverage | visible cov. | occluded | depth RMS m | RMS <1 m m | median m "
+             "| NMAD m | >1 m | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         e = r["depth_error"]
-        lines.append(f"| {name} | {r['seconds']:.2f} | {r['points']} | {r['coverage']:.3f} | {e['rms_m']:.3f} | "
+        lines.append(f"| {name} | {r['seconds']:.2f} | {r['points']} | {r['coverage']:.3f} | "
+                     f"{r['visible_coverage']:.3f} | {100 * r['occluded_fraction']:.2f}% | {e['rms_m']:.3f} | "
                      f"{e['rms_inliers_m']:.3f} | {e['median_m']:+.3f} | {e['nmad_m']:.3f} | "
                      f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")

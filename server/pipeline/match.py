@@ -16,7 +16,9 @@ Steps for one pair (seed 002 sect. 4 step 4-5, DESIGN.md pipeline step 4):
 4. Least-squares sub-pixel refinement (subpixel.py) and a per-pixel precision sigma_px; pixels looser than
    max_sigma_px are dropped and the discontinuity test is repeated on the refined values between direct
    neighbours (post_filter_threshold_px). Confidence = 1 / (1 + (sigma_px / 0.1)^2).
-5. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
+5. Occlusion test on the final disparities (occluded): pixels whose right-image position a nearer surface
+   covers are dropped.
+6. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
    (occluded pixels belong to the farther surface, i.e. the smaller disparity), then a median.
 """
 
@@ -60,6 +62,7 @@ class MatchParams:
     fill_holes: bool = False
     max_sigma_px: float = 1.0
     band_mode: str = "warp"  # with a prediction: "warp" (residual search) or "tiles" (per-tile ranges)
+    occlusion_tolerance_px: float | None = 1.0  # drop pixels a nearer surface hides from the right camera
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,7 @@ class MatchQC:
     median_sigma_px: float
     tiles: int
     disparity_evaluations: int
+    occlusion_rejected_fraction: float = 0.0
 
     def as_dict(self) -> dict[str, float | int]:
         """JSON-ready numbers."""
@@ -230,6 +234,24 @@ def discontinuity_filter(d: F32, step_px: int, threshold_px: float, min_agree: f
                 agree += vn & (np.abs(nb - d) <= threshold_px)
     keep: BoolA = np.isfinite(d) & (valid_n > 0) & (agree >= min_agree * np.maximum(valid_n, 1))
     return keep
+
+
+def occluded(d: F32, tolerance_px: float) -> BoolA:
+    """Pixels hidden from the right camera by a nearer surface: a pixel further right lands left of them.
+
+    A left pixel x lands at x - d(x) in the right image; on an unfolded surface that increases along the
+    row. Where some pixel x' > x lands more than tolerance_px left of x - d(x), the nearer surface at x'
+    covers x's right-image position, and x's match is a guess (the left-right check in the residual domain
+    does not see this: the resampled right image has the fold already in it).
+    """
+    h, w = d.shape
+    xr = np.arange(w, dtype=np.float32)[None, :] - d
+    landed = np.isfinite(xr)
+    rev = np.minimum.accumulate(np.where(landed, xr, np.inf)[:, ::-1], axis=1)[:, ::-1]
+    right_min = np.concatenate([rev[:, 1:], np.full((h, 1), np.inf, np.float32)], axis=1)
+    with np.errstate(invalid="ignore"):
+        hidden: BoolA = landed & (right_min < xr - tolerance_px)
+    return hidden
 
 
 def fill_background(d: F32) -> F32:
@@ -414,6 +436,12 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
             sigma[~keep2] = np.nan
     else:
         sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
+    if params.occlusion_tolerance_px is not None:
+        occlusion_rejected = occluded(d, params.occlusion_tolerance_px)
+        d[occlusion_rejected] = np.nan
+        sigma[occlusion_rejected] = np.nan
+    else:
+        occlusion_rejected = np.zeros((h, w), bool)
     measured = np.isfinite(d)
     conf = np.where(measured, 1.0 / (1.0 + (np.nan_to_num(sigma, nan=1.0) / 0.1) ** 2), 0.0).astype(np.float32)
 
@@ -436,6 +464,7 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
         median_sigma_px=float(np.nanmedian(sigma)) if np.isfinite(sigma).any() else float("nan"),
         tiles=n_tiles,
         disparity_evaluations=evals,
+        occlusion_rejected_fraction=float(occlusion_rejected[sel].sum() / n),
     )
     return Disparity(d, sigma.astype(np.float32), conf, measured, qc)
 

@@ -22,7 +22,7 @@ def fit_slope_frame(xyz_m: Array, rng: np.random.Generator | int, max_points: in
         raise ValueError("fitting a slope plane needs at least 3 points as an (N, 3) array")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     if len(pts) > max_points:
-        pts = pts[gen.choice(len(pts), max_points, replace=False)]
+        pts = pts[np.unique(gen.integers(0, len(pts), max_points))]  # a subsample without a full permutation
     frame = SlopeFrame.fit(pts)
     for _ in range(iterations):
         w = frame.to_slope(pts)[:, 2]

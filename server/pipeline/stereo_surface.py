@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -40,14 +41,14 @@ class SurfaceParams:
     """Settings of the epoch surface stage."""
 
     match: MatchParams = field(default_factory=MatchParams)
-    grid_step_px: int = 2  # points on a regular grid of the rectified left image (seed 002 step 4: 2 px)
+    grid_step_px: int = 1  # a point at every pixel of interest (seed 002 step 4 used a 2 px grid)
     strip_rows: int = 1024
     strip_overlap_rows: int = 32
     coarse_max_range_px: float = 160.0
     level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
     margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
-    cell_m: float | None = None  # None: twice the point spacing (median ground pixel x grid step)
+    cell_m: float | None = None  # None: 4 ground pixels (twice the seed's 2 px spacing) or 2 x a coarser step
     map_cell_m: float | None = None
     min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
     min_measured_fraction: float = 0.05
@@ -193,28 +194,29 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         keep_mask &= on_grid
     t0 = time.perf_counter()
     h = rect.height_px
-    clouds: list[PointCloud] = []
     qcs: list[MatchQC] = []
     kept_sigma: list[F32] = []  # precision of the pixels that become points (the area of interest)
-    t_tri = 0.0
-    for s0 in range(0, h, params.strip_rows):
-        s1 = min(h, s0 + params.strip_rows)
-        a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
-        res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
-                         predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin,
-                         roi=None if roi is None else roi[a0:a1])
-        qcs.append(res.qc)
-        core = slice(s0 - a0, s1 - a0)
-        kept_sigma.append(res.sigma_px[core][res.measured[core] & keep_mask[s0:s1]])
-        disp = np.where(res.measured[core], res.disparity_px[core], np.nan).astype(np.float32)
+    # each strip is triangulated in a second thread while the next one is matched (numpy single-threaded
+    # parts of the matcher leave a core free)
+    with ThreadPoolExecutor(max_workers=1) as tri_pool:
+        jobs: list[Future[PointCloud]] = []
+        for s0 in range(0, h, params.strip_rows):
+            s1 = min(h, s0 + params.strip_rows)
+            a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
+            res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
+                             predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin,
+                             roi=None if roi is None else roi[a0:a1])
+            qcs.append(res.qc)
+            core = slice(s0 - a0, s1 - a0)
+            kept_sigma.append(res.sigma_px[core][res.measured[core] & keep_mask[s0:s1]])
+            disp = np.where(res.measured[core], res.disparity_px[core], np.nan).astype(np.float32)
+            jobs.append(tri_pool.submit(triangulate, rect, disp, res.sigma_px[core], rl, keep_mask, 1e-3, s0))
+        timings["match_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        c = triangulate(rect, disp, res.sigma_px[core], rl, mask=keep_mask, row0=s0)
-        t_tri += time.perf_counter() - t1
-        clouds.append(c)
+        clouds = [j.result() for j in jobs]
     cloud = PointCloud(np.concatenate([c.xyz_m for c in clouds]), np.concatenate([c.rgb for c in clouds]),
                        np.concatenate([c.sigma_m for c in clouds]), np.concatenate([c.pixel_rc for c in clouds]))
-    timings["match_s"] = time.perf_counter() - t0 - t_tri
-    timings["triangulate_s"] = t_tri
+    timings["triangulate_s"] = time.perf_counter() - t1  # what is left after matching
     measured = len(cloud) / max(int(keep_mask.sum()), 1)
     if measured < params.min_measured_fraction:
         raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
@@ -230,16 +232,19 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
 
     t0 = time.perf_counter()
     frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)
-    depth = (cloud.xyz_m - left.pose.centre_m) @ rect.r_cw_rect[:, 2]
+    depth = (cloud.xyz_m[::16] - left.pose.centre_m) @ rect.r_cw_rect[:, 2]  # every 16th point is plenty
     ground_px = float(np.median(depth)) / rect.focal_px
-    # default: twice the spacing of the measured points (ground pixel times the grid step)
-    cell = params.cell_m if params.cell_m is not None else 2.0 * ground_px * params.grid_step_px
+    # default: four ground pixels (16 points a cell), or twice a coarser point spacing
+    cell = params.cell_m if params.cell_m is not None else 2.0 * ground_px * max(2, params.grid_step_px)
     spec: GridSpec | None = None
     if reference is not None and (params.cell_m is None or math.isclose(reference.grid.spec.cell_m, cell)):
         spec = reference.grid.spec  # the same cells as the reference, so that models difference cell by cell
         cell = spec.cell_m
-    slope_grid = slope_surface(cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec)
-    map_grid = map_view_surface(cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell)
+    # the two grids are independent and their sorts release the GIL: one thread each
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec)
+        map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell)
+        slope_grid, map_grid = slope_job.result(), map_job.result()
     timings["grid_s"] = time.perf_counter() - t0
 
     n_pix = sum(q.pixels for q in qcs)
@@ -254,6 +259,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "lr_rejected_fraction": frac("lr_rejected_fraction"),
         "discontinuity_rejected_fraction": frac("discontinuity_rejected_fraction"),
         "band_rejected_fraction": frac("band_rejected_fraction"),
+        "occlusion_rejected_fraction": frac("occlusion_rejected_fraction"),
         "median_sigma_px": median_sigma_px,
         "median_point_precision_m": float(np.median(cloud.sigma_m)),
         "band": "reference" if reference is not None else "coarse-to-fine",

@@ -113,16 +113,18 @@ def grid_spec_for(u: Array, v: Array, cell_m: float, rows_down_v: bool = True,
 def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.int64], Array, NDArray[np.int64]]:
     """Unique keys, the median of values per key and the count per key.
 
-    One argsort of a float64 composite key * span + (value - min) orders by key, then value (much faster
-    than lexsort); span exceeds the value range, so the order is exact up to ~1e-16 relative to the key.
+    One sort of a float64 composite key * span + (value - min) orders by key, then value (much faster than
+    lexsort or an argsort and gathers); span exceeds the value range by 1, so key and value come back exactly
+    from the sorted composite (the value to within ~2e-16 x key x span: 0.1 um for 5 M keys over 300 m).
     """
     vmin = float(values.min())
     span = float(values.max()) - vmin + 1.0
-    order = np.argsort(keys.astype(np.float64) * span + (values - vmin), kind="quicksort")
-    k, vals = keys[order], values[order]
+    comp = np.sort(keys.astype(np.float64) * span + (values - vmin), kind="quicksort")
+    k = np.floor(comp / span + 0.5 / span)  # comp / span lies in [key, key + 1 - 1 / span]
+    vals = comp - k * span + vmin
     starts = np.flatnonzero(np.concatenate(([True], k[1:] != k[:-1])))
     counts = np.diff(np.append(starts, len(k)))
-    uniq = k[starts]
+    uniq = k[starts].astype(np.int64)
     lo = starts + (counts - 1) // 2
     hi = starts + counts // 2
     return uniq, 0.5 * (vals[lo] + vals[hi]), counts

@@ -15,6 +15,7 @@ from server.pipeline.match import (
     fill_background,
     lr_check,
     match_pair,
+    occluded,
     plain_sgbm,
 )
 from server.pipeline.subpixel import SubpixelParams, refine_disparity, refine_disparity_reference
@@ -167,3 +168,16 @@ def test_cones_bad2_over_all_pixels_beats_plain_sgbm(cones):
     measured = np.where(ours.measured, ours.disparity_px, np.nan)
     ok = np.isfinite(measured) & valid
     assert np.abs(measured - gt)[ok].mean() < 0.6
+
+
+def test_occluded_marks_the_background_a_nearer_block_hides_from_the_right_camera():
+    """Background at d = 10 with a block at d = 20 on x 50..59: background x 42..49 lands under the block."""
+    d = np.full((3, 100), 10.0, np.float32)
+    d[:, 50:60] = 20.0
+    d[2, 45] = np.nan  # no disparity: never called hidden
+    hidden = occluded(d, tolerance_px=1.0)
+    expected = np.zeros_like(hidden)
+    expected[:, 42:50] = True  # x 40, 41 land at 30, 31: within 1 px of the block's first right pixel (30)
+    expected[2, 45] = False
+    assert np.array_equal(hidden, expected)
+    assert not occluded(np.full((2, 50), 7.0, np.float32), 1.0).any()  # an unfolded surface hides nothing

@@ -87,7 +87,7 @@ def test_surface_of_a_plane_matches_truth(pair):
 def test_reference_band_finds_a_moved_surface(pair):
     frame, left, right, il, ir = pair
     first = surface_from_pair(il, ir, left, right, (450.0, 700.0))
-    assert len(first.cloud) < 0.3 * il.size  # the default 2 px grid
+    assert len(first.cloud) > 0.6 * il.size  # the default: a point at every pixel
     _, tex, cell = scene()
     il2, ir2 = render(left, frame, tex, cell, bump_m=1.0), render(right, frame, tex, cell, bump_m=1.0)
     ref = ReferenceSurface(first.frame, first.slope_grid)

@@ -39,9 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference", type=Path, default=None,
                         help="an earlier surface folder: its slope frame, grid and the search band")
     parser.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
-    parser.add_argument("--cell-m", type=float, default=None, help="grid cell, metres (default 2 ground pixels)")
-    parser.add_argument("--grid-step-px", type=int, default=2,
-                        help="measure every N-th pixel of the rectified left image (seed 002: 2)")
+    parser.add_argument("--cell-m", type=float, default=None,
+                        help="grid cell, metres (default 4 ground pixels, or twice a coarser point spacing)")
+    parser.add_argument("--grid-step-px", type=int, default=1,
+                        help="a point at every N-th pixel of the rectified left image (default 1; seed 002: 2)")
     parser.add_argument("--max-median-sigma-px", type=float, default=0.2,
                         help="refuse the epoch when the median matching precision is worse (fog, snow), px")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
