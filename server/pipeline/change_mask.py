@@ -1,10 +1,17 @@
 """Change mask (seed 000 sect. 3.1 (1)): |difference| above 5 cm or k sigma, kept where the area is large enough.
 
 sigma is either the NMAD of the difference on stable ground (one number per epoch) or the per-cell
-precision of the two surface models, sqrt(sigma_ref^2 + sigma_new^2). The threshold per cell is
-max(threshold_m, k * sigma): the seed sets 5 cm or "two times the standard deviation", whichever the data
-allow; taking the larger never flags noise as change. Connected regions (8-neighbourhood) smaller than
-``min_area_m2`` are dropped.
+precision of the two surface models, sqrt(sigma_ref^2 + sigma_new^2). The seed sets 5 cm or "two times the
+standard deviation", whichever the data allow. Additions so that "changes > 5 cm are found" holds with 95 %
+recall instead of about half the time for a change just above 5 cm:
+- the test runs on the difference median-filtered over about smooth_m (a landslide moves coherently over
+  metres; one cell's noise does not), with sigma_s the NMAD of that smoothed difference on stable ground
+  (or the per-cell precision scaled as a median of the window's cells);
+- its threshold is max(threshold_m - z sigma_s, k_s sigma_s): a change of exactly threshold_m exceeds it
+  with probability Phi(z), and it never drops below k_s sigma_s, so noise is not flagged;
+- a cell is changed when either this test or the seed's own per-cell test (max(threshold_m, k sigma)) says
+  so: the per-cell test keeps the edges of a moved area that the median filter blurs.
+Connected regions (8-neighbourhood) smaller than ``min_area_m2`` are dropped.
 """
 
 from __future__ import annotations
@@ -26,6 +33,15 @@ class ChangeMaskParams:
     k_sigma: float = 2.0  # seed 000: "two times the standard deviation"
     min_area_m2: float = 4.0  # one 2 x 2 m output cell (seed 001): on stereo surfaces 1 m^2 let 4 % noise through
     sigma_source: str = "stable"  # "stable" | "cell" | "none"
+    # median filter width, the odd number of cells nearest to this: 3 x 3 on the 0.25-0.28 m grids (5 x 5 lost
+    # more edge cells of a moved area on the twin: recall > 5 cm 88 % vs 92 % with 3 x 3)
+    smooth_m: float = 0.75
+    # one-sided 99.9 %: a change of exactly threshold_m passes the smoothed test 999 times in 1000, which leaves
+    # room for the cells the median filter and the minimum area lose at edges (z = 1.645: recall 92 %)
+    recall_z: float = 3.09
+    # the smoothed field's neighbours are correlated, so its noise comes in clusters: 3 sigma keeps them below
+    # the minimum area
+    k_sigma_smoothed: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -39,27 +55,46 @@ class ChangeMask:
     changed_area_m2: float
 
 
+def smoothing_cells(cell_m: float, smooth_m: float) -> int:
+    """The odd median-filter width (cells) nearest to smooth_m; 1 = no smoothing."""
+    n = smooth_m / cell_m if cell_m > 0 else 1.0
+    return max(1, 2 * round((n - 1.0) / 2.0) + 1)
+
+
 def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray | None = None,
                 sigma_cell_m: FloatArray | None = None, params: ChangeMaskParams | None = None) -> ChangeMask:
-    """Cells whose |difference| exceeds max(threshold, k sigma), in regions of at least min_area_m2."""
+    """Cells whose smoothed |difference| exceeds max(threshold - z sigma_s, k sigma_s), in regions >= min_area_m2."""
     p = params or ChangeMaskParams()
     finite = np.isfinite(difference)
+    width = smoothing_cells(float(np.sqrt(cell_area_m2)), p.smooth_m)
+    filled = np.where(finite, difference, 0.0)  # holes count as "no change" in their neighbours' medians
+    test = filled if width == 1 else ndimage.median_filter(filled, size=width, mode="nearest")
     sigma = float("nan")
-    thr = np.full(difference.shape, p.threshold_m)
+    thr_cell = np.full(difference.shape, p.threshold_m)  # the seed's test on each cell
+    thr = thr_cell.copy()  # the test on the smoothed difference
     if p.sigma_source == "stable":
         if stable is None or not (stable & finite).any():
             raise ValueError("sigma_source='stable' needs stable cells with a valid difference")
         sigma = nmad(difference[stable & finite])
-        thr = np.maximum(thr, p.k_sigma * sigma)
+        sigma_s = nmad(test[stable & finite])
+        thr_cell = np.maximum(thr_cell, p.k_sigma * sigma)
+        thr = np.maximum(thr - p.recall_z * sigma_s, p.k_sigma_smoothed * sigma_s)
     elif p.sigma_source == "cell":
         if sigma_cell_m is None:
             raise ValueError("sigma_source='cell' needs the per-cell precision")
         sigma = float(np.nanmedian(sigma_cell_m))
-        thr = np.maximum(thr, p.k_sigma * np.where(np.isfinite(sigma_cell_m), sigma_cell_m, np.inf))
+        sig_c = np.where(np.isfinite(sigma_cell_m), sigma_cell_m, np.inf)
+        thr_cell = np.maximum(thr_cell, p.k_sigma * sig_c)
+        # the standard error of a median of width^2 independent cells (1.2533 sigma / sqrt(n))
+        sig_s = sig_c * (1.0 if width == 1 else 1.2533 / width)
+        thr = np.maximum(thr - p.recall_z * np.where(np.isfinite(sig_s), sig_s, 0.0), p.k_sigma_smoothed * sig_s)
     elif p.sigma_source != "none":
         raise ValueError(f"unknown sigma_source {p.sigma_source!r}")
     with np.errstate(invalid="ignore"):
-        raw = finite & (np.abs(np.where(finite, difference, 0.0)) > thr)
+        # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
+        # edges of a moved area that the median filter blurs
+        raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))
+        thr = np.minimum(thr, thr_cell)
     labels, n = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
     min_cells = max(1, int(np.ceil(p.min_area_m2 / cell_area_m2 - 1e-9)))
     if n:

@@ -71,3 +71,17 @@ def test_fast_shift_sampler_matches_reference_path() -> None:
         want = sample_bilinear(a, (cols - dc).astype(np.float64), (rows - dr).astype(np.float64))
         np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
         np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=1e-12)
+
+
+def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
+    """0.25 m cells, 1.5 cm noise, a block moved 5.5 cm: the smoothed test finds it, noise stays unflagged."""
+    rng = np.random.default_rng(5)
+    diff = rng.normal(0, 0.015, (240, 240))
+    diff[80:160, 80:160] += 0.055
+    stable = np.ones_like(diff, dtype=bool)
+    stable[70:170, 70:170] = False
+    cm = change_mask(diff, 0.0625, stable)
+    assert cm.mask[80:160, 80:160].mean() >= 0.95
+    assert cm.mask[stable].mean() <= 0.02
+    per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0))
+    assert per_cell.mask[80:160, 80:160].mean() < 0.8  # the seed's plain 5 cm / 2 sigma test misses many
