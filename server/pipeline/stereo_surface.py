@@ -217,6 +217,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     cloud = PointCloud(np.concatenate([c.xyz_m for c in clouds]), np.concatenate([c.rgb for c in clouds]),
                        np.concatenate([c.sigma_m for c in clouds]), np.concatenate([c.pixel_rc for c in clouds]))
     timings["triangulate_s"] = time.perf_counter() - t1  # what is left after matching
+    del clouds, jobs, res, pred  # strips and the band: ~1 GB at 21 MP that the grids can use
     measured = len(cloud) / max(int(keep_mask.sum()), 1)
     if measured < params.min_measured_fraction:
         raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
