@@ -85,3 +85,20 @@ def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
     assert cm.mask[stable].mean() <= 0.02
     per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0))
     assert per_cell.mask[80:160, 80:160].mean() < 0.8  # the seed's plain 5 cm / 2 sigma test misses many
+
+
+def test_cells_with_few_points_are_left_out_of_the_comparison() -> None:
+    """A cell under a quarter of the median count (a hole's edge) loses its height; the others keep theirs."""
+    from types import SimpleNamespace
+
+    from server.pipeline.commands.change import _drop_weak_cells
+
+    height = np.full((4, 4), 1.0)
+    count = np.full((4, 4), 16.0)
+    count[0, 0], count[0, 1], count[3, 3] = 3.0, 4.0, 0.0
+    height[3, 3] = np.nan
+    surface = SimpleNamespace(array=np.stack([height, count]))
+    assert _drop_weak_cells(surface, 0.25) == 1  # 3 < 0.25 x 16; 4 is not; the empty cell was no data already
+    assert np.isnan(surface.array[0, 0, 0]) and surface.array[0, 0, 1] == 1.0
+    assert np.isfinite(surface.array[0]).sum() == 14
+    assert _drop_weak_cells(SimpleNamespace(array=np.stack([height, count])), 0.0) == 0
