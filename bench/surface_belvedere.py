@@ -133,15 +133,18 @@ def pct(v: np.ndarray, qs: tuple[int, ...] = (5, 25, 50, 75, 95)) -> dict[str, f
     return {f"p{q}": round(float(np.percentile(v, q)), 3) for q in qs} if len(v) else {}
 
 
-def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | None) -> dict[str, Any]:
+def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | None, frame: str = "centre",
+                band: str = "pyramid") -> dict[str, Any]:
     if out.exists():
         shutil.rmtree(out)
     args = ["pipeline", "surface", "--site", str(site), "--left", str(left), "--right", str(right),
-            "--left-camera", LEFT, "--right-camera", RIGHT, "--out", str(out), "--json"]
+            "--left-camera", LEFT, "--right-camera", RIGHT, "--out", str(out), "--json",
+            "--rectify-frame", frame, "--band", band]
     if gate is not None:
         args += ["--max-median-sigma-px", str(gate)]
     rc, stdout, stderr, wall = run_cli(args)
-    row: dict[str, Any] = {"max_median_sigma_px": gate if gate is not None else 0.2, "exit": rc,
+    row: dict[str, Any] = {"name": out.name, "rectify_frame": frame, "band": band,
+                           "max_median_sigma_px": gate if gate is not None else 0.2, "exit": rc,
                            "wall_s": round(wall, 2), "message": stderr}
     if rc == 0:
         rep = json.loads(stdout)
@@ -317,6 +320,18 @@ def main() -> int:
             checks = {"run": name, **dense_checks(work / name / "cloud.txt", cam[LEFT], rect, rng, ties,
                                                   tie_in, world)}
             break
+    # 4. the convergent-pair options: SIFT-guided band (residual search), then also the 'fit' rectified frame
+    for frame, band, gate in (("centre", "features", args.relaxed_gate_px), ("fit", "features", None),
+                              ("fit", "features", args.relaxed_gate_px)):
+        name = f"surface_{band}_{frame}_{'default' if gate is None else 'relaxed'}_gate"
+        run = surface_run(site, img_paths[LEFT], img_paths[RIGHT], work / name, gate, frame, band)
+        if run["exit"] == 0:  # the rectified axis is the same in both frames: the checks use the centred one
+            run["checks"] = dense_checks(work / name / "cloud.txt", cam[LEFT], rect, depth_range, ties, tie_in, world)
+        runs.append(run)
+    fit = rectify_pair(cam[LEFT], cam[RIGHT], frame="fit")
+    fit_tgt = {s: original_to_rectified(fit, s, cam[c].project(t_xyz)) for s, c in (("left", LEFT), ("right", RIGHT))}
+    fit_inside = [bool(all(0 <= u[0] <= fit.width_px - 1 and 0 <= u[1] <= fit.height_px - 1 for u in (a, b)))
+                  for a, b in zip(fit_tgt["left"], fit_tgt["right"], strict=True)]
 
     report = {
         "bench": "surface_belvedere", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": machine(),
@@ -332,7 +347,10 @@ def main() -> int:
                      "rectified": {"size_px": [rect.width_px, rect.height_px], "focal_px": round(rect.focal_px, 2),
                                    "doffs_px": round(rect.doffs_px, 2)},
                      "targets_rectified_px": {"labels": sorted(world), **tgt_rect},
-                     "targets_rect_depth_m": tgt_depth},
+                     "targets_rect_depth_m": tgt_depth,
+                     "fit_frame": {"size_px": [fit.width_px, fit.height_px],
+                                   "targets_px": {s: v.round(1).tolist() for s, v in fit_tgt.items()},
+                                   "targets_inside_both": dict(zip(sorted(world), fit_inside, strict=True))}},
         "tie_points": {"features_left_right": ties["features"].tolist(), "matches": len(ties["depth_m"]),
                        "in_aoi": int(tie_in.sum()), "depth_in_aoi_m": pct(d_in), "seconds": round(t_ties, 2)},
         "depth_range_m": list(depth_range),
@@ -357,9 +375,10 @@ def conclusion(r: dict[str, Any]) -> list[str]:
            f"{res[RIGHT]['centre_distance_to_reference_m']} m, and holding cam2 at the reference centre leaves "
            f"{res[RIGHT]['with_reference_centre']['rms_px']:.1f} px RMS (cam1: "
            f"{res[LEFT]['with_reference_centre']['rms_px']:.2f} px)."]
-    ok = [run for run in r["surface_runs"] if run["exit"] == 0]
+    ok = [run for run in r["surface_runs"] if run["exit"] == 0 and run.get("band", "pyramid") == "pyramid"]
     if s and s["fraction_at_far_search_limit"] > 0.5:
-        out.append(f"- NO valid glacier surface: the site-range runs are refused ({r['surface_runs'][0]['message']}"
+        out.append("- Baseline (centred frame, pyramid band): NO valid glacier surface: the site-range runs are "
+                   f"refused ({r['surface_runs'][0]['message']}"
                    f"); the one run that writes products ({ok[-1]['points']} points, "
                    f"{ok[-1]['qc']['measured_fraction_of_overlap']:.3f} of the area measured) puts "
                    f"{100 * s['fraction_at_far_search_limit']:.1f} % of its points at the far search limit and "
@@ -369,13 +388,38 @@ def conclusion(r: dict[str, Any]) -> list[str]:
                    f"{r['geometry']['baseline_m']:.0f} m baseline pair at ~140-360 m range (B/Z ~ 1-2) with 24 vs "
                    "35 mm lenses: the glacier face is foreshortened very differently in the two views, window "
                    "matching (SGBM) fails (median sigma ~0.53 px, LR rejection ~0.3-0.4) and the coarse pass "
-                   "of the site depth range runs at 1/16 scale (disparity span > 640 px). The targets fall "
-                   "outside the rectified frames (left rows > 800, right x < 0), so no target can be checked "
-                   "against a dense model either.")
+                   "of the site depth range runs at 1/16 scale (disparity span > 640 px). In the centred frame the "
+                   "targets fall outside the rectified images (left rows > 800, right x < 0).")
     elif ok:
         out.append(f"- Surface written: {ok[-1]['points']} points; check the sanity numbers above.")
     else:
         out.append("- No surface run wrote products: see the messages above.")
+    new = [run for run in r["surface_runs"] if run.get("band") == "features"]
+    fit = r["geometry"]["fit_frame"]
+    held = [k for k, v in fit["targets_inside_both"].items() if v]
+    out.append(f"- `--rectify-frame fit` ({fit['size_px'][0]} x {fit['size_px'][1]} px) holds {len(held)} of "
+               f"{len(fit['targets_inside_both'])} targets in both rectified images ({', '.join(held)}), so the "
+               "terminus and its targets are in the matched frame now.")
+    for run in new:
+        if run["exit"] != 0:
+            out.append(f"- {run['name']}: refused ({run['message']}).")
+            continue
+        q, c = run["qc"], run["checks"]
+        tv = c["targets_vs_model"]
+        out.append(f"- {run['name']}: {q['feature_matches']} SIFT tie points for the band, {run['points']} points, "
+                   f"{q['measured_fraction_of_overlap']:.3f} of the area measured, median sigma "
+                   f"{q['median_sigma_px']:.2f} px, LR rejection {q['lr_rejected_fraction']:.2f}; dense minus tie "
+                   f"depth median |diff| {c['dense_minus_tie_abs_median_m']} m over "
+                   f"{c['tie_points_with_dense_neighbours']} tie points (not independent: the band comes from "
+                   "similar SIFT matches); dense points within 5 m of the targets: "
+                   + ", ".join(f"{k} {v['points_within_5m']}" for k, v in sorted(tv.items())) + ".")
+    if new:
+        out.append("- Still NO valid glacier surface: the SIFT band rests on ~60 consistent tie points clustered on "
+                   "part of the ice cliff (SIFT finds few matches on this 45 deg convergent pair), so the warped "
+                   "right image is aligned only near them; SGBM still measures < 10 % of the area at ~0.5 px "
+                   "median sigma (the 0.2 px gate refuses it) and no dense point lies within 5 m of a target. "
+                   "Needed: more and better-spread tie points (affine-invariant or learned matchers, as ICEpy4D "
+                   "uses) or slanted-window matching (PatchMatch-style) for the differently foreshortened views.")
     return out
 
 
@@ -423,22 +467,44 @@ def markdown(r: dict[str, Any]) -> str:
               f"in the area of interest; their depth {t['depth_in_aoi_m']} m ({t['seconds']} s). Depth range used: "
               f"{r['depth_range_m']} m (near: 0.9 x the nearest terminus target; far: 95th percentile of the tie "
               "points in the area).", "", "## Surface (`slopewatch pipeline surface`)", "",
-              "| depth range m | gate px | exit | points | measured fraction | slope cells filled | median sigma px "
-              "| LR rejected "
-              "| wall s | message |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+              "| frame / band | depth range m | gate px | exit | points | measured fraction | slope cells filled "
+              "| median sigma px | LR rejected | tie matches | wall s | message |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for run in r["surface_runs"]:
         rng = run.get("depth_range_m", r["depth_range_m"])
+        fb = f"{run.get('rectify_frame', 'centre')} / {run.get('band', 'pyramid')}"
         if run["exit"] == 0:
             q = run["qc"]
-            lines.append(f"| {rng} | {run['max_median_sigma_px']} | 0 | {run['points']} | "
+            lines.append(f"| {fb} | {rng} | {run['max_median_sigma_px']} | 0 | {run['points']} | "
                          f"{q['measured_fraction_of_overlap']:.3f} | {q['slope_grid_coverage']:.3f} | "
-                         f"{q['median_sigma_px']:.3f} | {q['lr_rejected_fraction']:.3f} | {run['wall_s']} | |")
+                         f"{q['median_sigma_px']:.3f} | {q['lr_rejected_fraction']:.3f} | "
+                         f"{q.get('feature_matches') or ''} | {run['wall_s']} | |")
         else:
-            lines.append(f"| {rng} | {run['max_median_sigma_px']} | {run['exit']} | | | | | | {run['wall_s']} | "
-                         f"{run['message']} |")
+            lines.append(f"| {fb} | {rng} | {run['max_median_sigma_px']} | {run['exit']} | | | | | | | "
+                         f"{run['wall_s']} | {run['message']} |")
     ok = [run for run in r["surface_runs"] if run["exit"] == 0]
     if ok:
-        lines += ["", f"Timings (last run that wrote products): {ok[-1]['timings_s']}"]
+        lines += [""] + [f"Timings ({run['name']}): {run['timings_s']}" for run in ok]
+    fit = g["fit_frame"]
+    lines += ["", f"'fit' rectified frame: {fit['size_px']} px; targets {g['targets_rectified_px']['labels']} at left "
+              f"{fit['targets_px']['left']} and right {fit['targets_px']['right']} px; inside both frames: "
+              f"{fit['targets_inside_both']}."]
+    new = [run for run in ok if "checks" in run]
+    if new:
+        lines += ["", "## Checks of the convergent-pair runs (`--band features`)", "",
+                  "| run | dense depth p5/p50/p95 m | at far / near limit | tie points near dense | dense - tie "
+                  "median m | median abs m | points within 5 m of F2 / F11 / F12 / F13 | dz median m |",
+                  "|---|---|---:|---:|---:|---:|---|---|"]
+        for run in new:
+            c = run["checks"]
+            dd, tv = c["dense_rect_depth_m"], c["targets_vs_model"]
+            lines.append(f"| {run['name']} | {dd['p5']} / {dd['p50']} / {dd['p95']} | "
+                         f"{c['fraction_at_far_search_limit']} / {c['fraction_at_near_search_limit']} | "
+                         f"{c['tie_points_with_dense_neighbours']} | {c['dense_minus_tie_depth_m'].get('p50', '')} | "
+                         f"{c['dense_minus_tie_abs_median_m']} | "
+                         + " / ".join(str(tv[k]["points_within_5m"]) for k in ("F2", "F11", "F12", "F13")) + " | "
+                         + " / ".join(str(tv[k].get("dz_median_m", "-")) for k in ("F2", "F11", "F12", "F13"))
+                         + " |")
     s = r["sanity"]
     if s:
         lines += ["", f"## Sanity checks ({s['run']})", "",

@@ -4,7 +4,8 @@ Construction (Fusiello, Trucco & Verri 2000; the same rotations as OpenCV's ster
 check): both rectified cameras keep their projection centres and share one attitude R_rect whose x axis is the
 baseline C_right - C_left, whose z axis is the mean optical axis made orthogonal to x, y = z x x. Both share
 the focal length (the mean of the originals, so the area of interest keeps full resolution) and the row
-coordinate cy; each keeps its own cx so that its image centre stays in view. Hence for a rectified left pixel
+coordinate cy; each keeps its own cx so that its image centre stays in view (or, frame "fit", a larger
+canvas holds each image's whole rectified footprint: strongly convergent pairs). Hence for a rectified left pixel
 (x, y) with disparity d (right x = left x - d):
 
     Z = f B / (d - doffs),   doffs = cx_left - cx_right,   X = (x - cx_left) Z / f,   Y = (y - cy) Z / f
@@ -14,6 +15,7 @@ in the rectified left camera frame (seed 002 sect. 4 step 4: epipolar resampling
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -96,27 +98,71 @@ def _map(camera: Camera, r_cw_rect: Array, k_rect: Array, size: tuple[int, int])
     return np.asarray(mx, np.float32), np.asarray(my, np.float32)
 
 
-def rectify_pair(left: Camera, right: Camera, scale: float = 1.0) -> Rectification:
+def _footprint(cam: Camera, r_cw_rect: Array, f: float) -> Array:
+    """Bounding box [x0, y0, x1, y1] of the image border in a rectified camera with principal point 0."""
+    m = cam.model
+    t = np.linspace(0.0, 1.0, 65)
+    xs, ys = t * (m.width_px - 1), t * (m.height_px - 1)
+    border = np.concatenate([np.column_stack([xs, np.zeros_like(xs)]),
+                             np.column_stack([xs, np.full_like(xs, m.height_px - 1.0)]),
+                             np.column_stack([np.zeros_like(ys), ys]),
+                             np.column_stack([np.full_like(ys, m.width_px - 1.0), ys])])
+    pc = cam.rays(border) @ r_cw_rect
+    if not (pc[:, 2] > 1e-3).all():
+        raise RectifyError("an image border looks away from the rectified axis: the 'fit' frame is unbounded")
+    x, y = f * pc[:, 0] / pc[:, 2], f * pc[:, 1] / pc[:, 2]
+    return np.array([x.min(), y.min(), x.max(), y.max()])
+
+
+def _fit_frame(left: Camera, right: Camera, r_cw: Array, f: float, max_px: float) -> tuple[int, int, float, float,
+                                                                                            float]:
+    """Canvas and principal points holding each image's rectified footprint (the rows both images see).
+
+    Above max_px pixels the canvas shrinks about the footprints' centres (the focal length is kept).
+    """
+    bl, br = _footprint(left, r_cw, f), _footprint(right, r_cw, f)
+    y0, y1 = max(bl[1], br[1]), min(bl[3], br[3])
+    if y1 <= y0:
+        raise RectifyError("the two images share no rectified rows: no stereo overlap")
+    spans = np.array([max(bl[2] - bl[0], br[2] - br[0]), y1 - y0]) + 1.0
+    shrink = min(1.0, math.sqrt(max_px / float(spans[0] * spans[1])))
+    w, h = (int(v) for v in np.floor(spans * shrink))
+    cx_l = (w - 1) / 2.0 - 0.5 * float(bl[0] + bl[2])
+    cx_r = (w - 1) / 2.0 - 0.5 * float(br[0] + br[2])
+    cy = (h - 1) / 2.0 - 0.5 * (y0 + y1)
+    return w, h, cx_l, cx_r, cy
+
+
+def rectify_pair(left: Camera, right: Camera, scale: float = 1.0, frame: str = "centre",
+                 max_pixels_factor: float = 4.0) -> Rectification:
     """Rectification of a pair (original, distorted images) from their calibrations and orientations.
 
-    scale < 1 gives smaller rectified images (a coarse pass); the left image's centre stays centred.
+    scale < 1 gives smaller rectified images (a coarse pass). frame "centre" (default): the left image's size,
+    each original image centre in view; "fit": a canvas holding both images' whole rectified footprints
+    (the rows both see), at most max_pixels_factor x the left image's pixels.
     """
     r_cw = rectifying_rotation(left.pose, right.pose)
-    w = round(left.model.width_px * scale)
-    h = round(left.model.height_px * scale)
     f = 0.5 * (left.model.fx_px + right.model.fx_px) * scale
+    if frame == "fit":
+        max_px = max_pixels_factor * left.model.width_px * left.model.height_px * scale * scale
+        w, h, cx_l, cx_r, cy = _fit_frame(left, right, r_cw, f, max_px)
+    elif frame == "centre":
+        w = round(left.model.width_px * scale)
+        h = round(left.model.height_px * scale)
 
-    def centre_px(cam: Camera) -> Array:
-        """Where the original image centre lands in a rectified camera with principal point at 0."""
-        m = cam.model
-        ray = cam.rays(np.array([[m.width_px / 2.0 - 0.5, m.height_px / 2.0 - 0.5]]))[0]
-        pc = r_cw.T @ ray
-        return np.array([f * pc[0] / pc[2], f * pc[1] / pc[2]])
+        def centre_px(cam: Camera) -> Array:
+            """Where the original image centre lands in a rectified camera with principal point at 0."""
+            m = cam.model
+            ray = cam.rays(np.array([[m.width_px / 2.0 - 0.5, m.height_px / 2.0 - 0.5]]))[0]
+            pc = r_cw.T @ ray
+            return np.array([f * pc[0] / pc[2], f * pc[1] / pc[2]])
 
-    cl, cr = centre_px(left), centre_px(right)
-    cx_l = w / 2.0 - 0.5 - float(cl[0])
-    cx_r = w / 2.0 - 0.5 - float(cr[0])
-    cy = h / 2.0 - 0.5 - 0.5 * float(cl[1] + cr[1])
+        cl, cr = centre_px(left), centre_px(right)
+        cx_l = w / 2.0 - 0.5 - float(cl[0])
+        cx_r = w / 2.0 - 0.5 - float(cr[0])
+        cy = h / 2.0 - 0.5 - 0.5 * float(cl[1] + cr[1])
+    else:
+        raise ValueError(f"rectified frame '{frame}': expected 'centre' or 'fit'")
     baseline = float(np.linalg.norm(right.pose.centre_m - left.pose.centre_m))
     k_l = np.array([[f, 0.0, cx_l], [0.0, f, cy], [0.0, 0.0, 1.0]])
     k_r = np.array([[f, 0.0, cx_r], [0.0, f, cy], [0.0, 0.0, 1.0]])

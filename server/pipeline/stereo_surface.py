@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from server.pipeline.feature_band import feature_disparities, interpolate_disparity
 from server.pipeline.match import MatchParams, MatchQC, fill_background, match_pair
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
@@ -54,6 +55,10 @@ class SurfaceParams:
     min_measured_fraction: float = 0.05
     max_median_sigma_px: float = 0.2  # clear twin and synthetic pairs: 0.03-0.09 px; fog: 0.25 px
     seed: int = 0
+    rectify_frame: str = "centre"  # "centre": the left image's size; "fit": both whole footprints (convergent)
+    band: str = "pyramid"  # without a reference: "pyramid" (coarse-to-fine) or "features" (SIFT tie points)
+    feature_margin_px: float = 7.0  # band half-width around the interpolated tie-point disparities
+    min_feature_matches: int = 30
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,19 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
     return full, margin
 
 
+def _band_from_features(rect: Rectification, left: U8, right: U8, d_lo: float, d_hi: float,
+                        roi: NDArray[np.bool_] | None, p: SurfaceParams) -> tuple[F32, float, int]:
+    """Predicted disparity interpolated between SIFT tie points (original images), the margin, the count."""
+    pts, disp = feature_disparities(rect, left, right, d_lo, d_hi, roi)
+    if len(disp) < p.min_feature_matches:
+        raise SurfaceInputError(f"only {len(disp)} feature matches between the rectified images (at least "
+                                f"{p.min_feature_matches} needed): the images do not overlap, the calibration or "
+                                "orientation is wrong or the scene is hidden")
+    pred = interpolate_disparity(pts, disp, (rect.height_px, rect.width_px))
+    margin = p.margin_px if p.margin_px is not None else p.feature_margin_px
+    return pred, margin, len(disp)
+
+
 def _band_from_reference(rect: Rectification, ref: ReferenceSurface, p: SurfaceParams) -> tuple[F32, float]:
     """Predicted disparity of the reference surface in the rectified left image (NaN where it is unseen)."""
     xyz, valid = ref.grid.cell_centres_world()
@@ -168,26 +186,32 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         if _texture(img) < params.min_texture:
             raise SurfaceInputError(f"{name} image has no texture to match (blank, fogged, snow or night)")
     t0 = time.perf_counter()
-    rect = rectify_pair(left, right)
+    rect = rectify_pair(left, right, frame=params.rectify_frame)
     rl = remap_image(left_img, rect.map_left)
     rr = remap_image(right_img, rect.map_right)
     inside = valid_mask(rect, "left")
     timings["rectify_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    near, far = depth_range_m
-    d_hi = rect.disparity_for_depth(near * 0.95)
-    d_lo = rect.disparity_for_depth(far * 1.05)
-    if reference is not None:
-        pred, margin = _band_from_reference(rect, reference, params)
-    else:
-        pred, margin = _band_from_coarse(rl, rr, d_lo, d_hi, params)
-    timings["band_s"] = time.perf_counter() - t0
-
     aoi = _aoi_mask(rect, aoi_polygons_px or [])
     keep_mask = inside if aoi is None else inside & aoi
     # matched pixels: the points to keep and a margin for the neighbourhood filters (nothing far outside)
     roi = None if aoi is None else cv2.dilate(keep_mask.astype(np.uint8), np.ones((33, 33), np.uint8)) > 0
+
+    t0 = time.perf_counter()
+    near, far = depth_range_m
+    d_hi = rect.disparity_for_depth(near * 0.95)
+    d_lo = rect.disparity_for_depth(far * 1.05)
+    n_features: int | None = None
+    if reference is not None:
+        pred, margin = _band_from_reference(rect, reference, params)
+    elif params.band == "features":
+        pred, margin, n_features = _band_from_features(rect, left_img, right_img, d_lo, d_hi, roi, params)
+    elif params.band == "pyramid":
+        pred, margin = _band_from_coarse(rl, rr, d_lo, d_hi, params)
+    else:
+        raise ValueError(f"band '{params.band}': expected 'pyramid' or 'features'")
+    timings["band_s"] = time.perf_counter() - t0
+
     if params.grid_step_px > 1:
         on_grid = np.zeros_like(keep_mask)
         on_grid[::params.grid_step_px, ::params.grid_step_px] = True
@@ -263,7 +287,10 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "occlusion_rejected_fraction": frac("occlusion_rejected_fraction"),
         "median_sigma_px": median_sigma_px,
         "median_point_precision_m": float(np.median(cloud.sigma_m)),
-        "band": "reference" if reference is not None else "coarse-to-fine",
+        "band": "reference" if reference is not None else ("features" if n_features is not None
+                                                           else "coarse-to-fine"),
+        "feature_matches": n_features,
+        "rectified_size_px": [rect.width_px, rect.height_px],
         "band_margin_px": margin,
         "disparity_range_px": [d_lo, d_hi],
         "disparity_evaluations": sum(q.disparity_evaluations for q in qcs),

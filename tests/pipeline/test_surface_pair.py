@@ -117,3 +117,20 @@ def test_fogged_pair_is_refused_by_its_matching_precision(pair):
 
     with pytest.raises(SurfaceInputError, match="precision"):
         surface_from_pair(fog(il), fog(ir), left, right, (450.0, 700.0))
+
+
+def test_feature_band_and_fit_frame_find_the_plane(pair):
+    frame, left, right, il, ir = pair
+    params = replace(SurfaceParams(), strip_rows=128, band="features", rectify_frame="fit")
+    out = surface_from_pair(il, ir, left, right, (450.0, 700.0), params)
+    assert out.qc["band"] == "features" and out.qc["feature_matches"] >= params.min_feature_matches
+    dist = frame.to_slope(out.cloud.xyz_m)[:, 2]
+    assert len(out.cloud) > 0.6 * il.size
+    assert np.median(np.abs(dist)) < 0.1 and np.mean(np.abs(dist) > 0.5) < 0.03
+
+
+def test_feature_band_refuses_too_few_matches(pair):
+    _, left, right, il, ir = pair
+    params = replace(SurfaceParams(), band="features", min_feature_matches=10**6)
+    with pytest.raises(SurfaceInputError, match="feature matches"):
+        surface_from_pair(il, ir, left, right, (450.0, 700.0), params)

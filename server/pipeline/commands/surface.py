@@ -45,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a point at every N-th pixel of the rectified left image (default 1; seed 002: 2)")
     parser.add_argument("--max-median-sigma-px", type=float, default=0.2,
                         help="refuse the epoch when the median matching precision is worse (fog, snow), px")
+    parser.add_argument("--rectify-frame", choices=("centre", "fit"), default="centre",
+                        help="rectified canvas: the left image's size about the image centres (default), or "
+                             "'fit': both images' whole footprints (strongly convergent pairs)")
+    parser.add_argument("--band", choices=("pyramid", "features"), default="pyramid",
+                        help="search band without --reference: a coarse-to-fine pyramid (default), or "
+                             "'features': interpolated SIFT tie points (strongly convergent pairs)")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
 
 
@@ -82,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_median_sigma_px > 0:
         raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
     params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px,
-                     max_median_sigma_px=args.max_median_sigma_px)
+                     max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
+                     band=args.band)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
