@@ -20,6 +20,7 @@ Writes bench/reports/surface_twin_<tag>.json and .md.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import multiprocessing as mp
 import os
@@ -139,6 +140,19 @@ def _visible_coverage(twin: Path, rect: Any, keep: np.ndarray, cloud: Any, overl
             "visibility_s": time.perf_counter() - t0}
 
 
+def _reset_peak_rss() -> None:
+    """Reset this process's peak resident size (Linux: 5 > /proc/self/clear_refs resets VmHWM)."""
+    Path("/proc/self/clear_refs").write_text("5")
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident size since the start or the last reset (VmHWM), MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _variant(name: str, twin: str, q: Any) -> None:
     twin_p = Path(twin)
     site, left, right, il, ir, aoi = _load(twin_p, 0)
@@ -164,6 +178,9 @@ def _variant(name: str, twin: str, q: Any) -> None:
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
             ref = ReferenceSurface(res.frame, res.slope_grid)
+            del res
+            gc.collect()
+            _reset_peak_rss()  # the peak of the guided pass alone, not of the first one
             t0 = time.perf_counter()
             res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, reference=ref,
                                     aoi_polygons_px=aoi)
@@ -173,7 +190,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         extra = {**res.timings_s, "qc": res.qc}
         overlap = int(res.qc["overlap_pixels"])
         keep = _keep_mask(rect, aoi, params.grid_step_px)
-    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # the stage's peak (before the checks)
+    rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
     err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap)
     q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
