@@ -28,7 +28,6 @@ and needed a depth tolerance that grows with obliquity; it was no faster.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
@@ -41,8 +40,8 @@ from numpy.typing import NDArray
 from server.pipeline.rectify import Rectification, valid_mask
 from shared.errors import FormatError
 from shared.geometry.slope_frame import SlopeFrame
+from shared.twin.api import load_truth
 from shared.twin.fields import GridField
-from shared.twin.products import TRUTH_FORMAT_VERSION
 from shared.twin.raytrace import Surface, intersect_pixels
 
 Array = NDArray[np.float64]
@@ -65,18 +64,13 @@ class Visibility:
 def reference_surface(twin: Path, epoch: int = 0) -> tuple[GridField, SlopeFrame]:
     """The reference height grid along Ze of an epoch's truth and its slope frame.
 
-    Reads only the three arrays needed (shared.twin.api.load_truth decompresses all of them, ~1.4 s).
+    Reads only the three arrays needed (all of them take ~1.4 s to decompress).
     """
-    base = Path(twin) / "truth" / f"{epoch:03d}"
-    doc = json.loads(base.with_suffix(".json").read_text("utf-8"))
-    if int(doc.get("format_version", 0)) > TRUTH_FORMAT_VERSION:
-        raise FormatError(str(base.with_suffix(".json")), "format_version",
-                          f"newer than this reader ({TRUTH_FORMAT_VERSION}): upgrade slopewatch")
-    with np.load(base.with_suffix(".npz")) as npz:
-        u, v, w = npz["u_m"], npz["v_m"], npz["reference_w_m"]
+    arrays, doc = load_truth(twin, epoch, names=("u_m", "v_m", "reference_w_m"))
+    u, v, w = arrays["u_m"], arrays["v_m"], arrays["reference_w_m"]
     cell = float(u[1] - u[0])
     if not (np.allclose(np.diff(u), cell) and np.allclose(np.diff(v), cell)):
-        raise FormatError(str(base.with_suffix(".npz")), "u_m/v_m", "the truth grid is not regular")
+        raise FormatError(str(Path(twin) / "truth" / f"{epoch:03d}.npz"), "u_m/v_m", "the truth grid is not regular")
     sf = doc["slope_frame"]
     frame = SlopeFrame(np.array(sf["origin_world_m"], float), np.array(sf["axes_rows_world"], float))
     return GridField(float(u[0]), float(v[0]), cell, np.ascontiguousarray(w, np.float32)), frame

@@ -14,7 +14,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
@@ -168,13 +168,14 @@ def render_capture(source: TwinConfig | str | Path, camera_key: str, when: int |
     return make_capture(scene, camera_key, when, options=options)
 
 
-def load_truth(twin_dir: str | Path, epoch: int) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
-    """Read truth/NNN.npz and truth/NNN.json (refused when written by a newer version)."""
+def load_truth(twin_dir: str | Path, epoch: int,
+               names: Sequence[str] | None = None) -> tuple[dict[str, NDArray[Any]], dict[str, Any]]:
+    """Read truth/NNN.npz (all arrays, or only `names`) and truth/NNN.json (refused when newer)."""
     base = Path(twin_dir) / "truth" / f"{epoch:03d}"
     doc = json.loads(base.with_suffix(".json").read_text("utf-8"))
     if int(doc.get("format_version", 0)) > TRUTH_FORMAT_VERSION:
         raise FormatError(str(base.with_suffix(".json")), "format_version",
                           f"newer than this reader ({TRUTH_FORMAT_VERSION}): upgrade slopewatch")
     with np.load(base.with_suffix(".npz")) as npz:
-        arrays = {k: npz[k] for k in npz.files}
+        arrays = {k: npz[k] for k in (npz.files if names is None else names)}
     return arrays, doc
