@@ -145,7 +145,8 @@ def surface_stage(ctx: EpochContext) -> StageResult:
     site_file = _epoch_site(ctx)
     left, right = ctx.captures["left"].path, ctx.captures["right"].path
     out = ctx.product_dir / "surface"
-    argv = ["--site", str(site_file), "--left", str(left), "--right", str(right), "--out", str(out)]
+    argv = ["--site", str(site_file), "--left", str(left), "--right", str(right), "--out", str(out),
+            "--grid-step-px", str(ctx.config.processing.point_spacing_px)]
     if not _is_reference(ctx):
         assert ctx.reference is not None
         argv += ["--reference", str(ctx.reference.product_dir / "surface")]

@@ -66,6 +66,11 @@ class ProcessingSection(ConfigModel):
     stage_timeout_s: float = Field(default=3600.0, gt=0.0, description="longest one stage may run, s")
     poll_interval_s: float = Field(default=1.0, gt=0.0, description="idle worker's wait between queue checks")
     process_incomplete: bool = Field(default=False, description="queue incomplete epochs too")
+    point_spacing_px: int = Field(
+        default=1, ge=1, le=64,
+        description="surface stage: a point at every N-th rectified pixel; 2 quarters the point clouds "
+                    "(at 21 MP, 1 writes ~730 MB of LAS, PLY and TXT an epoch)",
+    )
 
 
 class ThresholdRule(ConfigModel):
