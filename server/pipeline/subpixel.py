@@ -15,6 +15,9 @@ a closed form per pixel made of weighted window means (box filters), so one pass
 iteration. Weights w_q are 0 on pixels without a disparity. The a-posteriori precision is
 sigma_d^2 = s0^2 / sum_q w_q (g_q - mean g)^2, s0^2 the residual variance with n - 2 degrees of freedom
 (standard least-squares error propagation); it is the matching precision that triangulation propagates.
+Adaptive windows (shifted_windows): the windows centred half a window left, right, above and below a pixel
+also predict its disparity through their fitted plane; next to a depth step, where the centred window mixes
+two surfaces and diverges, a side window lying on one surface replaces it when its sigma is half as large.
 The image is processed in chunks with chunk-local coordinates and disparities relative to the chunk's
 median, so that float32 window sums stay precise and memory stays bounded.
 """
@@ -30,6 +33,7 @@ from numpy.typing import NDArray
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+SHIFT_GAIN = np.float32(0.5)  # a side window must halve sigma to replace the centred one (0.7: NMAD worse)
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,7 @@ class SubpixelParams:
     chunk_cols: int = 512
     threads: int = 2
     affine: bool = True  # also estimate the disparity's slopes along x and y in the window
+    shifted_windows: bool = True  # near depth edges, take the better of the windows beside the pixel
 
 
 def _box(img: F32, size: int) -> F32:
@@ -68,6 +73,40 @@ def _solve3(s: list[list[F32]], b: list[F32]) -> tuple[F32, F32, F32, F32]:
     t2 = (c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv_det
     f32 = np.float32
     return (np.asarray(t0, f32), np.asarray(t1, f32), np.asarray(t2, f32), np.asarray(c00 * inv_det, f32))
+
+
+def _from(a: F32, dy: int, dx: int, fill: float) -> F32:
+    """out[y, x] = a[y + dy, x + dx] (fill outside)."""
+    h, w = a.shape
+    out = np.full_like(a, fill)
+    out[max(0, -dy):h - max(0, dy), max(0, -dx):w - max(0, dx)] = a[max(0, dy):h + min(0, dy),
+                                                                    max(0, dx):w + min(0, dx)]
+    return out
+
+
+def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool_],
+                     shift: int) -> tuple[F32, F32, NDArray[np.bool_]]:
+    """Adaptive windows: a pixel whose window straddles a depth edge takes a neighbour's window instead.
+
+    The windows centred shift px left, right, above and below give the pixel's disparity through their
+    own plane (d(q) - a ox - b oy); one replaces the centred solution when its precision is clearly better
+    (sigma < 0.5 x), so that pixels next to occlusions and depth steps are measured from the side they
+    belong to instead of being blurred or lost (full-res twin: points off by > 0.2 m 4.5 -> 3.5 %).
+    """
+    own = np.where(good, sigma, np.inf).astype(np.float32)
+    best = own.copy()
+    d_out, s_out, g_out = d.copy(), sigma.copy(), good.copy()
+    for oy, ox in ((0, -shift), (0, shift), (-shift, 0), (shift, 0)):
+        cs = _from(own, oy, ox, np.inf)
+        better = cs < SHIFT_GAIN * best
+        if not better.any():
+            continue
+        plane = d - t1 * np.float32(ox) if ox else d - t2 * np.float32(oy)
+        np.copyto(d_out, _from(plane, oy, ox, np.nan), where=better)
+        np.copyto(s_out, cs, where=better)
+        np.copyto(best, cs, where=better)
+        g_out |= better
+    return d_out, s_out, g_out
 
 
 def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams) -> tuple[F32, F32]:
@@ -137,6 +176,8 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
                 var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
             s0 = np.maximum(resid, 0.0) * count / dof
             sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
+            if p.affine and p.shifted_windows:
+                d_new, sigma, good = _shifted_windows(d_new, t1, t2, sigma, good, n // 2)
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
         d = np.where(ok, d_new, d0).astype(np.float32)

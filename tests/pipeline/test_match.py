@@ -181,3 +181,20 @@ def test_occluded_marks_the_background_a_nearer_block_hides_from_the_right_camer
     expected[2, 45] = False
     assert np.array_equal(hidden, expected)
     assert not occluded(np.full((2, 50), 7.0, np.float32), 1.0).any()  # an unfolded surface hides nothing
+
+
+def test_windows_beside_a_depth_step_measure_the_pixels_next_to_it():
+    """A step from 20 to 26 px: the centred 7 px window straddles it; the side windows do not."""
+    h, w = 64, 160
+    true_d = np.where(np.arange(w)[None, :] < 80, 20.0, 26.0) * np.ones((h, 1))
+    left, right = _pair(true_d.astype(np.float32), seed=4)
+    start = (true_d + 0.3).astype(np.float32)
+    lf, rf = left.astype(np.float32), right.astype(np.float32)
+    centred, _ = refine_disparity(lf, rf, start, SubpixelParams(shifted_windows=False))
+    adaptive, sigma = refine_disparity(lf, rf, start, SubpixelParams())
+    rows, edge, far = slice(8, -8), slice(77, 83), slice(30, 60)
+    err_c = np.abs(centred - true_d)[rows, edge]
+    err_a = np.abs(adaptive - true_d)[rows, edge]
+    assert np.nanmedian(err_a) < 0.5 * np.nanmedian(err_c)
+    assert np.nanmedian(np.abs(adaptive - true_d)[rows, far]) < 0.05  # away from the step: unchanged quality
+    assert np.isfinite(sigma[rows, edge]).mean() > 0.9
