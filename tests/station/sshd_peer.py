@@ -10,6 +10,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from server.demo.mailsink import free_port
+from server.demo.sftp import stop_process
+
 USER = "swstation"
 
 
@@ -34,12 +37,7 @@ class SshdPeer:
 
     def stop(self) -> None:
         """Stop sshd."""
-        self.proc.terminate()
-        try:
-            self.proc.wait(5)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        stop_process(self.proc)
 
 
 def why_unavailable() -> str | None:
@@ -51,12 +49,6 @@ def why_unavailable() -> str | None:
     if shutil.which("unshare") is None:
         return "unshare (util-linux) is missing"
     return None
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _ensure_user() -> None:
@@ -86,7 +78,7 @@ def start_sshd(workdir: Path) -> SshdPeer:
     auth = workdir / "authorized_keys"
     shutil.copyfile(f"{client_key}.pub", auth)
     os.chmod(auth, 0o644)
-    port = _free_port()
+    port = free_port()
     cfg = workdir / "sshd_config"
     cfg.write_text(f"""Port {port}
 ListenAddress 127.0.0.1

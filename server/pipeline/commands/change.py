@@ -84,7 +84,7 @@ def _drop_weak_cells(surface: Any, min_cell_fraction: float) -> int:
     Such cells lie at the edges of matching holes (occlusions, rejected pixels), where the surface stage's
     gross errors gather: on the full-resolution twin, 84 % of the points off by > 1 m lie within 2 px of a
     hole, and leaving out cells under a quarter of the usual count took the stable difference from 3.5 to
-    2.9 cm RMS while keeping 93 % of the cells.
+    2.8 cm RMS while keeping 89 % of the cells.
     """
     if surface.array.shape[0] < 2 or min_cell_fraction <= 0:
         return 0
