@@ -7,6 +7,7 @@ Variants:
                    100/2, disp12MaxDiff 1 (the common settings); its invalid pixels are holes
   ours             server.pipeline.match.match_pair with fill_holes=True (what `disparity --fill` writes)
   ours-measured    the same run, only the pixels it measured (holes left as holes)
+  ours-colour-sgbm match_pair with SGBM on the BGR images (grey=False), filled: what colour adds
   ours-no-refine   match_pair without the least-squares sub-pixel step, filled
 Metrics over ALL pixels with valid ground truth (holes counted as bad): bad-2.0, bad-1.0, bad-0.5; MAE and
 median error over the pixels a variant gives; density. Times: median of --runs runs.
@@ -97,6 +98,9 @@ def main() -> int:
         row["ours"] = {**score(ours.disparity_px, gt), "seconds": sec, "seconds_runs": secs,
                        "qc": ours.qc.as_dict()}
         row["ours-measured"] = {**score(np.where(ours.measured, ours.disparity_px, np.nan), gt), "seconds": sec}
+        col, sec, secs = timed(lambda: match_pair(left, right, lo, hi,  # noqa: B023
+                                                  replace(MatchParams(), fill_holes=True, grey=False)), args.runs)
+        row["ours-colour-sgbm"] = {**score(col.disparity_px, gt), "seconds": sec, "seconds_runs": secs}
         nr, sec, secs = timed(lambda: match_pair(left, right, lo, hi,  # noqa: B023
                                                  replace(MatchParams(), fill_holes=True, refine=False)), args.runs)
         row["ours-no-refine"] = {**score(nr.disparity_px, gt), "seconds": sec, "seconds_runs": secs}

@@ -63,6 +63,9 @@ class MatchParams:
     max_sigma_px: float = 1.0
     band_mode: str = "warp"  # with a prediction: "warp" (residual search) or "tiles" (per-tile ranges)
     occlusion_tolerance_px: float | None = 1.0  # drop pixels a nearer surface hides from the right camera
+    # SGBM on grey levels: BGR pairs are converted once (the refinement works on grey anyway). Full-res twin:
+    # stage 9.0 -> 7.6 s, same NMAD (3.87 cm) and points (-0.1 %); Middlebury: see bench/reports
+    grey: bool = True
 
 
 @dataclass(frozen=True)
@@ -275,6 +278,10 @@ def fill_background(d: F32) -> F32:
     return out
 
 
+def _grey_u8(img: U8) -> U8:
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), np.uint8)
+
+
 def _gray(img: U8) -> F32:
     g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
     return np.asarray(g, np.float32)
@@ -372,6 +379,8 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
     if roi is not None and roi.shape != (h, w):
         raise ValueError(f"roi {roi.shape} does not match the image {(h, w)}")
     residual = predicted_px is not None and params.band_mode == "warp" and bool(np.isfinite(predicted_px).any())
+    if params.grey and left.ndim == 3:
+        left, right = _grey_u8(left), _grey_u8(right)
     if roi is None:
         return _match_window(left, right, d_min, d_max, params, predicted_px, margin_px, None, 0, residual)
     rows, cols = np.flatnonzero(roi.any(axis=1)), np.flatnonzero(roi.any(axis=0))

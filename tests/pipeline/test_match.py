@@ -198,3 +198,20 @@ def test_windows_beside_a_depth_step_measure_the_pixels_next_to_it():
     assert np.nanmedian(err_a) < 0.5 * np.nanmedian(err_c)
     assert np.nanmedian(np.abs(adaptive - true_d)[rows, far]) < 0.05  # away from the step: unchanged quality
     assert np.isfinite(sigma[rows, edge]).mean() > 0.9
+
+
+def test_colour_pairs_are_matched_on_their_grey_levels_unless_asked():
+    h, w = 64, 120
+    true_d = np.full((h, w), 7.4, np.float32)
+    grey_l, grey_r = _pair(true_d, seed=5)
+    # colour pair whose channels differ: grey conversion must happen once, before SGBM
+    tint = np.array([0.6, 1.0, 1.3], np.float32)
+    colour = [np.clip(g[..., None].astype(np.float32) * tint, 0, 255).astype(np.uint8) for g in (grey_l, grey_r)]
+    as_grey = [cv2.cvtColor(c, cv2.COLOR_BGR2GRAY) for c in colour]
+    ours = match_pair(colour[0], colour[1], 0, 16)
+    direct = match_pair(as_grey[0], as_grey[1], 0, 16)
+    np.testing.assert_array_equal(ours.disparity_px, direct.disparity_px)
+    in_colour = match_pair(colour[0], colour[1], 0, 16, replace(MatchParams(), grey=False))
+    inner = (slice(12, -12), slice(20, -12))
+    assert np.nanmedian(np.abs(in_colour.disparity_px[inner] - true_d[inner])) < 0.1
+    assert not np.array_equal(in_colour.disparity_px, ours.disparity_px, equal_nan=True)
