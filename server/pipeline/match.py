@@ -64,7 +64,8 @@ class MatchParams:
     band_mode: str = "warp"  # with a prediction: "warp" (residual search) or "tiles" (per-tile ranges)
     occlusion_tolerance_px: float | None = 1.0  # drop pixels a nearer surface hides from the right camera
     # SGBM on grey levels: BGR pairs are converted once (the refinement works on grey anyway). Full-res twin:
-    # stage 9.0 -> 7.6 s, same NMAD (3.87 cm) and points (-0.1 %); Middlebury: see bench/reports
+    # stage 9.0 -> 7.6 s, same NMAD (3.87 cm) and points (-0.1 %); Middlebury bad-2.0 motorcycle 7.56 vs
+    # 7.43 % in colour, cones equal, tsukuba 3.73 vs 4.04 % (match_middlebury.md)
     grey: bool = True
 
 
