@@ -280,12 +280,11 @@ def fill_background(d: F32) -> F32:
 
 
 def _grey_u8(img: U8) -> U8:
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), np.uint8)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), np.uint8) if img.ndim == 3 else img
 
 
 def _gray(img: U8) -> F32:
-    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
-    return np.asarray(g, np.float32)
+    return np.asarray(_grey_u8(img), np.float32)
 
 
 def _lr_pass(left: U8, right: U8, lo: F32, hi: F32, lo_r: F32, hi_r: F32,
@@ -380,7 +379,7 @@ def match_pair(left: U8, right: U8, d_min: float, d_max: float, params: MatchPar
     if roi is not None and roi.shape != (h, w):
         raise ValueError(f"roi {roi.shape} does not match the image {(h, w)}")
     residual = predicted_px is not None and params.band_mode == "warp" and bool(np.isfinite(predicted_px).any())
-    if params.grey and left.ndim == 3:
+    if params.grey:
         left, right = _grey_u8(left), _grey_u8(right)
     if roi is None:
         return _match_window(left, right, d_min, d_max, params, predicted_px, margin_px, None, 0, residual)
