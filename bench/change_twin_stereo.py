@@ -2,13 +2,16 @@
 
 Measures what a user gets from stereo surfaces (the surface stage is another module; this bench measures
 the change stage on its real input): repeatability on the `stable` scenario (difference RMS / mean on the
-grid after stable-ground co-registration, false change area) and the vectors of the `saxe` scenario
-against the twin's truth (world coordinates mapped into the twin's slope frame).
+grid after stable-ground co-registration, false change area), at the default cell and at coarser cells
+(--cells: both epochs re-gridded with `pipeline surface --cell-m`); detection on the `saxe` scenario (recall
+of the cells whose true Eulerian change exceeds 5 cm, false area on ground the twin keeps still); and the
+vectors of the `saxe` scenario against the twin's truth (world coordinates mapped into the twin's slope
+frame).
 
 Each later epoch is first stabilised against epoch 0 (`pipeline stabilise`, 3-DoF rotation) and its box
 rotations folded into a copy of site.toml, as the server's processing queue does, unless --no-stabilise.
 
-Run: /work/venv/bin/python bench/change_twin_stereo.py [--scale 1.0] [--no-stabilise]
+Run: /work/venv/bin/python bench/change_twin_stereo.py [--scale 1.0] [--no-stabilise] [--cells 0.5,1.0]
      -> bench/reports/change_twin_stereo{_x1.0}.{json,md}  (no suffix at the default scale 0.25)
 """
 
@@ -36,6 +39,7 @@ OUT = ROOT / "bench" / "out" / "change_stereo"
 REPORTS = ROOT / "bench" / "reports"
 SCALE = 0.25
 STABILISE = True
+CELLS_M: tuple[float, ...] = (0.5, 1.0)  # coarser slope-grid cells for the repeatability sweep
 
 
 def sw(*args: str) -> tuple[dict[str, Any], float]:
@@ -50,16 +54,17 @@ def sw(*args: str) -> tuple[dict[str, Any], float]:
     return json.loads(text[text.index("{"):]), time.perf_counter() - t0
 
 
-def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
-    """Render, build the surfaces (epoch 0 as reference), compare each later epoch."""
-    base = OUT / scenario
+def chain(scenario: str, epochs: int, seed: int, cell_m: float | None = None,
+          twin_from: Path | None = None) -> dict[str, Any]:
+    """Render (or reuse twin_from's pictures), build the surfaces (epoch 0 as reference), compare later epochs."""
+    base = OUT / (scenario if cell_m is None else f"{scenario}_cell{cell_m:g}")
     reuse = os.environ.get("REUSE") == "1" and base.exists()  # re-evaluate earlier outputs (timings then 0)
     if base.exists() and not reuse:
         shutil.rmtree(base)
     base.mkdir(parents=True, exist_ok=True)
-    twin = base / "twin"
+    twin = base / "twin" if twin_from is None else twin_from
     t_render = 0.0
-    if not reuse:
+    if not reuse and twin_from is None:
         _, t_render = sw("twin", "render", "--out", str(twin), "--epochs", str(epochs), "--seed", str(seed),
                          "--scenario", scenario, "--scale", str(SCALE))
     site = str(twin / "site.toml")
@@ -68,12 +73,15 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
     for k in range(epochs):
         e = twin / "epochs" / f"{k:03d}"
         pics, pair_site = {c: str(e / f"{c}.jpg") for c in ("left", "right")}, site
-        if k and STABILISE and not reuse:
-            pics, pair_site = stabilise_epoch(twin, k, base / f"stabilised_{k:03d}")
+        stab = (base if twin_from is None else twin_from.parent) / f"stabilised_{k:03d}"
+        if k and STABILISE and not reuse and not (stab / "site.toml").exists():
+            pics, pair_site = stabilise_epoch(twin, k, stab)
         elif k and STABILISE:
-            pair_site = str(base / f"stabilised_{k:03d}" / "site.toml")
+            pics, pair_site = {c: str(e / f"{c}.jpg") for c in ("left", "right")}, str(stab / "site.toml")
         args = ["pipeline", "surface", "--site", pair_site, "--left", pics["left"], "--right", pics["right"],
                 "--out", str(base / f"surface_{k:03d}")]
+        if cell_m is not None:
+            args += ["--cell-m", str(cell_m)]
         if k:
             args += ["--reference", str(surf[0])]
         t = 0.0
@@ -81,7 +89,8 @@ def chain(scenario: str, epochs: int, seed: int) -> dict[str, Any]:
             _, t = sw(*args)
         surf.append(base / f"surface_{k:03d}")
         t_surf.append(t)
-    out: dict[str, Any] = {"render_s": t_render, "surface_s": t_surf, "epochs": {}}
+    out: dict[str, Any] = {"render_s": t_render, "surface_s": t_surf, "epochs": {}, "twin": str(twin),
+                           "reference": str(surf[0])}
     for k in range(1, epochs):
         if (base / f"change_{k:03d}").exists():
             shutil.rmtree(base / f"change_{k:03d}")  # the change stage is what this bench measures: always rerun
@@ -148,37 +157,110 @@ def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
     return res
 
 
+def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: float) -> dict[str, Any]:
+    """Recall of truly changed cells (> 5 cm along the normal) and false area on still ground (change_twin.md's test).
+
+    The truth is Eulerian, like the difference: the twin's moved-ground DEM of epoch k minus epoch 0 at each
+    cell's reference point, both 0.25 m DEMs along the twin's Ze (truth fine_dem_w_m), converted to the site
+    frame's normal by the cosine between the two frames' normals (the site frame is fitted to the reference).
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    from shared.geometry.slope_frame import SlopeFrame
+    from shared.twin.api import load_truth
+
+    diff_r = read_geotiff(change_dir / "difference.tif")
+    det = read_geotiff(change_dir / "change_mask.tif").array > 0.5
+    h_ref = read_geotiff(reference / "surface_slope.tif").array
+    fr = json.loads((reference / "surface.json").read_text())["slope_frame"]
+    site_frame = SlopeFrame(np.array(fr["origin_m"], float), np.array(fr["axes"], float))
+    rows, cols = np.nonzero(np.isfinite(diff_r.array) & np.isfinite(h_ref))
+    t = diff_r.transform
+    n_sub = max(2, int(np.ceil(abs(t.a) / 0.125)))  # truth averaged over each cell, as the cell median is
+    off = (np.arange(n_sub) + 0.5) / n_sub
+    su, sv = (a.ravel() for a in np.meshgrid(off, off))
+    u = (t.c + (cols[:, None] + su[None, :]) * t.a).ravel()
+    v = (t.f + (rows[:, None] + sv[None, :]) * t.e).ravel()
+    world = site_frame.to_world(np.column_stack([u, v, np.repeat(h_ref[rows, cols], n_sub * n_sub)]))
+    names = ("fine_u_m", "fine_v_m", "fine_dem_w_m", "u_m", "v_m", "moving_weight")
+    a0, doc = load_truth(twin, 0, names)
+    ak, _ = load_truth(twin, k, names)
+    tf = doc["slope_frame"]
+    twin_frame = SlopeFrame(np.array(tf["origin_world_m"], float), np.array(tf["axes_rows_world"], float))
+    q = twin_frame.to_slope(world)[:, [1, 0]]
+
+    def dem(a: dict[str, Any]) -> Any:
+        return RegularGridInterpolator((a["fine_v_m"], a["fine_u_m"]), a["fine_dem_w_m"].astype(np.float64),
+                                       bounds_error=False, fill_value=np.nan)(q)
+
+    cos_n = float(abs(site_frame.axes[2] @ twin_frame.axes[2]))
+    per_cell = (len(rows), n_sub * n_sub)
+    true_change = np.mean(((dem(ak) - dem(a0)) * cos_n).reshape(per_cell), axis=1)
+    weight = np.max(RegularGridInterpolator((a0["v_m"], a0["u_m"]), ak["moving_weight"].astype(np.float64),
+                                            method="nearest", bounds_error=False, fill_value=np.nan)(q).reshape(
+        per_cell), axis=1)
+    ok = np.isfinite(true_change)
+    flagged = det[rows, cols]
+    big = ok & (np.abs(true_change) > 0.05)
+    clear = ok & (np.abs(true_change) > 0.05 + 2 * sigma_m * np.sqrt(2))
+    still = ok & (weight == 0)
+    small = ok & (np.abs(true_change) > 0.05) & (np.abs(true_change) <= 0.10)
+    return {"cells": int(ok.sum()), "true_changed_cells_gt_5cm": int(big.sum()),
+            "recall_gt_5cm": float(flagged[big].mean()) if big.any() else None,
+            "recall_5_to_10cm": float(flagged[small].mean()) if small.any() else None,
+            "recall_gt_5cm_plus_2sigma": float(flagged[clear].mean()) if clear.any() else None,
+            "still_cells": int(still.sum()), "false_area_on_still_ground": float(flagged[still].mean()),
+            "flagged_cells": int(flagged[ok].sum()), "frame_normal_cos": cos_n, "sigma_m": sigma_m}
+
+
+def repeatability(e1: dict[str, Any], times: dict[str, Any]) -> dict[str, Any]:
+    """Difference statistics of the stable pair (no motion anywhere: every flagged cell is false change)."""
+    diff = read_geotiff(Path(e1["folder"]) / "difference.tif").array
+    mask = read_geotiff(Path(e1["folder"]) / "change_mask.tif").array > 0.5
+    ok = np.isfinite(diff)
+    rep = e1["report"]
+    return {
+        "difference_rms_m": float(np.sqrt(np.mean(diff[ok] ** 2))), "difference_mean_m": float(np.mean(diff[ok])),
+        "difference_nmad_m": float(1.4826 * np.median(np.abs(diff[ok] - np.median(diff[ok])))),
+        "cell_m": float(rep["grid"]["cell_m"][0]), "cells": int(ok.sum()),
+        "false_change_fraction": float(mask[ok].mean()), "stable_before": rep["stable_before"],
+        "area_of_interest_after": rep.get("area_of_interest_after"),
+        "stable_after": rep["stable_after"], "coregistration_shift_m": rep["coregistration"]["shift_m"],
+        "icp_after": rep["icp_after_coregistration"], "times_s": times}
+
+
 def main() -> int:
     """Run both scenarios and write the report."""
     global SCALE, STABILISE, OUT
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--scale", type=float, default=SCALE, help="twin picture scale (1.0 = 21 MP)")
     parser.add_argument("--no-stabilise", action="store_true", help="feed the raw pictures to the surface stage")
+    parser.add_argument("--cells", default=",".join(f"{c:g}" for c in CELLS_M),
+                        help="coarser cells (m) for the repeatability sweep, comma-separated; '' for none")
     args = parser.parse_args()
     SCALE, STABILISE = args.scale, not args.no_stabilise
+    cells = [float(c) for c in args.cells.split(",") if c.strip()]
     suffix = "" if SCALE == 0.25 else f"_x{SCALE:g}"
     OUT = OUT.with_name(OUT.name + suffix)
     OUT.mkdir(parents=True, exist_ok=True)
     results: dict[str, Any] = {}
     st = chain("stable", 2, 3)
     e1 = st["epochs"][1]
-    diff = read_geotiff(Path(e1["folder"]) / "difference.tif").array
-    mask = read_geotiff(Path(e1["folder"]) / "change_mask.tif").array > 0.5
-    ok = np.isfinite(diff)
-    rep = e1["report"]
-    results["stable"] = {
-        "difference_rms_m": float(np.sqrt(np.mean(diff[ok] ** 2))), "difference_mean_m": float(np.mean(diff[ok])),
-        "difference_nmad_m": float(1.4826 * np.median(np.abs(diff[ok] - np.median(diff[ok])))),
-        "false_change_fraction": float(mask[ok].mean()), "stable_before": rep["stable_before"],
-        "area_of_interest_after": rep.get("area_of_interest_after"),
-        "stable_after": rep["stable_after"], "coregistration_shift_m": rep["coregistration"]["shift_m"],
-        "icp_after": rep["icp_after_coregistration"], "times_s": {"render": st["render_s"], "surface": st["surface_s"],
-                                                                 "change": e1["change_s"]}}
+    results["stable"] = repeatability(e1, {"render": st["render_s"], "surface": st["surface_s"],
+                                           "change": e1["change_s"]})
+    results["stable_cells"] = {}
+    for cell in cells:  # the same pictures re-gridded at a coarser cell: resolution against precision
+        sc = chain("stable", 2, 3, cell_m=cell, twin_from=Path(st["twin"]))
+        results["stable_cells"][f"{cell:g}"] = repeatability(sc["epochs"][1], {"surface": sc["surface_s"],
+                                                                                "change": sc["epochs"][1]["change_s"]})
     sx = chain("saxe", 3, 3)
     results["saxe"] = {}
     for k, e in sx["epochs"].items():
+        cm = e["report"]["change_mask"]
         results["saxe"][str(k)] = {"stable_after": e["report"]["stable_after"],
-                                   "change_mask": e["report"]["change_mask"],
+                                   "change_mask": cm,
+                                   "detection": detection(Path(e["folder"]), Path(sx["reference"]), Path(sx["twin"]),
+                                                          k, float(cm.get("sigma_m") or 0.0)),
                                    "matchers": {n: vector_truth(Path(e["folder"]), Path(e["truth"]), n)
                                                 for n in ("relaxation", "area", "icp_voxels")},
                                    "change_s": e["change_s"]}
@@ -199,6 +281,10 @@ def _stats(d: dict[str, Any] | None) -> str:
             f"({d['count']} cells)")
 
 
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{x * 100:.1f} %"
+
+
 def markdown(rep: dict[str, Any]) -> str:
     """Human summary."""
     r = rep["results"]
@@ -213,8 +299,24 @@ def markdown(rep: dict[str, Any]) -> str:
              f"{s['stable_before']['rms'] * 100:.1f} cm. Shift found (m): {s['coregistration_shift_m']}. "
              f"False change area: {s['false_change_fraction'] * 100:.2f} %. Timings (s): {s['times_s']}.", "",
              f"Inside the site's areas of interest: {_stats(s.get('area_of_interest_after'))}.", "",
-             "## Vectors, `saxe` scenario, against the twin truth", "",
-             "| epoch | matcher | bin | n | RMS 3D | median 3D | direction median |", "|---|---|---|---|---|---|---|"]
+             "Cell size against precision (the same pictures, both epochs gridded at the cell; after "
+             "co-registration, whole grid):", "",
+             "| cell m | cells | RMS | NMAD | mean | false change |", "|---|---|---|---|---|---|"]
+    for c in [s, *r.get("stable_cells", {}).values()]:
+        lines.append(f"| {c['cell_m']:.2f} | {c['cells']} | {c['difference_rms_m'] * 100:.1f} cm | "
+                     f"{c['difference_nmad_m'] * 100:.1f} cm | {c['difference_mean_m'] * 1000:.1f} mm | "
+                     f"{c['false_change_fraction'] * 100:.2f} % |")
+    lines += ["", "## Detection, `saxe` scenario (change mask against the twin's Eulerian change)", "",
+              "| epoch | cells | true > 5 cm | recall > 5 cm | recall 5-10 cm | recall > 5 cm + 2 sigma | sigma | "
+              "false area on still ground |", "|---|---|---|---|---|---|---|---|"]
+    for k, e in r["saxe"].items():
+        d = e["detection"]
+        lines.append(f"| {k} | {d['cells']} | {d['true_changed_cells_gt_5cm']} | {_pct(d['recall_gt_5cm'])} | "
+                     f"{_pct(d['recall_5_to_10cm'])} | {_pct(d['recall_gt_5cm_plus_2sigma'])} | "
+                     f"{d['sigma_m'] * 100:.1f} cm | {d['false_area_on_still_ground'] * 100:.2f} % |")
+    lines += ["",
+              "## Vectors, `saxe` scenario, against the twin truth", "",
+              "| epoch | matcher | bin | n | RMS 3D | median 3D | direction median |", "|---|---|---|---|---|---|---|"]
     for k, e in r["saxe"].items():
         for name, m in e["matchers"].items():
             for b in ("all", "< 0.1 m", "0.1-0.5 m", "> 0.5 m"):
