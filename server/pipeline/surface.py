@@ -5,9 +5,17 @@ which works on faces steeper than 45 degrees, or the world frame for a map-view 
 Cell (row, col) covers a <= u < a + cell, b <= v < b + cell with u = u0 + col * cell and, for the slope frame,
 v = v0 + row * cell (rows run down the dip, +Ye); for the map view rows run south (v = v_top - row * cell).
 
-Per cell: median height (seed 002's DSM is the per-point cloud; the grid median is robust to the vegetation
-and gross errors that survive the filters), count, spread = NMAD = 1.4826 median |h - median|, precision =
-1.2533 median(sigma) / sqrt(count) (the standard error of a median), and the mean colour (orthoimage).
+Per cell: the height at the cell centre from a robust plane fitted to the cell's points (height="plane",
+the default), count, spread = NMAD = 1.4826 median |h - median|, precision, and the mean colour (orthoimage).
+The plane: points within max(3 spread, 2 cm) of the cell median (the median is robust to the vegetation and
+gross errors that survive the filters) are fitted by least squares h = a + b du + c dv about the cell centre,
+and a is the height; precision = median(sigma) sqrt((A^-1)_00), A the points' moment matrix (1/sqrt(count)
+for evenly spread points). A median estimates the median of wherever the points happen to fall, so on a
+sloping cell it moves when holes move between epochs; the plane's centre value does not (full-res twin,
+stable pair: NMAD of the normal difference 2.16 -> 1.88 cm at 0.28 m cells, 1.90 -> 1.52 cm at 0.5 m; against
+the truth NMAD 3.33 -> 3.16 cm). Cells with fewer than 6 inliers, or points bunched on one side (moment
+determinant below 5 % of evenly spread points), keep the median (height="median" everywhere: precision
+1.2533 median(sigma) / sqrt(count), the standard error of a median).
 Everything is vectorised with sorts and bincounts; memory is O(points).
 """
 
@@ -25,6 +33,10 @@ Array = NDArray[np.float64]
 F32 = NDArray[np.float32]
 NMAD_K = 1.4826
 MEDIAN_SE_K = 1.2533
+PLANE_MIN_POINTS = 6
+PLANE_INLIER_K = 3.0  # inliers: within this many spreads (NMAD) of the cell median
+PLANE_INLIER_MIN_M = 0.02
+PLANE_MIN_DET = 0.05  # of an even spread's normalised moment determinant (1/144)
 
 
 @dataclass(frozen=True)
@@ -137,9 +149,40 @@ def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
     return np.column_stack([a[r, 0] * d[0] + a[r, 1] * d[1] + a[r, 2] * d[2] for r in range(3)])
 
 
+def _plane_centres(key: NDArray[np.int64], row: NDArray[np.int64], col: NDArray[np.int64], u: Array, v: Array,
+                   h: Array, med: Array, spread: Array, spec: GridSpec,
+                   n_cells: int) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted."""
+    c = spec.cell_m
+    du = (u - (spec.u0_m + (col + 0.5) * c)) / c
+    v_centre = spec.v0_m + (row + 0.5) * c if spec.rows_down_v else spec.v0_m - (row + 0.5) * c
+    dv = (v - v_centre) / c
+    dh = h - med[key]
+    w = (np.abs(dh) <= np.maximum(PLANE_INLIER_K * spread[key], PLANE_INLIER_MIN_M)).astype(np.float64)
+
+    def total(x: Array) -> Array:
+        return np.asarray(np.bincount(key, weights=w * x, minlength=n_cells), np.float64)
+
+    s0, su, sv = total(np.ones_like(du)), total(du), total(dv)
+    suu, suv, svv = total(du * du), total(du * dv), total(dv * dv)
+    bh, buh, bvh = total(dh), total(du * dh), total(dv * dh)
+    # Cramer's rule on [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (a, b, c) = (bh, buh, bvh)
+    c00 = suu * svv - suv * suv
+    c01 = sv * suv - su * svv
+    c02 = su * suv - sv * suu
+    det = s0 * c00 + su * c01 + sv * c02
+    fit = (s0 >= PLANE_MIN_POINTS) & (det > PLANE_MIN_DET * s0 ** 3 / 144.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (bh * c00 + buh * c01 + bvh * c02) / det
+        inv00 = c00 / det
+    return np.where(fit, med + a, med), np.where(fit, inv00, np.nan), fit
+
+
 def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSpec,
-                frame: SlopeFrame | None) -> SurfaceGrid:
+                frame: SlopeFrame | None, height_method: str = "plane") -> SurfaceGrid:
     """Grid points already expressed in the grid's plane frame: columns (u, v, height)."""
+    if height_method not in ("plane", "median"):
+        raise ValueError(f"cell height method '{height_method}': expected 'plane' or 'median'")
     row, col = spec.cell_index(uvh_m[:, 0], uvh_m[:, 1])
     inside = row >= 0
     key = (row * spec.cols + col)[inside]
@@ -160,6 +203,16 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
         spread[cells] = NMAD_K * mad
         _, sig_med, _ = _group_median(key, sigma_m[inside].astype(np.float64))
         precision[cells] = MEDIAN_SE_K * sig_med / np.sqrt(counts)
+        if height_method == "plane":
+            spread_of_cell = np.zeros(n_cells)
+            spread_of_cell[cells] = spread[cells]
+            centre, inv00, fit = _plane_centres(key, row[inside], col[inside], uvh_m[inside, 0], uvh_m[inside, 1],
+                                                h, med_of_point, spread_of_cell, spec, n_cells)
+            height[cells] = centre[cells]
+            fitted = cells[fit[cells]]
+            sig_of_cell = np.empty(n_cells)
+            sig_of_cell[cells] = sig_med
+            precision[fitted] = sig_of_cell[fitted] * np.sqrt(inv00[fitted])
         for ch in range(3):
             sums = np.bincount(key, weights=rgb[inside, ch].astype(np.float64), minlength=n_cells)
             ortho[cells, ch] = np.round(sums[cells] / counts).astype(np.uint8)
@@ -169,17 +222,18 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
 
 
 def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], frame: SlopeFrame, cell_m: float,
-                  spec: GridSpec | None = None) -> SurfaceGrid:
+                  spec: GridSpec | None = None, height_method: str = "plane") -> SurfaceGrid:
     """Surface model in the slope frame (height along Ze); spec fixes the grid (e.g. the reference's)."""
     uvw = to_frame(frame, xyz_m)
     spec = spec or grid_spec_for(uvw[:, 0], uvw[:, 1], cell_m, rows_down_v=True)
-    return grid_points(uvw, sigma_m, rgb, spec, frame)
+    return grid_points(uvw, sigma_m, rgb, spec, frame, height_method)
 
 
-def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], cell_m: float) -> SurfaceGrid:
+def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], cell_m: float,
+                     height_method: str = "plane") -> SurfaceGrid:
     """Map-view surface model in world coordinates (north-up rows, height = Z)."""
     spec = grid_spec_for(xyz_m[:, 0], xyz_m[:, 1], cell_m, rows_down_v=False)
-    return grid_points(np.asarray(xyz_m, float), sigma_m, rgb, spec, None)
+    return grid_points(np.asarray(xyz_m, float), sigma_m, rgb, spec, None, height_method)
 
 
 def mesh_from_grid(surface: SurfaceGrid, max_step_cells: float = 3.0) -> tuple[Array, NDArray[np.uint8],

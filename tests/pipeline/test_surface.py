@@ -33,7 +33,7 @@ def test_grid_median_count_spread_and_precision():
     xyz[:100] += frame.normal * 3.0  # gross errors along the normal
     sigma = np.full(len(xyz), 0.05, np.float32)
     rgb = np.tile(np.array([[10, 200, 30]], np.uint8), (len(xyz), 1))
-    grid = slope_surface(xyz, sigma, rgb, frame, cell_m=2.0)
+    grid = slope_surface(xyz, sigma, rgb, frame, cell_m=2.0, height_method="median")
     filled = grid.count > 0
     assert grid.coverage > 0.95
     assert grid.count.sum() == len(xyz)
@@ -42,6 +42,32 @@ def test_grid_median_count_spread_and_precision():
     expected = 1.2533 * 0.05 / np.sqrt(grid.count[filled])
     np.testing.assert_allclose(grid.precision_m[filled], expected, rtol=1e-5)
     assert (grid.ortho_rgb[filled] == [10, 200, 30]).all()
+
+
+def test_plane_cells_give_the_centre_height_wherever_the_points_fall():
+    rng = np.random.default_rng(4)
+    n = 60000
+    u, v = rng.uniform(0, 20, n), rng.uniform(0, 20, n)
+    keep = (u % 1.0 < 0.1) | (u % 1.0 > 0.45)  # a hole across each 1 m cell: its points sit off centre
+    u, v = u[keep], v[keep]
+    h = 0.3 * u - 0.2 * v + 5.0  # sloping micro-relief inside every cell
+    blunder = rng.random(len(h)) < 0.05
+    h_obs = np.where(blunder, h + 2.0, h)
+    uvh = np.column_stack([u, v, h_obs])
+    spec = grid_spec_for(u, v, 1.0)
+    sigma = np.full(len(h), 0.04, np.float32)
+    rgb = np.zeros((len(h), 3), np.uint8)
+    plane = grid_points(uvh, sigma, rgb, spec, None)
+    median = grid_points(uvh, sigma, rgb, spec, None, height_method="median")
+    uu, vv = spec.centres()
+    truth = 0.3 * uu - 0.2 * vv + 5.0
+    np.testing.assert_allclose(plane.height_m, truth, atol=2e-5)  # float32 heights; blunders rejected
+    assert float(np.nanmedian(np.abs(median.height_m - truth))) > 0.02  # the median follows where points fall
+    # least-squares precision of the centre value: about sigma / sqrt(count) for points spread over the cell
+    ratio = plane.precision_m * np.sqrt(plane.count) / 0.04
+    assert 1.0 < float(np.median(ratio)) < 1.3
+    with pytest.raises(ValueError, match="cell height method"):
+        grid_points(uvh, sigma, rgb, spec, None, height_method="mean")
 
 
 def test_grid_cells_hold_exactly_their_points():
