@@ -176,7 +176,7 @@ def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: fl
     site_frame = SlopeFrame(np.array(fr["origin_m"], float), np.array(fr["axes"], float))
     rows, cols = np.nonzero(np.isfinite(diff_r.array) & np.isfinite(h_ref))
     t = diff_r.transform
-    n_sub = max(2, int(np.ceil(abs(t.a) / 0.125)))  # truth averaged over each cell, as the cell median is
+    n_sub = max(2, int(np.ceil(abs(t.a) / 0.125)))  # truth averaged over each cell, as a cell height is
     off = (np.arange(n_sub) + 0.5) / n_sub
     su, sv = (a.ravel() for a in np.meshgrid(off, off))
     u = (t.c + (cols[:, None] + su[None, :]) * t.a).ravel()

@@ -51,6 +51,7 @@ class SurfaceParams:
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
     cell_m: float | None = None  # None: 4 ground pixels (twice the seed's 2 px spacing) or 2 x a coarser step
     map_cell_m: float | None = None
+    cell_height: str = "plane"  # "plane": robust plane at the cell centre (surface.py); "median" of the points
     min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
     min_measured_fraction: float = 0.05
     max_median_sigma_px: float = 0.2  # clear twin and synthetic pairs: 0.03-0.09 px; fog: 0.25 px
@@ -267,8 +268,10 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         cell = spec.cell_m
     # the two grids are independent and their sorts release the GIL: one thread each
     with ThreadPoolExecutor(max_workers=2) as pool:
-        slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec)
-        map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell)
+        slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec,
+                                params.cell_height)
+        map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell,
+                              params.cell_height)
         slope_grid, map_grid = slope_job.result(), map_job.result()
     timings["grid_s"] = time.perf_counter() - t0
 
@@ -295,6 +298,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "disparity_range_px": [d_lo, d_hi],
         "disparity_evaluations": sum(q.disparity_evaluations for q in qcs),
         "cell_m": cell,
+        "cell_height": params.cell_height,
         "ground_pixel_m": ground_px,
         "slope_grid_coverage": slope_grid.coverage,
         "slope_inclination_deg": frame.inclination_deg,

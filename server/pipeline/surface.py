@@ -1,4 +1,4 @@
-"""Gridding a point cloud into a surface model: per-cell median height, count, spread, precision, orthoimage.
+"""Gridding a point cloud into a surface model: per-cell height (robust plane), count, spread, precision, ortho.
 
 The grid lives in a plane frame: the slope frame (seed 000 eqs. 1-3; height along Ze, cells in (Xe, Ye)),
 which works on faces steeper than 45 degrees, or the world frame for a map-view export (height = Z).

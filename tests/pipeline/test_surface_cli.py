@@ -98,6 +98,29 @@ def test_surface_command_writes_products_that_open(epoch, capsys):
     for grid in (s1, s2):
         assert np.nanmedian(np.abs(grid - plane_h)) < 0.15
     assert np.nanmedian(np.abs(s1 - s2)) < 0.1
+    assert report["qc"]["cell_height"] == "plane"
+
+
+def test_surface_command_cell_height_median_is_the_median_of_the_cell_points(epoch):
+    tmp, site, _ = epoch
+    out = tmp / "median"
+    assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                 str(tmp / "R.jpg"), "--out", str(out), "--cell-height", "median"]) == 0
+    assert json.loads((out / "report.json").read_text())["qc"]["cell_height"] == "median"
+    meta = json.loads((out / "surface.json").read_text())
+    fitted = SlopeFrame(np.array(meta["slope_frame"]["origin_m"]), np.array(meta["slope_frame"]["axes"]))
+    g = meta["slope_grid"]
+    v = read_ply(out / "cloud.ply").elements["vertex"]
+    uvh = fitted.to_slope(np.column_stack([v["x"], v["y"], v["z"]]).astype(float))
+    col = np.floor((uvh[:, 0] - g["u0_m"]) / g["cell_m"]).astype(int)
+    row = np.floor((uvh[:, 1] - g["v0_m"]) / g["cell_m"]).astype(int)
+    height = read_geotiff(out / "surface_slope.tif").array
+    checked = 0
+    for r, c in zip(row[::997], col[::997], strict=True):  # cells picked by a spread of points
+        inside = (row == r) & (col == c)
+        np.testing.assert_allclose(height[r, c], np.median(uvh[inside, 2]), atol=1e-4)
+        checked += 1
+    assert checked > 20
 
 
 def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):

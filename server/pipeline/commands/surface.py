@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output folder (must not exist or be empty)")
     parser.add_argument("--cell-m", type=float, default=None,
                         help="grid cell, metres (default 4 ground pixels, or twice a coarser point spacing)")
+    parser.add_argument("--cell-height", choices=("plane", "median"), default="plane",
+                        help="cell height: a robust plane's value at the cell centre (default; steadier where "
+                             "points fall unevenly) or the median of the cell's points")
     parser.add_argument("--grid-step-px", type=int, default=1,
                         help="a point at every N-th pixel of the rectified left image (default 1; seed 002: 2)")
     parser.add_argument("--max-median-sigma-px", type=float, default=0.2,
@@ -89,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
     params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px,
                      max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
-                     band=args.band)
+                     band=args.band, cell_height=args.cell_height)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
