@@ -37,6 +37,7 @@ PLANE_MIN_POINTS = 6
 PLANE_INLIER_K = 3.0  # inliers: within this many spreads (NMAD) of the cell median
 PLANE_INLIER_MIN_M = 0.02
 PLANE_MIN_DET = 0.05  # of an even spread's normalised moment determinant (1/144)
+PLANE_CHUNK_POINTS = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -149,23 +150,30 @@ def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
     return np.column_stack([a[r, 0] * d[0] + a[r, 1] * d[1] + a[r, 2] * d[2] for r in range(3)])
 
 
-def _plane_centres(key: NDArray[np.int64], row: NDArray[np.int64], col: NDArray[np.int64], u: Array, v: Array,
-                   h: Array, med: Array, spread: Array, spec: GridSpec,
+def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64], inside: NDArray[np.bool_],
+                   med: Array, spread: Array, spec: GridSpec,
                    n_cells: int) -> tuple[Array, Array, NDArray[np.bool_]]:
-    """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted."""
+    """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted.
+
+    The nine moment sums are accumulated over chunks of points, so the extra memory is a few chunk-sized
+    temporaries and nine per-cell sums (the two grids are built at once at 21 MP).
+    """
     c = spec.cell_m
-    du = (u - (spec.u0_m + (col + 0.5) * c)) / c
-    v_centre = spec.v0_m + (row + 0.5) * c if spec.rows_down_v else spec.v0_m - (row + 0.5) * c
-    dv = (v - v_centre) / c
-    dh = h - med[key]
-    w = (np.abs(dh) <= np.maximum(PLANE_INLIER_K * spread[key], PLANE_INLIER_MIN_M)).astype(np.float64)
-
-    def total(x: Array) -> Array:
-        return np.asarray(np.bincount(key, weights=w * x, minlength=n_cells), np.float64)
-
-    s0, su, sv = total(np.ones_like(du)), total(du), total(dv)
-    suu, suv, svv = total(du * du), total(du * dv), total(dv * dv)
-    bh, buh, bvh = total(dh), total(du * dh), total(dv * dh)
+    sums = np.zeros((9, n_cells))
+    for a in range(0, len(row), PLANE_CHUNK_POINTS):
+        sel = inside[a:a + PLANE_CHUNK_POINTS]
+        r, cc = row[a:a + PLANE_CHUNK_POINTS][sel], col[a:a + PLANE_CHUNK_POINTS][sel]
+        pts = uvh_m[a:a + PLANE_CHUNK_POINTS][sel]
+        key = r * spec.cols + cc
+        du = (pts[:, 0] - (spec.u0_m + (cc + 0.5) * c)) / c
+        v_centre = spec.v0_m + (r + 0.5) * c if spec.rows_down_v else spec.v0_m - (r + 0.5) * c
+        dv = (pts[:, 1] - v_centre) / c
+        dh = pts[:, 2] - med[key]
+        w = (np.abs(dh) <= np.maximum(PLANE_INLIER_K * spread[key], PLANE_INLIER_MIN_M)).astype(np.float64)
+        wu, wv = w * du, w * dv
+        for i, x in enumerate((w, wu, wv, wu * du, wu * dv, wv * dv, w * dh, wu * dh, wv * dh)):
+            sums[i] += np.bincount(key, weights=x, minlength=n_cells)
+    s0, su, sv, suu, suv, svv, bh, buh, bvh = sums
     # Cramer's rule on [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (a, b, c) = (bh, buh, bvh)
     c00 = suu * svv - suv * suv
     c01 = sv * suv - su * svv
@@ -173,9 +181,9 @@ def _plane_centres(key: NDArray[np.int64], row: NDArray[np.int64], col: NDArray[
     det = s0 * c00 + su * c01 + sv * c02
     fit = (s0 >= PLANE_MIN_POINTS) & (det > PLANE_MIN_DET * s0 ** 3 / 144.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        a = (bh * c00 + buh * c01 + bvh * c02) / det
+        a0 = (bh * c00 + buh * c01 + bvh * c02) / det
         inv00 = c00 / det
-    return np.where(fit, med + a, med), np.where(fit, inv00, np.nan), fit
+    return np.where(fit, med + a0, med), np.where(fit, inv00, np.nan), fit
 
 
 def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSpec,
@@ -206,8 +214,7 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
         if height_method == "plane":
             spread_of_cell = np.zeros(n_cells)
             spread_of_cell[cells] = spread[cells]
-            centre, inv00, fit = _plane_centres(key, row[inside], col[inside], uvh_m[inside, 0], uvh_m[inside, 1],
-                                                h, med_of_point, spread_of_cell, spec, n_cells)
+            centre, inv00, fit = _plane_centres(uvh_m, row, col, inside, med_of_point, spread_of_cell, spec, n_cells)
             height[cells] = centre[cells]
             fitted = cells[fit[cells]]
             sig_of_cell = np.empty(n_cells)

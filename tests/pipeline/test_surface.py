@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from server.pipeline import surface
 from server.pipeline.slope_frame import fit_slope_frame
 from server.pipeline.surface import grid_points, grid_spec_for, map_view_surface, mesh_from_grid, slope_surface
 from shared.geometry.slope_frame import SlopeFrame
@@ -44,7 +45,7 @@ def test_grid_median_count_spread_and_precision():
     assert (grid.ortho_rgb[filled] == [10, 200, 30]).all()
 
 
-def test_plane_cells_give_the_centre_height_wherever_the_points_fall():
+def test_plane_cells_give_the_centre_height_wherever_the_points_fall(monkeypatch):
     rng = np.random.default_rng(4)
     n = 60000
     u, v = rng.uniform(0, 20, n), rng.uniform(0, 20, n)
@@ -66,6 +67,10 @@ def test_plane_cells_give_the_centre_height_wherever_the_points_fall():
     # least-squares precision of the centre value: about sigma / sqrt(count) for points spread over the cell
     ratio = plane.precision_m * np.sqrt(plane.count) / 0.04
     assert 1.0 < float(np.median(ratio)) < 1.3
+    monkeypatch.setattr(surface, "PLANE_CHUNK_POINTS", 7001)  # the moment sums accumulate over chunks
+    chunked = grid_points(uvh, sigma, rgb, spec, None)
+    np.testing.assert_allclose(chunked.height_m, plane.height_m, atol=1e-6)
+    np.testing.assert_allclose(chunked.precision_m, plane.precision_m, rtol=1e-6)
     with pytest.raises(ValueError, match="cell height method"):
         grid_points(uvh, sigma, rgb, spec, None, height_method="mean")
 
