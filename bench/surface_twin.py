@@ -119,7 +119,29 @@ def _keep_mask(rect: Any, aoi: list[np.ndarray], grid_step_px: int = 1) -> np.nd
     return keep
 
 
-def _visible_coverage(twin: Path, rect: Any, keep: np.ndarray, cloud: Any, overlap: int) -> dict[str, Any]:
+def _grid_area_coverage(ground_world_m: np.ndarray | None, grid: Any) -> dict[str, Any]:
+    """Share of the visible ground's slope-grid cells that hold a height (the area a user sees covered).
+
+    A cell is visible ground when the true surface point of at least one visible decision block (one ray per
+    block of pixels, twin_visibility.py) falls in it; it is covered when the surface model has a height there.
+    """
+    if ground_world_m is None or grid is None or grid.frame is None:
+        return {"visible_area_cells": 0, "visible_area_coverage": None}
+    uvw = grid.frame.to_slope(ground_world_m)
+    row, col = grid.spec.cell_index(uvw[:, 0], uvw[:, 1])
+    ok = row >= 0
+    cells = np.unique(row[ok] * grid.spec.cols + col[ok])
+    if not cells.size:
+        return {"visible_area_cells": 0, "visible_area_coverage": None}
+    count = grid.count.ravel()
+    covered = np.isfinite(grid.height_m.ravel()[cells])
+    usable = count[cells] >= 0.25 * float(np.median(count[count > 0]))  # what the change stage differences
+    return {"visible_area_cells": int(cells.size), "visible_area_coverage": float(covered.mean()),
+            "visible_area_coverage_usable": float(usable.mean()), "visible_points_outside_grid": int((~ok).sum())}
+
+
+def _visible_coverage(twin: Path, rect: Any, keep: np.ndarray, cloud: Any, overlap: int,
+                      grid: Any = None) -> dict[str, Any]:
     """Coverage of the keep pixels whose true ground both cameras see (bench/twin_visibility.py)."""
     from twin_visibility import visibility  # bench/, the script's folder
 
@@ -134,6 +156,7 @@ def _visible_coverage(twin: Path, rect: Any, keep: np.ndarray, cloud: Any, overl
     at_visible = vis.visible[rc[:, 0], rc[:, 1]]
     n_vis = int(vis.stats["visible_pixels"])
     return {"visible_coverage": int(at_visible.sum()) / max(n_vis, 1), "visible_pixels": n_vis,
+            **_grid_area_coverage(vis.ground_world_m, grid),
             "occluded_fraction": vis.stats["occluded_fraction"], "sampled_fraction": vis.stats["sampled_fraction"],
             "points_at_occluded_pixels": int((~at_visible).sum()),
             "visibility": {**vis.stats, "keep_matches_overlap": int(vis.stats["keep_pixels"]) == overlap},
@@ -172,6 +195,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         seconds = time.perf_counter() - t0
         extra = {"match_s": t_match, "disparity_range_px": [d_lo, d_hi]}
         overlap = int(keep.sum())
+        grid = None  # plain SGBM is not gridded here
     else:
         params = SurfaceParams()
         res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, aoi_polygons_px=aoi)
@@ -187,12 +211,13 @@ def _variant(name: str, twin: str, q: Any) -> None:
         seconds = time.perf_counter() - t0
         cloud = res.cloud
         rect = res.rect
+        grid = res.slope_grid
         extra = {**res.timings_s, "qc": res.qc}
         overlap = int(res.qc["overlap_pixels"])
         keep = _keep_mask(rect, aoi, params.grid_step_px)
     rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
     err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
-    vis = _visible_coverage(twin_p, rect, keep, cloud, overlap)
+    vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
     q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
            **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
            "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
@@ -257,15 +282,19 @@ def main() -> int:
     lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
              f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
              "depth error along the left ray vs the twin's exact surface, area of interest 'slope'; visible cov.: "
-             "points / pixels whose true ground both cameras see (occluded: the area of interest's other pixels).",
+             "points / pixels whose true ground both cameras see (occluded: the area of interest's other pixels); "
+             "visible area: slope-grid cells holding visible ground that have a height (usable: at least a quarter "
+             "of the median point count, the cells the change stage differences).",
              "",
-             "| variant | time s | points | coverage | visible cov. | occluded | depth RMS m | RMS <1 m m | median m "
-             "| NMAD m | >1 m | peak MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | time s | points | coverage | visible cov. | visible area (usable) | occluded | depth RMS m "
+             "| RMS <1 m m | median m | NMAD m | >1 m | peak MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         e = r["depth_error"]
+        area = ("n/a" if r.get("visible_area_coverage") is None else
+                f"{r['visible_area_coverage']:.3f} ({r['visible_area_coverage_usable']:.3f})")
         lines.append(f"| {name} | {r['seconds']:.2f} | {r['points']} | {r['coverage']:.3f} | "
-                     f"{r['visible_coverage']:.3f} | {100 * r['occluded_fraction']:.2f}% | {e['rms_m']:.3f} | "
+                     f"{r['visible_coverage']:.3f} | {area} | {100 * r['occluded_fraction']:.2f}% | {e['rms_m']:.3f} | "
                      f"{e['rms_inliers_m']:.3f} | {e['median_m']:+.3f} | {e['nmad_m']:.3f} | "
                      f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")

@@ -59,6 +59,7 @@ class Visibility:
 
     visible: Mask  # (H, W), within the keep mask
     stats: dict[str, Any]
+    ground_world_m: Array | None = None  # (n, 3) true ground of each visible, decided block's centre ray
 
 
 def reference_surface(twin: Path, epoch: int = 0) -> tuple[GridField, SlopeFrame]:
@@ -102,8 +103,9 @@ class _Pair:
     frame: SlopeFrame
     right_valid: Mask
 
-    def decide(self, cols: NDArray[np.float32], rows: NDArray[np.float32]) -> tuple[Mask, Mask, Mask]:
-        """For rectified left pixels: decided (both hits found), seen by the right camera, inside its view."""
+    def decide(self, cols: NDArray[np.float32],
+               rows: NDArray[np.float32]) -> tuple[Mask, Mask, Mask, NDArray[np.float32]]:
+        """For rectified left pixels: decided (both hits found), seen by the right camera, inside its view, hit."""
         rect, frame, grid = self.rect, self.frame, self.grid
         h, w = self.right_valid.shape
         cam_l, cam_r = rect.rect_camera("left"), rect.rect_camera("right")
@@ -131,7 +133,7 @@ class _Pair:
             dist = np.linalg.norm(s[k].astype(np.float64) - c_r, axis=1)
             seen[k] = ok_r & (hit_r.range_m >= dist - RANGE_TOL_M)
             decided[k] = ok_r
-        return decided, seen, view
+        return decided, seen, view, s
 
 
 # where a pixel's ray finds no converged hit (Newton stuck at a kink of the bilinear surface), rays through
@@ -157,9 +159,10 @@ def visibility(twin: Path, rect: Rectification, keep: Mask, max_cells: int = MAX
     decided = np.zeros(n, bool)
     seen_right = np.zeros(n, bool)  # the right ray's first hit is the left pixel's ground
     in_view = np.zeros(n, bool)
+    ground = np.full((n, 3), np.nan, np.float32)  # twin slope frame
     for a in range(0, n, CHUNK_RAYS):
         sl = slice(a, min(n, a + CHUNK_RAYS))
-        decided[sl], seen_right[sl], in_view[sl] = pair.decide(cols[sl], rows[sl])
+        decided[sl], seen_right[sl], in_view[sl], ground[sl] = pair.decide(cols[sl], rows[sl])
     first_try = int(decided.sum())
     for dx, dy in RETRY_OFFSETS:
         k = np.flatnonzero(~decided)
@@ -167,7 +170,7 @@ def visibility(twin: Path, rect: Rectification, keep: Mask, max_cells: int = MAX
             break
         cc = np.clip(cols[k] + np.float32(dx * b), 0, w - 1).astype(np.float32)
         rr = np.clip(rows[k] + np.float32(dy * b), 0, h - 1).astype(np.float32)
-        decided[k], seen_right[k], in_view[k] = pair.decide(cc, rr)
+        decided[k], seen_right[k], in_view[k], ground[k] = pair.decide(cc, rr)
     vis_block = np.zeros(blocks.shape, bool)
     vis_block[bi, bj] = seen_right | ~decided  # undecided: counted as visible (can only lower visible coverage)
     kr, kc = np.nonzero(keep)
@@ -187,4 +190,5 @@ def visibility(twin: Path, rect: Rectification, keep: Mask, max_cells: int = MAX
         "retried_rays": n - first_try,
         "block_px": b, "rays": int(n), "seconds": time.perf_counter() - t0,
     }
-    return Visibility(visible, stats)
+    seen = decided & seen_right
+    return Visibility(visible, stats, frame.to_world(ground[seen].astype(np.float64)))
