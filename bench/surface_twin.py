@@ -5,6 +5,7 @@ memory is per variant):
   ours-c2f        surface_from_pair without a reference (coarse-to-fine band), epoch 0
   ours-reference  surface_from_pair on epoch 0 guided by epoch 0's first surface as reference (the band a
                   reference gives; timed without the first pass)
+  ours-median-cells  ours-c2f with each cell's height the median of its points (--cell-height median)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -12,7 +13,8 @@ and compares every point with the twin's true epoch-0 surface: the depth error a
 of the area of interest 'slope' inside the rectified left image. Visible coverage (issue #5's target) =
 measured points at pixels whose true ground both cameras see / those pixels: the pixels hidden from the
 right camera (behind ridges, boulders) or outside its image, found by tracing the truth (twin_visibility.py,
-outside the timed part), do not count.
+outside the timed part), do not count. The surface model itself (the slope grid users open) is compared with
+the truth at the cell centres (dem_errors).
 
 Writes bench/reports/surface_twin_<tag>.json and .md.
 """
@@ -96,6 +98,38 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         t = t - np.clip(np.nan_to_num(step), -5.0, 5.0)
     err = t_meas - t
     return err[np.isfinite(err)]
+
+
+def dem_errors(twin: Path, grid: Any) -> dict[str, Any]:
+    """The slope grid's heights against the truth at the cell centres (along the twin's Ze), all and usable cells.
+
+    Usable: at least a quarter of the median point count (the cells the change stage differences).
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    from shared.geometry.slope_frame import SlopeFrame
+    from shared.twin.api import load_truth
+
+    arrays, doc = load_truth(twin, 0, ("u_m", "v_m", "reference_w_m"))
+    sf = doc["slope_frame"]
+    truth_frame = SlopeFrame(np.array(sf["origin_world_m"], float), np.array(sf["axes_rows_world"], float))
+    height = RegularGridInterpolator((arrays["v_m"], arrays["u_m"]), arrays["reference_w_m"].astype(np.float64),
+                                     bounds_error=False, fill_value=np.nan)
+    uu, vv = grid.spec.centres()
+    ok = np.isfinite(grid.height_m)
+    world = grid.frame.to_world(np.column_stack([uu[ok], vv[ok], grid.height_m[ok].astype(np.float64)]))
+    q = truth_frame.to_slope(world)
+    err = q[:, 2] - height(q[:, [1, 0]])
+    count = grid.count[ok]
+    usable = count >= 0.25 * float(np.median(count))
+    fin = np.isfinite(err)
+
+    def stats(e: np.ndarray) -> dict[str, float]:
+        med = float(np.median(e))
+        return {"cells": int(e.size), "rms_m": float(np.sqrt(np.mean(e ** 2))), "median_m": med,
+                "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "gt_10cm": float(np.mean(np.abs(e) > 0.1))}
+
+    return {"all": stats(err[fin]), "usable": stats(err[fin & usable])}
 
 
 def _stats(err: np.ndarray) -> dict[str, float]:
@@ -197,7 +231,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         overlap = int(keep.sum())
         grid = None  # plain SGBM is not gridded here
     else:
-        params = SurfaceParams()
+        params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
         res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, aoi_polygons_px=aoi)
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
@@ -217,9 +251,10 @@ def _variant(name: str, twin: str, q: Any) -> None:
         keep = _keep_mask(rect, aoi, params.grid_step_px)
     rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
     err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
+    dem = None if grid is None else dem_errors(twin_p, grid)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
     q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
-           **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
+           **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err), "dem_error": dem,
            "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
 
 
@@ -241,7 +276,7 @@ def main() -> int:
     ap.add_argument("--scale", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
-    ap.add_argument("--variants", default="ours-c2f,ours-reference,plain-sgbm")
+    ap.add_argument("--variants", default="ours-c2f,ours-reference,ours-median-cells,plain-sgbm")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     twin = args.twin
@@ -297,6 +332,16 @@ def main() -> int:
                      f"{r['visible_coverage']:.3f} | {area} | {100 * r['occluded_fraction']:.2f}% | {e['rms_m']:.3f} | "
                      f"{e['rms_inliers_m']:.3f} | {e['median_m']:+.3f} | {e['nmad_m']:.3f} | "
                      f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
+    lines += ["", "Surface model (slope grid) against the truth at the cell centres, along Ze (usable: cells with at "
+              "least a quarter of the median point count):", "",
+              "| variant | cells | RMS m | NMAD m | > 10 cm | usable cells | usable RMS m | usable NMAD m |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        d = r.get("dem_error")
+        if d:
+            a, u = d["all"], d["usable"]
+            lines.append(f"| {name} | {a['cells']} | {a['rms_m']:.3f} | {a['nmad_m']:.4f} | "
+                         f"{100 * a['gt_10cm']:.2f}% | {u['cells']} | {u['rms_m']:.3f} | {u['nmad_m']:.4f} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out_json} and .md")
     return 0
