@@ -155,23 +155,27 @@ def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64],
                    n_cells: int) -> tuple[Array, Array, NDArray[np.bool_]]:
     """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted.
 
-    The nine moment sums are accumulated over chunks of points, so the extra memory is a few chunk-sized
-    temporaries and nine per-cell sums (the two grids are built at once at 21 MP).
+    The nine moment sums of the inliers are accumulated over chunks of points, so the extra memory is a few
+    chunk-sized temporaries and nine per-cell sums (the two grids are built at once at 21 MP).
     """
     c = spec.cell_m
+    inlier_m = np.maximum(PLANE_INLIER_K * spread, PLANE_INLIER_MIN_M)
     sums = np.zeros((9, n_cells))
     for a in range(0, len(row), PLANE_CHUNK_POINTS):
-        sel = inside[a:a + PLANE_CHUNK_POINTS]
-        r, cc = row[a:a + PLANE_CHUNK_POINTS][sel], col[a:a + PLANE_CHUNK_POINTS][sel]
-        pts = uvh_m[a:a + PLANE_CHUNK_POINTS][sel]
+        b = a + PLANE_CHUNK_POINTS
+        sel = inside[a:b]
+        r, cc, pts = row[a:b], col[a:b], uvh_m[a:b]
+        if not sel.all():
+            r, cc, pts = r[sel], cc[sel], pts[sel]
         key = r * spec.cols + cc
-        du = (pts[:, 0] - (spec.u0_m + (cc + 0.5) * c)) / c
-        v_centre = spec.v0_m + (r + 0.5) * c if spec.rows_down_v else spec.v0_m - (r + 0.5) * c
-        dv = (pts[:, 1] - v_centre) / c
         dh = pts[:, 2] - med[key]
-        w = (np.abs(dh) <= np.maximum(PLANE_INLIER_K * spread[key], PLANE_INLIER_MIN_M)).astype(np.float64)
-        wu, wv = w * du, w * dv
-        for i, x in enumerate((w, wu, wv, wu * du, wu * dv, wv * dv, w * dh, wu * dh, wv * dh)):
+        keep = np.abs(dh) <= inlier_m[key]
+        key, r, cc, dh, pts = key[keep], r[keep], cc[keep], dh[keep], pts[keep]
+        du = (pts[:, 0] - spec.u0_m) / c - cc - 0.5
+        # dv along +v about the centre; v falls with row in a map view
+        dv = (pts[:, 1] - spec.v0_m) / c + (-(r + 0.5) if spec.rows_down_v else r + 0.5)
+        sums[0] += np.bincount(key, minlength=n_cells)
+        for i, x in enumerate((du, dv, du * du, du * dv, dv * dv, dh, du * dh, dv * dh), start=1):
             sums[i] += np.bincount(key, weights=x, minlength=n_cells)
     s0, su, sv, suu, suv, svv, bh, buh, bvh = sums
     # Cramer's rule on [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (a, b, c) = (bh, buh, bvh)
