@@ -19,7 +19,8 @@ Steps for one pair (seed 002 sect. 4 step 4-5, DESIGN.md pipeline step 4):
 5. Occlusion test on the final disparities (occluded): pixels whose right-image position a nearer surface
    covers are dropped.
 6. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
-   (occluded pixels belong to the farther surface, i.e. the smaller disparity), then a median.
+   (occluded pixels belong to the farther surface, i.e. the smaller disparity), then a median; pixels the
+   occlusion test dropped keep their own matched value there instead (still not measured).
 """
 
 from __future__ import annotations
@@ -64,8 +65,8 @@ class MatchParams:
     band_mode: str = "warp"  # with a prediction: "warp" (residual search) or "tiles" (per-tile ranges)
     occlusion_tolerance_px: float | None = 1.0  # drop pixels a nearer surface hides from the right camera
     # SGBM on grey levels: BGR pairs are converted once (the refinement works on grey anyway). Full-res twin:
-    # stage 9.0 -> 7.6 s, same NMAD (3.87 cm) and points (-0.1 %); Middlebury bad-2.0 motorcycle 7.56 vs
-    # 7.43 % in colour, cones equal, tsukuba 3.73 vs 4.04 % (match_middlebury.md)
+    # stage 9.0 -> 7.6 s, same NMAD (3.87 cm) and points (-0.1 %); Middlebury bad-2.0 motorcycle 6.76 vs
+    # 6.68 % in colour, cones equal, tsukuba 3.73 vs 4.04 % (match_middlebury.md)
     grey: bool = True
 
 
@@ -447,18 +448,25 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
         sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
     if params.occlusion_tolerance_px is not None:
         occlusion_rejected = occluded(d, params.occlusion_tolerance_px)
+        own_guess = np.where(occlusion_rejected, d, np.nan).astype(np.float32)
         d[occlusion_rejected] = np.nan
         sigma[occlusion_rejected] = np.nan
     else:
         occlusion_rejected = np.zeros((h, w), bool)
+        own_guess = np.full((h, w), np.nan, np.float32)
     measured = np.isfinite(d)
     conf = np.where(measured, 1.0 / (1.0 + (np.nan_to_num(sigma, nan=1.0) / 0.1) ** 2), 0.0).astype(np.float32)
 
     filled_fraction = 0.0
     if params.fill_holes and measured.any():
-        f = fill_background(d)
+        # an occluded pixel is not a measurement, but in a filled map it keeps the matcher's own value (and
+        # the other holes are filled from it too): SGM's paths carry the background into the occlusion better
+        # than the scanline fill (Middlebury bad-2.0 motorcycle 7.56 -> 6.76 %, cones 8.74 -> 8.25 %)
+        guessed = np.isfinite(own_guess)
+        f = fill_background(np.where(guessed, own_guess, d).astype(np.float32))
         med = np.asarray(cv2.medianBlur(np.nan_to_num(f, nan=0.0).astype(np.float32), 5), np.float32)
-        d = np.where(measured, d, np.where(np.isfinite(f), med, np.nan)).astype(np.float32)
+        fill = np.where(guessed, own_guess, np.where(np.isfinite(f), med, np.nan))
+        d = np.where(measured, d, fill).astype(np.float32)
         filled_fraction = float((np.isfinite(d) & ~measured).mean())
     sel = np.ones((h, w), bool) if roi is None else roi
     n = max(int(sel.sum()), 1)

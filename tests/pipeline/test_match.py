@@ -183,6 +183,26 @@ def test_occluded_marks_the_background_a_nearer_block_hides_from_the_right_camer
     assert not occluded(np.full((2, 50), 7.0, np.float32), 1.0).any()  # an unfolded surface hides nothing
 
 
+def test_filled_maps_keep_the_matchers_own_value_where_the_occlusion_test_drops_a_pixel(monkeypatch):
+    import server.pipeline.match as match_module
+
+    h, w = 48, 120
+    true_d = np.where((np.arange(w)[None, :] >= 60) & (np.arange(w)[None, :] < 80), 14.0, 8.0) * np.ones((h, 1))
+    left, right = _pair(true_d.astype(np.float32), seed=6)
+    own = match_pair(left, right, 0, 24, replace(MatchParams(), occlusion_tolerance_px=None))
+    flagged = np.zeros((h, w), bool)
+    flagged[10:30, 30:40] = True  # stands in for pixels a nearer surface hides
+    monkeypatch.setattr(match_module, "occluded", lambda d, tol: flagged & np.isfinite(d))
+    dropped = match_pair(left, right, 0, 24)
+    filled = match_pair(left, right, 0, 24, replace(MatchParams(), fill_holes=True))
+    hit = flagged & np.isfinite(own.disparity_px)
+    assert hit.sum() > 150
+    assert np.isnan(dropped.disparity_px[hit]).all() and not dropped.measured[hit].any()
+    np.testing.assert_array_equal(filled.disparity_px[hit], own.disparity_px[hit])
+    assert not filled.measured[hit].any() and (filled.confidence[hit] == 0).all()
+    assert filled.qc.occlusion_rejected_fraction == pytest.approx(hit.sum() / (h * w))
+
+
 def test_windows_beside_a_depth_step_measure_the_pixels_next_to_it():
     """A step from 20 to 26 px: the centred 7 px window straddles it; the side windows do not."""
     h, w = 64, 160
