@@ -446,14 +446,13 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
             sigma[~keep2] = np.nan
     else:
         sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
+    matched = d.copy()  # what the matcher found, before the occlusion test
     if params.occlusion_tolerance_px is not None:
         occlusion_rejected = occluded(d, params.occlusion_tolerance_px)
-        own_guess = np.where(occlusion_rejected, d, np.nan).astype(np.float32)
         d[occlusion_rejected] = np.nan
         sigma[occlusion_rejected] = np.nan
     else:
         occlusion_rejected = np.zeros((h, w), bool)
-        own_guess = np.full((h, w), np.nan, np.float32)
     measured = np.isfinite(d)
     conf = np.where(measured, 1.0 / (1.0 + (np.nan_to_num(sigma, nan=1.0) / 0.1) ** 2), 0.0).astype(np.float32)
 
@@ -462,10 +461,9 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
         # an occluded pixel is not a measurement, but in a filled map it keeps the matcher's own value (and
         # the other holes are filled from it too): SGM's paths carry the background into the occlusion better
         # than the scanline fill (Middlebury bad-2.0 motorcycle 7.56 -> 6.76 %, cones 8.74 -> 8.25 %)
-        guessed = np.isfinite(own_guess)
-        f = fill_background(np.where(guessed, own_guess, d).astype(np.float32))
+        f = fill_background(np.where(occlusion_rejected, matched, d).astype(np.float32))
         med = np.asarray(cv2.medianBlur(np.nan_to_num(f, nan=0.0).astype(np.float32), 5), np.float32)
-        fill = np.where(guessed, own_guess, np.where(np.isfinite(f), med, np.nan))
+        fill = np.where(occlusion_rejected, matched, np.where(np.isfinite(f), med, np.nan))
         d = np.where(measured, d, fill).astype(np.float32)
         filled_fraction = float((np.isfinite(d) & ~measured).mean())
     sel = np.ones((h, w), bool) if roi is None else roi

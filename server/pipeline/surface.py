@@ -151,7 +151,7 @@ def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
 
 
 def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64], inside: NDArray[np.bool_],
-                   med: Array, spread: Array, spec: GridSpec,
+                   med: Array, spread: F32, spec: GridSpec,
                    n_cells: int) -> tuple[Array, Array, NDArray[np.bool_]]:
     """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted.
 
@@ -216,14 +216,10 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
         _, sig_med, _ = _group_median(key, sigma_m[inside].astype(np.float64))
         precision[cells] = MEDIAN_SE_K * sig_med / np.sqrt(counts)
         if height_method == "plane":
-            spread_of_cell = np.zeros(n_cells)
-            spread_of_cell[cells] = spread[cells]
-            centre, inv00, fit = _plane_centres(uvh_m, row, col, inside, med_of_point, spread_of_cell, spec, n_cells)
+            centre, inv00, fit = _plane_centres(uvh_m, row, col, inside, med_of_point, spread, spec, n_cells)
             height[cells] = centre[cells]
-            fitted = cells[fit[cells]]
-            sig_of_cell = np.empty(n_cells)
-            sig_of_cell[cells] = sig_med
-            precision[fitted] = sig_of_cell[fitted] * np.sqrt(inv00[fitted])
+            fit_c = fit[cells]
+            precision[cells[fit_c]] = sig_med[fit_c] * np.sqrt(inv00[cells[fit_c]])
         for ch in range(3):
             sums = np.bincount(key, weights=rgb[inside, ch].astype(np.float64), minlength=n_cells)
             ortho[cells, ch] = np.round(sums[cells] / counts).astype(np.uint8)
