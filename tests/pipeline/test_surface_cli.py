@@ -19,7 +19,7 @@ from server.products.pointcloud_txt import read_points_txt
 from shared.cli import main
 from shared.geometry.camera import orientation_from_pose
 from shared.geometry.slope_frame import SlopeFrame
-from tests.pipeline.test_surface_pair import cameras, render, scene
+from tests.pipeline.rendered_slope import cameras, render, scene
 
 CONES = Path(__file__).parent.parent / "data" / "middlebury-cones-q"
 

@@ -1,0 +1,116 @@
+"""Both stations' orientations adjusted together from control points and tie points (a two-image bundle).
+
+Resection gives each camera alone from its control points; with few of them, bunched together, the
+relative orientation of the pair is weak and the rectified rows miss each other (Belvedere: a median row
+error of 0.7 px between tied points). Tie points fix the relative orientation and let a control point be
+left out as an independent check. Unknowns: 6 per camera and, per tie point, its inverse depth along the
+left picture's ray (far points with nearly parallel rays stay well conditioned; the left observation is then
+met exactly and the right one carries the residual). Observations: pixel positions weighted by their
+standard deviations; soft-L1 loss (2 sigma) so that a few false ties do not pull.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from shared.geometry.camera import Camera, Pose
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PairAdjustment:
+    """Adjusted cameras, tie points in world coordinates and every observation's residual in pixels."""
+
+    left: Camera
+    right: Camera
+    tie_xyz_m: Array = field(repr=False)  # (N, 3)
+    tie_residual_px: Array = field(repr=False)  # (N,) in the right picture (the left one is met exactly)
+    gcp_residual_px: Array = field(repr=False)  # (2, G, 2) left, right; NaN where a point is not observed
+    tie_sigma_px: float
+
+
+def midpoint(left: Camera, right: Camera, uv_left: Array, uv_right: Array) -> Array:
+    """World points (N, 3) halfway between the closest points of the two rays (NaN for parallel rays)."""
+    da, db = left.rays(np.asarray(uv_left, float)), right.rays(np.asarray(uv_right, float))
+    oa, ob = left.pose.centre_m, right.pose.centre_m
+    w = oa - ob
+    a, b, c = (da * da).sum(1), (da * db).sum(1), (db * db).sum(1)
+    d, e = (da * w).sum(1), (db * w).sum(1)
+    den = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s, t = (b * e - c * d) / den, (a * e - b * d) / den
+    return np.asarray(0.5 * ((oa + s[:, None] * da) + (ob + t[:, None] * db)), float)
+
+
+def _sparsity(n_gcp_obs: tuple[int, int], n_ties: int) -> lil_matrix:
+    """Which unknowns each residual depends on: its camera's 6 (a tie: both cameras) and its inverse depth."""
+    g_l, g_r = n_gcp_obs
+    base = 2 * (g_l + g_r)
+    s = lil_matrix((base + 2 * n_ties, 12 + n_ties), dtype=np.int8)
+    s[0:2 * g_l, 0:6] = 1
+    s[2 * g_l:base, 6:12] = 1
+    s[base:, 0:12] = 1
+    for i in range(n_ties):
+        s[base + 2 * i:base + 2 * i + 2, 12 + i] = 1
+    return s
+
+
+def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Array, gcp_right_px: Array,
+                tie_left_px: Array, tie_right_px: Array, gcp_sigma_px: float = 0.3,
+                tie_sigma_px: float = 0.7, max_evaluations: int = 200) -> PairAdjustment:
+    """Adjust both poses (starting from left, right) to control points (G, 3) and tie points (N, 2) x 2.
+
+    gcp_left_px / gcp_right_px: (G, 2), NaN rows for points an image does not see. Needs at least 3 control
+    points seen by both images (the datum: 7 degrees of freedom) and 5 tie points. Clean data converge in
+    5-60 evaluations; with false ties among them the loss is slow to settle, so max_evaluations bounds the run
+    (the command drops the ties beyond 3 sigma and adjusts again).
+    """
+    xyz = np.asarray(gcp_xyz_m, float)
+    obs = [np.asarray(gcp_left_px, float), np.asarray(gcp_right_px, float)]
+    seen = [np.isfinite(o).all(1) for o in obs]
+    if int(np.count_nonzero(seen[0] & seen[1])) < 3:
+        raise ValueError("the pair adjustment needs at least 3 control points seen in both images")
+    ta, tb = np.asarray(tie_left_px, float), np.asarray(tie_right_px, float)
+    if len(ta) < 5 or ta.shape != tb.shape:
+        raise ValueError(f"the pair adjustment needs at least 5 tie points with both positions, got {len(ta)}")
+    p0 = midpoint(left, right, ta, tb)
+    depth0 = left.pose.world_to_camera(p0)[:, 2]
+    if not (np.isfinite(depth0).all() and (depth0 > 0).all()):
+        raise ValueError("some tie points' rays do not meet in front of the cameras: not a stereo pair of "
+                         "these orientations")
+    offset = xyz.mean(0)  # projected CRS values (~5e6 m) would cost float precision
+    models = (left.model, right.model)
+    xy = left.model.pixels_to_normalised(ta)
+    ray_cam = np.column_stack([xy, np.ones(len(xy))])  # left camera frame, z = 1
+
+    def cameras(x: Array) -> tuple[Camera, Camera]:
+        return tuple(Camera(models[k], Pose(x[6 * k + 3:6 * k + 6] + offset,  # type: ignore[return-value]
+                                            Rotation.from_rotvec(x[6 * k:6 * k + 3]).as_matrix()))
+                     for k in range(2))
+
+    def ties_world(cam_l: Camera, inverse_depth: Array) -> Array:
+        return np.asarray(cam_l.pose.centre_m + (ray_cam / inverse_depth[:, None]) @ cam_l.pose.r_cw.T, float)
+
+    def residuals(x: Array) -> Array:
+        cams = cameras(x)
+        parts = [((cams[k].project(xyz[seen[k]]) - obs[k][seen[k]]) / gcp_sigma_px).ravel() for k in range(2)]
+        parts.append(((cams[1].project(ties_world(cams[0], x[12:])) - tb) / tie_sigma_px).ravel())
+        # a point behind a camera: a large residual
+        return np.asarray(np.nan_to_num(np.concatenate(parts), nan=1e3), float)
+
+    x0 = np.concatenate([np.concatenate([Rotation.from_matrix(c.pose.r_cw).as_rotvec(), c.pose.centre_m - offset])
+                         for c in (left, right)] + [1.0 / depth0])
+    sol = least_squares(residuals, x0, jac_sparsity=_sparsity((int(seen[0].sum()), int(seen[1].sum())), len(ta)),
+                        loss="soft_l1", f_scale=2.0, x_scale="jac", method="trf", max_nfev=max_evaluations)
+    cl, cr = cameras(sol.x)
+    pts = ties_world(cl, sol.x[12:])
+    tie_res = np.hypot(*(cr.project(pts) - tb).T)
+    gcp_res = np.stack([cl.project(xyz) - obs[0], cr.project(xyz) - obs[1]])
+    return PairAdjustment(cl, cr, pts, tie_res, gcp_res, tie_sigma_px)
