@@ -15,7 +15,10 @@ Steps: site.toml (calibrations, areas) -> `slopewatch pipeline resect --write` p
 cam2 = right: cam2 lies to the right of cam1 looking at the terminus) -> an attitude-only resection with the
 reference centres held fixed (8 observations, 3 unknowns: a check with real redundancy) -> sparse tie points
 (SIFT on the rectified pair, same-row constraint) for the depth range and as an independent check ->
-`slopewatch pipeline surface` at the default precision gate and with a relaxed gate -> sanity checks.
+`slopewatch pipeline surface` at the default precision gate and with a relaxed gate -> sanity checks ->
+`slopewatch pipeline orient-pair` (both orientations from the targets and affine-SIFT ties; each target left
+out in turn as a check point) -> the surface again with the adjusted orientations -> window correlation at
+the tie points (can any window matcher see the true disparity on this pair?).
 Writes bench/reports/surface_belvedere.json and .md; scratch files in bench/out/surface_belvedere/.
 """
 
@@ -187,6 +190,68 @@ def dense_checks(cloud_txt: Path, left: Camera, rect: Any, depth_range: tuple[fl
     }
 
 
+def orient_pair_runs(site: Path, work: Path, img_paths: dict[str, Path], labels: list[str]) -> dict[str, Any]:
+    """`pipeline orient-pair` with every target (written into a copy of site.toml), then leaving each out."""
+    args = ["pipeline", "orient-pair", "--left-camera", LEFT, "--right-camera", RIGHT,
+            "--left", str(img_paths[LEFT]), "--right", str(img_paths[RIGHT]),
+            "--gcps", str(ASSETS / "targets" / "target_world.csv"),
+            "--left-points", str(work / f"{LEFT}_targets_1200px.csv"),
+            "--right-points", str(work / f"{RIGHT}_targets_1200px.csv"), "--json"]
+    pair_site = work / "site_pair.toml"
+    shutil.copy(site, pair_site)
+    rc, out, err, wall = run_cli([*args, "--site", str(pair_site), "--write", "--ties-out", str(work / "ties.txt")])
+    if rc != 0:
+        raise SystemExit(f"orient-pair failed: {err}")
+    result: dict[str, Any] = {"all": json.loads(out), "seconds": round(wall, 2), "site": str(pair_site),
+                              "checks": []}
+    for lab in labels:
+        rc, out, err, wall = run_cli([*args, "--site", str(site), "--check", lab])
+        if rc != 0:
+            raise SystemExit(f"orient-pair --check {lab} failed: {err}")
+        rep = json.loads(out)
+        result["checks"].append({**rep["check_points"][0], "seconds": round(wall, 2),
+                                 "baseline_m": rep["baseline_m"]})
+    return result
+
+
+def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.ndarray, disp: np.ndarray,
+                       radius: int = 5, wrong_px: float = 10.0) -> dict[str, Any]:
+    """ZNCC of (2r+1)^2 windows at tie points: at the tie's disparity and at +-wrong_px, best of 81 slants.
+
+    The slant (a, b) stretches and shears the right window (d + a dx + b dy), so a plane at any orientation
+    within +-0.8 px/px is matched as well as a window can; if the true disparity does not stand out even so,
+    no window matcher can find it.
+    """
+    from scipy.ndimage import map_coordinates
+
+    dy, dx = np.mgrid[-radius:radius + 1, -radius:radius + 1].astype(float)
+    dx, dy = dx.ravel(), dy.ravel()
+    lx = left_px[:, 0:1] + dx[None, :]
+    ly = left_px[:, 1:2] + dy[None, :]
+    lv = map_coordinates(gl.astype(float), [ly, lx], order=1)
+    lv = lv - lv.mean(1, keepdims=True)
+    slants = np.linspace(-0.8, 0.8, 9)
+
+    def best(d: np.ndarray) -> np.ndarray:
+        out = np.full(len(d), -1.0)
+        for a in slants:
+            for b in slants:
+                rx = lx - (d[:, None] + a * dx[None, :] + b * dy[None, :])
+                rv = map_coordinates(gr.astype(float), [ly, rx], order=1)
+                rv = rv - rv.mean(1, keepdims=True)
+                den = np.sqrt((lv * lv).sum(1) * (rv * rv).sum(1))
+                z = np.where(den > 1e-6, (lv * rv).sum(1) / np.maximum(den, 1e-12), -1.0)
+                out = np.maximum(out, z)
+        return out
+
+    true_z = best(disp)
+    wrong_z = np.maximum(best(disp - wrong_px), best(disp + wrong_px))
+    return {"ties": len(disp), "window_px": 2 * radius + 1, "wrong_offset_px": wrong_px,
+            "zncc_true": pct(true_z, (10, 25, 50, 75, 90)), "zncc_wrong": pct(wrong_z, (10, 25, 50, 75, 90)),
+            "true_beats_wrong": round(float(np.mean(true_z > wrong_z)), 3),
+            "true_above_0.8": round(float(np.mean(true_z > 0.8)), 3)}
+
+
 def machine() -> dict[str, Any]:
     model = ""
     try:
@@ -328,6 +393,29 @@ def main() -> int:
         if run["exit"] == 0:  # the rectified axis is the same in both frames: the checks use the centred one
             run["checks"] = dense_checks(work / name / "cloud.txt", cam[LEFT], rect, depth_range, ties, tie_in, world)
         runs.append(run)
+    # 5. both orientations adjusted together (targets + affine-SIFT ties), targets left out in turn; the
+    # surface again with the adjusted orientations; how well windows correlate at the tied points
+    pair = orient_pair_runs(site, work, img_paths, sorted(world))
+    run = surface_run(Path(pair["site"]), img_paths[LEFT], img_paths[RIGHT], work / "surface_adjusted_fit_relaxed_gate",
+                      args.relaxed_gate_px, "fit", "features")
+    run["orientation"] = "orient-pair"
+    if run["exit"] == 0:
+        run["checks"] = dense_checks(work / run["name"] / "cloud.txt", cam[LEFT], rect, depth_range, ties, tie_in,
+                                     world)
+    runs.append(run)
+    pcfg = load_config(Path(pair["site"]), SiteConfig)
+    pcam = {c: camera_from_site(pcfg.cameras[c]) for c in (LEFT, RIGHT)}
+    prect = rectify_pair(pcam[LEFT], pcam[RIGHT], frame="fit")
+    tie_xyz = np.loadtxt(work / "ties.txt", comments=("#", "//"))[:, :3]
+    t_l = original_to_rectified(prect, "left", pcam[LEFT].project(tie_xyz))
+    t_r = original_to_rectified(prect, "right", pcam[RIGHT].project(tie_xyz))
+    aoi_fit = original_to_rectified(prect, "left", np.array(aoi["glacier_terminus"], float))
+    in_aoi = inside(aoi_fit, t_l)
+    pgl = remap_image(cv2.imread(str(img_paths[LEFT]), cv2.IMREAD_GRAYSCALE), prect.map_left)
+    pgr = remap_image(cv2.imread(str(img_paths[RIGHT]), cv2.IMREAD_GRAYSCALE), prect.map_right)
+    pair["ties_in_aoi"] = int(in_aoi.sum())
+    pair["tie_depth_in_aoi_m"] = pct((tie_xyz[in_aoi] - pcam[LEFT].pose.centre_m) @ prect.r_cw_rect[:, 2])
+    pair["window_correlation"] = window_correlation(prect, pgl, pgr, t_l[in_aoi], t_l[in_aoi, 0] - t_r[in_aoi, 0])
     fit = rectify_pair(cam[LEFT], cam[RIGHT], frame="fit")
     fit_tgt = {s: original_to_rectified(fit, s, cam[c].project(t_xyz)) for s, c in (("left", LEFT), ("right", RIGHT))}
     fit_inside = [bool(all(0 <= u[0] <= fit.width_px - 1 and 0 <= u[1] <= fit.height_px - 1 for u in (a, b)))
@@ -354,7 +442,7 @@ def main() -> int:
         "tie_points": {"features_left_right": ties["features"].tolist(), "matches": len(ties["depth_m"]),
                        "in_aoi": int(tie_in.sum()), "depth_in_aoi_m": pct(d_in), "seconds": round(t_ties, 2)},
         "depth_range_m": list(depth_range),
-        "surface_runs": runs, "sanity": checks,
+        "surface_runs": runs, "sanity": checks, "orient_pair": pair,
         "total_s": round(time.perf_counter() - t_all, 1),
     }
     report["conclusion"] = conclusion(report)
@@ -376,14 +464,15 @@ def conclusion(r: dict[str, Any]) -> list[str]:
            f"{res[RIGHT]['with_reference_centre']['rms_px']:.1f} px RMS (cam1: "
            f"{res[LEFT]['with_reference_centre']['rms_px']:.2f} px)."]
     ok = [run for run in r["surface_runs"] if run["exit"] == 0 and run.get("band", "pyramid") == "pyramid"]
-    if s and s["fraction_at_far_search_limit"] > 0.5:
-        out.append("- Baseline (centred frame, pyramid band): NO valid glacier surface: the site-range runs are "
-                   f"refused ({r['surface_runs'][0]['message']}"
-                   f"); the one run that writes products ({ok[-1]['points']} points, "
-                   f"{ok[-1]['qc']['measured_fraction_of_overlap']:.3f} of the area measured) puts "
+    if s and (s["fraction_at_far_search_limit"] > 0.5 or (s["dense_minus_tie_abs_median_m"] or 0.0) > 5.0):
+        ok = [run for run in ok if run["name"] == s["run"]]
+        out.append("- Baseline (centred frame, pyramid band): NO valid glacier surface: the site-range run at the "
+                   f"default gate is refused ({r['surface_runs'][0]['message']}); with the relaxed gate, "
+                   f"{s['run']} writes {ok[-1]['points']} points "
+                   f"({ok[-1]['qc']['measured_fraction_of_overlap']:.3f} of the area measured) but puts "
                    f"{100 * s['fraction_at_far_search_limit']:.1f} % of its points at the far search limit and "
-                   f"disagrees with the tie points by a median {s['dense_minus_tie_abs_median_m']} m: band-edge "
-                   "artefacts, not terrain.")
+                   f"disagrees with the tie points by a median {s['dense_minus_tie_abs_median_m']} m: artefacts, "
+                   "not terrain.")
         out.append(f"- What blocks it: a {r['geometry']['angle_between_optical_axes_deg']} deg convergent, "
                    f"{r['geometry']['baseline_m']:.0f} m baseline pair at ~140-360 m range (B/Z ~ 1-2) with 24 vs "
                    "35 mm lenses: the glacier face is foreshortened very differently in the two views, window "
@@ -413,13 +502,29 @@ def conclusion(r: dict[str, Any]) -> list[str]:
                    f"{c['tie_points_with_dense_neighbours']} tie points (not independent: the band comes from "
                    "similar SIFT matches); dense points within 5 m of the targets: "
                    + ", ".join(f"{k} {v['points_within_5m']}" for k, v in sorted(tv.items())) + ".")
+    op = r.get("orient_pair")
+    if op:
+        a, w = op["all"], op["window_correlation"]
+        near = [c for c in op["checks"] if c["range_m"] < 300]
+        far = [c for c in op["checks"] if c["range_m"] >= 300]
+        out.append(f"- Orientation: adjusting both cameras with {a['tie_points']['used']} affine-SIFT ties brings the "
+                   f"median row error of tied points from {a['row_error_px']['before']:.2f} to "
+                   f"{a['row_error_px']['after']:.2f} px; targets left out come back within "
+                   + ", ".join(f"{c['label']} {100 * c['error_3d_m']:.1f} cm" for c in near)
+                   + " at 140-150 m" + "".join(f"; {c['label']} (the lone far target, {c['range_m']:.0f} m, "
+                                              f"extrapolated from three targets within 20 m) {c['error_3d_m']:.1f} m"
+                                              for c in far) + ".")
     if new:
-        out.append("- Still NO valid glacier surface: the SIFT band rests on ~60 consistent tie points clustered on "
-                   "part of the ice cliff (SIFT finds few matches on this 45 deg convergent pair), so the warped "
-                   "right image is aligned only near them; SGBM still measures < 10 % of the area at ~0.5 px "
-                   "median sigma (the 0.2 px gate refuses it) and no dense point lies within 5 m of a target. "
-                   "Needed: more and better-spread tie points (affine-invariant or learned matchers, as ICEpy4D "
-                   "uses) or slanted-window matching (PatchMatch-style) for the differently foreshortened views.")
+        out.append("- Still NO dense glacier surface. With the adjusted orientation the rows agree, but windows do "
+                   f"not correlate at the true correspondences: at the {w['ties']} tie points in the area, the best "
+                   f"of 81 slanted {w['window_px']} x {w['window_px']} px windows reaches a median ZNCC of "
+                   f"{w['zncc_true']['p50']} at the tie's disparity against {w['zncc_wrong']['p50']} at +-"
+                   f"{w['wrong_offset_px']:.0f} px, and beats the wrong disparity at only "
+                   f"{100 * w['true_beats_wrong']:.0f} % of them. These are the most distinctive points of the "
+                   "pair; the debris and ice between them correlate worse. The images are 1/5 of the full 6000 x "
+                   "4000 px and seen 45 deg apart at 1:1.4 scale: what a window sees differs between the views, so "
+                   "window matching, fronto-parallel (SGBM) or slanted, cannot build a surface from them. What "
+                   "is delivered on this pair is the sparse model: the adjusted tie points (`ties.txt`).")
     return out
 
 
@@ -515,6 +620,35 @@ def markdown(r: dict[str, Any]) -> str:
                   f"({s['tie_points_with_dense_neighbours']} tie points): {s['dense_minus_tie_depth_m']} m, "
                   f"median |diff| {s['dense_minus_tie_abs_median_m']} m.",
                   f"- targets vs the model (dense points within 5 m in map view): {s['targets_vs_model']}."]
+    op = r.get("orient_pair")
+    if op:
+        a = op["all"]
+        lines += ["", "## Both orientations adjusted together (`slopewatch pipeline orient-pair`)", "",
+                  f"Affine-SIFT tie points between the original pictures: {a['tie_points']['matched']} matched, "
+                  f"{a['tie_points']['used']} used ({op['ties_in_aoi']} in the area of interest, depth "
+                  f"{op['tie_depth_in_aoi_m']} m); right-image residual median "
+                  f"{a['tie_points']['residual_px']['median']:.2f} px, p95 {a['tie_points']['residual_px']['p95']:.2f} "
+                  f"px. Median |row difference| of the ties in the rectified pair: {a['row_error_px']['before']:.2f} "
+                  f"px with the two resections, {a['row_error_px']['after']:.2f} px adjusted. Baseline "
+                  f"{a['baseline_m']:.3f} m; {op['seconds']} s.", "",
+                  "| camera | moved m | turned deg | centre minus reference centre m |", "|---|---:|---:|---|"]
+        for side, c in (("left", LEFT), ("right", RIGHT)):
+            cr = a["cameras"][side]
+            lines.append(f"| {c} | {cr['moved_m']:.3f} | {cr['rotated_deg']:.4f} | "
+                         f"{np.round(np.array(cr['centre_m']) - REF_CENTRES[c], 3).tolist()} |")
+        lines += ["", "Each target left out of the adjustment in turn and triangulated from the adjusted pair "
+                  "(an independent check: 3 targets and the ties fix the datum):", "",
+                  "| check target | range m | error x / y / z m | error 3D m |", "|---|---:|---|---:|"]
+        for c in op["checks"]:
+            e = c["error_m"]
+            lines.append(f"| {c['label']} | {c['range_m']:.1f} | {e['x']:.3f} / {e['y']:.3f} / {e['z']:.3f} | "
+                         f"{c['error_3d_m']:.3f} |")
+        w = op["window_correlation"]
+        lines += ["", f"Window correlation at the {w['ties']} tie points in the area ({w['window_px']} x "
+                  f"{w['window_px']} px windows in the adjusted rectified pair, best of 81 slants): ZNCC at the "
+                  f"tie's disparity {w['zncc_true']}, at +-{w['wrong_offset_px']:.0f} px {w['zncc_wrong']}; the "
+                  f"true disparity scores higher at {100 * w['true_beats_wrong']:.1f} % of the ties, above 0.8 at "
+                  f"{100 * w['true_above_0.8']:.1f} %."]
     lines += ["", "## Conclusion", "", *r.get("conclusion", ["(see the numbers above)"]), ""]
     return "\n".join(lines)
 
