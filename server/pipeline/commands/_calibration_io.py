@@ -15,6 +15,7 @@ from shared.config.loader import parse_config
 from shared.config.site import SITE_FORMAT_VERSION, SiteConfig
 from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_bytes
+from shared.geometry.camera import Pose, orientation_from_pose
 
 
 def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
@@ -44,6 +45,13 @@ def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
     site = parse_config(data, SiteConfig, str(p))
     atomic_write_bytes(p, tomli_w.dumps(data).encode("utf-8"))
     return site
+
+
+def write_orientations(path: str | Path, poses: dict[str, Pose]) -> str:
+    """Write each camera's exterior orientation into site.toml (validated, atomic); the path written."""
+    for camera, pose in poses.items():
+        update_site_camera(path, camera, {"orientation": orientation_from_pose(pose).model_dump()})
+    return str(path)
 
 
 def read_points_csv(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from server.pipeline.commands._calibration_io import read_points_csv, update_site_camera
+from server.pipeline.commands._calibration_io import read_points_csv, write_orientations
 from server.pipeline.commands._stabilise_io import load_site_camera, read_image
 from server.pipeline.pair_adjustment import PairAdjustment, adjust_pair, midpoint
 from server.pipeline.rectify import original_to_rectified, rectify_pair
@@ -47,12 +47,6 @@ def _row_error_px(left: Camera, right: Camera, ta: np.ndarray, tb: np.ndarray) -
     rect = rectify_pair(left, right, frame="fit")
     dy = original_to_rectified(rect, "left", ta)[:, 1] - original_to_rectified(rect, "right", tb)[:, 1]
     return float(np.median(np.abs(dy)))
-
-
-def _orientation(cam: Camera) -> dict[str, float]:
-    o, p, k = cam.pose.opk_deg
-    c = cam.pose.centre_m
-    return {"x_m": float(c[0]), "y_m": float(c[1]), "z_m": float(c[2]), "omega_deg": o, "phi_deg": p, "kappa_deg": k}
 
 
 def _or_none(v: float) -> float | None:
@@ -137,14 +131,13 @@ def run(args: argparse.Namespace) -> int:
         write_points_txt(args.ties_out, res.tie_xyz_m, images[0][px[:, 1], px[:, 0]][:, ::-1].copy(), site.crs_epsg)
         out["ties_written"] = str(Path(args.ties_out))
     if args.write:
-        update_site_camera(args.site, args.left_camera, {"orientation": _orientation(res.left)})
-        update_site_camera(args.site, args.right_camera, {"orientation": _orientation(res.right)})
-        out["written"] = str(args.site)
+        out["written"] = write_orientations(args.site, {args.left_camera: res.left.pose,
+                                                        args.right_camera: res.right.pose})
     if args.json:
         print_json(out)
-    else:
-        print(f"baseline {out['baseline_m']:.3f} m; tie points {out['tie_points']['used']}; rectified row error "
-              f"{out['row_error_px']['before']:.2f} -> {out['row_error_px']['after']:.2f} px (median)")
-        for c in out["check_points"]:
-            print(f"  check {c['label']:>8s} {c['error_3d_m']:.3f} m at {c['range_m']:.0f} m")
+        return 0
+    text = [f"baseline {out['baseline_m']:.3f} m; tie points {out['tie_points']['used']}; rectified row error "
+            f"{out['row_error_px']['before']:.2f} -> {out['row_error_px']['after']:.2f} px (median)"]
+    text += [f"  check {c['label']:>8s} {c['error_3d_m']:.3f} m at {c['range_m']:.0f} m" for c in out["check_points"]]
+    print("\n".join(text))
     return 0

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from server.pipeline.commands._calibration_io import read_points_csv, update_site_camera
+from server.pipeline.commands._calibration_io import read_points_csv, write_orientations
 from server.pipeline.commands._stabilise_io import camera_model_of, load_site_camera
 from server.pipeline.eccentricity import prism_position
 from server.pipeline.resection import Resection, resect
@@ -82,12 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(str(exc)) from None
     out = resection_report(res, labels, model, section)
     if args.write:
-        o, p, k = res.pose.opk_deg
-        c = res.pose.centre_m
-        update_site_camera(args.site, args.camera, {"orientation": {
-            "x_m": float(c[0]), "y_m": float(c[1]), "z_m": float(c[2]),
-            "omega_deg": o, "phi_deg": p, "kappa_deg": k}})
-        out["written"] = str(args.site)
+        out["written"] = write_orientations(args.site, {args.camera: res.pose})
     if args.json:
         print_json(out)
     else:
