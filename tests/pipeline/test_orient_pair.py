@@ -137,11 +137,16 @@ def test_orient_pair_command_fixes_the_rows_and_writes_the_site(rendered, tmp_pa
 
 
 @pytest.mark.parametrize(("extra", "message"), [
-    (["--check", "G9"], "not among the GCPs"),
+    (["--check", "G9"], "not among the GCPs seen in both pictures"),
+    (["--check", "G3", "--right-points", "RIGHT_WITHOUT_G3"], "not among the GCPs seen in both pictures"),
+    (["--tie-sigma-px", "0"], "expected positive standard deviations"),
     (["--left-camera", "nope"], "camera 'nope'"),
 ])
 def test_orient_pair_command_refuses_bad_input(rendered, tmp_path, capsys, extra, message):
     p = _write_case(tmp_path, rendered)
+    without = tmp_path / "right_without_g3.csv"
+    without.write_text("".join(ln + "\n" for ln in p["right_pts"].read_text().splitlines() if not ln.startswith("G3")))
+    extra = [str(without) if e == "RIGHT_WITHOUT_G3" else e for e in extra]
     before = p["site"].read_bytes()
     assert main([*_args(p), *extra, "--write"]) == 1
     assert message in capsys.readouterr().err

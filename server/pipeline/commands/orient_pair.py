@@ -96,10 +96,14 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"{exc}: run `slopewatch pipeline resect --write` for each camera first") from None
     gcps = read_points_csv(args.gcps, ("X", "Y", "Z"))
     img_pts = [read_points_csv(p, ("x", "y")) for p in (args.left_points, args.right_points)]
+    if not (args.gcp_sigma_px > 0 and args.tie_sigma_px > 0):
+        raise SlopewatchError(f"--gcp-sigma-px {args.gcp_sigma_px} / --tie-sigma-px {args.tie_sigma_px}: expected "
+                              "positive standard deviations in pixels")
     labels = sorted(set(gcps) & (set(img_pts[0]) | set(img_pts[1])))
-    unknown = sorted(set(args.check) - set(labels))
+    both = sorted(set(gcps) & set(img_pts[0]) & set(img_pts[1]))
+    unknown = sorted(set(args.check) - set(both))
     if unknown:
-        raise SlopewatchError(f"--check {unknown}: not among the GCPs seen in the pictures ({labels})")
+        raise SlopewatchError(f"--check {unknown}: not among the GCPs seen in both pictures ({both})")
     xyz = np.array([gcps[k] for k in labels]).reshape(-1, 3)
     nan = np.full(2, np.nan)
     uv_l, uv_r = (np.array([pts.get(k, nan) for k in labels], float).reshape(-1, 2) for pts in img_pts)
