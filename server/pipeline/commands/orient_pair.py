@@ -66,7 +66,7 @@ def report(res: PairAdjustment, before: tuple[Camera, Camera], labels: list[str]
            keep: np.ndarray) -> dict[str, Any]:
     """JSON-ready description of the adjustment, with check points triangulated from the adjusted pair."""
     check = midpoint(res.left, res.right, uv[0][~used], uv[1][~used])
-    r = res.tie_residual_px
+    r = res.tie_residual_px[np.isfinite(res.tie_residual_px)]  # NaN: a tie ended behind the right camera
     gcp_res = np.hypot(res.gcp_residual_px[..., 0], res.gcp_residual_px[..., 1])  # (2, used GCPs)
     return {
         "cameras": {"left": _camera_report(before[0], res.left), "right": _camera_report(before[1], res.right)},
