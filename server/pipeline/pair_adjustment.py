@@ -6,7 +6,8 @@ error of 0.7 px between tied points). Tie points fix the relative orientation an
 left out as an independent check. Unknowns: 6 per camera and, per tie point, its inverse depth along the
 left picture's ray (far points with nearly parallel rays stay well conditioned; the left observation is then
 met exactly and the right one carries the residual). Observations: pixel positions weighted by their
-standard deviations; soft-L1 loss (2 sigma) so that a few false ties do not pull.
+standard deviations (a tie's right residual carries both pictures' errors: sqrt(2) x its sigma); soft-L1 loss
+(2 sigma) so that a few false ties do not pull.
 """
 
 from __future__ import annotations
@@ -30,10 +31,12 @@ class PairAdjustment:
 
     left: Camera
     right: Camera
-    tie_xyz_m: Array = field(repr=False)  # (N, 3)
+    tie_xyz_m: Array = field(repr=False)  # (N, 3); NaN for ties left out (rays not meeting in front)
     tie_residual_px: Array = field(repr=False)  # (N,) in the right picture (the left one is met exactly)
     gcp_residual_px: Array = field(repr=False)  # (2, G, 2) left, right; NaN where a point is not observed
     tie_sigma_px: float
+    converged: bool  # the solver met its tolerance within max_evaluations
+    evaluations: int
 
 
 def midpoint(left: Camera, right: Camera, uv_left: Array, uv_right: Array) -> Array:
@@ -68,7 +71,8 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
     """Adjust both poses (starting from left, right) to control points (G, 3) and tie points (N, 2) x 2.
 
     gcp_left_px / gcp_right_px: (G, 2), NaN rows for points an image does not see. Needs at least 3 control
-    points seen by both images (the datum: 7 degrees of freedom) and 5 tie points. Clean data converge in
+    points seen by both images (the datum: 7 degrees of freedom) and 5 tie points whose rays meet in front of
+    both cameras (the others, e.g. near-parallel rays to distant peaks, are left out). Clean data converge in
     5-60 evaluations; with false ties among them the loss is slow to settle, so max_evaluations bounds the run
     (the command drops the ties beyond 3 sigma and adjusts again).
     """
@@ -77,14 +81,19 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
     seen = [np.isfinite(o).all(1) for o in obs]
     if int(np.count_nonzero(seen[0] & seen[1])) < 3:
         raise ValueError("the pair adjustment needs at least 3 control points seen in both images")
-    ta, tb = np.asarray(tie_left_px, float), np.asarray(tie_right_px, float)
-    if len(ta) < 5 or ta.shape != tb.shape:
-        raise ValueError(f"the pair adjustment needs at least 5 tie points with both positions, got {len(ta)}")
-    p0 = midpoint(left, right, ta, tb)
+    ta_all, tb_all = np.asarray(tie_left_px, float), np.asarray(tie_right_px, float)
+    if ta_all.shape != tb_all.shape:
+        raise ValueError(f"tie points: {len(ta_all)} left and {len(tb_all)} right positions")
+    with np.errstate(invalid="ignore"):
+        p0_all = midpoint(left, right, ta_all, tb_all)
+        front = ((left.pose.world_to_camera(p0_all)[:, 2] > 0) & (right.pose.world_to_camera(p0_all)[:, 2] > 0)
+                 & np.isfinite(p0_all).all(1))
+    if int(front.sum()) < 5:
+        raise ValueError(f"the pair adjustment needs at least 5 tie points whose rays meet in front of both "
+                         f"cameras, got {int(front.sum())} of {len(ta_all)}: not a stereo pair of these orientations")
+    ta, tb, p0 = ta_all[front], tb_all[front], p0_all[front]
     depth0 = left.pose.world_to_camera(p0)[:, 2]
-    if not (np.isfinite(depth0).all() and (depth0 > 0).all()):
-        raise ValueError("some tie points' rays do not meet in front of the cameras: not a stereo pair of "
-                         "these orientations")
+    tie_scale = tie_sigma_px * np.sqrt(2.0)
     offset = xyz.mean(0)  # projected CRS values (~5e6 m) would cost float precision
     models = (left.model, right.model)
     xy = left.model.pixels_to_normalised(ta)
@@ -101,7 +110,7 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
     def residuals(x: Array) -> Array:
         cams = cameras(x)
         parts = [((cams[k].project(xyz[seen[k]]) - obs[k][seen[k]]) / gcp_sigma_px).ravel() for k in range(2)]
-        parts.append(((cams[1].project(ties_world(cams[0], x[12:])) - tb) / tie_sigma_px).ravel())
+        parts.append(((cams[1].project(ties_world(cams[0], x[12:])) - tb) / tie_scale).ravel())
         # a point behind a camera: a large residual
         return np.asarray(np.nan_to_num(np.concatenate(parts), nan=1e3), float)
 
@@ -110,7 +119,9 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
     sol = least_squares(residuals, x0, jac_sparsity=_sparsity((int(seen[0].sum()), int(seen[1].sum())), len(ta)),
                         loss="soft_l1", f_scale=2.0, x_scale="jac", method="trf", max_nfev=max_evaluations)
     cl, cr = cameras(sol.x)
-    pts = ties_world(cl, sol.x[12:])
-    tie_res = np.hypot(*(cr.project(pts) - tb).T)
+    pts = np.full((len(ta_all), 3), np.nan)
+    pts[front] = ties_world(cl, sol.x[12:])
+    tie_res = np.full(len(ta_all), np.nan)
+    tie_res[front] = np.hypot(*(cr.project(pts[front]) - tb).T)
     gcp_res = np.stack([cl.project(xyz) - obs[0], cr.project(xyz) - obs[1]])
-    return PairAdjustment(cl, cr, pts, tie_res, gcp_res, tie_sigma_px)
+    return PairAdjustment(cl, cr, pts, tie_res, gcp_res, tie_sigma_px, bool(sol.status > 0), int(sol.nfev))

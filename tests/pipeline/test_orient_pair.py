@@ -12,10 +12,12 @@ import pytest
 import tomli_w
 from scipy.spatial.transform import Rotation
 
+from server.pipeline.commands._calibration_io import write_orientations
 from server.pipeline.pair_adjustment import adjust_pair, midpoint
 from server.pipeline.tie_points import affine_tie_points
 from server.products.pointcloud_txt import read_points_txt
 from shared.cli import main
+from shared.errors import SlopewatchError
 from shared.geometry.camera import Camera, Pose, orientation_from_pose
 from tests.pipeline.rendered_slope import cameras, render, scene
 
@@ -74,6 +76,34 @@ def test_adjustment_recovers_both_poses_and_checks_a_left_out_gcp(rendered):
     assert np.linalg.norm(midpoint(start_l, start_r, left.project(gcp[4:]), right.project(gcp[4:])) - gcp[4:]) > 0.3
 
 
+def test_adjustment_leaves_out_ties_whose_rays_do_not_meet_in_front(rendered):
+    frame, left, right, _, _, gcp = rendered
+    rng = np.random.default_rng(5)
+    ties_world = frame.to_world(np.column_stack([rng.uniform(-25, 25, (100, 2)), np.zeros(100)]))
+    ta, tb = left.project(ties_world), right.project(ties_world)
+    # a peak 1000 km away along the left camera's axis, seen half a pixel off: its rays part behind the cameras
+    far = left.pose.centre_m + 1e6 * left.pose.r_cw[:, 2]
+    ta = np.vstack([ta, left.project(far[None])])
+    tb = np.vstack([tb, right.project(far[None]) + np.array([[0.5, 0.0]])])
+    res = adjust_pair(left, right, gcp, left.project(gcp), right.project(gcp), ta, tb)
+    assert np.isnan(res.tie_xyz_m[-1]).all() and np.isnan(res.tie_residual_px[-1])
+    assert np.isfinite(res.tie_xyz_m[:-1]).all() and res.converged
+    assert np.linalg.norm(res.right.pose.centre_m - right.pose.centre_m) < 0.01
+
+
+def test_orientations_are_written_all_or_nothing(rendered, tmp_path):
+    _, left, right, _, _, _ = rendered
+    p = _write_case(tmp_path, rendered)
+    before = p["site"].read_bytes()
+    broken = Pose(np.array([np.nan, 0.0, 0.0]), right.pose.r_cw)
+    with pytest.raises(SlopewatchError, match="not finite"):
+        write_orientations(p["site"], {"left": left.pose, "right": broken})
+    assert p["site"].read_bytes() == before
+    write_orientations(p["site"], {"left": left.pose, "right": right.pose})
+    cams = tomllib.loads(p["site"].read_text())["cameras"]
+    assert np.allclose([cams["right"]["orientation"][k] for k in ("x_m", "y_m", "z_m")], right.pose.centre_m)
+
+
 def test_adjustment_needs_three_gcps_in_both_pictures(rendered):
     _, left, right, _, _, gcp = rendered
     uv_r = right.project(gcp)
@@ -129,17 +159,24 @@ def test_orient_pair_command_fixes_the_rows_and_writes_the_site(rendered, tmp_pa
     assert out["tie_points"]["used"] >= 100
     xyz, _ = read_points_txt(tmp_path / "ties.txt")
     assert len(xyz) == out["tie_points"]["used"]
+    assert out["converged"]
     written = tomllib.loads(p["site"].read_text())["cameras"]
     for key in ("left", "right"):
-        o = written[key]["orientation"]
-        assert np.allclose([o["x_m"], o["y_m"], o["z_m"]], out["cameras"][key]["centre_m"])
-        assert out["cameras"][key]["moved_m"] > 0.3
+        o, rep = written[key]["orientation"], out["cameras"][key]
+        assert np.allclose([o["x_m"], o["y_m"], o["z_m"]], rep["centre_m"])
+        assert np.allclose([o["omega_deg"], o["phi_deg"], o["kappa_deg"]],
+                           [rep["attitude_deg"][k] for k in ("omega", "phi", "kappa")])
+        assert rep["moved_m"] > 0.3
 
 
 @pytest.mark.parametrize(("extra", "message"), [
     (["--check", "G9"], "not among the GCPs seen in both pictures"),
     (["--check", "G3", "--right-points", "RIGHT_WITHOUT_G3"], "not among the GCPs seen in both pictures"),
     (["--tie-sigma-px", "0"], "expected positive standard deviations"),
+    (["--gcp-sigma-px", "inf"], "expected positive standard deviations"),
+    (["--right-camera", "left"], "are both 'left'"),
+    (["--check", "G0", "--check", "G1", "--check", "G2"], "at least 3 are needed"),
+    (["--ties-out", "/nonexistent/ties.txt"], "its folder does not exist"),
     (["--left-camera", "nope"], "camera 'nope'"),
 ])
 def test_orient_pair_command_refuses_bad_input(rendered, tmp_path, capsys, extra, message):

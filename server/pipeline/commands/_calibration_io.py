@@ -25,6 +25,12 @@ def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
     The whole file is re-validated with the new values before the temp file is renamed over it, so a bad
     calibration never reaches disk. Comments in the file are not preserved (TOML writers drop them).
     """
+    return update_site_cameras(path, {camera: values}, new_section)
+
+
+def update_site_cameras(path: str | Path, values: dict[str, dict[str, Any]],
+                        new_section: dict[str, Any] | None = None) -> SiteConfig:
+    """update_site_camera for several cameras at once: one validation, one atomic write (all or nothing)."""
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
@@ -36,21 +42,25 @@ def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
     if isinstance(version, int) and version > SITE_FORMAT_VERSION:
         raise SlopewatchError(f"{p}: format_version {version} is newer than this program ({SITE_FORMAT_VERSION})")
     cams = data.setdefault("cameras", {})
-    if camera not in cams:
-        if new_section is None:
-            raise SlopewatchError(f"{p}: camera '{camera}' is not one of {sorted(cams)}; give --station-id "
-                                  "to create it")
-        cams[camera] = dict(new_section)
-    cams[camera].update(values)
+    for camera, vals in values.items():
+        if camera not in cams:
+            if new_section is None:
+                raise SlopewatchError(f"{p}: camera '{camera}' is not one of {sorted(cams)}; give --station-id "
+                                      "to create it")
+            cams[camera] = dict(new_section)
+        cams[camera].update(vals)
     site = parse_config(data, SiteConfig, str(p))
     atomic_write_bytes(p, tomli_w.dumps(data).encode("utf-8"))
     return site
 
 
 def write_orientations(path: str | Path, poses: dict[str, Pose]) -> str:
-    """Write each camera's exterior orientation into site.toml (validated, atomic); the path written."""
+    """Write each camera's exterior orientation into site.toml (validated, one atomic write); the path written."""
     for camera, pose in poses.items():
-        update_site_camera(path, camera, {"orientation": orientation_from_pose(pose).model_dump()})
+        if not (np.isfinite(pose.centre_m).all() and np.isfinite(pose.r_cw).all()):
+            raise SlopewatchError(f"the orientation of camera '{camera}' is not finite: nothing written")
+    update_site_cameras(path, {c: {"orientation": orientation_from_pose(pose).model_dump()}
+                               for c, pose in poses.items()})
     return str(path)
 
 

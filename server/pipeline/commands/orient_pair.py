@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +67,7 @@ def report(res: PairAdjustment, before: tuple[Camera, Camera], labels: list[str]
            keep: np.ndarray) -> dict[str, Any]:
     """JSON-ready description of the adjustment, with check points triangulated from the adjusted pair."""
     check = midpoint(res.left, res.right, uv[0][~used], uv[1][~used])
-    r = res.tie_residual_px[np.isfinite(res.tie_residual_px)]  # NaN: a tie ended behind the right camera
+    r = res.tie_residual_px[np.isfinite(res.tie_residual_px)]  # NaN: ties left out of the adjustment
     gcp_res = np.hypot(res.gcp_residual_px[..., 0], res.gcp_residual_px[..., 1])  # (2, used GCPs)
     return {
         "cameras": {"left": _camera_report(before[0], res.left), "right": _camera_report(before[1], res.right)},
@@ -78,14 +79,19 @@ def report(res: PairAdjustment, before: tuple[Camera, Camera], labels: list[str]
                           "error_3d_m": float(np.linalg.norm(e - t)),
                           "range_m": float(np.linalg.norm(t - res.left.pose.centre_m))}
                          for lab, e, t in zip(np.array(labels)[~used], check, xyz[~used], strict=True)],
-        "tie_points": {"matched": len(keep), "used": int(keep.sum()),
-                       "residual_px": {"median": float(np.median(r)), "p95": float(np.percentile(r, 95))}},
+        "tie_points": {"matched": len(keep), "used": int(np.isfinite(res.tie_residual_px).sum()),
+                       "residual_px": {"median": float(np.median(r)) if r.size else None,
+                                       "p95": float(np.percentile(r, 95)) if r.size else None}},
+        "converged": res.converged, "evaluations": res.evaluations,
         "row_error_px": {"before": _row_error_px(*before, *ties), "after": _row_error_px(res.left, res.right, *ties)},
     }
 
 
 def run(args: argparse.Namespace) -> int:
     """Tie, adjust (dropping ties beyond 3 sigma once), report; write the orientations only when asked."""
+    if args.left_camera == args.right_camera:
+        raise SlopewatchError(f"--left-camera and --right-camera are both '{args.left_camera}': give the two cameras "
+                              "of the pair")
     site, sl = load_site_camera(args.site, args.left_camera)
     sr = site.cameras.get(args.right_camera)
     if sr is None:
@@ -96,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"{exc}: run `slopewatch pipeline resect --write` for each camera first") from None
     gcps = read_points_csv(args.gcps, ("X", "Y", "Z"))
     img_pts = [read_points_csv(p, ("x", "y")) for p in (args.left_points, args.right_points)]
-    if not (args.gcp_sigma_px > 0 and args.tie_sigma_px > 0):
+    if not (0 < args.gcp_sigma_px < np.inf and 0 < args.tie_sigma_px < np.inf):
         raise SlopewatchError(f"--gcp-sigma-px {args.gcp_sigma_px} / --tie-sigma-px {args.tie_sigma_px}: expected "
                               "positive standard deviations in pixels")
     labels = sorted(set(gcps) & (set(img_pts[0]) | set(img_pts[1])))
@@ -109,6 +115,16 @@ def run(args: argparse.Namespace) -> int:
     uv_l, uv_r = (np.array([pts.get(k, nan) for k in labels], float).reshape(-1, 2) for pts in img_pts)
     uv = (uv_l, uv_r)
     used = np.array([k not in args.check for k in labels], bool)
+    in_both = [k for k in both if k not in args.check]
+    if len(in_both) < 3:
+        raise SlopewatchError(f"only {len(in_both)} GCPs seen in both pictures are left for the adjustment "
+                              f"({', '.join(in_both) or 'none'}): at least 3 are needed")
+    if args.ties_out and not Path(args.ties_out).resolve().parent.is_dir():
+        raise SlopewatchError(f"--ties-out {args.ties_out}: its folder does not exist")
+    try:
+        rectify_pair(*before, frame="fit")
+    except ValueError as exc:
+        raise SlopewatchError(f"the two orientations do not make a stereo pair: {exc}") from None
     for (name, cam), pts in zip((("left", before[0]), ("right", before[1])), uv, strict=True):
         m = cam.model
         off = np.isfinite(pts).all(1) & ~((pts[:, 0] >= 0) & (pts[:, 0] <= m.width_px) & (pts[:, 1] >= 0)
@@ -124,15 +140,25 @@ def run(args: argparse.Namespace) -> int:
     try:
         ta, tb = affine_tie_points(images[0], images[1])
         res = adjust_pair(*before, xyz[used], uv[0][used], uv[1][used], ta, tb, args.gcp_sigma_px, args.tie_sigma_px)
-        keep = res.tie_residual_px <= 3.0 * args.tie_sigma_px
+        with np.errstate(invalid="ignore"):  # NaN: a tie left out of the first pass
+            keep = res.tie_residual_px <= 3.0 * np.sqrt(2.0) * args.tie_sigma_px  # right residual: both errors
         res = adjust_pair(*before, xyz[used], uv[0][used], uv[1][used], ta[keep], tb[keep], args.gcp_sigma_px,
                           args.tie_sigma_px)
+        out = report(res, before, labels, used, xyz, uv, (ta[keep], tb[keep]), keep)
     except ValueError as exc:
         raise SlopewatchError(f"no pair orientation from {args.left} + {args.right}: {exc}") from None
-    out = report(res, before, labels, used, xyz, uv, (ta[keep], tb[keep]), keep)
+    try:
+        json.dumps(out, allow_nan=False)
+    except ValueError:
+        raise SlopewatchError("the adjustment gave non-finite values (diverged): nothing written") from None
+    if args.write and not res.converged:
+        raise SlopewatchError(f"the adjustment did not converge in {res.evaluations} evaluations: nothing written "
+                              "(too few or too many false tie points?)")
     if args.ties_out:
-        px = np.clip(np.round(ta[keep]).astype(int), 0, [images[0].shape[1] - 1, images[0].shape[0] - 1])
-        write_points_txt(args.ties_out, res.tie_xyz_m, images[0][px[:, 1], px[:, 0]][:, ::-1].copy(), site.crs_epsg)
+        ok = np.isfinite(res.tie_xyz_m).all(1)
+        px = np.clip(np.round(ta[keep][ok]).astype(int), 0, [images[0].shape[1] - 1, images[0].shape[0] - 1])
+        write_points_txt(args.ties_out, res.tie_xyz_m[ok], images[0][px[:, 1], px[:, 0]][:, ::-1].copy(),
+                         site.crs_epsg)
         out["ties_written"] = str(Path(args.ties_out))
     if args.write:
         out["written"] = write_orientations(args.site, {args.left_camera: res.left.pose,
