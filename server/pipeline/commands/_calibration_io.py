@@ -70,7 +70,7 @@ def read_points_csv(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDA
     if not p.is_file():
         raise SlopewatchError(f"{p}: no such file")
     out: dict[str, NDArray[np.float64]] = {}
-    with p.open(newline="", encoding="utf-8") as handle:
+    with p.open(newline="", encoding="utf-8-sig") as handle:  # -sig: spreadsheet exports start with a BOM
         reader = csv.DictReader(handle)
         header = [h.strip() for h in (reader.fieldnames or [])]
         lower = {h.lower(): h for h in header}
@@ -85,7 +85,12 @@ def read_points_csv(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDA
                 raise SlopewatchError(f"{p}: line {line}: expected numbers in {list(columns)}") from None
             if not np.all(np.isfinite(vals)):
                 raise SlopewatchError(f"{p}: line {line}: non-finite value")
-            out[row[lower["label"]].strip()] = vals
+            label = (row[lower["label"]] or "").strip()
+            if not label:
+                raise SlopewatchError(f"{p}: line {line}: no label")
+            if label in out:
+                raise SlopewatchError(f"{p}: line {line}: label '{label}' appears twice")
+            out[label] = vals
     if not out:
         raise SlopewatchError(f"{p}: no points")
     return out
