@@ -123,6 +123,19 @@ def test_surface_command_cell_height_median_is_the_median_of_the_cell_points(epo
     assert checked > 20
 
 
+def test_surface_command_lsm_window_reaches_the_matcher(epoch):
+    tmp, site, _ = epoch
+    sigma = {}
+    for window in (7, 11):
+        out = tmp / f"lsm{window}"
+        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                     str(tmp / "R.jpg"), "--out", str(out), "--lsm-window-px", str(window)]) == 0
+        qc = json.loads((out / "report.json").read_text())["qc"]
+        assert qc["lsm_window_px"] == window
+        sigma[window] = qc["median_sigma_px"]
+    assert sigma[11] < 0.8 * sigma[7]  # 121 pixels per window instead of 49: a smaller matching sigma
+
+
 def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):
     tmp, site, _ = epoch
     blank = tmp_path / "blank.jpg"
@@ -139,6 +152,7 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
         (["--left", str(tmp_path / "missing.jpg"), "--right", str(tmp / "R.jpg")], "does not exist"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--reference", str(other)], "elsewhere"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--left-camera", "nope"], "nope"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--lsm-window-px", "8"], "odd number"),
     ]
     for extra, message in cases:
         out = tmp_path / "out"

@@ -16,6 +16,7 @@ import numpy as np
 from server.pipeline.commands._surface_io import discard, publish, read_reference, staging_dir, write_epoch
 from server.pipeline.rectify import RectifyError
 from server.pipeline.stereo_surface import SurfaceInputError, SurfaceParams, surface_from_pair
+from server.pipeline.subpixel import SubpixelParams
 from shared import __version__
 from shared.clitools import print_json
 from shared.config.loader import load_config
@@ -54,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--band", choices=("pyramid", "features"), default="pyramid",
                         help="search band without --reference: a coarse-to-fine pyramid (default), or "
                              "'features': interpolated SIFT tie points (strongly convergent pairs)")
+    parser.add_argument("--lsm-window-px", type=int, default=SubpixelParams().window_px,
+                        help="least-squares sub-pixel window, odd, px (default 7; larger: smaller noise, fine "
+                             "relief and small changes smoothed away)")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
 
 
@@ -90,9 +94,13 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--grid-step-px {args.grid_step_px}: expected 1..64")
     if not args.max_median_sigma_px > 0:
         raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
-    params = replace(SurfaceParams(), cell_m=args.cell_m, grid_step_px=args.grid_step_px,
+    if not (3 <= args.lsm_window_px <= 31 and args.lsm_window_px % 2 == 1):
+        raise SlopewatchError(f"--lsm-window-px {args.lsm_window_px}: expected an odd number of pixels, 3..31")
+    base = SurfaceParams()
+    match = replace(base.match, subpixel=replace(base.match.subpixel, window_px=args.lsm_window_px))
+    params = replace(base, cell_m=args.cell_m, grid_step_px=args.grid_step_px,
                      max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
-                     band=args.band, cell_height=args.cell_height)
+                     band=args.band, cell_height=args.cell_height, match=match)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
