@@ -55,9 +55,11 @@ def sw(*args: str) -> tuple[dict[str, Any], float]:
 
 
 def chain(scenario: str, epochs: int, seed: int, cell_m: float | None = None,
-          twin_from: Path | None = None) -> dict[str, Any]:
+          twin_from: Path | None = None, lsm_window_px: int | None = None) -> dict[str, Any]:
     """Render (or reuse twin_from's pictures), build the surfaces (epoch 0 as reference), compare later epochs."""
-    base = OUT / (scenario if cell_m is None else f"{scenario}_cell{cell_m:g}")
+    tag = "" if cell_m is None else f"_cell{cell_m:g}"
+    tag += "" if lsm_window_px is None else f"_lsm{lsm_window_px}"
+    base = OUT / f"{scenario}{tag}"
     reuse = os.environ.get("REUSE") == "1" and base.exists()  # re-evaluate earlier outputs (timings then 0)
     if base.exists() and not reuse:
         shutil.rmtree(base)
@@ -82,6 +84,8 @@ def chain(scenario: str, epochs: int, seed: int, cell_m: float | None = None,
                 "--out", str(base / f"surface_{k:03d}")]
         if cell_m is not None:
             args += ["--cell-m", str(cell_m)]
+        if lsm_window_px is not None:
+            args += ["--lsm-window-px", str(lsm_window_px)]
         if k:
             args += ["--reference", str(surf[0])]
         t = 0.0
@@ -90,7 +94,7 @@ def chain(scenario: str, epochs: int, seed: int, cell_m: float | None = None,
         surf.append(base / f"surface_{k:03d}")
         t_surf.append(t)
     out: dict[str, Any] = {"render_s": t_render, "surface_s": t_surf, "epochs": {}, "twin": str(twin),
-                           "reference": str(surf[0])}
+                           "reference": str(surf[0]), "surfaces": [str(f) for f in surf]}
     for k in range(1, epochs):
         if (base / f"change_{k:03d}").exists():
             shutil.rmtree(base / f"change_{k:03d}")  # the change stage is what this bench measures: always rerun
@@ -213,13 +217,37 @@ def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: fl
             "flagged_cells": int(flagged[ok].sum()), "frame_normal_cos": cos_n, "sigma_m": sigma_m}
 
 
-def repeatability(e1: dict[str, Any], times: dict[str, Any]) -> dict[str, Any]:
+def tail(diff: np.ndarray, surfaces: list[str]) -> dict[str, Any]:
+    """Where the difference's tail sits: cells next to holes in either surface, and the cells of largest spread."""
+    from scipy import ndimage
+
+    grids = [read_geotiff(Path(f) / "surface_slope.tif", band=None) for f in surfaces]
+    if any(g.array.shape[1:] != diff.shape for g in grids):
+        return {}
+    height = [g.array[0] for g in grids]
+    spread = np.fmax(grids[0].array[2], grids[1].array[2])
+    ok = np.isfinite(diff)
+    near = ndimage.binary_dilation(~np.isfinite(height[0]) | ~np.isfinite(height[1]), iterations=2)
+
+    def rms(sel: np.ndarray) -> float | None:
+        return float(np.sqrt(np.mean(diff[sel] ** 2))) if sel.any() else None
+
+    out: dict[str, Any] = {"near_holes_fraction": float(near[ok].mean()), "rms_near_holes_m": rms(ok & near),
+                           "rms_away_from_holes_m": rms(ok & ~near)}
+    for q in (99, 95):
+        thr = np.nanpercentile(spread[ok], q)
+        out[f"rms_spread_below_p{q}_m"] = rms(ok & (spread <= thr))
+    return out
+
+
+def repeatability(e1: dict[str, Any], times: dict[str, Any], surfaces: list[str] | None = None) -> dict[str, Any]:
     """Difference statistics of the stable pair (no motion anywhere: every flagged cell is false change)."""
     diff = read_geotiff(Path(e1["folder"]) / "difference.tif").array
     mask = read_geotiff(Path(e1["folder"]) / "change_mask.tif").array > 0.5
     ok = np.isfinite(diff)
     rep = e1["report"]
     return {
+        "tail": tail(diff, surfaces) if surfaces else {},
         "difference_rms_m": float(np.sqrt(np.mean(diff[ok] ** 2))), "difference_mean_m": float(np.mean(diff[ok])),
         "difference_nmad_m": float(1.4826 * np.median(np.abs(diff[ok] - np.median(diff[ok])))),
         "cell_m": float(rep["grid"]["cell_m"][0]), "cells": int(ok.sum()),
@@ -237,9 +265,12 @@ def main() -> int:
     parser.add_argument("--no-stabilise", action="store_true", help="feed the raw pictures to the surface stage")
     parser.add_argument("--cells", default=",".join(f"{c:g}" for c in CELLS_M),
                         help="coarser cells (m) for the repeatability sweep, comma-separated; '' for none")
+    parser.add_argument("--lsm-windows", default="",
+                        help="other sub-pixel windows (px) for a repeatability + detection sweep, e.g. 9,11")
     args = parser.parse_args()
     SCALE, STABILISE = args.scale, not args.no_stabilise
     cells = [float(c) for c in args.cells.split(",") if c.strip()]
+    windows = [int(w) for w in args.lsm_windows.split(",") if w.strip()]
     suffix = "" if SCALE == 0.25 else f"_x{SCALE:g}"
     OUT = OUT.with_name(OUT.name + suffix)
     OUT.mkdir(parents=True, exist_ok=True)
@@ -247,7 +278,7 @@ def main() -> int:
     st = chain("stable", 2, 3)
     e1 = st["epochs"][1]
     results["stable"] = repeatability(e1, {"render": st["render_s"], "surface": st["surface_s"],
-                                           "change": e1["change_s"]})
+                                           "change": e1["change_s"]}, st["surfaces"])
     results["stable_cells"] = {}
     for cell in cells:  # the same pictures re-gridded at a coarser cell: resolution against precision
         sc = chain("stable", 2, 3, cell_m=cell, twin_from=Path(st["twin"]))
@@ -264,6 +295,15 @@ def main() -> int:
                                    "matchers": {n: vector_truth(Path(e["folder"]), Path(e["truth"]), n)
                                                 for n in ("relaxation", "area", "icp_voxels")},
                                    "change_s": e["change_s"]}
+    results["lsm_windows"] = {}
+    for w in windows:  # the same pictures with another sub-pixel window: precision against fine detail
+        sw_st = chain("stable", 2, 3, twin_from=Path(st["twin"]), lsm_window_px=w)
+        sw_sx = chain("saxe", 3, 3, twin_from=Path(sx["twin"]), lsm_window_px=w)
+        results["lsm_windows"][str(w)] = {
+            "stable": repeatability(sw_st["epochs"][1], {"surface": sw_st["surface_s"]}, sw_st["surfaces"]),
+            "saxe": {str(k): detection(Path(e["folder"]), Path(sw_sx["reference"]), Path(sx["twin"]), k,
+                                       float(e["report"]["change_mask"].get("sigma_m") or 0.0))
+                     for k, e in sw_sx["epochs"].items()}}
     report = {"bench": "change_twin_stereo", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "machine": {"platform": platform.platform(), "python": sys.version.split()[0], "cpus": os.cpu_count()},
               "scale": SCALE, "stabilised": STABILISE, "results": results}
@@ -306,6 +346,27 @@ def markdown(rep: dict[str, Any]) -> str:
         lines.append(f"| {c['cell_m']:.2f} | {c['cells']} | {c['difference_rms_m'] * 100:.1f} cm | "
                      f"{c['difference_nmad_m'] * 100:.1f} cm | {c['difference_mean_m'] * 1000:.1f} mm | "
                      f"{c['false_change_fraction'] * 100:.2f} % |")
+    t = s.get("tail") or {}
+    if t:
+        lines += ["", f"Where the tail sits: the {t['near_holes_fraction'] * 100:.1f} % of cells within 2 cells of a "
+                  f"hole in either surface have RMS {t['rms_near_holes_m'] * 100:.1f} cm, the others "
+                  f"{t['rms_away_from_holes_m'] * 100:.1f} cm; without the 1 % / 5 % of cells of largest point spread "
+                  f"(either epoch) RMS {t['rms_spread_below_p99_m'] * 100:.1f} / "
+                  f"{t['rms_spread_below_p95_m'] * 100:.1f} cm."]
+    lw = r.get("lsm_windows") or {}
+    if lw:
+        lines += ["", "Sub-pixel window against precision and detail (the same pictures; `pipeline surface "
+                  "--lsm-window-px`; default 7):", "",
+                  "| window px | RMS | NMAD | RMS without the 1 % largest-spread cells | recall > 5 cm, epoch 1 / 2 | "
+                  "recall 5-10 cm, epoch 1 | false area, epoch 1 |", "|---|---|---|---|---|---|---|"]
+        rows = [("7", {"stable": s, "saxe": {k: e["detection"] for k, e in r["saxe"].items()}}), *lw.items()]
+        for w, x in rows:
+            st_, dt = x["stable"], x["saxe"]
+            t99 = (st_.get("tail") or {}).get("rms_spread_below_p99_m")
+            lines.append(f"| {w} | {st_['difference_rms_m'] * 100:.1f} cm | {st_['difference_nmad_m'] * 100:.1f} cm | "
+                         f"{'-' if t99 is None else f'{t99 * 100:.1f} cm'} | "
+                         + " / ".join(_pct(dt[k]["recall_gt_5cm"]) for k in sorted(dt)) + " | "
+                         f"{_pct(dt['1']['recall_5_to_10cm'])} | {_pct(dt['1']['false_area_on_still_ground'])} |")
     lines += ["", "## Detection, `saxe` scenario (change mask against the twin's Eulerian change)", "",
               "| epoch | cells | true > 5 cm | recall > 5 cm | recall 5-10 cm | recall > 5 cm + 2 sigma | sigma | "
               "false area on still ground |", "|---|---|---|---|---|---|---|---|"]
