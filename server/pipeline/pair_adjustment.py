@@ -20,6 +20,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
+from server.pipeline.attitude import forward_intersection
 from shared.geometry.camera import Camera, Pose
 
 Array = NDArray[np.float64]
@@ -34,22 +35,15 @@ class PairAdjustment:
     tie_xyz_m: Array = field(repr=False)  # (N, 3); NaN for ties left out (rays not meeting in front)
     tie_residual_px: Array = field(repr=False)  # (N,) in the right picture (the left one is met exactly)
     gcp_residual_px: Array = field(repr=False)  # (2, G, 2) left, right; NaN where a point is not observed
-    tie_sigma_px: float
     converged: bool  # the solver met its tolerance within max_evaluations
     evaluations: int
 
 
 def midpoint(left: Camera, right: Camera, uv_left: Array, uv_right: Array) -> Array:
-    """World points (N, 3) halfway between the closest points of the two rays (NaN for parallel rays)."""
-    da, db = left.rays(np.asarray(uv_left, float)), right.rays(np.asarray(uv_right, float))
-    oa, ob = left.pose.centre_m, right.pose.centre_m
-    w = oa - ob
-    a, b, c = (da * da).sum(1), (da * db).sum(1), (db * db).sum(1)
-    d, e = (da * w).sum(1), (db * w).sum(1)
-    den = a * c - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s, t = (b * e - c * d) / den, (a * e - b * d) / den
-    return np.asarray(0.5 * ((oa + s[:, None] * da) + (ob + t[:, None] * db)), float)
+    """World points (N, 3) closest to both pixels' rays (halfway between the rays' closest points)."""
+    centres = np.stack([left.pose.centre_m, right.pose.centre_m])
+    return forward_intersection(centres, np.stack([left.rays(np.asarray(uv_left, float)),
+                                                   right.rays(np.asarray(uv_right, float))]))
 
 
 def _sparsity(n_gcp_obs: tuple[int, int], n_ties: int) -> lil_matrix:
@@ -124,4 +118,4 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
     tie_res = np.full(len(ta_all), np.nan)
     tie_res[front] = np.hypot(*(cr.project(pts[front]) - tb).T)
     gcp_res = np.stack([cl.project(xyz) - obs[0], cr.project(xyz) - obs[1]])
-    return PairAdjustment(cl, cr, pts, tie_res, gcp_res, tie_sigma_px, bool(sol.status > 0), int(sol.nfev))
+    return PairAdjustment(cl, cr, pts, tie_res, gcp_res, bool(sol.status > 0), int(sol.nfev))

@@ -90,6 +90,22 @@ def rectifying_rotation(left: Pose, right: Pose) -> Array:
     return np.column_stack([x, y, z])
 
 
+def _focal(left: Camera, right: Camera) -> float:
+    """Focal length of both rectified cameras at scale 1, pixels."""
+    return 0.5 * (left.model.fx_px + right.model.fx_px)
+
+
+def row_difference_px(left: Camera, right: Camera, uv_left: Array, uv_right: Array) -> Array:
+    """Rectified row of each left pixel minus that of its right partner (0 for a true pair), without maps.
+
+    The same in every frame of rectify_pair at scale 1: the frames differ in canvas and principal points only.
+    """
+    r_cw = rectifying_rotation(left.pose, right.pose)
+    pl = left.rays(np.asarray(uv_left, float)) @ r_cw
+    pr = right.rays(np.asarray(uv_right, float)) @ r_cw
+    return np.asarray(_focal(left, right) * (pl[:, 1] / pl[:, 2] - pr[:, 1] / pr[:, 2]), float)
+
+
 def _map(camera: Camera, r_cw_rect: Array, k_rect: Array, size: tuple[int, int]) -> tuple[F32, F32]:
     r_rect_from_orig = r_cw_rect.T @ camera.pose.r_cw  # original camera frame -> rectified frame
     m = camera.model
@@ -142,7 +158,7 @@ def rectify_pair(left: Camera, right: Camera, scale: float = 1.0, frame: str = "
     (the rows both see), at most max_pixels_factor x the left image's pixels.
     """
     r_cw = rectifying_rotation(left.pose, right.pose)
-    f = 0.5 * (left.model.fx_px + right.model.fx_px) * scale
+    f = _focal(left, right) * scale
     if frame == "fit":
         max_px = max_pixels_factor * left.model.width_px * left.model.height_px * scale * scale
         w, h, cx_l, cx_r, cy = _fit_frame(left, right, r_cw, f, max_px)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.pipeline.rectify import original_to_rectified, rectify_pair
+from server.pipeline.rectify import original_to_rectified, rectify_pair, row_difference_px
 from shared.geometry.camera import Camera, CameraModel, Pose
 from shared.geometry.rotation import look_at_r_cw
 
@@ -67,3 +67,16 @@ def test_fit_frame_is_capped():
     left, right, _ = convergent_pair()
     rect = rectify_pair(left, right, frame="fit", max_pixels_factor=1.0)
     assert rect.width_px * rect.height_px <= 600 * 400
+
+
+def test_row_difference_matches_the_rectified_rows_of_both_frames():
+    left, right, target = convergent_pair()
+    pts = seen_by_both(left, right, target)
+    ua = left.project(pts) + np.random.default_rng(2).normal(0.0, 0.5, (len(pts), 2))  # off-epipolar noise
+    ub = right.project(pts)
+    got = row_difference_px(left, right, ua, ub)
+    assert np.abs(got).max() > 0.3  # the noise shows as a row difference
+    for frame in ("centre", "fit"):
+        rect = rectify_pair(left, right, frame=frame)
+        want = original_to_rectified(rect, "left", ua)[:, 1] - original_to_rectified(rect, "right", ub)[:, 1]
+        np.testing.assert_allclose(got, want, atol=1e-6)

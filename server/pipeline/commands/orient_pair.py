@@ -12,7 +12,7 @@ import numpy as np
 from server.pipeline.commands._calibration_io import read_points_csv, write_orientations
 from server.pipeline.commands._stabilise_io import load_site_camera, read_image
 from server.pipeline.pair_adjustment import PairAdjustment, adjust_pair, midpoint
-from server.pipeline.rectify import original_to_rectified, rectify_pair
+from server.pipeline.rectify import rectifying_rotation, row_difference_px
 from server.pipeline.tie_points import affine_tie_points
 from server.products.pointcloud_txt import write_points_txt
 from shared.clitools import print_json
@@ -45,9 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _row_error_px(left: Camera, right: Camera, ta: np.ndarray, tb: np.ndarray) -> float:
     """Median |row difference| of tie points in the rectified pair: what dense matching along rows suffers."""
-    rect = rectify_pair(left, right, frame="fit")
-    dy = original_to_rectified(rect, "left", ta)[:, 1] - original_to_rectified(rect, "right", tb)[:, 1]
-    return float(np.median(np.abs(dy)))
+    return float(np.median(np.abs(row_difference_px(left, right, ta, tb))))
 
 
 def _or_none(v: float) -> float | None:
@@ -122,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     if args.ties_out and not Path(args.ties_out).resolve().parent.is_dir():
         raise SlopewatchError(f"--ties-out {args.ties_out}: its folder does not exist")
     try:
-        rectify_pair(*before, frame="fit")
+        rectifying_rotation(before[0].pose, before[1].pose)
     except ValueError as exc:
         raise SlopewatchError(f"the two orientations do not make a stereo pair: {exc}") from None
     for (name, cam), pts in zip((("left", before[0]), ("right", before[1])), uv, strict=True):
