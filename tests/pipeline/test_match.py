@@ -17,6 +17,7 @@ from server.pipeline.match import (
     match_pair,
     occluded,
     plain_sgbm,
+    small_segments,
 )
 from server.pipeline.subpixel import SubpixelParams, refine_disparity, refine_disparity_reference
 
@@ -84,6 +85,36 @@ def test_discontinuity_filter_removes_spikes_keeps_steps():
     keep = discontinuity_filter(d, step_px=2, threshold_px=2.0, min_agree=0.5)
     assert not keep[5, 4]
     assert keep[:, 11:].mean() > 0.9 and keep[12, 5]
+
+
+def test_small_segments_drops_islands_cut_off_by_steps_and_keeps_surfaces():
+    yy, xx = np.mgrid[0:60, 0:80]
+    d = (300.0 + 0.2 * xx + 0.1 * yy).astype(np.float32)  # slanted: 0.2 px steps, one region
+    d[:, 60:] += 6.0  # a genuine depth step with a large region beyond it
+    d[10:20, 10:20] += 3.0  # an island of 100 px, 3 px off its surroundings
+    d[40:44, 30:34] = np.nan  # a hole is not an island
+    small = small_segments(d, min_px=200, step_px=1.0)
+    assert small[10:20, 10:20].all()
+    assert small.sum() == 100
+    assert not small_segments(d, min_px=50, step_px=1.0).any()  # 100 px >= 50 px: kept
+    assert small_segments(d, min_px=200, step_px=4.0).sum() == 0  # a 3 px step joins at 4 px tolerance
+    assert not small_segments(np.full((5, 5), np.nan, np.float32), 200, 1.0).any()
+
+
+def test_matcher_drops_small_free_standing_regions_unless_asked():
+    """A 20 x 20 px block standing 6 px in front of a plane: kept without the filter, dropped below 600 px."""
+    h, w = 96, 160
+    true_d = np.full((h, w), 20.0, np.float32)
+    true_d[38:58, 70:90] = 26.0
+    left, right = _pair(true_d, seed=7)
+    kept = match_pair(left, right, 0, 48, replace(MatchParams(), segment_min_px=None))
+    dropped = match_pair(left, right, 0, 48, replace(MatchParams(), segment_min_px=600))
+    inner = (slice(42, 54), slice(76, 86))
+    assert np.nanmedian(np.abs(kept.disparity_px[inner] - 26.0)) < 0.3 and kept.measured[inner].mean() > 0.5
+    assert not dropped.measured[inner].any()
+    assert dropped.qc.discontinuity_rejected_fraction > kept.qc.discontinuity_rejected_fraction
+    plane = (slice(10, 30), slice(20, 60))
+    np.testing.assert_array_equal(dropped.disparity_px[plane], kept.disparity_px[plane])
 
 
 def test_fill_background_takes_farther_side():
