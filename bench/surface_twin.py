@@ -6,6 +6,7 @@ memory is per variant):
   ours-reference  surface_from_pair on epoch 0 guided by epoch 0's first surface as reference (the band a
                   reference gives; timed without the first pass)
   ours-median-cells  ours-c2f with each cell's height the median of its points (--cell-height median)
+  ours-keep-islands  ours-c2f without the matcher's island filter (MatchParams.segment_min_px None)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -31,6 +32,7 @@ import resource
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -127,7 +129,8 @@ def dem_errors(twin: Path, grid: Any) -> dict[str, Any]:
     def stats(e: np.ndarray) -> dict[str, float]:
         med = float(np.median(e))
         return {"cells": int(e.size), "rms_m": float(np.sqrt(np.mean(e ** 2))), "median_m": med,
-                "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "gt_10cm": float(np.mean(np.abs(e) > 0.1))}
+                "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "gt_10cm": float(np.mean(np.abs(e) > 0.1)),
+                "gt_50cm": float(np.mean(np.abs(e) > 0.5))}
 
     return {"all": stats(err[fin]), "usable": stats(err[fin & usable])}
 
@@ -232,6 +235,8 @@ def _variant(name: str, twin: str, q: Any) -> None:
         grid = None  # plain SGBM is not gridded here
     else:
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
+        if name == "ours-keep-islands":
+            params = replace(params, match=replace(params.match, segment_min_px=None))
         res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, aoi_polygons_px=aoi)
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
@@ -276,7 +281,7 @@ def main() -> int:
     ap.add_argument("--scale", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
-    ap.add_argument("--variants", default="ours-c2f,ours-reference,ours-median-cells,plain-sgbm")
+    ap.add_argument("--variants", default="ours-c2f,ours-reference,ours-median-cells,ours-keep-islands,plain-sgbm")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     twin = args.twin
@@ -334,14 +339,15 @@ def main() -> int:
                      f"{100 * e['gross_gt_1m_fraction']:.2f}% | {r['peak_rss_mb']:.0f} |")
     lines += ["", "Surface model (slope grid) against the truth at the cell centres, along Ze (usable: cells with at "
               "least a quarter of the median point count):", "",
-              "| variant | cells | RMS m | NMAD m | > 10 cm | usable cells | usable RMS m | usable NMAD m |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| variant | cells | RMS m | NMAD m | > 10 cm | > 0.5 m | usable cells | usable RMS m | usable NMAD m |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():
         d = r.get("dem_error")
         if d:
             a, u = d["all"], d["usable"]
             lines.append(f"| {name} | {a['cells']} | {a['rms_m']:.3f} | {a['nmad_m']:.4f} | "
-                         f"{100 * a['gt_10cm']:.2f}% | {u['cells']} | {u['rms_m']:.3f} | {u['nmad_m']:.4f} |")
+                         f"{100 * a['gt_10cm']:.2f}% | {100 * a['gt_50cm']:.2f}% | {u['cells']} | {u['rms_m']:.3f} | "
+                         f"{u['nmad_m']:.4f} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out_json} and .md")
     return 0
