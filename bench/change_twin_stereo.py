@@ -4,7 +4,8 @@ Measures what a user gets from stereo surfaces (the surface stage is another mod
 the change stage on its real input): repeatability on the `stable` scenario (difference RMS / mean on the
 grid after stable-ground co-registration, false change area), at the default cell and at coarser cells
 (--cells: both epochs re-gridded with `pipeline surface --cell-m`); detection on the `saxe` scenario (recall
-of the cells whose true Eulerian change exceeds 5 cm, false area on ground the twin keeps still); and the
+of the cells whose true change exceeds 5 cm, the normal difference of the true surfaces as the product defines
+it and the plain height change beside it; false area on ground the twin keeps still); and the
 vectors of the `saxe` scenario against the twin's truth (world coordinates mapped into the twin's slope
 frame).
 
@@ -161,15 +162,23 @@ def vector_truth(folder: Path, truth_stem: Path, name: str) -> dict[str, Any]:
     return res
 
 
-def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: float) -> dict[str, Any]:
-    """Recall of truly changed cells (> 5 cm along the normal) and false area on still ground (change_twin.md's test).
+def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: float,
+              min_area_m2: float = 4.0) -> dict[str, Any]:
+    """Recall of truly changed cells (> 5 cm) and false area on still ground (change_twin.md's test).
 
     The truth is Eulerian, like the difference: the twin's moved-ground DEM of epoch k minus epoch 0 at each
-    cell's reference point, both 0.25 m DEMs along the twin's Ze (truth fine_dem_w_m), converted to the site
-    frame's normal by the cosine between the two frames' normals (the site frame is fitted to the reference).
+    cell's reference point, both 0.25 m DEMs along the twin's Ze (truth fine_dem_w_m), averaged over the cell.
+    Two definitions of the true change: the product's own (dem_difference.normal_difference: the height change
+    times the cosine of the true reference surface's slope at the cell, the distance between the surfaces, as
+    change_twin.py takes it), and the plain height change along Ze (keys ending in _ze); on rough ground the
+    two differ by the micro-relief's cosine (median 0.90 on the twin), so a height change of 5.5 cm can be a
+    surface distance below 5 cm. Recall is also given over the true changed regions at least min_area_m2 large
+    (the change mask drops smaller regions by design).
     """
+    from scipy import ndimage
     from scipy.interpolate import RegularGridInterpolator
 
+    from server.pipeline.dem_difference import normal_difference
     from shared.geometry.slope_frame import SlopeFrame
     from shared.twin.api import load_truth
 
@@ -178,14 +187,19 @@ def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: fl
     h_ref = read_geotiff(reference / "surface_slope.tif").array
     fr = json.loads((reference / "surface.json").read_text())["slope_frame"]
     site_frame = SlopeFrame(np.array(fr["origin_m"], float), np.array(fr["axes"], float))
-    rows, cols = np.nonzero(np.isfinite(diff_r.array) & np.isfinite(h_ref))
+    measured = np.isfinite(diff_r.array) & np.isfinite(h_ref)
+    # every cell (holes placed on the nearest reference height), so that the true surface's slope is known
+    # at the measured cells' edges too
+    near = ndimage.distance_transform_edt(~np.isfinite(h_ref), return_distances=False, return_indices=True)
+    h_all = h_ref[near[0], near[1]]
+    rows, cols = (a.ravel() for a in np.indices(h_ref.shape))
     t = diff_r.transform
     n_sub = max(2, int(np.ceil(abs(t.a) / 0.125)))  # truth averaged over each cell, as a cell height is
     off = (np.arange(n_sub) + 0.5) / n_sub
     su, sv = (a.ravel() for a in np.meshgrid(off, off))
     u = (t.c + (cols[:, None] + su[None, :]) * t.a).ravel()
     v = (t.f + (rows[:, None] + sv[None, :]) * t.e).ravel()
-    world = site_frame.to_world(np.column_stack([u, v, np.repeat(h_ref[rows, cols], n_sub * n_sub)]))
+    world = site_frame.to_world(np.column_stack([u, v, np.repeat(h_all[rows, cols], n_sub * n_sub)]))
     names = ("fine_u_m", "fine_v_m", "fine_dem_w_m", "u_m", "v_m", "moving_weight")
     a0, doc = load_truth(twin, 0, names)
     ak, _ = load_truth(twin, k, names)
@@ -199,22 +213,37 @@ def detection(change_dir: Path, reference: Path, twin: Path, k: int, sigma_m: fl
 
     cos_n = float(abs(site_frame.axes[2] @ twin_frame.axes[2]))
     per_cell = (len(rows), n_sub * n_sub)
-    true_change = np.mean(((dem(ak) - dem(a0)) * cos_n).reshape(per_cell), axis=1)
+    d0, dk = dem(a0), dem(ak)
+    shape = h_ref.shape
+    h0_true = (np.mean(d0.reshape(per_cell), axis=1) * cos_n).reshape(shape)
+    hk_true = (np.mean(dk.reshape(per_cell), axis=1) * cos_n).reshape(shape)
+    change_ze = hk_true - h0_true
+    change_n = normal_difference(h0_true, hk_true, (abs(t.a), abs(t.e)))
     weight = np.max(RegularGridInterpolator((a0["v_m"], a0["u_m"]), ak["moving_weight"].astype(np.float64),
                                             method="nearest", bounds_error=False, fill_value=np.nan)(q).reshape(
-        per_cell), axis=1)
-    ok = np.isfinite(true_change)
-    flagged = det[rows, cols]
-    big = ok & (np.abs(true_change) > 0.05)
-    clear = ok & (np.abs(true_change) > 0.05 + 2 * sigma_m * np.sqrt(2))
-    still = ok & (weight == 0)
-    small = ok & (np.abs(true_change) > 0.05) & (np.abs(true_change) <= 0.10)
-    return {"cells": int(ok.sum()), "true_changed_cells_gt_5cm": int(big.sum()),
-            "recall_gt_5cm": float(flagged[big].mean()) if big.any() else None,
-            "recall_5_to_10cm": float(flagged[small].mean()) if small.any() else None,
-            "recall_gt_5cm_plus_2sigma": float(flagged[clear].mean()) if clear.any() else None,
-            "still_cells": int(still.sum()), "false_area_on_still_ground": float(flagged[still].mean()),
-            "flagged_cells": int(flagged[ok].sum()), "frame_normal_cos": cos_n, "sigma_m": sigma_m}
+        per_cell), axis=1).reshape(shape)
+    cell_area = abs(t.a * t.e)
+    out: dict[str, Any] = {"frame_normal_cos": cos_n, "sigma_m": sigma_m, "min_area_m2": min_area_m2}
+    for suffix, truth in (("", change_n), ("_ze", change_ze)):
+        ok = measured & np.isfinite(truth)
+        big = ok & (np.abs(truth) > 0.05)
+        clear = ok & (np.abs(truth) > 0.05 + 2 * sigma_m * np.sqrt(2))
+        small = big & (np.abs(truth) <= 0.10)
+        labels, _ = ndimage.label(np.isfinite(truth) & (np.abs(truth) > 0.05), structure=np.ones((3, 3), bool))
+        region_m2 = np.bincount(labels.ravel()) * cell_area
+        large = big & (region_m2[labels] >= min_area_m2)
+        out.update({f"cells{suffix}": int(ok.sum()), f"true_changed_cells_gt_5cm{suffix}": int(big.sum()),
+                    f"recall_gt_5cm{suffix}": float(det[big].mean()) if big.any() else None,
+                    f"recall_5_to_10cm{suffix}": float(det[small].mean()) if small.any() else None,
+                    f"recall_gt_5cm_plus_2sigma{suffix}": float(det[clear].mean()) if clear.any() else None,
+                    f"recall_gt_5cm_min_area{suffix}": float(det[large].mean()) if large.any() else None})
+        if not suffix:
+            still = ok & (weight == 0)
+            out.update({"cells": int(ok.sum()), "still_cells": int(still.sum()),
+                        "false_area_on_still_ground": float(det[still].mean()), "flagged_cells": int(det[ok].sum())})
+    moved = measured & (np.abs(change_ze) > 0.01)
+    out["median_cos_true_slope"] = float(np.nanmedian(change_n[moved] / change_ze[moved]))
+    return out
 
 
 def tail(diff: np.ndarray, surfaces: list[str]) -> dict[str, Any]:
@@ -357,7 +386,8 @@ def markdown(rep: dict[str, Any]) -> str:
     if lw:
         lines += ["", "Sub-pixel window against precision and detail (the same pictures; `pipeline surface "
                   "--lsm-window-px`; default 7):", "",
-                  "| window px | RMS | NMAD | RMS without the 1 % largest-spread cells | recall > 5 cm, epoch 1 / 2 | "
+                  "| window px | RMS | NMAD | RMS without the 1 % largest-spread cells | recall > 5 cm (normal "
+                  "difference of the truth), epoch 1 / 2 | "
                   "recall 5-10 cm, epoch 1 | false area, epoch 1 |", "|---|---|---|---|---|---|---|"]
         rows = [("7", {"stable": s, "saxe": {k: e["detection"] for k, e in r["saxe"].items()}}), *lw.items()]
         for w, x in rows:
@@ -368,12 +398,24 @@ def markdown(rep: dict[str, Any]) -> str:
                          + " / ".join(_pct(dt[k]["recall_gt_5cm"]) for k in sorted(dt)) + " | "
                          f"{_pct(dt['1']['recall_5_to_10cm'])} | {_pct(dt['1']['false_area_on_still_ground'])} |")
     lines += ["", "## Detection, `saxe` scenario (change mask against the twin's Eulerian change)", "",
-              "| epoch | cells | true > 5 cm | recall > 5 cm | recall 5-10 cm | recall > 5 cm + 2 sigma | sigma | "
-              "false area on still ground |", "|---|---|---|---|---|---|---|---|"]
+              "True change as the product defines it (the normal difference of the true surfaces: height change x "
+              "cosine of the true reference's slope at the cell, as change_twin.md); in brackets against the plain "
+              "height change along Ze (the definition of reports before 2026-12-17, which on rough ground is larger "
+              "than the surface distance by 1 / cosine: median cosine "
+              + " / ".join(f"{e['detection'].get('median_cos_true_slope', float('nan')):.2f}"
+                           for e in r["saxe"].values()) + "); regions >= 4 m2: recall over the true changed regions "
+              "at least the change mask's minimum area.", "",
+              "| epoch | cells | true > 5 cm | recall > 5 cm | recall 5-10 cm | recall > 5 cm + 2 sigma | "
+              "recall, regions >= 4 m2 | sigma | false area on still ground |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def both(d: dict[str, Any], key: str) -> str:
+        return f"{_pct(d[key])} ({_pct(d.get(key + '_ze'))})" if key + "_ze" in d else _pct(d[key])
+
     for k, e in r["saxe"].items():
         d = e["detection"]
-        lines.append(f"| {k} | {d['cells']} | {d['true_changed_cells_gt_5cm']} | {_pct(d['recall_gt_5cm'])} | "
-                     f"{_pct(d['recall_5_to_10cm'])} | {_pct(d['recall_gt_5cm_plus_2sigma'])} | "
+        lines.append(f"| {k} | {d['cells']} | {d['true_changed_cells_gt_5cm']} | {both(d, 'recall_gt_5cm')} | "
+                     f"{both(d, 'recall_5_to_10cm')} | {both(d, 'recall_gt_5cm_plus_2sigma')} | "
+                     f"{both(d, 'recall_gt_5cm_min_area') if 'recall_gt_5cm_min_area' in d else '-'} | "
                      f"{d['sigma_m'] * 100:.1f} cm | {d['false_area_on_still_ground'] * 100:.2f} % |")
     lines += ["",
               "## Vectors, `saxe` scenario, against the twin truth", "",
