@@ -244,9 +244,17 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     timings["triangulate_s"] = time.perf_counter() - t1  # what is left after matching
     del clouds, jobs, res, pred  # strips and the band: ~1 GB at 21 MP that the grids can use
     measured = len(cloud) / max(int(keep_mask.sum()), 1)
+    n_pix = sum(q.pixels for q in qcs)
+
+    def frac(attr: str) -> float:
+        return float(sum(getattr(q, attr) * q.pixels for q in qcs) / max(n_pix, 1))
+
     if measured < params.min_measured_fraction:
-        raise SurfaceInputError(f"only {100 * measured:.1f}% of the overlap matched: the images do not overlap, "
-                                "the calibration is wrong or the scene is hidden")
+        raise SurfaceInputError(
+            f"only {100 * measured:.1f}% of the overlap matched (left-right check rejected "
+            f"{100 * frac('lr_rejected_fraction'):.1f}%, the neighbour and island tests "
+            f"{100 * frac('discontinuity_rejected_fraction'):.1f}%): the images do not overlap, the calibration "
+            "or orientation is wrong, the scene is hidden, or the two views differ too much for window matching")
     # judged where points are kept: outside the area of interest (sky, foreground, ground the reference
     # surface does not cover) the band is a guess and its matches are discarded anyway
     sigma_kept = np.concatenate(kept_sigma) if kept_sigma else np.empty(0, np.float32)
@@ -274,11 +282,6 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
                               params.cell_height)
         slope_grid, map_grid = slope_job.result(), map_job.result()
     timings["grid_s"] = time.perf_counter() - t0
-
-    n_pix = sum(q.pixels for q in qcs)
-
-    def frac(attr: str) -> float:
-        return float(sum(getattr(q, attr) * q.pixels for q in qcs) / max(n_pix, 1))
 
     qc: dict[str, Any] = {
         "points": len(cloud),

@@ -94,3 +94,12 @@ def test_feature_band_refuses_too_few_matches(pair):
     params = replace(SurfaceParams(), band="features", min_feature_matches=10**6)
     with pytest.raises(SurfaceInputError, match="feature matches"):
         surface_from_pair(il, ir, left, right, (450.0, 700.0), params)
+
+
+def test_unrelated_pictures_are_refused_with_what_the_filters_dropped(pair):
+    """The right picture is unrelated noise: what SGBM finds is scattered islands, refused before any gate."""
+    _, left, right, il, ir = pair
+    rng = np.random.default_rng(3)
+    ir_other = np.clip(rng.normal(128.0, 40.0, ir.shape), 0, 255).astype(np.uint8)
+    with pytest.raises(SurfaceInputError, match=r"of the overlap matched \(left-right check rejected .*island"):
+        surface_from_pair(il, ir_other, left, right, (450.0, 700.0))
