@@ -136,6 +136,19 @@ def test_surface_command_lsm_window_reaches_the_matcher(epoch):
     assert sigma[11] < 0.8 * sigma[7]  # 121 pixels per window instead of 49: a smaller matching sigma
 
 
+def test_surface_command_island_size_reaches_the_matcher(epoch):
+    tmp, site, _ = epoch
+    qc = {}
+    for size in (0, 200, 5000):
+        out = tmp / f"islands{size}"
+        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                     str(tmp / "R.jpg"), "--out", str(out), "--island-min-px", str(size)]) == 0
+        qc[size] = json.loads((out / "report.json").read_text())["qc"]
+        assert qc[size]["island_min_px"] == size
+    assert qc[0]["points"] >= qc[200]["points"] >= qc[5000]["points"]
+    assert qc[0]["discontinuity_rejected_fraction"] < qc[5000]["discontinuity_rejected_fraction"]
+
+
 def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):
     tmp, site, _ = epoch
     blank = tmp_path / "blank.jpg"
@@ -153,6 +166,7 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--reference", str(other)], "elsewhere"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--left-camera", "nope"], "nope"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--lsm-window-px", "8"], "odd number"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--island-min-px", "-1"], "--island-min-px"),
     ]
     for extra, message in cases:
         out = tmp_path / "out"

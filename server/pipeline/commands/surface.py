@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from server.pipeline.commands._surface_io import discard, publish, read_reference, staging_dir, write_epoch
+from server.pipeline.match import MatchParams
 from server.pipeline.rectify import RectifyError
 from server.pipeline.stereo_surface import SurfaceInputError, SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
@@ -58,6 +59,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lsm-window-px", type=int, default=SubpixelParams().window_px,
                         help="least-squares sub-pixel window, odd, px (default 7; larger: smaller noise, fine "
                              "relief and small changes smoothed away)")
+    parser.add_argument("--island-min-px", type=int, default=MatchParams().segment_min_px,
+                        help="drop regions of the refined disparity smaller than this, cut off from the surface "
+                             "around them by steps > 1 px or holes (islands of wrong matches), px; 0 keeps "
+                             "them (default 200)")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
 
 
@@ -96,8 +101,11 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
     if not (3 <= args.lsm_window_px <= 31 and args.lsm_window_px % 2 == 1):
         raise SlopewatchError(f"--lsm-window-px {args.lsm_window_px}: expected an odd number of pixels, 3..31")
+    if not 0 <= args.island_min_px <= 1_000_000:
+        raise SlopewatchError(f"--island-min-px {args.island_min_px}: expected 0 (keep islands) .. 1000000 px")
     base = SurfaceParams()
-    match = replace(base.match, subpixel=replace(base.match.subpixel, window_px=args.lsm_window_px))
+    match = replace(base.match, subpixel=replace(base.match.subpixel, window_px=args.lsm_window_px),
+                    segment_min_px=args.island_min_px or None)
     params = replace(base, cell_m=args.cell_m, grid_step_px=args.grid_step_px,
                      max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
                      band=args.band, cell_height=args.cell_height, match=match)
