@@ -262,7 +262,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
                        else float(np.nanmedian([q.median_sigma_px for q in qcs])))
     if not median_sigma_px <= params.max_median_sigma_px:
         raise SurfaceInputError(f"median matching precision {median_sigma_px:.2f} px exceeds "
-                                f"{params.max_median_sigma_px} px: low contrast (fog, snow, haze, blur)")
+                                f"{params.max_median_sigma_px} px: low contrast (fog, snow, haze, blur), or "
+                                "pictures that do not show the same ground")
 
     t0 = time.perf_counter()
     frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)
