@@ -15,8 +15,8 @@ Steps for one pair (seed 002 sect. 4 step 4-5, DESIGN.md pipeline step 4):
    the grid; if most of them differ by more than a threshold (a sudden jump in depth), it is discarded.
 4. Least-squares sub-pixel refinement (subpixel.py) and a per-pixel precision sigma_px; pixels looser than
    max_sigma_px are dropped and the discontinuity test is repeated on the refined values between direct
-   neighbours (post_filter_threshold_px); islands of the refined map (regions cut off by steps, smaller than
-   segment_min_px) are dropped. Confidence = 1 / (1 + (sigma_px / 0.1)^2).
+   neighbours (post_filter_threshold_px); islands of the refined map (regions cut off by steps or holes,
+   smaller than segment_min_px) are dropped. Confidence = 1 / (1 + (sigma_px / 0.1)^2).
 5. Occlusion test on the final disparities (occluded): pixels whose right-image position a nearer surface
    covers are dropped.
 6. Optional infill of holes (occlusions, rejected pixels) by background propagation along the scanline
@@ -250,8 +250,9 @@ def small_segments(d: F32, min_px: int, step_px: float) -> BoolA:
     """Valid pixels in connected regions (4-neighbours within step_px) of fewer than min_px pixels.
 
     Islands of a consistent but wrong disparity survive the neighbour tests (their inside agrees with
-    itself); they are small and cut off from the surface around them by steps (OpenCV's speckle filter on
-    the refined values, in 1/8 px).
+    itself); they are small and cut off from the surface around them by steps or holes (OpenCV's speckle
+    filter on the refined values, in 1/8 px). Full-res twin: 82 % of the island pixels border holes only,
+    and their median depth error is 0.20 m against 2.6 cm for the points kept.
     """
     finite = np.isfinite(d)
     if not finite.any():
