@@ -228,6 +228,7 @@ def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.nd
     dx, dy = dx.ravel(), dy.ravel()
     lx = left_px[:, 0:1] + dx[None, :]
     ly = left_px[:, 1:2] + dy[None, :]
+    grf = gr.astype(float)  # once: the right picture is sampled 3 x 81 times
     lv = map_coordinates(gl.astype(float), [ly, lx], order=1)
     lv = lv - lv.mean(1, keepdims=True)
     slants = np.linspace(-0.8, 0.8, 9)
@@ -237,7 +238,7 @@ def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.nd
         for a in slants:
             for b in slants:
                 rx = lx - (d[:, None] + a * dx[None, :] + b * dy[None, :])
-                rv = map_coordinates(gr.astype(float), [ly, rx], order=1)
+                rv = map_coordinates(grf, [ly, rx], order=1)
                 rv = rv - rv.mean(1, keepdims=True)
                 den = np.sqrt((lv * lv).sum(1) * (rv * rv).sum(1))
                 z = np.where(den > 1e-6, (lv * rv).sum(1) / np.maximum(den, 1e-12), -1.0)

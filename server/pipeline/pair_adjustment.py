@@ -80,13 +80,12 @@ def adjust_pair(left: Camera, right: Camera, gcp_xyz_m: Array, gcp_left_px: Arra
         raise ValueError(f"tie points: {len(ta_all)} left and {len(tb_all)} right positions")
     with np.errstate(invalid="ignore"):
         p0_all = midpoint(left, right, ta_all, tb_all)
-        front = ((left.pose.world_to_camera(p0_all)[:, 2] > 0) & (right.pose.world_to_camera(p0_all)[:, 2] > 0)
-                 & np.isfinite(p0_all).all(1))
+        depth_all = left.pose.world_to_camera(p0_all)[:, 2]
+        front = (depth_all > 0) & (right.pose.world_to_camera(p0_all)[:, 2] > 0) & np.isfinite(p0_all).all(1)
     if int(front.sum()) < 5:
         raise ValueError(f"the pair adjustment needs at least 5 tie points whose rays meet in front of both "
                          f"cameras, got {int(front.sum())} of {len(ta_all)}: not a stereo pair of these orientations")
-    ta, tb, p0 = ta_all[front], tb_all[front], p0_all[front]
-    depth0 = left.pose.world_to_camera(p0)[:, 2]
+    ta, tb, depth0 = ta_all[front], tb_all[front], depth_all[front]
     tie_scale = tie_sigma_px * np.sqrt(2.0)
     offset = xyz.mean(0)  # projected CRS values (~5e6 m) would cost float precision
     models = (left.model, right.model)
