@@ -223,7 +223,8 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
         "stable_before": result.stable_before.as_dict(), "stable_after": result.stable_after.as_dict(),
         "change_mask": {"regions": result.mask.regions, "changed_area_m2": result.mask.changed_area_m2,
                         "sigma_m": result.mask.sigma_m,
-                        "threshold_m": float(np.nanmin(result.mask.threshold_m))},
+                        "threshold_m": float(np.nanmin(result.mask.threshold_m)),
+                        "quarter_test_window_cells": result.mask.dispersion_cells},
         "notes": result.notes, "grid_source": result.grid_source,
     }
     if result.area_after is not None:

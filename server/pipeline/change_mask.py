@@ -10,7 +10,12 @@ recall instead of about half the time for a change just above 5 cm:
 - its threshold is max(threshold_m - z sigma_s, k_s sigma_s): a change of exactly threshold_m exceeds it
   with probability Phi(z), and it never drops below k_s sigma_s, so noise is not flagged;
 - a cell is changed when either this test or the seed's own per-cell test (max(threshold_m, k sigma)) says
-  so: the per-cell test keeps the edges of a moved area that the median filter blurs.
+  so: the per-cell test keeps the edges of a moved area that the median filter blurs;
+- or when at least a quarter of the cells within about dispersion_m pass the per-cell test: ground that moved
+  along its own rough surface changes height by + and - several cm from one cell to the next (the Eulerian
+  difference of the micro-relief), which a median cancels and the per-cell test sees only in patches. An upper
+  quartile, unlike an RMS, ignores a few gross errors in the window (full-res twin, saxe epoch 1: recall > 5 cm
+  89.6 -> 95.9 %, false area on still ground 0.02 -> 0.04 %; stable pair 0.04 % flagged both ways).
 Connected regions (8-neighbourhood) smaller than ``min_area_m2`` are dropped.
 """
 
@@ -42,6 +47,13 @@ class ChangeMaskParams:
     # the smoothed field's neighbours are correlated, so its noise comes in clusters: 3 sigma keeps them below
     # the minimum area
     k_sigma_smoothed: float = 3.0
+    # the window of the quarter test: the odd number of cells nearest to this, at least 3 (7 x 7 at 0.28 m);
+    # 0 = off. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m 95.9 %, 3 m 95.4 % (the RMS of a 2 m window
+    # found 95.4 %, but one 50 cm gross error flags its whole window)
+    dispersion_m: float = 2.0
+    # of the window's cells (holes count as unchanged); twin: a half found 91.0 %, a third 94.3 %; 0.15 found
+    # 97.2 % but flagged 0.24 % of the stable pair (a quarter: 0.04 %, as without the test)
+    dispersion_fraction: float = 0.25
 
 
 @dataclass(frozen=True)
@@ -53,6 +65,7 @@ class ChangeMask:
     sigma_m: float
     regions: int
     changed_area_m2: float
+    dispersion_cells: int = 0  # the quarter test's window width in cells (0 = off)
 
 
 def smoothing_cells(cell_m: float, smooth_m: float) -> int:
@@ -63,10 +76,11 @@ def smoothing_cells(cell_m: float, smooth_m: float) -> int:
 
 def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray | None = None,
                 sigma_cell_m: FloatArray | None = None, params: ChangeMaskParams | None = None) -> ChangeMask:
-    """Cells whose smoothed |difference| exceeds max(threshold - z sigma_s, k sigma_s), in regions >= min_area_m2."""
+    """Cells that fail the smoothed, the per-cell or the quarter test (module docstring), in regions >= min_area_m2."""
     p = params or ChangeMaskParams()
     finite = np.isfinite(difference)
-    width = smoothing_cells(float(np.sqrt(cell_area_m2)), p.smooth_m)
+    cell_m = float(np.sqrt(cell_area_m2))
+    width = smoothing_cells(cell_m, p.smooth_m)
     filled = np.where(finite, difference, 0.0)  # holes count as "no change" in their neighbours' medians
     test = filled if width == 1 else ndimage.median_filter(filled, size=width, mode="nearest")
     sigma = float("nan")
@@ -94,6 +108,13 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
         # edges of a moved area that the median filter blurs
         raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))
+        width_d = max(3, smoothing_cells(cell_m, p.dispersion_m)) if p.dispersion_m > 0 else 0
+        if width_d:  # a quarter of the window over its cells' thresholds; windows at least half measured
+            ratio = np.where(finite, np.abs(filled) / thr_cell, 0.0)
+            upper = ndimage.percentile_filter(ratio, 100.0 * (1.0 - p.dispersion_fraction), size=width_d,
+                                              mode="constant")
+            measured = ndimage.uniform_filter(finite.astype(np.float64), size=width_d, mode="constant")
+            raw |= finite & (measured >= 0.5) & (upper > 1.0)
         thr = np.minimum(thr, thr_cell)
     labels, n = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
     min_cells = max(1, int(np.ceil(p.min_area_m2 / cell_area_m2 - 1e-9)))
@@ -107,4 +128,4 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         mask = raw
         regions = 0
     return ChangeMask(mask=np.asarray(mask, dtype=bool), threshold_m=thr, sigma_m=sigma, regions=regions,
-                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2))
+                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2), dispersion_cells=width_d)

@@ -43,7 +43,11 @@ def test_per_cell_sigma() -> None:
     sig = np.full((10, 10), 0.01)
     sig[:, 5:] = 0.05  # imprecise half: 2 sigma = 10 cm > 7 cm
     cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell", min_area_m2=2))
-    assert cm.mask[:, :5].all() and not cm.mask[:, 5:].any()
+    # column 5 has the precise half in its 3 x 3 quarter-test window
+    assert cm.mask[:, :5].all() and cm.mask[1:-1, 5].all() and not cm.mask[:, 6:].any()
+    alone = change_mask(diff, 1.0, sigma_cell_m=sig,
+                        params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, dispersion_m=0.0))
+    assert alone.mask[:, :5].all() and not alone.mask[:, 5:].any()
     with pytest.raises(ValueError, match="precision"):
         change_mask(diff, 1.0, params=ChangeMaskParams(sigma_source="cell"))
     with pytest.raises(ValueError, match="stable"):
@@ -83,7 +87,8 @@ def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
     cm = change_mask(diff, 0.0625, stable)
     assert cm.mask[80:160, 80:160].mean() >= 0.95
     assert cm.mask[stable].mean() <= 0.02
-    per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0))
+    per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0,
+                                                                           dispersion_m=0.0))
     assert per_cell.mask[80:160, 80:160].mean() < 0.8  # the seed's plain 5 cm / 2 sigma test misses many
 
 
@@ -102,3 +107,36 @@ def test_cells_with_few_points_are_left_out_of_the_comparison() -> None:
     assert np.isnan(surface.array[0, 0, 0]) and surface.array[0, 0, 1] == 1.0
     assert np.isfinite(surface.array[0]).sum() == 14
     assert _drop_weak_cells(SimpleNamespace(array=np.stack([height, count])), 0.0) == 0
+
+
+def test_patchy_change_of_rough_ground_moving_along_itself_is_found_whole() -> None:
+    """Micro-relief moving downslope: + and - 10 cm within a metre; the quarter test finds the area whole."""
+    rng = np.random.default_rng(6)
+    cell = 0.25
+    rows, cols = np.mgrid[0:240, 0:240] * cell
+    true = np.zeros_like(rows)
+    block = (slice(60, 180), slice(60, 180))
+    true[block] = 0.10 * np.sin(2 * np.pi * cols[block] / 1.1) * np.sin(2 * np.pi * rows[block] / 1.3)
+    diff = true + rng.normal(0, 0.015, true.shape)
+    stable = np.ones_like(diff, dtype=bool)
+    stable[50:190, 50:190] = False
+    big = np.abs(true) > 0.05
+    cm = change_mask(diff, cell * cell, stable)
+    assert cm.mask[big].mean() >= 0.95
+    assert cm.mask[stable].mean() <= 0.005
+    assert cm.dispersion_cells == 9  # the odd width nearest to 2 m at 0.25 m cells
+    assert cm.mask[block].mean() > 0.9  # the cells in between too: the area moved
+    without = change_mask(diff, cell * cell, stable, params=ChangeMaskParams(dispersion_m=0.0))
+    assert without.mask[big].mean() < 0.1  # each patch above 5 cm is smaller than the minimum area
+    assert without.dispersion_cells == 0
+
+
+def test_quarter_test_ignores_scattered_gross_errors() -> None:
+    """Five 50 cm blunders in a 2 m window stay below a quarter of its cells: nothing is flagged."""
+    rng = np.random.default_rng(7)
+    diff = rng.normal(0, 0.01, (80, 80))
+    stable = np.ones_like(diff, dtype=bool)
+    for r, c in ((40, 40), (41, 43), (43, 41), (38, 39), (44, 44)):
+        diff[r, c] = 0.5
+    cm = change_mask(diff, 0.0625, stable)
+    assert not cm.mask.any()

@@ -4,7 +4,8 @@ Reads two surface folders as `slopewatch pipeline surface` writes them (surface.
 ortho_slope.tif, or the map-view pair with --frame map), co-registers on the site's stable ground, and writes
 into --out (staged beside it, renamed when complete):
   difference.tif / difference.png       difference along the slope normal after co-registration (m)
-  change_mask.tif                        1 = changed (5 cm or k sigma, minimum area)
+  change_mask.tif                        1 = changed (5 cm or k sigma, per cell, smoothed or in a quarter of
+                                         the cells within 2 m; minimum area)
   displacement.tif / displacement.png    2 x 2 m grid medians: bands dx, dy, dz, magnitude (grid frame)
   vectors_relaxation.{geojson,csv}       seed 000 matcher, world coordinates (site CRS)
   vectors_area.{geojson,csv}             seed 001 area-correlation matcher (comparison)
