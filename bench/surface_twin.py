@@ -7,6 +7,7 @@ memory is per variant):
                   reference gives; timed without the first pass)
   ours-median-cells  ours-c2f with each cell's height the median of its points (--cell-height median)
   ours-keep-islands  ours-c2f without the matcher's island filter (MatchParams.segment_min_px None)
+  ours-lsm9          ours-c2f with a 9 px sub-pixel window (`pipeline surface --lsm-window-px 9`; default 7)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -237,6 +238,9 @@ def _variant(name: str, twin: str, q: Any) -> None:
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
         if name == "ours-keep-islands":
             params = replace(params, match=replace(params.match, segment_min_px=None))
+        if name == "ours-lsm9":
+            params = replace(params, match=replace(params.match, subpixel=replace(params.match.subpixel,
+                                                                                  window_px=9)))
         res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, aoi_polygons_px=aoi)
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
@@ -281,7 +285,8 @@ def main() -> int:
     ap.add_argument("--scale", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
-    ap.add_argument("--variants", default="ours-c2f,ours-reference,ours-median-cells,ours-keep-islands,plain-sgbm")
+    ap.add_argument("--variants",
+                    default="ours-c2f,ours-reference,ours-median-cells,ours-keep-islands,ours-lsm9,plain-sgbm")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     twin = args.twin
