@@ -104,7 +104,7 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         thr = np.maximum(thr - p.recall_z * np.where(np.isfinite(sig_s), sig_s, 0.0), p.k_sigma_smoothed * sig_s)
     elif p.sigma_source != "none":
         raise ValueError(f"unknown sigma_source {p.sigma_source!r}")
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero threshold (threshold_m 0, sigma_source none)
         # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
         # edges of a moved area that the median filter blurs
         raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))

@@ -71,6 +71,8 @@ def test_change_end_to_end_against_twin_truth(twin: dict[str, Any], tmp_path: Pa
     assert rep["stable_after"]["nmad"] < 0.015 and abs(rep["stable_after"]["mean"]) < 0.005
     assert rep["stable_before"]["rms"] > rep["stable_after"]["rms"]
     assert rep["change_mask"]["changed_area_m2"] > 20
+    cell = rep["grid"]["cell_m"][0]
+    assert rep["change_mask"]["quarter_test_window_cells"] == max(3, 2 * round((2.0 / cell - 1) / 2) + 1)
     # vectors against the truth displacement (slope frame)
     truth = np.load(twin["truth"][1])
     d, u, v = truth["displacement_slope_m"], truth["u_m"][0], truth["v_m"][:, 0]
