@@ -47,13 +47,17 @@ class ChangeMaskParams:
     # the smoothed field's neighbours are correlated, so its noise comes in clusters: 3 sigma keeps them below
     # the minimum area
     k_sigma_smoothed: float = 3.0
-    # the window of the quarter test: the odd number of cells nearest to this, at least 3 (7 x 7 at 0.28 m);
-    # 0 = off. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m 95.9 %, 3 m 95.4 % (the RMS of a 2 m window
-    # found 95.4 %, but one 50 cm gross error flags its whole window)
+    # the window of the quarter test: the odd number of cells nearest to this (7 x 7 at 0.28 m); 0 = off, and
+    # off where that is under min_dispersion_cells. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m
+    # 95.9 %, 3 m 95.4 % (the RMS of a 2 m window found 95.4 %, but one 50 cm gross error flags its window)
     dispersion_m: float = 2.0
     # of the window's cells (holes count as unchanged); twin: a half found 91.0 %, a third 94.3 %; 0.15 found
     # 97.2 % but flagged 0.24 % of the stable pair (a quarter: 0.04 %, as without the test)
     dispersion_fraction: float = 0.25
+    # a quarter of 3 x 3 cells is 3 outliers, not a fraction of the ground: on the quarter-size twin's no-motion
+    # pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to 2718 m^2, and on the full-res stable
+    # pair at 1 m cells from 0.43 to 0.83 %
+    min_dispersion_cells: int = 5
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,7 @@ class ChangeMask:
     sigma_m: float
     regions: int
     changed_area_m2: float
-    dispersion_cells: int = 0  # the quarter test's window width in cells (0 = off)
+    dispersion_cells: int = 0  # the quarter test's window width in cells (0 = off: dispersion_m 0 or cells too large)
 
 
 def smoothing_cells(cell_m: float, smooth_m: float) -> int:
@@ -108,7 +112,8 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
         # edges of a moved area that the median filter blurs
         raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))
-        width_d = max(3, smoothing_cells(cell_m, p.dispersion_m)) if p.dispersion_m > 0 else 0
+        width_d = smoothing_cells(cell_m, p.dispersion_m) if p.dispersion_m > 0 else 0
+        width_d = width_d if width_d >= p.min_dispersion_cells else 0
         if width_d:  # a quarter of the window over its cells' thresholds; windows at least half measured
             ratio = np.where(finite, np.abs(filled) / thr_cell, 0.0)
             upper = ndimage.percentile_filter(ratio, 100.0 * (1.0 - p.dispersion_fraction), size=width_d,

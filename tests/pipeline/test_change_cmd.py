@@ -72,7 +72,8 @@ def test_change_end_to_end_against_twin_truth(twin: dict[str, Any], tmp_path: Pa
     assert rep["stable_before"]["rms"] > rep["stable_after"]["rms"]
     assert rep["change_mask"]["changed_area_m2"] > 20
     cell = rep["grid"]["cell_m"][0]
-    assert rep["change_mask"]["quarter_test_window_cells"] == max(3, 2 * round((2.0 / cell - 1) / 2) + 1)
+    width = 2 * round((2.0 / cell - 1) / 2) + 1  # the quarter test's window: about 2 m, at least 5 cells
+    assert rep["change_mask"]["quarter_test_window_cells"] == (width if width >= 5 else 0)
     # vectors against the truth displacement (slope frame)
     truth = np.load(twin["truth"][1])
     d, u, v = truth["displacement_slope_m"], truth["u_m"][0], truth["v_m"][:, 0]

@@ -43,11 +43,12 @@ def test_per_cell_sigma() -> None:
     sig = np.full((10, 10), 0.01)
     sig[:, 5:] = 0.05  # imprecise half: 2 sigma = 10 cm > 7 cm
     cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell", min_area_m2=2))
-    # column 5 has the precise half in its 3 x 3 quarter-test window
-    assert cm.mask[:, :5].all() and cm.mask[1:-1, 5].all() and not cm.mask[:, 6:].any()
-    alone = change_mask(diff, 1.0, sigma_cell_m=sig,
-                        params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, dispersion_m=0.0))
-    assert alone.mask[:, :5].all() and not alone.mask[:, 5:].any()
+    assert cm.mask[:, :5].all() and not cm.mask[:, 5:].any()
+    assert cm.dispersion_cells == 0  # 1 m cells: a 2 m window is too few cells for the quarter test
+    near = change_mask(diff, 1.0, sigma_cell_m=sig,
+                       params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, dispersion_m=5.0))
+    assert near.dispersion_cells == 5  # column 5 then has the precise half in its window, column 7 does not
+    assert near.mask[2:-2, :6].all() and not near.mask[:, 7:].any()
     with pytest.raises(ValueError, match="precision"):
         change_mask(diff, 1.0, params=ChangeMaskParams(sigma_source="cell"))
     with pytest.raises(ValueError, match="stable"):
