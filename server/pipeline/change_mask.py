@@ -8,7 +8,11 @@ recall instead of about half the time for a change just above 5 cm:
   metres; one cell's noise does not), with sigma_s the NMAD of that smoothed difference on stable ground
   (or the per-cell precision scaled as a median of the window's cells);
 - its threshold is max(threshold_m - z sigma_s, k_s sigma_s): a change of exactly threshold_m exceeds it
-  with probability Phi(z), and it never drops below k_s sigma_s, so noise is not flagged;
+  with probability Phi(z), and it never drops below k_s sigma_s, so noise is not flagged. On cells larger
+  than about 2/3 smooth_m there is no median to take, and the test is skipped: it would be the per-cell test
+  at a threshold lowered for a Gaussian sigma, which heavy tails break (quarter-size twin, 1.13 m cells, a
+  no-motion pair with NMAD 5 mm but RMS 4.5 cm: 4.3 % of the grid flagged with it, 1.6 % without; the
+  quarter-size saxe recall is the same either way);
 - a cell is changed when either this test or the seed's own per-cell test (max(threshold_m, k sigma)) says
   so: the per-cell test keeps the edges of a moved area that the median filter blurs;
 - or when at least a quarter of the cells within about dispersion_m pass the per-cell test: ground that moved
@@ -111,6 +115,8 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero threshold (threshold_m 0, sigma_source none)
         # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
         # edges of a moved area that the median filter blurs
+        if width == 1:  # no median: the seed's per-cell test alone (module docstring)
+            thr = np.full(difference.shape, np.inf)
         raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))
         width_d = smoothing_cells(cell_m, p.dispersion_m) if p.dispersion_m > 0 else 0
         width_d = width_d if width_d >= p.min_dispersion_cells else 0

@@ -141,3 +141,18 @@ def test_quarter_test_ignores_scattered_gross_errors() -> None:
         diff[r, c] = 0.5
     cm = change_mask(diff, 0.0625, stable)
     assert not cm.mask.any()
+
+
+def test_without_a_median_the_seed_threshold_holds() -> None:
+    """1 m cells take no 0.75 m median: a 4.4 cm block stays below the seed's 5 cm (5 - 3.09 sigma would be 4.1)."""
+    rng = np.random.default_rng(8)
+    diff = rng.normal(0, 0.003, (120, 120))
+    diff[40:80, 40:80] += 0.044
+    stable = np.ones_like(diff, dtype=bool)
+    stable[30:90, 30:90] = False
+    coarse = change_mask(diff, 1.0, stable)
+    assert coarse.mask[40:80, 40:80].mean() < 0.05
+    assert float(coarse.threshold_m.min()) == pytest.approx(0.05)
+    moved = diff.copy()
+    moved[40:80, 40:80] += 0.01  # 5.4 cm: found
+    assert change_mask(moved, 1.0, stable).mask[40:80, 40:80].mean() > 0.9
