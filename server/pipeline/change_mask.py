@@ -9,7 +9,7 @@ recall instead of about half the time for a change just above 5 cm:
   (or the per-cell precision scaled as a median of the window's cells);
 - its threshold is max(threshold_m - z sigma_s, k_s sigma_s): a change of exactly threshold_m exceeds it
   with probability Phi(z), and it never drops below k_s sigma_s, so noise is not flagged. On cells larger
-  than about 2/3 smooth_m there is no median to take, and the test is skipped: it would be the per-cell test
+  than half of smooth_m there is no median to take, and the test is skipped: it would be the per-cell test
   at a threshold lowered for a Gaussian sigma, which heavy tails break (quarter-size twin, 1.13 m cells, a
   no-motion pair with NMAD 5 mm but RMS 4.5 cm: 4.3 % of the grid flagged with it, 1.6 % without; the
   quarter-size saxe recall is the same either way);
