@@ -78,13 +78,18 @@ def test_fast_shift_sampler_matches_reference_path() -> None:
         np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=1e-12)
 
 
+def _raised_block(seed: int, n: int, noise_m: float, lo: int, hi: int, rise_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """An n x n difference of Gaussian noise, cells [lo, hi) in both axes raised; stable beyond 10 cells of it."""
+    diff = np.random.default_rng(seed).normal(0, noise_m, (n, n))
+    diff[lo:hi, lo:hi] += rise_m
+    stable = np.ones_like(diff, dtype=bool)
+    stable[lo - 10 : hi + 10, lo - 10 : hi + 10] = False
+    return diff, stable
+
+
 def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
     """0.25 m cells, 1.5 cm noise, a block moved 5.5 cm: the smoothed test finds it, noise stays unflagged."""
-    rng = np.random.default_rng(5)
-    diff = rng.normal(0, 0.015, (240, 240))
-    diff[80:160, 80:160] += 0.055
-    stable = np.ones_like(diff, dtype=bool)
-    stable[70:170, 70:170] = False
+    diff, stable = _raised_block(5, 240, 0.015, 80, 160, 0.055)
     cm = change_mask(diff, 0.0625, stable)
     assert cm.mask[80:160, 80:160].mean() >= 0.95
     assert cm.mask[stable].mean() <= 0.02
@@ -145,11 +150,7 @@ def test_quarter_test_ignores_scattered_gross_errors() -> None:
 
 def test_without_a_median_the_seed_threshold_holds() -> None:
     """1 m cells take no 0.75 m median: a 4.4 cm block stays below the seed's 5 cm (5 - 3.09 sigma would be 4.1)."""
-    rng = np.random.default_rng(8)
-    diff = rng.normal(0, 0.003, (120, 120))
-    diff[40:80, 40:80] += 0.044
-    stable = np.ones_like(diff, dtype=bool)
-    stable[30:90, 30:90] = False
+    diff, stable = _raised_block(8, 120, 0.003, 40, 80, 0.044)
     coarse = change_mask(diff, 1.0, stable)
     assert coarse.mask[40:80, 40:80].mean() < 0.05
     assert float(coarse.threshold_m.min()) == pytest.approx(0.05)
