@@ -15,7 +15,7 @@ recall instead of about half the time for a change just above 5 cm:
   quarter-size saxe recall is the same either way);
 - a cell is changed when either this test or the seed's own per-cell test (max(threshold_m, k sigma)) says
   so: the per-cell test keeps the edges of a moved area that the median filter blurs;
-- or when at least a quarter of the cells within about dispersion_m pass the per-cell test: ground that moved
+- or when at least a quarter of the cells within about quarter_window_m pass the per-cell test: ground that moved
   along its own rough surface changes height by + and - several cm from one cell to the next (the Eulerian
   difference of the micro-relief), which a median cancels and the per-cell test sees only in patches. An upper
   quartile, unlike an RMS, ignores a few gross errors in the window (full-res twin, saxe epoch 1: recall > 5 cm
@@ -52,16 +52,16 @@ class ChangeMaskParams:
     # the minimum area
     k_sigma_smoothed: float = 3.0
     # the window of the quarter test: the odd number of cells nearest to this (7 x 7 at 0.28 m); 0 = off, and
-    # off where that is under min_dispersion_cells. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m
+    # off where that is under quarter_min_cells. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m
     # 95.9 %, 3 m 95.4 % (the RMS of a 2 m window found 95.4 %, but one 50 cm gross error flags its window)
-    dispersion_m: float = 2.0
+    quarter_window_m: float = 2.0
     # of the window's cells (holes count as unchanged); twin: a half found 91.0 %, a third 94.3 %; 0.15 found
     # 97.2 % but flagged 0.24 % of the stable pair (a quarter: 0.04 %, as without the test)
-    dispersion_fraction: float = 0.25
+    quarter_fraction: float = 0.25
     # a quarter of 3 x 3 cells is 3 outliers, not a fraction of the ground: on the quarter-size twin's no-motion
     # pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to 2718 m^2, and on the full-res stable
     # pair at 1 m cells from 0.43 to 0.83 %
-    min_dispersion_cells: int = 5
+    quarter_min_cells: int = 5
 
 
 @dataclass(frozen=True)
@@ -73,7 +73,7 @@ class ChangeMask:
     sigma_m: float
     regions: int
     changed_area_m2: float
-    dispersion_cells: int = 0  # the quarter test's window width in cells (0 = off: dispersion_m 0 or cells too large)
+    quarter_window_cells: int = 0  # the quarter test's window width (0 = off: quarter_window_m 0, cells too large)
 
 
 def smoothing_cells(cell_m: float, smooth_m: float) -> int:
@@ -112,19 +112,19 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         thr = np.maximum(thr - p.recall_z * np.where(np.isfinite(sig_s), sig_s, 0.0), p.k_sigma_smoothed * sig_s)
     elif p.sigma_source != "none":
         raise ValueError(f"unknown sigma_source {p.sigma_source!r}")
+    if width == 1:  # no median: the seed's per-cell test alone (module docstring)
+        thr = np.full(difference.shape, np.inf)
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero threshold (threshold_m 0, sigma_source none)
         # either test: the smoothed one finds coherent changes just above 5 cm, the per-cell one keeps the
         # edges of a moved area that the median filter blurs
-        if width == 1:  # no median: the seed's per-cell test alone (module docstring)
-            thr = np.full(difference.shape, np.inf)
         raw = finite & ((np.abs(test) > thr) | (np.abs(filled) > thr_cell))
-        width_d = smoothing_cells(cell_m, p.dispersion_m) if p.dispersion_m > 0 else 0
-        width_d = width_d if width_d >= p.min_dispersion_cells else 0
-        if width_d:  # a quarter of the window over its cells' thresholds; windows at least half measured
+        width_q = smoothing_cells(cell_m, p.quarter_window_m) if p.quarter_window_m > 0 else 0
+        width_q = width_q if width_q >= p.quarter_min_cells else 0
+        if width_q:  # a quarter of the window over its cells' thresholds; windows at least half measured
             ratio = np.where(finite, np.abs(filled) / thr_cell, 0.0)
-            upper = ndimage.percentile_filter(ratio, 100.0 * (1.0 - p.dispersion_fraction), size=width_d,
+            upper = ndimage.percentile_filter(ratio, 100.0 * (1.0 - p.quarter_fraction), size=width_q,
                                               mode="constant")
-            measured = ndimage.uniform_filter(finite.astype(np.float64), size=width_d, mode="constant")
+            measured = ndimage.uniform_filter(finite.astype(np.float64), size=width_q, mode="constant")
             raw |= finite & (measured >= 0.5) & (upper > 1.0)
         thr = np.minimum(thr, thr_cell)
     labels, n = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
@@ -139,4 +139,4 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         mask = raw
         regions = 0
     return ChangeMask(mask=np.asarray(mask, dtype=bool), threshold_m=thr, sigma_m=sigma, regions=regions,
-                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2), dispersion_cells=width_d)
+                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2), quarter_window_cells=width_q)

@@ -44,10 +44,10 @@ def test_per_cell_sigma() -> None:
     sig[:, 5:] = 0.05  # imprecise half: 2 sigma = 10 cm > 7 cm
     cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell", min_area_m2=2))
     assert cm.mask[:, :5].all() and not cm.mask[:, 5:].any()
-    assert cm.dispersion_cells == 0  # 1 m cells: a 2 m window is too few cells for the quarter test
+    assert cm.quarter_window_cells == 0  # 1 m cells: a 2 m window is too few cells for the quarter test
     near = change_mask(diff, 1.0, sigma_cell_m=sig,
-                       params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, dispersion_m=5.0))
-    assert near.dispersion_cells == 5  # column 5 then has the precise half in its window, column 7 does not
+                       params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, quarter_window_m=5.0))
+    assert near.quarter_window_cells == 5  # column 5 then has the precise half in its window, column 7 does not
     assert near.mask[2:-2, :6].all() and not near.mask[:, 7:].any()
     with pytest.raises(ValueError, match="precision"):
         change_mask(diff, 1.0, params=ChangeMaskParams(sigma_source="cell"))
@@ -94,7 +94,7 @@ def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
     assert cm.mask[80:160, 80:160].mean() >= 0.95
     assert cm.mask[stable].mean() <= 0.02
     per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0,
-                                                                           dispersion_m=0.0))
+                                                                           quarter_window_m=0.0))
     assert per_cell.mask[80:160, 80:160].mean() < 0.8  # the seed's plain 5 cm / 2 sigma test misses many
 
 
@@ -130,11 +130,11 @@ def test_patchy_change_of_rough_ground_moving_along_itself_is_found_whole() -> N
     cm = change_mask(diff, cell * cell, stable)
     assert cm.mask[big].mean() >= 0.95
     assert cm.mask[stable].mean() <= 0.005
-    assert cm.dispersion_cells == 9  # the odd width nearest to 2 m at 0.25 m cells
+    assert cm.quarter_window_cells == 9  # the odd width nearest to 2 m at 0.25 m cells
     assert cm.mask[block].mean() > 0.9  # the cells in between too: the area moved
-    without = change_mask(diff, cell * cell, stable, params=ChangeMaskParams(dispersion_m=0.0))
+    without = change_mask(diff, cell * cell, stable, params=ChangeMaskParams(quarter_window_m=0.0))
     assert without.mask[big].mean() < 0.1  # each patch above 5 cm is smaller than the minimum area
-    assert without.dispersion_cells == 0
+    assert without.quarter_window_cells == 0
 
 
 def test_quarter_test_ignores_scattered_gross_errors() -> None:
