@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from server.pipeline.feature_band import feature_disparities, interpolate_disparity
 from server.pipeline.match import MatchParams, MatchQC, fill_background, match_pair
+from server.pipeline.orthoimage import footprint_blur, projected_ortho
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
 from server.pipeline.surface import GridSpec, SurfaceGrid, map_view_surface, slope_surface
@@ -282,6 +283,12 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell,
                               params.cell_height)
         slope_grid, map_grid = slope_job.result(), map_job.result()
+    # orthoimages sampled in the picture at the cell centres (orthoimage.py), not the points' mean colours
+    blurred = footprint_blur(rl, cell / ground_px)
+    slope_grid = replace(slope_grid, ortho_rgb=projected_ortho(slope_grid, rect, blurred))
+    if map_grid.spec.cell_m != cell:
+        blurred = footprint_blur(rl, map_grid.spec.cell_m / ground_px)
+    map_grid = replace(map_grid, ortho_rgb=projected_ortho(map_grid, rect, blurred))
     timings["grid_s"] = time.perf_counter() - t0
 
     qc: dict[str, Any] = {

@@ -6,7 +6,8 @@ Cell (row, col) covers a <= u < a + cell, b <= v < b + cell with u = u0 + col * 
 v = v0 + row * cell (rows run down the dip, +Ye); for the map view rows run south (v = v_top - row * cell).
 
 Per cell: the height at the cell centre from a robust plane fitted to the cell's points (height="plane",
-the default), count, spread = NMAD = 1.4826 median |h - median|, precision, and the mean colour (orthoimage).
+the default), count, spread = NMAD = 1.4826 median |h - median|, precision, and the mean colour (orthoimage;
+the stereo stage replaces it by the picture sampled at the cell centres, orthoimage.py).
 The plane: points within max(3 spread, 2 cm) of the cell median (the median is robust to the vegetation and
 gross errors that survive the filters) are fitted by least squares h = a + b du + c dv about the cell centre,
 and a is the height; precision = median(sigma) sqrt((A^-1)_00), A the points' moment matrix (1/sqrt(count)
