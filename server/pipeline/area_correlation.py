@@ -3,6 +3,7 @@
 Like IMCORR on shaded relief or orthoimages: chips on a regular grid of the earlier image are searched in
 the later one; the normalised cross-correlation peak, refined by parabolas, gives the horizontal move; the
 vertical component is the later surface height at the moved point minus the earlier height (2.5D vectors).
+Wrong peaks that pass the correlation threshold are then removed by the normalised median test.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from scipy import ndimage
 from server.pipeline.correspond import EpochGrid, Vectors, patch_height_change, plane_xy
 from server.pipeline.grid import BoolArray, FloatArray
 from server.pipeline.similarity import refine_translation, subpixel_peak
+from server.pipeline.vector_outliers import median_test
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,11 @@ class AreaCorrelationParams:
     min_rho: float = 0.6  # IMCORR-style acceptance: weaker peaks are mostly wrong on natural texture
     source: str = "ortho"  # "ortho" or "shaded" (hillshade of the surface, seed 001's ALS/TLS case)
     min_valid: float = 0.9  # stereo grids have holes: a chip may miss up to 10 % of its cells
+    # the normalised median test on the finished field (vector_outliers.py): the paper's threshold 2, eps of
+    # 0.1 cell as PIV's 0.1 px (about twice the chips' matching noise), neighbours within 3 chip spacings.
+    # full-res twin, saxe epoch 2, moves > 0.5 m: 8.8 -> 4.8 cm RMS, 0.3 % of the vectors dropped; None: off
+    median_test: float | None = 2.0
+    median_test_eps_cells: float = 0.1
 
 
 def fill_gaps(values: FloatArray, max_gap_cells: int = 3, sigma_cells: float = 1.0) -> FloatArray:
@@ -111,6 +118,12 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     start = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
     end = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
     q = np.asarray(quality, dtype=np.float64)
+    correlated = len(q)
+    if p.median_test is not None:
+        keep = median_test(start, end - start, eps_m=p.median_test_eps_cells * px,
+                           radius_m=3.0 * p.spacing_px * px, threshold=p.median_test)
+        start, end, q = start[keep], end[keep], q[keep]
     return Vectors(start_m=start, end_m=end, quality=q, probability=np.ones(len(q)),
                    residual_m=np.full(len(q), np.nan), method=f"area_ncc_{p.source}_seed001",
-                   stats={"chips": float(len(rows)), "accepted": float(len(q))})
+                   stats={"chips": float(len(rows)), "correlated": float(correlated), "accepted": float(len(q)),
+                          "median_test_rejected": float(correlated - len(q))})
