@@ -2,8 +2,8 @@
 
 Usage: python bench/change_demo_points.py DEMO_DIR (the folder `slopewatch demo` filled: twin/, server/products/).
 Runs the change command for every non-reference epoch (DB epoch N shows twin epoch N-1) into a temporary
-folder, compares each virtual point's world displacement with the twin's exact field, and writes
-bench/reports/change_demo_points.{json,md}.
+folder, with the epoch's stabilised site.toml as the processing queue passes it, compares each virtual point's
+world displacement with the twin's exact field, and writes bench/reports/change_demo_points.{json,md}.
 """
 
 from __future__ import annotations
@@ -43,9 +43,11 @@ def main(demo: Path) -> int:
             import argparse
             parser = argparse.ArgumentParser()
             change.add_arguments(parser)
-            args = parser.parse_args(["--site", str(demo / "twin" / "site.toml"), "--reference",
-                                      str(reference / "surface"), "--epoch", str(folder / "surface"),
-                                      "--out", str(out), "--pictures", mode])
+            argv = ["--site", str(demo / "twin" / "site.toml"), "--reference", str(reference / "surface"),
+                    "--epoch", str(folder / "surface"), "--out", str(out), "--pictures", mode]
+            if (folder / "stabilised" / "site.toml").exists():  # the epoch's box rotations, as the queue passes them
+                argv += ["--epoch-site", str(folder / "stabilised" / "site.toml")]
+            args = parser.parse_args(argv)
             t0 = time.perf_counter()
             change.run(args)
             runs.append(time.perf_counter() - t0)
