@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from server.pipeline.orthoimage import footprint_blur
+from server.pipeline.orthoimage import footprint_blur, projected_ortho
+from server.pipeline.rectify import remap_image
 from server.pipeline.stereo_surface import ReferenceSurface, SurfaceParams, surface_from_pair
 from server.pipeline.surface import slope_surface
 from tests.pipeline.rendered_slope import cameras, render, scene
@@ -21,16 +22,16 @@ def epochs():
     """The rendered slope, then the same slope moved 1 m along its normal (its texture stays at the same u, v)."""
     frame, tex, cell = scene()
     left, right = cameras()
-    first = surface_from_pair(render(left, frame, tex, cell), render(right, frame, tex, cell), left, right,
-                              (450.0, 700.0), SurfaceParams())
+    il = render(left, frame, tex, cell)
+    first = surface_from_pair(il, render(right, frame, tex, cell), left, right, (450.0, 700.0), SurfaceParams())
     ref = ReferenceSurface(first.frame, first.slope_grid)
     second = surface_from_pair(render(left, frame, tex, cell, bump_m=1.0), render(right, frame, tex, cell, bump_m=1.0),
                                left, right, (450.0, 700.0), reference=ref)
-    return frame, tex, cell, first, second
+    return frame, tex, cell, first, second, il
 
 
 def test_orthoimage_shows_the_texture_at_the_cell_centres(epochs):
-    frame, tex, tex_cell, first, _ = epochs
+    frame, tex, tex_cell, first, _, _ = epochs
     grid = first.slope_grid
     measured = grid.count > 0
     assert (grid.ortho_rgb[~measured] == 0).all()  # cells without points may be hidden: left black
@@ -48,7 +49,7 @@ def test_orthoimage_shows_the_texture_at_the_cell_centres(epochs):
 
 
 def test_orthoimage_repeats_between_epochs_better_than_point_colours(epochs):
-    _, _, _, first, second = epochs
+    _, _, _, first, second, _ = epochs
     both = (first.slope_grid.count > 0) & (second.slope_grid.count > 0)
     o1, o2 = (e.slope_grid.ortho_rgb[..., 1].astype(float) for e in (first, second))
     # the grid stage's own orthoimage: the mean colour of whichever points fell into each cell
@@ -57,6 +58,17 @@ def test_orthoimage_repeats_between_epochs_better_than_point_colours(epochs):
     projected, point_mean = np.mean(np.abs(o1 - o2)[both]), np.mean(np.abs(m1 - m2)[both])
     assert projected < 1.5 and projected < 0.5 * point_mean  # grey levels (0-255)
     assert _corr(o1, o2, both) > 0.98
+
+
+def test_colour_pictures_give_rgb_orthoimages(epochs):
+    *_, first, _, il = epochs
+    grid = first.slope_grid
+    measured = grid.count > 0
+    bgr = np.dstack([il, np.zeros_like(il), np.full_like(il, 255)])  # blue carries the texture, red is full
+    footprint = grid.spec.cell_m / first.qc["ground_pixel_m"]
+    rgb = projected_ortho(grid, first.rect, footprint_blur(remap_image(bgr, first.rect.map_left), footprint))
+    assert np.median(rgb[measured][:, 0]) == 255 and rgb[measured][:, 1].max() == 0
+    assert _corr(rgb[..., 2], grid.ortho_rgb[..., 1], measured) > 0.99  # the grey run's orthoimage
 
 
 def test_footprint_blur_is_a_box_wide_gaussian():
