@@ -42,13 +42,11 @@ def projected_ortho(grid: SurfaceGrid, rect: Rectification, blurred_left: U8) ->
     n = int(valid.sum())
     if n == 0:
         return out
-    cam = (xyz[valid] - rect.left.pose.centre_m) @ rect.r_cw_rect  # rectified camera coordinates
-    u = rect.focal_px * cam[:, 0] / cam[:, 2] + rect.cx_left_px
-    v = rect.focal_px * cam[:, 1] / cam[:, 2] + rect.cy_px
+    uv = rect.rect_camera("left").project(xyz[valid], distort=False)
     rows = -(-n // MAP_WIDTH)
     mx = np.full(rows * MAP_WIDTH, -1.0, np.float32)
     my = np.full(rows * MAP_WIDTH, -1.0, np.float32)
-    mx[:n], my[:n] = u, v
+    mx[:n], my[:n] = uv[:, 0], uv[:, 1]
     sampled = cv2.remap(blurred_left, mx.reshape(rows, MAP_WIDTH), my.reshape(rows, MAP_WIDTH), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
     flat = np.asarray(sampled).reshape(rows * MAP_WIDTH, -1)[:n]
