@@ -278,9 +278,9 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         cell = spec.cell_m
     # the two grids are independent and their sorts release the GIL: one thread each
     with ThreadPoolExecutor(max_workers=2) as pool:
-        slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, frame, cell, spec,
+        slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, None, frame, cell, spec,
                                 params.cell_height)
-        map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, cloud.rgb, params.map_cell_m or cell,
+        map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, None, params.map_cell_m or cell,
                               params.cell_height)
         slope_grid, map_grid = slope_job.result(), map_job.result()
     # orthoimages sampled in the picture at the cell centres (orthoimage.py), not the points' mean colours

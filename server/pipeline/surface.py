@@ -7,7 +7,7 @@ v = v0 + row * cell (rows run down the dip, +Ye); for the map view rows run sout
 
 Per cell: the height at the cell centre from a robust plane fitted to the cell's points (height="plane",
 the default), count, spread = NMAD = 1.4826 median |h - median|, precision, and the mean colour (orthoimage;
-the stereo stage replaces it by the picture sampled at the cell centres, orthoimage.py).
+the stereo stage passes no colours and samples the picture at the cell centres instead, orthoimage.py).
 The plane: points within max(3 spread, 2 cm) of the cell median (the median is robust to the vegetation and
 gross errors that survive the filters) are fitted by least squares h = a + b du + c dv about the cell centre,
 and a is the height; precision = median(sigma) sqrt((A^-1)_00), A the points' moment matrix (1/sqrt(count)
@@ -191,7 +191,7 @@ def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64],
     return np.where(fit, med + a0, med), np.where(fit, inv00, np.nan), fit
 
 
-def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSpec,
+def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec: GridSpec,
                 frame: SlopeFrame | None, height_method: str = "plane") -> SurfaceGrid:
     """Grid points already expressed in the grid's plane frame: columns (u, v, height)."""
     if height_method not in ("plane", "median"):
@@ -221,15 +221,16 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], spec: GridSp
             height[cells] = centre[cells]
             fit_c = fit[cells]
             precision[cells[fit_c]] = sig_med[fit_c] * np.sqrt(inv00[cells[fit_c]])
-        for ch in range(3):
-            sums = np.bincount(key, weights=rgb[inside, ch].astype(np.float64), minlength=n_cells)
-            ortho[cells, ch] = np.round(sums[cells] / counts).astype(np.uint8)
+        if rgb is not None:  # None: the caller makes the orthoimage itself (orthoimage.py), left black here
+            for ch in range(3):
+                sums = np.bincount(key, weights=rgb[inside, ch].astype(np.float64), minlength=n_cells)
+                ortho[cells, ch] = np.round(sums[cells] / counts).astype(np.uint8)
     shape = (spec.rows, spec.cols)
     return SurfaceGrid(spec, frame, height.reshape(shape), count.reshape(shape), spread.reshape(shape),
                        precision.reshape(shape), ortho.reshape((*shape, 3)))
 
 
-def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], frame: SlopeFrame, cell_m: float,
+def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, frame: SlopeFrame, cell_m: float,
                   spec: GridSpec | None = None, height_method: str = "plane") -> SurfaceGrid:
     """Surface model in the slope frame (height along Ze); spec fixes the grid (e.g. the reference's)."""
     uvw = to_frame(frame, xyz_m)
@@ -237,7 +238,7 @@ def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], frame: Slo
     return grid_points(uvw, sigma_m, rgb, spec, frame, height_method)
 
 
-def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8], cell_m: float,
+def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, cell_m: float,
                      height_method: str = "plane") -> SurfaceGrid:
     """Map-view surface model in world coordinates (north-up rows, height = Z)."""
     spec = grid_spec_for(xyz_m[:, 0], xyz_m[:, 1], cell_m, rows_down_v=False)
