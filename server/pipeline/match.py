@@ -226,23 +226,31 @@ def discontinuity_filter(d: F32, step_px: int, threshold_px: float, min_agree: f
     """Seed 002 sect. 4 step 5: keep points that agree (|d - d_n| <= threshold) with most valid neighbours.
 
     The neighbours are the 8 grid points at distance step_px; a point with no valid neighbour is an isolated
-    match and is discarded too.
+    match and is discarded too. OpenCV does the per-neighbour work (invalid points carry a far sentinel
+    value, so they never agree with a valid one).
     """
     h, w = d.shape
     s = step_px
-    pad = np.pad(d, s, mode="constant", constant_values=np.nan)
-    agree = np.zeros((h, w), np.int32)
-    valid_n = np.zeros((h, w), np.int32)
+    finite = np.isfinite(d)
+    vals = np.array(d, np.float32)
+    cv2.patchNaNs(vals, -1e9)
+    pad = cv2.copyMakeBorder(vals, s, s, s, s, cv2.BORDER_CONSTANT, value=-1e9)
+    ring = np.ones((3, 3), np.float32)
+    ring[1, 1] = 0.0
+    kernel = np.zeros((2 * s + 1, 2 * s + 1), np.float32)
+    kernel[::s, ::s] = ring
+    valid_n = cv2.filter2D(finite.view(np.uint8), -1, kernel, borderType=cv2.BORDER_CONSTANT)  # 0..8
+    agree = np.zeros((h, w), np.uint8)
     for dy in (-s, 0, s):
         for dx in (-s, 0, s):
             if dy == 0 and dx == 0:
                 continue
-            nb = pad[s + dy:s + dy + h, s + dx:s + dx + w]
-            vn = np.isfinite(nb)
-            valid_n += vn
-            with np.errstate(invalid="ignore"):
-                agree += vn & (np.abs(nb - d) <= threshold_px)
-    keep: BoolA = np.isfinite(d) & (valid_n > 0) & (agree >= min_agree * np.maximum(valid_n, 1))
+            diff = cv2.absdiff(pad[s + dy:s + dy + h, s + dx:s + dx + w], vals)
+            close = cv2.compare(diff, float(threshold_px), cv2.CMP_LE)  # type: ignore[call-overload]  # a scalar
+            cv2.add(agree, 1, dst=agree, mask=close)
+    # agree (an integer) >= min_agree * max(valid_n, 1)  <=>  agree >= ceil(...): one table lookup
+    need = np.ceil(min_agree * np.maximum(np.arange(256), 1))
+    keep: BoolA = finite & (valid_n > 0) & (agree >= cv2.LUT(valid_n, np.clip(need, 0, 255).astype(np.uint8)))
     return keep
 
 

@@ -87,6 +87,35 @@ def test_discontinuity_filter_removes_spikes_keeps_steps():
     assert keep[:, 11:].mean() > 0.9 and keep[12, 5]
 
 
+def _discontinuity_reference(d: np.ndarray, step: int, threshold: float, min_agree: float) -> np.ndarray:
+    """The filter's rule written out pixel by pixel."""
+    h, w = d.shape
+    keep = np.zeros((h, w), bool)
+    for y in range(h):
+        for x in range(w):
+            if not np.isfinite(d[y, x]):
+                continue
+            valid = agree = 0
+            for dy in (-step, 0, step):
+                for dx in (-step, 0, step):
+                    yy, xx = y + dy, x + dx
+                    if (dy, dx) == (0, 0) or not (0 <= yy < h and 0 <= xx < w) or not np.isfinite(d[yy, xx]):
+                        continue
+                    valid += 1
+                    agree += abs(float(d[yy, xx]) - float(d[y, x])) <= threshold
+            keep[y, x] = valid > 0 and agree >= min_agree * valid
+    return keep
+
+
+def test_discontinuity_filter_follows_its_rule_on_random_maps_with_holes():
+    rng = np.random.default_rng(11)
+    for step, threshold, min_agree in ((1, 1.0, 0.5), (2, 2.0, 0.5), (3, 0.7, 0.75), (2, 1.5, 1.0 / 3.0)):
+        d = rng.normal(0.0, 1.5, (23, 31)).astype(np.float32)
+        d[rng.random(d.shape) < 0.3] = np.nan
+        np.testing.assert_array_equal(discontinuity_filter(d, step, threshold, min_agree),
+                                      _discontinuity_reference(d, step, threshold, min_agree))
+
+
 def test_small_segments_drops_islands_cut_off_by_steps_and_keeps_surfaces():
     yy, xx = np.mgrid[0:60, 0:80]
     d = (300.0 + 0.2 * xx + 0.1 * yy).astype(np.float32)  # slanted: 0.2 px steps, one region
