@@ -18,6 +18,12 @@ sigma_d^2 = s0^2 / sum_q w_q (g_q - mean g)^2, s0^2 the residual variance with n
 Adaptive windows (shifted_windows): the windows centred half a window left, right, above and below a pixel
 also predict its disparity through their fitted plane; next to a depth step, where the centred window mixes
 two surfaces and diverges, a side window lying on one surface replaces it when its sigma is half as large.
+Pre-filter (prefilter_sigma_px): the iterations run on both images smoothed by a small Gaussian, which
+damps the frequencies that bicubic interpolation renders wrongly (the bias of sub-pixel image matching
+that DIC practice removes this way; Pan, Xie and Wang 2013). The filter correlates neighbouring pixels'
+noise, so the filtered residuals understate it (full-res twin: median sigma 0.079 against 0.102 px for
+the same error); the precision is therefore evaluated once more on the original images at the final
+disparities, which keeps its calibration (median |error| / sigma 0.96 against 0.98 without the filter).
 The image is processed in chunks with chunk-local coordinates and disparities relative to the chunk's
 median, so that float32 window sums stay precise and memory stays bounded.
 """
@@ -48,6 +54,14 @@ class SubpixelParams:
     threads: int = 2
     affine: bool = True  # also estimate the disparity's slopes along x and y in the window
     shifted_windows: bool = True  # near depth edges, take the better of the windows beside the pixel
+    # Gaussian pre-filter of both images for the iterations (Pan et al. 2013: it damps the high frequencies
+    # whose bicubic interpolation error biases sub-pixel matching). 0 = off.
+    prefilter_sigma_px: float = 0.0
+
+
+def _x_gradient(img: F32) -> F32:
+    """Horizontal intensity gradient per pixel (Sobel, scaled to grey levels per pixel)."""
+    return np.asarray(cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
 
 
 def _box(img: F32, size: int) -> F32:
@@ -84,19 +98,25 @@ def _from(a: F32, dy: int, dx: int, fill: float) -> F32:
     return out
 
 
+_OFFSETS = ((0, -1), (0, 1), (-1, 0), (1, 0))  # the side windows, (row, col) in units of the shift
+
+
 def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool_],
-                     shift: int) -> tuple[F32, F32, NDArray[np.bool_]]:
+                     shift: int) -> tuple[F32, F32, NDArray[np.bool_], NDArray[np.int8]]:
     """Adaptive windows: a pixel whose window straddles a depth edge takes a neighbour's window instead.
 
     The windows centred shift px left, right, above and below give the pixel's disparity through their
     own plane (d(q) - a ox - b oy); one replaces the centred solution when its precision is clearly better
     (sigma < 0.5 x), so that pixels next to occlusions and depth steps are measured from the side they
     belong to instead of being blurred or lost (full-res twin: points off by > 0.2 m 4.5 -> 3.5 %).
+    Returns (d, sigma, good, choice): choice is -1 for the centred window, else the index in _OFFSETS.
     """
     own = np.where(good, sigma, np.inf).astype(np.float32)
     best = own.copy()
     d_out, s_out, g_out = d.copy(), sigma.copy(), good.copy()
-    for oy, ox in ((0, -shift), (0, shift), (-shift, 0), (shift, 0)):
+    choice = np.full(d.shape, -1, np.int8)
+    for k, (ry, rx) in enumerate(_OFFSETS):
+        oy, ox = ry * shift, rx * shift
         cs = _from(own, oy, ox, np.inf)
         better = cs < SHIFT_GAIN * best
         if not better.any():
@@ -105,82 +125,132 @@ def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool
         np.copyto(d_out, _from(plane, oy, ox, np.nan), where=better)
         np.copyto(s_out, cs, where=better)
         np.copyto(best, cs, where=better)
+        choice[better] = k
         g_out |= better
-    return d_out, s_out, g_out
+    return d_out, s_out, g_out, choice
 
 
-def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams) -> tuple[F32, F32]:
+def _chosen_sigma(sigma: F32, good: NDArray[np.bool_], choice: NDArray[np.int8], shift: int) -> F32:
+    """Each pixel's precision from the window it was measured with (choice from _shifted_windows)."""
+    own = np.where(good, sigma, np.nan).astype(np.float32)
+    out = own.copy()
+    for k, (ry, rx) in enumerate(_OFFSETS):
+        sel = choice == k
+        if sel.any():
+            np.copyto(out, _from(own, ry * shift, rx * shift, np.nan), where=sel)
+    return out
+
+
+@dataclass
+class _Window:
+    """One chunk's fixed inputs of the window solution: the weights and the window's size."""
+
+    wgt: F32
+    n: int
+    affine: bool
+
+
+def _moment(img: F32, n: int, px: int, py: int) -> F32:
+    """Window mean of img (x_q - x_p)^px (y_q - y_p)^py about each pixel (one separable filter)."""
+    u = np.arange(n, dtype=np.float32) - np.float32(n // 2)
+    kx, ky = (u ** k / np.float32(n) for k in (px, py))
+    return np.asarray(cv2.sepFilter2D(img, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT), np.float32)
+
+
+def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tuple[F32, F32, F32, F32,
+                                                                                   NDArray[np.bool_]]:
+    """Least-squares update of every pixel's window at the current disparities: (d_new, t1, t2, sigma, good)."""
+    n = win.n
+    rho = (left - warped) - g * d
+    wsum = _box(win.wgt, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(wsum > 0, 1.0 / wsum, 0.0).astype(np.float32)
+        gw, rw = g * win.wgt, rho * win.wgt  # weights are 0 or 1: products of these are weighted too
+
+        def mean(f: F32, px: int = 0, py: int = 0) -> F32:
+            """Weighted window mean of f (x_q - x_p)^px (y_q - y_p)^py (f carries the weights)."""
+            return (_box(f, n) if px == py == 0 else _moment(f, n, px, py)) * inv
+
+        mu, mr = mean(gw), mean(rw)
+        g2, gr = gw * g, gw * rho
+        m1, r1 = mean(g2), mean(gr)
+        suu = m1 - mu * mu
+        sur = r1 - mu * mr
+        srr = mean(rw * rho) - mr * mr
+        count = wsum * np.float32(n * n)
+        dof = np.maximum(count - np.float32(4.0 if win.affine else 2.0), 1.0)
+        t1 = t2 = np.zeros_like(d)
+        if win.affine:
+            # the disparity may vary linearly inside the window (slanted surfaces): d + a (x_q - x_p) +
+            # b (y_q - y_p); features g, g dx, g dy, centred on the window means (moments about the pixel,
+            # which keeps float32 sums exact where chunk coordinates would cancel)
+            fx, fy = mean(gw, 1, 0), mean(gw, 0, 1)
+            s01 = mean(g2, 1, 0) - mu * fx
+            s02 = mean(g2, 0, 1) - mu * fy
+            s11 = mean(g2, 2, 0) - fx * fx
+            s22 = mean(g2, 0, 2) - fy * fy
+            s12 = mean(g2, 1, 1) - fx * fy
+            b1 = mean(gr, 1, 0) - fx * mr
+            b2 = mean(gr, 0, 1) - fy * mr
+            t0, t1, t2, var_dd = _solve3([[suu, s01, s02], [s01, s11, s12], [s02, s12, s22]], [-sur, -b1, -b2])
+            good = np.isfinite(t0) & (suu > 1e-6)
+            d_new = np.where(good, t0, d)
+            resid = srr + np.where(good, t0 * sur + t1 * b1 + t2 * b2, 0.0)
+        else:
+            good = suu > 1e-6
+            d_new = np.where(good, -sur / np.where(good, suu, 1.0), d)
+            resid = srr - sur * sur / np.where(good, suu, np.inf)
+            var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
+        s0 = np.maximum(resid, 0.0) * count / dof
+        sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
+    return d_new.astype(np.float32), t1, t2, sigma, good
+
+
+def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
+    """The right image and its x gradient resampled at the window pixels' current positions."""
+    warped = np.asarray(cv2.remap(right, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
+    g = np.asarray(cv2.remap(grad, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
+    return warped, g
+
+
+def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams,
+                  raw: tuple[F32, F32, F32] | None = None) -> tuple[F32, F32]:
     """Refine one chunk: left/d_in are the chunk, right/grad the same rows at full width, x0 its first column.
 
     Coordinates inside the window sums are chunk-local and disparities are taken relative to the chunk's
-    median, so that float32 sums keep their precision.
+    median, so that float32 sums keep their precision. raw (left, right, grad before the pre-filter): the
+    precision is evaluated on them at the final disparities.
     """
     h, w = left.shape
     valid = np.isfinite(d_in)
     if not valid.any():
         return d_in.copy(), np.full((h, w), np.nan, np.float32)
-    wgt = valid.astype(np.float32)
     d_ref = float(np.round(np.median(d_in[valid])))
     d0 = np.where(valid, d_in - d_ref, 0.0).astype(np.float32)
     d = d0.copy()
     xs = np.ascontiguousarray(np.broadcast_to(np.arange(w, dtype=np.float32)[None, :], (h, w)))
     yv = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
+    win = _Window(valid.astype(np.float32), p.window_px, p.affine)
     x_abs = xs + np.float32(x0 - d_ref)
-    n = p.window_px
+    shift = p.window_px // 2
+    adaptive = p.affine and p.shifted_windows
     ok = valid.copy()
     sigma = np.full((h, w), np.nan, np.float32)
-    n_par = 4.0 if p.affine else 2.0
+    choice = np.full((h, w), -1, np.int8)
     for _ in range(p.iterations):
-        mapx = x_abs - d
-        warped = np.asarray(cv2.remap(right, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
-                            np.float32)
-        g = np.asarray(cv2.remap(grad, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
-        rho = (left - warped) - g * d
-        wsum = _box(wgt, n)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.where(wsum > 0, 1.0 / wsum, 0.0).astype(np.float32)
-
-            def mean(f: F32) -> F32:
-                return _box(wgt * f, n) * inv  # noqa: B023 - used within this iteration only
-
-            mu, mr = mean(g), mean(rho)
-            g2, gr = g * g, g * rho
-            m1, r1 = mean(g2), mean(gr)
-            suu = m1 - mu * mu
-            sur = r1 - mu * mr
-            srr = mean(rho * rho) - mr * mr
-            count = wsum * np.float32(n * n)
-            dof = np.maximum(count - np.float32(n_par), 1.0)
-            if p.affine:
-                # the disparity may vary linearly inside the window (slanted surfaces):
-                # d + a (x_q - x_p) + b (y_q - y_p); features g, g dx, g dy, centred in the window
-                mx, my = mean(g2 * xs), mean(g2 * yv)
-                fx = mean(g * xs) - xs * mu
-                fy = mean(g * yv) - yv * mu
-                s01 = mx - xs * m1 - mu * fx
-                s02 = my - yv * m1 - mu * fy
-                s11 = mean(g2 * xs * xs) - 2 * xs * mx + xs * xs * m1 - fx * fx
-                s22 = mean(g2 * yv * yv) - 2 * yv * my + yv * yv * m1 - fy * fy
-                s12 = mean(g2 * xs * yv) - xs * my - yv * mx + xs * yv * m1 - fx * fy
-                b1 = mean(gr * xs) - xs * r1 - fx * mr
-                b2 = mean(gr * yv) - yv * r1 - fy * mr
-                t0, t1, t2, var_dd = _solve3([[suu, s01, s02], [s01, s11, s12], [s02, s12, s22]],
-                                             [-sur, -b1, -b2])
-                good = np.isfinite(t0) & (suu > 1e-6)
-                d_new = np.where(good, t0, d)
-                resid = srr + np.where(good, t0 * sur + t1 * b1 + t2 * b2, 0.0)
-            else:
-                good = suu > 1e-6
-                d_new = np.where(good, -sur / np.where(good, suu, 1.0), d)
-                resid = srr - sur * sur / np.where(good, suu, np.inf)
-                var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
-            s0 = np.maximum(resid, 0.0) * count / dof
-            sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
-            if p.affine and p.shifted_windows:
-                d_new, sigma, good = _shifted_windows(d_new, t1, t2, sigma, good, n // 2)
+        warped, g = _warp(right, grad, x_abs - d, yv)
+        d_new, t1, t2, sigma, good = _solve_windows(left, warped, g, d, win)
+        if adaptive:
+            d_new, sigma, good, choice = _shifted_windows(d_new, t1, t2, sigma, good, shift)
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
         d = np.where(ok, d_new, d0).astype(np.float32)
+    if raw is not None:
+        # the pre-filter correlates the noise, so the filtered residuals understate it: the precision is
+        # the least-squares one of the original images at the final disparities, from the same window
+        warped, g = _warp(raw[1], raw[2], x_abs - d, yv)
+        _, _, _, s_raw, g_raw = _solve_windows(raw[0], warped, g, d, win)
+        sigma = _chosen_sigma(s_raw, g_raw, choice, shift) if adaptive else np.where(g_raw, s_raw, np.nan)
     out = np.where(valid, np.where(ok, d, d0) + np.float32(d_ref), np.nan).astype(np.float32)
     sig = np.where(valid & ok, sigma, np.nan).astype(np.float32)
     return out, sig
@@ -199,7 +269,13 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
     h, w = left.shape
     if right.shape[0] != h or (col0 == 0 and right.shape[1] != w):
         raise ValueError(f"left {left.shape} and right {right.shape} do not share rows (col0 {col0})")
-    grad = np.asarray(cv2.Sobel(right, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
+    grad = _x_gradient(right)
+    raw: tuple[F32, F32, F32] | None = None
+    if params.prefilter_sigma_px > 0:
+        raw = (left, right, grad)
+        left, right = (np.asarray(cv2.GaussianBlur(img, (0, 0), params.prefilter_sigma_px), np.float32)
+                       for img in (left, right))
+        grad = _x_gradient(right)
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
     halo = (params.window_px // 2 + 1) * params.iterations
@@ -216,8 +292,9 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
 
     def work(job: tuple[int, ...]) -> None:
         r0, r1, a0, a1, c0, c1, b0, b1 = job
+        chunk_raw = None if raw is None else (raw[0][a0:a1, b0:b1], raw[1][a0:a1], raw[2][a0:a1])
         d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
-                             b0 + col0, params)
+                             b0 + col0, params, chunk_raw)
         out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
         sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
 
@@ -236,9 +313,11 @@ def refine_disparity_reference(left: F32, right: F32, disparity_px: F32,
     """
     h, w = left.shape
     half = params.window_px // 2
+    if params.prefilter_sigma_px > 0:
+        left, right = (np.asarray(cv2.GaussianBlur(np.asarray(img, np.float32), (0, 0), params.prefilter_sigma_px),
+                                  np.float32) for img in (left, right))
     out = np.full((h, w), np.nan, np.float32)
-    grad = np.asarray(cv2.Sobel(np.asarray(right, np.float32), cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
-                      np.float32)
+    grad = _x_gradient(np.asarray(right, np.float32))
 
     def sample(img: F32, x: float, y: int) -> float:
         """Bicubic (Keys, a = -0.75 as OpenCV) interpolation along the row."""
