@@ -22,8 +22,8 @@ Pre-filter (prefilter_sigma_px): the iterations run on both images smoothed by a
 damps the frequencies that bicubic interpolation renders wrongly (the bias of sub-pixel image matching
 that DIC practice removes this way; Pan, Xie and Wang 2013). The filter correlates neighbouring pixels'
 noise, so the filtered residuals understate it (full-res twin: median sigma 0.079 against 0.102 px for
-the same error); the precision is therefore evaluated once more on the original images at the final
-disparities, which keeps its calibration (median |error| / sigma 0.96 against 0.98 without the filter).
+about the same error, NMAD of error / sigma 1.82 against 1.45); the precision is therefore evaluated once
+more on the original images at the final disparities, which keeps its calibration (1.43 against 1.45).
 The image is processed in chunks with chunk-local coordinates and disparities relative to the chunk's
 median, so that float32 window sums stay precise and memory stays bounded.
 """
@@ -55,8 +55,10 @@ class SubpixelParams:
     affine: bool = True  # also estimate the disparity's slopes along x and y in the window
     shifted_windows: bool = True  # near depth edges, take the better of the windows beside the pixel
     # Gaussian pre-filter of both images for the iterations (Pan et al. 2013: it damps the high frequencies
-    # whose bicubic interpolation error biases sub-pixel matching). 0 = off.
-    prefilter_sigma_px: float = 0.0
+    # whose bicubic interpolation error biases sub-pixel matching). Full-res twin, stable pair: difference
+    # RMS 2.23 -> 2.15 cm, DEM 5.93 -> 5.74 cm RMS, depth NMAD 3.84 -> 3.76 cm; 0.7 px lost 4 % of the
+    # differenced cells, 1.0 px was worse everywhere. 0 = off.
+    prefilter_sigma_px: float = 0.5
 
 
 def _x_gradient(img: F32) -> F32:

@@ -188,8 +188,11 @@ def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode):
     a, b = whole.disparity_px[inner], part.disparity_px[inner]
     assert np.isfinite(b).mean() > 0.9
     both = np.isfinite(a) & np.isfinite(b)
-    # within 0.01 px: the roi's window starts the SGBM tiles and refinement chunks at other pixels
-    assert both.mean() > 0.9 and np.abs(a[both] - b[both]).max() < 1e-2
+    # within 0.02 px: the roi's window starts the SGBM tiles and refinement chunks at other pixels, and the
+    # refinement is coupled through each window's neighbours (with the pre-filter one pixel in 4500 moves
+    # 0.0145 px, nearer the truth)
+    assert both.mean() > 0.9 and np.abs(a[both] - b[both]).max() < 2e-2
+    assert np.mean(np.abs(a[both] - b[both]) < 1e-3) > 0.99
     assert np.nanmean(np.abs(b - true_d[inner])) < 0.15
     with pytest.raises(ValueError, match="roi"):
         match_pair(left, right, 0, 64, params, roi=roi[:10])
