@@ -136,6 +136,21 @@ def test_surface_command_lsm_window_reaches_the_matcher(epoch):
     assert sigma[11] < 0.8 * sigma[7]  # 121 pixels per window instead of 49: a smaller matching sigma
 
 
+def test_surface_command_prefilter_reaches_the_matcher(epoch):
+    tmp, site, _ = epoch
+    qc = {}
+    for sigma in (0.0, 0.5):
+        out = tmp / f"prefilter{sigma}"
+        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                     str(tmp / "R.jpg"), "--out", str(out), "--lsm-prefilter-px", str(sigma)]) == 0
+        report = json.loads((out / "report.json").read_text())
+        assert report["qc"]["lsm_prefilter_px"] == sigma
+        qc[sigma] = report["qc"]
+    # the same pictures matched through the filter: other refined values, a precision of the same size
+    assert qc[0.0]["median_point_precision_m"] != qc[0.5]["median_point_precision_m"]
+    assert qc[0.5]["median_sigma_px"] == pytest.approx(qc[0.0]["median_sigma_px"], rel=0.2)
+
+
 def test_surface_command_island_size_reaches_the_matcher(epoch):
     tmp, site, _ = epoch
     qc = {}
@@ -167,6 +182,8 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--left-camera", "nope"], "nope"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--lsm-window-px", "8"], "odd number"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--island-min-px", "-1"], "--island-min-px"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--lsm-prefilter-px", "-0.5"],
+         "--lsm-prefilter-px"),
     ]
     for extra, message in cases:
         out = tmp_path / "out"

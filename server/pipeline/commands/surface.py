@@ -59,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lsm-window-px", type=int, default=SubpixelParams().window_px,
                         help="least-squares sub-pixel window, odd, px (default 7; larger: smaller noise, fine "
                              "relief and small changes smoothed away)")
+    parser.add_argument("--lsm-prefilter-px", type=float, default=SubpixelParams().prefilter_sigma_px,
+                        help="Gaussian sigma that smooths both pictures for the sub-pixel iterations against "
+                             "interpolation bias, px (default 0.5; 0 = off)")
     parser.add_argument("--island-min-px", type=int, default=MatchParams().segment_min_px,
                         help="drop regions of the refined disparity smaller than this, cut off from the surface "
                              "around them by steps > 1 px or holes (islands of wrong matches), px; 0 keeps "
@@ -101,10 +104,13 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--max-median-sigma-px {args.max_median_sigma_px}: expected a positive value")
     if not (3 <= args.lsm_window_px <= 31 and args.lsm_window_px % 2 == 1):
         raise SlopewatchError(f"--lsm-window-px {args.lsm_window_px}: expected an odd number of pixels, 3..31")
+    if not 0 <= args.lsm_prefilter_px <= 3:
+        raise SlopewatchError(f"--lsm-prefilter-px {args.lsm_prefilter_px}: expected 0 (off) .. 3 px")
     if not 0 <= args.island_min_px <= 1_000_000:
         raise SlopewatchError(f"--island-min-px {args.island_min_px}: expected 0 (keep islands) .. 1000000 px")
     base = SurfaceParams()
-    match = replace(base.match, subpixel=replace(base.match.subpixel, window_px=args.lsm_window_px),
+    subpixel = replace(base.match.subpixel, window_px=args.lsm_window_px, prefilter_sigma_px=args.lsm_prefilter_px)
+    match = replace(base.match, subpixel=subpixel,
                     segment_min_px=args.island_min_px or None)
     params = replace(base, cell_m=args.cell_m, grid_step_px=args.grid_step_px,
                      max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
