@@ -8,7 +8,7 @@ import pytest
 from scipy import ndimage
 
 from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation
-from server.pipeline.correspond import EpochGrid, match_correspondences
+from server.pipeline.correspond import EpochGrid, MatchParams, find_candidates, match_correspondences
 from server.pipeline.grid import GridGeometry, sample_bilinear
 from server.pipeline.harris import HarrisParams, harris_features
 from server.pipeline.relaxation import relax
@@ -117,3 +117,22 @@ def test_relaxation_empty_and_invalid_candidates() -> None:
     res = relax(pos, np.zeros((3, 2, 3)), np.ones((3, 2)), valid)
     assert res.best[1] == -1 and not res.accepted[1]
     assert res.probability[0, 1] == 0.0
+
+
+@pytest.mark.parametrize(("spacing", "some_clean"), [(12, False), (20, True)])
+def test_placements_touching_no_data_are_never_candidates(spacing: int, some_clean: bool) -> None:
+    """No-data lines in the later epoch every `spacing` cells: with 15-cell templates, every placement touches
+    one at 12; a touching placement must not come back as a candidate (with a blanked similarity) when the
+    clean peaks are fewer than the candidates asked for."""
+    e1, e2, blob = moved_pair((8.0, 3.0), 0.1)
+    ortho, height = e2.ortho.copy(), e2.height.copy()
+    ortho[:, 30:N - 30:spacing] = np.nan
+    height[:, 30:N - 30:spacing] = np.nan
+    later = EpochGrid(height=height, ortho=ortho, geometry=e2.geometry)
+    p = MatchParams()
+    border = p.template_half_px + int(np.ceil(p.max_displacement_m / CELL)) + 2
+    features = harris_features(e1.ortho, blob > 0.3, HarrisParams(border_px=border))
+    assert len(features) > 40
+    _, _, sim, valid, rho = find_candidates(e1, later, features, p)
+    assert valid.any() == some_clean
+    assert (sim[valid] > 0).all() and (rho[valid] >= p.min_rho).all()
