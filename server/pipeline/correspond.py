@@ -42,6 +42,11 @@ class MatchParams:
     max_displacement_m: float = 0.8  # search radius: above the largest move expected between epochs
     q: float = 0.5  # eq. 12 weight of the variance term: correlation dominates, contrast breaks ties
     min_rho: float = 0.3  # candidates below this correlation carry no information
+    # ... and a weak one is not accepted as the match (an addition to the seed's residual test, as the area
+    # matcher's IMCORR floor). Full-res twin, saxe: epoch 2's one gross error (1.2 m, uphill instead of down)
+    # had rho 0.35, every other accepted vector of both epochs >= 0.66; 0.6 dropped 40 % of the (good) vectors
+    # of a test pair with noise 0.7 x the texture's contrast, 0.5 drops 3-8 %
+    accept_min_rho: float = 0.5
     min_separation_px: int = 2  # candidate peaks closer than 2 px are one peak
     harris: HarrisParams = field(default_factory=HarrisParams)
     relaxation: RelaxationParams = field(default_factory=RelaxationParams)
@@ -161,14 +166,17 @@ def match_correspondences(earlier: EpochGrid, later: EpochGrid, changed: BoolArr
     border = p.template_half_px + math.ceil(p.max_displacement_m / px) + 2
     hp = HarrisParams(**{**p.harris.__dict__, "border_px": max(border, p.harris.border_px)})
     features = harris_features(earlier.ortho, changed, hp)
-    start, disp, sim, valid, _rho = find_candidates(earlier, later, features, p)
+    start, disp, sim, valid, rho = find_candidates(earlier, later, features, p)
     res = relax(start, disp, sim, valid, p.relaxation)
-    ok = res.accepted
+    rho_best = rho[np.arange(len(features)), np.maximum(res.best, 0)]
+    weak = res.accepted & (rho_best < p.accept_min_rho)
+    ok = res.accepted & ~weak
     idx = np.nonzero(ok)[0]
     best = res.best[idx]
     end = start[idx] + disp[idx, best]
     stats = {"features": float(len(features)), "with_candidates": float(np.count_nonzero(valid.any(axis=1))),
-             "accepted": float(len(idx)), "iterations": float(res.iterations),
+             "accepted": float(len(idx)), "weak_correlation_rejected": float(np.count_nonzero(weak)),
+             "iterations": float(res.iterations),
              "converged": float(res.converged)}
     return Vectors(start_m=start[idx], end_m=end, quality=sim[idx, best], probability=res.probability[idx, best],
                    residual_m=res.residual_m[idx, best], method="harris_relaxation_seed000", stats=stats)

@@ -3,6 +3,8 @@ known field; Harris features; the relaxation choosing terrain-consistent candida
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -136,3 +138,16 @@ def test_placements_touching_no_data_are_never_candidates(spacing: int, some_cle
     _, _, sim, valid, rho = find_candidates(e1, later, features, p)
     assert valid.any() == some_clean
     assert (sim[valid] > 0).all() and (rho[valid] >= p.min_rho).all()
+
+
+def test_weakly_correlated_matches_are_not_accepted() -> None:
+    """Noise at 0.7 x the texture's contrast: the relaxation's choice is kept only above the correlation floor."""
+    e1, e2, blob = moved_pair((8.0, 3.0), 0.1, noise=0.7)
+    changed = blob > 0.3
+    unfloored = match_correspondences(e1, e2, changed, replace(MatchParams(), accept_min_rho=0.0))
+    default = match_correspondences(e1, e2, changed)
+    strict = match_correspondences(e1, e2, changed, replace(MatchParams(), accept_min_rho=0.9))
+    assert unfloored.stats["weak_correlation_rejected"] == 0
+    assert default.stats["weak_correlation_rejected"] > 0
+    assert len(default) + default.stats["weak_correlation_rejected"] == len(unfloored)
+    assert len(strict) < 0.2 * len(unfloored)  # true matches under this noise correlate ~0.67
