@@ -1,7 +1,8 @@
 """Virtual-point displacements of `slopewatch pipeline change` on a finished demo run, against twin truth.
 
 Usage: python bench/change_demo_points.py DEMO_DIR (the folder `slopewatch demo` filled: twin/, server/products/).
-Runs the change command for every non-reference epoch (DB epoch N shows twin epoch N-1) into a temporary
+Runs the change command for every non-reference epoch (the twin epoch each shows comes from the demo clock:
+the stations' epoch_every_s / epoch_zero_utc and the epoch's time in the demo database) into a temporary
 folder, with the epoch's stabilised site.toml as the processing queue passes it, compares each virtual point's
 world displacement with the twin's exact field, and writes bench/reports/change_demo_points.{json,md}.
 """
@@ -20,6 +21,22 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _twin_epochs(demo: Path, n_epochs: int) -> dict[int, int]:
+    """DB epoch id -> the twin epoch its pictures show, by the demo clock the stations ran (democlock.py)."""
+    import sqlite3
+    import tomllib
+    from datetime import UTC, datetime
+
+    from shared.twin.democlock import demo_epoch
+
+    camera = tomllib.loads((demo / "stations" / "left" / "station.toml").read_text())["camera"]
+    zero = camera["epoch_zero_utc"]
+    with sqlite3.connect(demo / "server" / "slopewatch.db") as db:
+        times = db.execute("SELECT id, t_utc FROM epochs").fetchall()
+    return {int(i): demo_epoch(datetime.fromisoformat(t).replace(tzinfo=UTC), float(camera["epoch_every_s"]),
+                               n_epochs, zero) for i, t in times}
+
+
 def main(demo: Path) -> int:
     """Run, score, write the report."""
     from server.pipeline.commands import change
@@ -32,13 +49,14 @@ def main(demo: Path) -> int:
     site = load_config(demo / "twin" / "site.toml", SiteConfig)
     products = demo / "server" / "products"
     epochs = sorted(p for p in products.glob("epoch-*") if (p / "surface" / "surface.json").is_file())
+    shown = _twin_epochs(demo, scene.config.epochs)
     reference, later = epochs[0], epochs[1:]
     rows, runs = [], []
     lobe_xy = np.array([[v.x_m, v.y_m] for v in site.virtual_points if v.zone != "stable"])
     with tempfile.TemporaryDirectory() as tmp:
         for folder, mode in [(f, m) for f in later for m in ("auto", "off")]:
             db_epoch = int(folder.name.split("-")[1])
-            twin_epoch = db_epoch - 1
+            twin_epoch = shown[db_epoch]
             out = Path(tmp) / f"{folder.name}-{mode}"
             import argparse
             parser = argparse.ArgumentParser()
