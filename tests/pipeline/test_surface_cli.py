@@ -123,43 +123,34 @@ def test_surface_command_cell_height_median_is_the_median_of_the_cell_points(epo
     assert checked > 20
 
 
-def test_surface_command_lsm_window_reaches_the_matcher(epoch):
+def _surface_qc(epoch, option: str, value: float) -> dict:
+    """report.json's qc of `pipeline surface` on the test epoch with one option set."""
     tmp, site, _ = epoch
-    sigma = {}
-    for window in (7, 11):
-        out = tmp / f"lsm{window}"
-        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
-                     str(tmp / "R.jpg"), "--out", str(out), "--lsm-window-px", str(window)]) == 0
-        qc = json.loads((out / "report.json").read_text())["qc"]
-        assert qc["lsm_window_px"] == window
-        sigma[window] = qc["median_sigma_px"]
-    assert sigma[11] < 0.8 * sigma[7]  # 121 pixels per window instead of 49: a smaller matching sigma
+    out = tmp / f"{option.strip('-')}{value}"
+    assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                 str(tmp / "R.jpg"), "--out", str(out), option, str(value)]) == 0
+    qc: dict = json.loads((out / "report.json").read_text())["qc"]
+    return qc
+
+
+def test_surface_command_lsm_window_reaches_the_matcher(epoch):
+    qc = {window: _surface_qc(epoch, "--lsm-window-px", window) for window in (7, 11)}
+    assert [qc[w]["lsm_window_px"] for w in (7, 11)] == [7, 11]
+    # 121 pixels per window instead of 49: a smaller matching sigma
+    assert qc[11]["median_sigma_px"] < 0.8 * qc[7]["median_sigma_px"]
 
 
 def test_surface_command_prefilter_reaches_the_matcher(epoch):
-    tmp, site, _ = epoch
-    qc = {}
-    for sigma in (0.0, 0.5):
-        out = tmp / f"prefilter{sigma}"
-        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
-                     str(tmp / "R.jpg"), "--out", str(out), "--lsm-prefilter-px", str(sigma)]) == 0
-        report = json.loads((out / "report.json").read_text())
-        assert report["qc"]["lsm_prefilter_px"] == sigma
-        qc[sigma] = report["qc"]
+    qc = {sigma: _surface_qc(epoch, "--lsm-prefilter-px", sigma) for sigma in (0.0, 0.5)}
+    assert [qc[s]["lsm_prefilter_px"] for s in (0.0, 0.5)] == [0.0, 0.5]
     # the same pictures matched through the filter: other refined values, a precision of the same size
     assert qc[0.0]["median_point_precision_m"] != qc[0.5]["median_point_precision_m"]
     assert qc[0.5]["median_sigma_px"] == pytest.approx(qc[0.0]["median_sigma_px"], rel=0.2)
 
 
 def test_surface_command_island_size_reaches_the_matcher(epoch):
-    tmp, site, _ = epoch
-    qc = {}
-    for size in (0, 200, 5000):
-        out = tmp / f"islands{size}"
-        assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
-                     str(tmp / "R.jpg"), "--out", str(out), "--island-min-px", str(size)]) == 0
-        qc[size] = json.loads((out / "report.json").read_text())["qc"]
-        assert qc[size]["island_min_px"] == size
+    qc = {size: _surface_qc(epoch, "--island-min-px", size) for size in (0, 200, 5000)}
+    assert [qc[s]["island_min_px"] for s in (0, 200, 5000)] == [0, 200, 5000]
     assert qc[0]["points"] >= qc[200]["points"] >= qc[5000]["points"]
     assert qc[0]["discontinuity_rejected_fraction"] < qc[5000]["discontinuity_rejected_fraction"]
 
