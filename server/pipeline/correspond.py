@@ -135,13 +135,12 @@ def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.i
             continue
         big, rho = similarity_map(tpl, win, params.q)
         bad = nan2[r0 : r + hw + s + 1, c0 : c + hw + s + 1]
-        touched = None
-        if bad.any():  # a placement touching no-data is not a candidate
+        if bad.any():  # a placement touching no-data is not a candidate (top_peaks skips -inf)
             touched = maximum_filter(bad.astype(np.uint8), size=2 * hw + 1)[hw:-hw, hw:-hw] > 0
             big = np.where(touched, -np.inf, big)
         for j, (pr, pc) in enumerate(top_peaks(big, n, params.min_separation_px)):
-            if rho[pr, pc] < params.min_rho or (touched is not None and touched[pr, pc]):
-                continue  # (a zeroed placement can still come out of top_peaks when real peaks are few)
+            if rho[pr, pc] < params.min_rho:
+                continue
             sc, sr = subpixel_peak(rho, pr, pc)
             fc, fr, _ = refine_translation(tpl, i2, c + sc - s, r + sr - s)  # parabola -> Lucas-Kanade
             dc, dr = fc - c, fr - r

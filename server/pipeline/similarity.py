@@ -50,10 +50,13 @@ def subpixel_peak(surface: FloatArray, row: int, col: int) -> tuple[float, float
 
 
 def top_peaks(surface: FloatArray, n: int, min_separation_px: int = 2) -> list[tuple[int, int]]:
-    """(row, col) of up to n strongest local maxima (3 x 3), at least min_separation_px apart."""
+    """(row, col) of up to n strongest local maxima (3 x 3), at least min_separation_px apart.
+
+    Only finite values are maxima: a caller blanks placements that must never be candidates with -inf.
+    """
     h, w = surface.shape
     padded = np.pad(surface, 1, constant_values=-np.inf)
-    is_max = np.ones((h, w), dtype=bool)
+    is_max = np.isfinite(surface)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy or dx:

@@ -24,8 +24,8 @@ that DIC practice removes this way; Pan, Xie and Wang 2013). The filter correlat
 noise, so the filtered residuals understate it (full-res twin: median sigma 0.079 against 0.102 px for
 about the same error, NMAD of error / sigma 1.82 against 1.45); the precision is therefore evaluated once
 more on the original images at the final disparities, which keeps its calibration (1.43 against 1.45).
-The image is processed in chunks with chunk-local coordinates and disparities relative to the chunk's
-median, so that float32 window sums stay precise and memory stays bounded.
+The image is processed in chunks, with window moments taken about each pixel and disparities relative to
+the chunk's median, so that float32 window sums stay precise and memory stays bounded.
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class SubpixelParams:
     shifted_windows: bool = True  # near depth edges, take the better of the windows beside the pixel
     # Gaussian pre-filter of both images for the iterations (Pan et al. 2013: it damps the high frequencies
     # whose bicubic interpolation error biases sub-pixel matching). Full-res twin, stable pair: difference
-    # RMS 2.23 -> 2.15 cm, DEM 5.93 -> 5.74 cm RMS, depth NMAD 3.84 -> 3.76 cm; 0.7 px lost 4 % of the
+    # RMS 2.23 -> 2.13 cm, DEM 5.93 -> 5.72 cm RMS, depth NMAD 3.84 -> 3.76 cm; 0.7 px lost 4 % of the
     # differenced cells, 1.0 px was worse everywhere. 0 = off.
     prefilter_sigma_px: float = 0.5
 
@@ -64,6 +64,11 @@ class SubpixelParams:
 def _x_gradient(img: F32) -> F32:
     """Horizontal intensity gradient per pixel (Sobel, scaled to grey levels per pixel)."""
     return np.asarray(cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125), np.float32)
+
+
+def _prefiltered(img: F32, sigma_px: float) -> F32:
+    """The picture smoothed by the pre-filter's Gaussian (float32)."""
+    return np.asarray(cv2.GaussianBlur(np.asarray(img, np.float32), (0, 0), sigma_px), np.float32)
 
 
 def _box(img: F32, size: int) -> F32:
@@ -219,9 +224,8 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
                   raw: tuple[F32, F32, F32] | None = None) -> tuple[F32, F32]:
     """Refine one chunk: left/d_in are the chunk, right/grad the same rows at full width, x0 its first column.
 
-    Coordinates inside the window sums are chunk-local and disparities are taken relative to the chunk's
-    median, so that float32 sums keep their precision. raw (left, right, grad before the pre-filter): the
-    precision is evaluated on them at the final disparities.
+    Disparities are taken relative to the chunk's median, so that float32 sums keep their precision.
+    raw (left, right, grad before the pre-filter): the precision is evaluated on them at the final disparities.
     """
     h, w = left.shape
     valid = np.isfinite(d_in)
@@ -275,8 +279,7 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
     raw: tuple[F32, F32, F32] | None = None
     if params.prefilter_sigma_px > 0:
         raw = (left, right, grad)
-        left, right = (np.asarray(cv2.GaussianBlur(img, (0, 0), params.prefilter_sigma_px), np.float32)
-                       for img in (left, right))
+        left, right = _prefiltered(left, params.prefilter_sigma_px), _prefiltered(right, params.prefilter_sigma_px)
         grad = _x_gradient(right)
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
@@ -316,8 +319,7 @@ def refine_disparity_reference(left: F32, right: F32, disparity_px: F32,
     h, w = left.shape
     half = params.window_px // 2
     if params.prefilter_sigma_px > 0:
-        left, right = (np.asarray(cv2.GaussianBlur(np.asarray(img, np.float32), (0, 0), params.prefilter_sigma_px),
-                                  np.float32) for img in (left, right))
+        left, right = _prefiltered(left, params.prefilter_sigma_px), _prefiltered(right, params.prefilter_sigma_px)
     out = np.full((h, w), np.nan, np.float32)
     grad = _x_gradient(np.asarray(right, np.float32))
 
