@@ -15,11 +15,12 @@ recall instead of about half the time for a change just above 5 cm:
   quarter-size saxe recall is the same either way);
 - a cell is changed when either this test or the seed's own per-cell test (max(threshold_m, k sigma)) says
   so: the per-cell test keeps the edges of a moved area that the median filter blurs;
-- or when at least a quarter of the cells within about quarter_window_m pass the per-cell test: ground that moved
-  along its own rough surface changes height by + and - several cm from one cell to the next (the Eulerian
-  difference of the micro-relief), which a median cancels and the per-cell test sees only in patches. An upper
-  quartile, unlike an RMS, ignores a few gross errors in the window (full-res twin, saxe epoch 1: recall > 5 cm
-  89.6 -> 95.9 %, false area on still ground 0.02 -> 0.04 %; stable pair 0.04 % flagged both ways).
+- or when at least quarter_fraction (0.15; the "quarter test" took a quarter at first) of the cells within about
+  quarter_window_m pass the per-cell test: ground that moved along its own rough surface changes height by + and
+  - several cm from one cell to the next (the Eulerian difference of the micro-relief), which a median cancels
+  and the per-cell test sees only in patches. An upper quantile, unlike an RMS, ignores a few gross errors in the
+  window (full-res twin, saxe epoch 1, with a quarter: recall > 5 cm 89.6 -> 95.9 %, false area on still ground
+  0.02 -> 0.04 %; stable pair 0.04 % flagged both ways).
 Connected regions (8-neighbourhood) smaller than ``min_area_m2`` are dropped.
 """
 
@@ -55,9 +56,11 @@ class ChangeMaskParams:
     # off where that is under quarter_min_cells. Twin, saxe epoch 1, recall > 5 cm: 1.4 m 95.7 %, 2 m
     # 95.9 %, 3 m 95.4 % (the RMS of a 2 m window found 95.4 %, but one 50 cm gross error flags its window)
     quarter_window_m: float = 2.0
-    # of the window's cells (holes count as unchanged); twin: a half found 91.0 %, a third 94.3 %; 0.15 found
-    # 97.2 % but flagged 0.24 % of the stable pair (a quarter: 0.04 %, as without the test)
-    quarter_fraction: float = 0.25
+    # of the window's cells (holes count as unchanged). Full-res twin, saxe epoch 1, recall > 5 cm / false area
+    # on still ground: a half found 91.0 %, a third 94.3 %. Surfaces whose cells take their neighbours' points
+    # (surface.py): a quarter 94.2 % / 0.00 %, 0.15 96.3 % / 0.00 % (stable pair 0.00 %), 0.1 97.0 % / 0.15 %;
+    # on cells of their own points only 0.15 cost 0.21 % false area (stable pair 0.12 %)
+    quarter_fraction: float = 0.15
     # a quarter of 3 x 3 cells is 3 outliers, not a fraction of the ground: on the quarter-size twin's no-motion
     # pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to 2718 m^2, and on the full-res stable
     # pair at 1 m cells from 0.43 to 0.83 %

@@ -24,7 +24,7 @@ from server.pipeline.match import MatchParams, MatchQC, fill_background, match_p
 from server.pipeline.orthoimage import footprint_blur, projected_ortho
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
-from server.pipeline.surface import GridSpec, SurfaceGrid, map_view_surface, slope_surface
+from server.pipeline.surface import NEIGHBOUR_WEIGHT, GridSpec, SurfaceGrid, map_view_surface, slope_surface
 from server.pipeline.triangulate import PointCloud, predicted_disparity, triangulate
 from shared.geometry.camera import Camera
 from shared.geometry.slope_frame import SlopeFrame
@@ -53,6 +53,7 @@ class SurfaceParams:
     cell_m: float | None = None  # None: 4 ground pixels (twice the seed's 2 px spacing) or 2 x a coarser step
     map_cell_m: float | None = None
     cell_height: str = "plane"  # "plane": robust plane at the cell centre (surface.py); "median" of the points
+    cell_neighbour_weight: float = NEIGHBOUR_WEIGHT  # the plane's weight of neighbouring cells' points (surface.py)
     min_texture: float = 2.0  # grey-level standard deviation below which an image is blank or fogged
     min_measured_fraction: float = 0.05
     max_median_sigma_px: float = 0.2  # clear twin and synthetic pairs: 0.03-0.09 px; fog: 0.25 px
@@ -279,9 +280,9 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     # the two grids are independent and their sorts release the GIL: one thread each
     with ThreadPoolExecutor(max_workers=2) as pool:
         slope_job = pool.submit(slope_surface, cloud.xyz_m, cloud.sigma_m, None, frame, cell, spec,
-                                params.cell_height)
+                                params.cell_height, params.cell_neighbour_weight)
         map_job = pool.submit(map_view_surface, cloud.xyz_m, cloud.sigma_m, None, params.map_cell_m or cell,
-                              params.cell_height)
+                              params.cell_height, params.cell_neighbour_weight)
         slope_grid, map_grid = slope_job.result(), map_job.result()
     # orthoimages sampled in the picture at the cell centres (orthoimage.py), not the points' mean colours
     blurred = footprint_blur(rl, cell / ground_px)
@@ -310,6 +311,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "disparity_evaluations": sum(q.disparity_evaluations for q in qcs),
         "cell_m": cell,
         "cell_height": params.cell_height,
+        "cell_neighbour_weight": params.cell_neighbour_weight if params.cell_height == "plane" else 0.0,
         "lsm_window_px": params.match.subpixel.window_px,
         "lsm_prefilter_px": params.match.subpixel.prefilter_sigma_px,
         "island_min_px": params.match.segment_min_px or 0,

@@ -17,6 +17,14 @@ stable pair: NMAD of the normal difference 2.16 -> 1.88 cm at 0.28 m cells, 1.90
 the truth NMAD 3.33 -> 3.16 cm). Cells with fewer than 6 inliers, or points bunched on one side (moment
 determinant below 5 % of evenly spread points), keep the median (height="median" everywhere: precision
 1.2533 median(sigma) / sqrt(count), the standard error of a median).
+The plane also takes the points of the 8 neighbouring cells, weighted 0.15 (edge) and 0.0225 (corner): a
+moving least-squares plane. A cell's own 16 pixels share most of their 7 px matching windows, so their errors
+are nearly one error; the neighbours' are partly independent. A neighbour whose centre lies more than 4 robust
+scales off the cell's own plane is on other ground (a scarp, a boulder's edge) and is left out. Full-res twin:
+stable pair, normal difference RMS 2.13 -> 1.70 cm (NMAD 1.73 -> 1.38 cm; weight 0.25: 1.58 cm); fine relief
+is smoothed a little (against the truth at the cell centres NMAD 3.41 -> 3.89 cm; 0.25: 4.18 cm). Precision
+stays that of the cell's own points: with the neighbours' correlated errors NMAD(difference / precision) is
+1.02 on that pair (1.28 before).
 Everything is vectorised with sorts and bincounts; memory is O(points).
 """
 
@@ -39,6 +47,8 @@ PLANE_INLIER_K = 3.0  # inliers: within this many spreads (NMAD) of the cell med
 PLANE_INLIER_MIN_M = 0.02
 PLANE_MIN_DET = 0.05  # of an even spread's normalised moment determinant (1/144)
 PLANE_CHUNK_POINTS = 1 << 20
+GATE_K = 4.0  # a neighbour more than 4 robust scales off a cell's plane lies on other ground
+NEIGHBOUR_WEIGHT = 0.15  # the plane also takes the 8 neighbours' points at 0.15 (edge) / 0.0225 (corner)
 
 
 @dataclass(frozen=True)
@@ -151,10 +161,71 @@ def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
     return np.column_stack([a[r, 0] * d[0] + a[r, 1] * d[1] + a[r, 2] * d[2] for r in range(3)])
 
 
+def _shifted(grid: Array, dr: int, dc: int) -> Array:
+    """grid[..., r + dr, c + dc] at every (r, c) of the last two axes; zero beyond the edge."""
+    out = np.zeros_like(grid)
+    rows, cols = grid.shape[-2:]
+    out[..., max(-dr, 0):rows - max(dr, 0), max(-dc, 0):cols - max(dc, 0)] = \
+        grid[..., max(dr, 0):rows - max(-dr, 0), max(dc, 0):cols - max(-dc, 0)]
+    return out
+
+
+def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array], spec: GridSpec,
+                     weight: float) -> Array:
+    """Each cell's nine moment sums plus its 8 neighbours' weighted by weight (edge) or weight^2 (corner).
+
+    The neighbours' sums are moved to the cell's own centre and median: a point at du, dv, dh about the
+    neighbour (dr, dc) is at du + dc, dv +- dr, dh + (med_neighbour - med_cell) about the cell. plane holds each
+    cell's own centre height and slopes (per cell, NaN slopes: no plane of its own); a neighbour whose centre
+    is more than GATE_K robust scales of that offset (over the grid, per direction) off the cell's plane
+    lies on other ground, across a scarp or a boulder's edge, and is left out. A cell without a plane of its
+    own takes all its neighbours.
+    """
+    rows, cols = spec.rows, spec.cols
+    own = sums.reshape(9, rows, cols)
+    med_g = np.where(np.isfinite(med), med, 0.0).reshape(rows, cols)
+    centre, slope_u, slope_v = (x.reshape(rows, cols) for x in plane)
+    lone = ~np.isfinite(slope_u)
+    total = own.copy()
+    for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)):
+        a, b = float(dc), float(dr if spec.rows_down_v else -dr)
+        with np.errstate(invalid="ignore"):
+            off = np.abs(_shifted(centre, dr, dc) - (centre + a * slope_u + b * slope_v))
+            known = off[np.isfinite(off)]
+            limit = max(GATE_K * NMAD_K * float(np.median(known)) if known.size else 0.0, PLANE_INLIER_MIN_M)
+            w = np.where(lone | (off <= limit), weight ** (abs(dr) + abs(dc)), 0.0)
+        s0, su, sv, suu, suv, svv, bh, buh, bvh = _shifted(own, dr, dc)
+        m = np.where(s0 > 0, _shifted(med_g, dr, dc) - med_g, 0.0)
+        moved = (s0, su + a * s0, sv + b * s0, suu + 2 * a * su + a * a * s0, suv + a * sv + b * su + a * b * s0,
+                 svv + 2 * b * sv + b * b * s0, bh + m * s0, buh + m * su + a * bh + a * m * s0,
+                 bvh + m * sv + b * bh + b * m * s0)
+        for i, x in enumerate(moved):
+            total[i] += w * x
+    return total.reshape(9, -1)
+
+
+def _solve_planes(sums: Array) -> tuple[Array, Array, Array, Array, NDArray[np.bool_]]:
+    """Per cell from its moment sums: the plane h = a + b du + c dv (cell units), (A^-1)_00, and a sound fit."""
+    s0, su, sv, suu, suv, svv, bh, buh, bvh = sums
+    # the adjugate of [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (symmetric), applied to (bh, buh, bvh)
+    c00 = suu * svv - suv * suv
+    c01 = sv * suv - su * svv
+    c02 = su * suv - sv * suu
+    c11 = s0 * svv - sv * sv
+    c12 = sv * su - s0 * suv
+    c22 = s0 * suu - su * su
+    det = s0 * c00 + su * c01 + sv * c02
+    fit = (s0 >= PLANE_MIN_POINTS) & (det > PLANE_MIN_DET * s0 ** 3 / 144.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return ((bh * c00 + buh * c01 + bvh * c02) / det, (bh * c01 + buh * c11 + bvh * c12) / det,
+                (bh * c02 + buh * c12 + bvh * c22) / det, c00 / det, fit)
+
+
 def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64], inside: NDArray[np.bool_],
-                   med: Array, spread: F32, spec: GridSpec,
-                   n_cells: int) -> tuple[Array, Array, NDArray[np.bool_]]:
-    """Per cell: the robust plane's height at the centre, (A^-1)_00, and where the plane was fitted.
+                   med: Array, spread: F32, spec: GridSpec, n_cells: int,
+                   neighbour_weight: float) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Per cell: the robust plane's height at the centre; (A^-1)_00 of the cell's own points and where their fit is
+    sound (the precision's terms).
 
     The nine moment sums of the inliers are accumulated over chunks of points, so the extra memory is a few
     chunk-sized temporaries and nine per-cell sums (the two grids are built at once at 21 MP).
@@ -178,24 +249,23 @@ def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64],
         sums[0] += np.bincount(key, minlength=n_cells)
         for i, x in enumerate((du, dv, du * du, du * dv, dv * dv, dh, du * dh, dv * dh), start=1):
             sums[i] += np.bincount(key, weights=x, minlength=n_cells)
-    s0, su, sv, suu, suv, svv, bh, buh, bvh = sums
-    # Cramer's rule on [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (a, b, c) = (bh, buh, bvh)
-    c00 = suu * svv - suv * suv
-    c01 = sv * suv - su * svv
-    c02 = su * suv - sv * suu
-    det = s0 * c00 + su * c01 + sv * c02
-    fit = (s0 >= PLANE_MIN_POINTS) & (det > PLANE_MIN_DET * s0 ** 3 / 144.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a0 = (bh * c00 + buh * c01 + bvh * c02) / det
-        inv00 = c00 / det
-    return np.where(fit, med + a0, med), np.where(fit, inv00, np.nan), fit
+    a0, slope_u, slope_v, inv00, fit_own = _solve_planes(sums)
+    centre = np.where(fit_own, med + a0, med)
+    if neighbour_weight > 0:
+        plane = (centre, np.where(fit_own, slope_u, np.nan), np.where(fit_own, slope_v, np.nan))
+        a0, _, _, _, fit = _solve_planes(_with_neighbours(sums, med, plane, spec, neighbour_weight))
+        centre = np.where(fit, med + a0, med)
+    return centre, np.where(fit_own, inv00, np.nan), fit_own
 
 
 def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec: GridSpec,
-                frame: SlopeFrame | None, height_method: str = "plane") -> SurfaceGrid:
+                frame: SlopeFrame | None, height_method: str = "plane",
+                neighbour_weight: float = NEIGHBOUR_WEIGHT) -> SurfaceGrid:
     """Grid points already expressed in the grid's plane frame: columns (u, v, height)."""
     if height_method not in ("plane", "median"):
         raise ValueError(f"cell height method '{height_method}': expected 'plane' or 'median'")
+    if not 0.0 <= neighbour_weight <= 1.0:
+        raise ValueError(f"cell neighbour weight {neighbour_weight}: expected 0 (own points only) .. 1")
     row, col = spec.cell_index(uvh_m[:, 0], uvh_m[:, 1])
     inside = row >= 0
     key = (row * spec.cols + col)[inside]
@@ -217,9 +287,10 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec:
         _, sig_med, _ = _group_median(key, sigma_m[inside].astype(np.float64))
         precision[cells] = MEDIAN_SE_K * sig_med / np.sqrt(counts)
         if height_method == "plane":
-            centre, inv00, fit = _plane_centres(uvh_m, row, col, inside, med_of_point, spread, spec, n_cells)
+            centre, inv00, fit_own = _plane_centres(uvh_m, row, col, inside, med_of_point, spread, spec, n_cells,
+                                                    neighbour_weight)
             height[cells] = centre[cells]
-            fit_c = fit[cells]
+            fit_c = fit_own[cells]
             precision[cells[fit_c]] = sig_med[fit_c] * np.sqrt(inv00[cells[fit_c]])
         if rgb is not None:  # None: the caller makes the orthoimage itself (orthoimage.py), left black here
             for ch in range(3):
@@ -231,18 +302,19 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec:
 
 
 def slope_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, frame: SlopeFrame, cell_m: float,
-                  spec: GridSpec | None = None, height_method: str = "plane") -> SurfaceGrid:
+                  spec: GridSpec | None = None, height_method: str = "plane",
+                  neighbour_weight: float = NEIGHBOUR_WEIGHT) -> SurfaceGrid:
     """Surface model in the slope frame (height along Ze); spec fixes the grid (e.g. the reference's)."""
     uvw = to_frame(frame, xyz_m)
     spec = spec or grid_spec_for(uvw[:, 0], uvw[:, 1], cell_m, rows_down_v=True)
-    return grid_points(uvw, sigma_m, rgb, spec, frame, height_method)
+    return grid_points(uvw, sigma_m, rgb, spec, frame, height_method, neighbour_weight)
 
 
 def map_view_surface(xyz_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, cell_m: float,
-                     height_method: str = "plane") -> SurfaceGrid:
+                     height_method: str = "plane", neighbour_weight: float = NEIGHBOUR_WEIGHT) -> SurfaceGrid:
     """Map-view surface model in world coordinates (north-up rows, height = Z)."""
     spec = grid_spec_for(xyz_m[:, 0], xyz_m[:, 1], cell_m, rows_down_v=False)
-    return grid_points(np.asarray(xyz_m, float), sigma_m, rgb, spec, None, height_method)
+    return grid_points(np.asarray(xyz_m, float), sigma_m, rgb, spec, None, height_method, neighbour_weight)
 
 
 def mesh_from_grid(surface: SurfaceGrid, max_step_cells: float = 3.0) -> tuple[Array, NDArray[np.uint8],

@@ -138,7 +138,7 @@ def test_patchy_change_of_rough_ground_moving_along_itself_is_found_whole() -> N
 
 
 def test_quarter_test_ignores_scattered_gross_errors() -> None:
-    """Five 50 cm blunders in a 2 m window stay below a quarter of its cells: nothing is flagged."""
+    """Five 50 cm blunders in a 2 m window stay below 0.15 of its cells (12 of 81): nothing is flagged."""
     rng = np.random.default_rng(7)
     diff = rng.normal(0, 0.01, (80, 80))
     stable = np.ones_like(diff, dtype=bool)

@@ -75,6 +75,35 @@ def test_plane_cells_give_the_centre_height_wherever_the_points_fall(monkeypatch
         grid_points(uvh, sigma, rgb, spec, None, height_method="mean")
 
 
+def test_neighbour_points_halve_the_noise_of_a_cell_and_stop_at_a_scarp(monkeypatch):
+    rng = np.random.default_rng(7)
+    n = 400_000
+    u, v = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
+    h_true = 0.4 * u + 0.1 * v + np.where(u >= 20.0, 1.0, 0.0)  # a 1 m scarp on a cell edge
+    uvh = np.column_stack([u, v, h_true + rng.normal(0.0, 0.05, n)])
+    spec = grid_spec_for(u, v, 1.0)
+    sigma = np.full(n, 0.05, np.float32)
+    uu, vv = spec.centres()
+    truth = 0.4 * uu + 0.1 * vv + np.where(uu >= 20.0, 1.0, 0.0)
+    own = grid_points(uvh, sigma, None, spec, None, neighbour_weight=0.0)
+    wide = grid_points(uvh, sigma, None, spec, None, neighbour_weight=0.25)
+    err_own, err_wide = own.height_m - truth, wide.height_m - truth
+    away = np.abs(uu - 20.0) > 1.5
+    # i.i.d. noise: the centre value of the weighted plane keeps (1 + 2 w^2)^2 / (1 + 2 w)^4 = 1/4 of the variance
+    assert 0.4 < float(np.std(err_wide[away]) / np.std(err_own[away])) < 0.6
+    assert abs(float(np.mean(err_wide[away]))) < 1e-3  # a plane's neighbours lie on it: no bias
+    edge = (np.abs(uu - 20.0) < 1.0) & (uu > 1) & (uu < 39)
+    assert float(np.max(np.abs(err_wide[edge]))) < 0.04  # the other side of the scarp is left out
+    monkeypatch.setattr(surface, "GATE_K", 1e9)  # without the gate the edge cells lean 17 cm across
+    ungated = grid_points(uvh, sigma, None, spec, None, neighbour_weight=0.25)
+    assert float(np.median(np.abs(ungated.height_m - truth)[edge])) > 0.1
+    # the precision layer keeps the cell's own points (in a stereo cloud neighbours share its matching windows)
+    np.testing.assert_allclose(wide.precision_m, own.precision_m)
+    assert (wide.count == own.count).all()
+    with pytest.raises(ValueError, match="neighbour weight"):
+        grid_points(uvh, sigma, None, spec, None, neighbour_weight=1.5)
+
+
 def test_grid_cells_hold_exactly_their_points():
     uvh = np.array([[0.5, 0.5, 1.0], [0.7, 0.2, 3.0], [1.5, 0.5, 5.0], [0.5, 1.5, 7.0], [1.2, 1.9, 9.0]])
     spec = grid_spec_for(uvh[:, 0], uvh[:, 1], 1.0)

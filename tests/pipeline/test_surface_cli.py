@@ -155,6 +155,17 @@ def test_surface_command_island_size_reaches_the_matcher(epoch):
     assert qc[0]["discontinuity_rejected_fraction"] < qc[5000]["discontinuity_rejected_fraction"]
 
 
+def test_surface_command_cell_neighbour_weight_reaches_the_grid(epoch):
+    qc = {w: _surface_qc(epoch, "--cell-neighbour-weight", w) for w in (0.0, 0.25)}
+    assert [qc[w]["cell_neighbour_weight"] for w in (0.0, 0.25)] == [0.0, 0.25]
+    # the same points, other cell heights
+    tmp = epoch[0]
+    heights = [read_geotiff(tmp / f"cell-neighbour-weight{w}" / "surface_slope.tif").array for w in (0.0, 0.25)]
+    both = np.isfinite(heights[0]) & np.isfinite(heights[1])
+    assert both.mean() > 0.3 and (np.isfinite(heights[0]) == np.isfinite(heights[1])).all()
+    assert 0 < float(np.median(np.abs(heights[0] - heights[1])[both])) < 0.1
+
+
 def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_path):
     tmp, site, _ = epoch
     blank = tmp_path / "blank.jpg"
@@ -175,6 +186,8 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--island-min-px", "-1"], "--island-min-px"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--lsm-prefilter-px", "-0.5"],
          "--lsm-prefilter-px"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--cell-neighbour-weight", "1.5"],
+         "--cell-neighbour-weight"),
     ]
     for extra, message in cases:
         out = tmp_path / "out"

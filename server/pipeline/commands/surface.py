@@ -18,6 +18,7 @@ from server.pipeline.match import MatchParams
 from server.pipeline.rectify import RectifyError
 from server.pipeline.stereo_surface import SurfaceInputError, SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
+from server.pipeline.surface import NEIGHBOUR_WEIGHT
 from shared import __version__
 from shared.clitools import print_json
 from shared.config.loader import load_config
@@ -46,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cell-height", choices=("plane", "median"), default="plane",
                         help="cell height: a robust plane's value at the cell centre (default; steadier where "
                              "points fall unevenly) or the median of the cell's points")
+    parser.add_argument("--cell-neighbour-weight", type=float, default=NEIGHBOUR_WEIGHT,
+                        help="weight of the 8 neighbouring cells' points in a cell's plane (edge; corners the "
+                             "square), 0 = the cell's own points only (default 0.15: a steadier height, fine "
+                             "relief a little smoother)")
     parser.add_argument("--grid-step-px", type=int, default=1,
                         help="a point at every N-th pixel of the rectified left image (default 1; seed 002: 2)")
     parser.add_argument("--max-median-sigma-px", type=float, default=0.2,
@@ -106,6 +111,9 @@ def run(args: argparse.Namespace) -> int:
         raise SlopewatchError(f"--lsm-window-px {args.lsm_window_px}: expected an odd number of pixels, 3..31")
     if not 0 <= args.lsm_prefilter_px <= 3:
         raise SlopewatchError(f"--lsm-prefilter-px {args.lsm_prefilter_px}: expected 0 (off) .. 3 px")
+    if not 0 <= args.cell_neighbour_weight <= 1:
+        raise SlopewatchError(f"--cell-neighbour-weight {args.cell_neighbour_weight}: expected 0 (own points "
+                              "only) .. 1")
     if not 0 <= args.island_min_px <= 1_000_000:
         raise SlopewatchError(f"--island-min-px {args.island_min_px}: expected 0 (keep islands) .. 1000000 px")
     base = SurfaceParams()
@@ -114,7 +122,8 @@ def run(args: argparse.Namespace) -> int:
                     segment_min_px=args.island_min_px or None)
     params = replace(base, cell_m=args.cell_m, grid_step_px=args.grid_step_px,
                      max_median_sigma_px=args.max_median_sigma_px, rectify_frame=args.rectify_frame,
-                     band=args.band, cell_height=args.cell_height, match=match)
+                     band=args.band, cell_height=args.cell_height,
+                     cell_neighbour_weight=args.cell_neighbour_weight, match=match)
     t_load = time.perf_counter() - t_start
     try:
         result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, params,
