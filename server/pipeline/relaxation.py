@@ -44,6 +44,9 @@ class RelaxationParams:
     tolerance: float = 1e-4  # the seed's stop criterion on the probability change
     max_iterations: int = 300  # ambiguous features approach the 1e-4 criterion slowly; the flag reports it
     accept_residual_m: float = 0.09  # the seed's d: 3 lambda; a candidate farther off the fitted field is wrong
+    # ... and d tightens to this many sigmas of the residuals themselves, sigma = median |e| / 1.538 (|e| of a
+    # 3D Gaussian: median 1.538 sigma, 99 % quantile 3.37 sigma), never below lambda; 0 = d alone
+    accept_residual_sigmas: float = 3.37
     ridge: float = 1e-3  # damps the higher-order terms where neighbours are few or nearly collinear
 
 
@@ -156,7 +159,10 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
             break
     best = np.argmax(np.where(valid, prob, -1.0), axis=1).astype(np.int64)
     best_res = resid[np.arange(f), best]
-    accepted = has & (best_res <= p.accept_residual_m)
+    limit = p.accept_residual_m
+    if p.accept_residual_sigmas > 0 and has.any():
+        limit = min(limit, max(p.lambda_m, p.accept_residual_sigmas * float(np.median(best_res[has])) / 1.538))
+    accepted = has & (best_res <= limit)
     best = np.where(has, best, -1)
     return RelaxationResult(probability=prob, residual_m=np.where(np.isfinite(resid), resid, np.nan),
                             fitted_m=fitted, best=best, accepted=accepted, iterations=iterations,

@@ -13,7 +13,7 @@ from server.pipeline.area_correlation import AreaCorrelationParams, area_correla
 from server.pipeline.correspond import EpochGrid, MatchParams, find_candidates, match_correspondences
 from server.pipeline.grid import GridGeometry, sample_bilinear
 from server.pipeline.harris import HarrisParams, harris_features
-from server.pipeline.relaxation import relax
+from server.pipeline.relaxation import RelaxationParams, relax
 
 CELL = 0.05
 N = 240
@@ -109,6 +109,30 @@ def test_relaxation_prefers_terrain_consistent_candidate() -> None:
     assert not (res.accepted & ~picked_right).any()
     p = res.probability
     np.testing.assert_allclose(p.sum(axis=1), 1.0)
+
+
+def test_relaxation_acceptance_tightens_to_the_residuals_own_spread() -> None:
+    """Matches 1 cm off the field, and 10 % of them 6 cm off (inside d = 9 cm): d tightens to 3.37 sigma."""
+    rng = np.random.default_rng(5)
+    f = 400
+    xy = rng.uniform(0, 20, (f, 2))
+    pos = np.column_stack([xy, np.zeros(f)])
+    true = np.column_stack([0.3 + 0.01 * xy[:, 0], np.full(f, -0.2), np.full(f, -0.05)])
+    noise = rng.normal(0, 0.006, (f, 3))  # |e| median about 1 cm
+    off = rng.random(f) < 0.1
+    direction = rng.normal(size=(f, 3))
+    noise[off] = 0.06 * direction[off] / np.linalg.norm(direction[off], axis=1, keepdims=True)
+    disp = (true + noise)[:, None, :]
+    sim = np.ones((f, 1))
+    valid = np.ones((f, 1), dtype=bool)
+    tight = relax(pos, disp, sim, valid)
+    loose = relax(pos, disp, sim, valid, RelaxationParams(accept_residual_sigmas=0.0))
+    assert loose.accepted[off].mean() > 0.9  # d alone lets them through
+    assert tight.accepted[off].mean() < 0.2
+    assert tight.accepted[~off].mean() > 0.9
+    # noise-free matches: the limit never falls below lambda, so exact fields keep every match
+    exact = relax(pos, true[:, None, :], sim, valid)
+    assert exact.accepted.all()
 
 
 def test_relaxation_empty_and_invalid_candidates() -> None:
