@@ -6,6 +6,7 @@ memory is per variant):
   ours-reference  surface_from_pair on epoch 0 guided by epoch 0's first surface as reference (the band a
                   reference gives; timed without the first pass)
   ours-median-cells  ours-c2f with each cell's height the median of its points (--cell-height median)
+  ours-own-cells     ours-c2f with each cell's plane fitted to its own points only (--cell-neighbour-weight 0)
   ours-keep-islands  ours-c2f without the matcher's island filter (MatchParams.segment_min_px None)
   ours-lsm9          ours-c2f with a 9 px sub-pixel window (`pipeline surface --lsm-window-px 9`; default 7)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
@@ -236,6 +237,8 @@ def _variant(name: str, twin: str, q: Any) -> None:
         grid = None  # plain SGBM is not gridded here
     else:
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
+        if name == "ours-own-cells":
+            params = replace(params, cell_neighbour_weight=0.0)
         if name == "ours-keep-islands":
             params = replace(params, match=replace(params.match, segment_min_px=None))
         if name == "ours-lsm9":
@@ -286,7 +289,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
     ap.add_argument("--variants",
-                    default="ours-c2f,ours-reference,ours-median-cells,ours-keep-islands,ours-lsm9,plain-sgbm")
+                    default="ours-c2f,ours-reference,ours-median-cells,ours-own-cells,ours-keep-islands,ours-lsm9,"
+                            "plain-sgbm")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()
     twin = args.twin
