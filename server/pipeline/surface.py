@@ -186,43 +186,48 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
             known = off[np.isfinite(off)][::4]  # every 4th offset is plenty for a median
             limit = max(GATE_K * NMAD_K * float(np.median(known)) if known.size else 0.0, PLANE_INLIER_MIN_M)
             w = np.where(lone[t] | (off <= limit), weight ** (abs(dr) + abs(dc)), 0.0)
-        s = own[(slice(None), *n)] * w
+        o, tot = own[(slice(None), *n)], total[(slice(None), *t)]
+        s0, su, sv, bh = (o[i] * w for i in (0, 1, 2, 6))  # the four sums the moves need; the rest added in place
+        for i in (3, 4, 5, 7, 8):
+            tot[i] += o[i] * w
         m = med_g[n] - med_g[t]
-        tot = total[(slice(None), *t)]
-        tot += s
+        tot[0] += s0
+        tot[1] += su + a * s0
+        tot[2] += sv + b * s0
+        tot[6] += bh + m * s0
+        tot[7] += m * (su + a * s0)
+        tot[8] += m * (sv + b * s0)
         if a:
-            tot[1] += a * s[0]
-            tot[3] += 2 * a * s[1] + a * a * s[0]
-            tot[4] += a * s[2]
-            tot[7] += a * s[6]
+            tot[3] += 2 * a * su + a * a * s0
+            tot[4] += a * sv
+            tot[7] += a * bh
         if b:
-            tot[2] += b * s[0]
-            tot[5] += 2 * b * s[2] + b * b * s[0]
-            tot[4] += b * s[1]
-            tot[8] += b * s[6]
+            tot[5] += 2 * b * sv + b * b * s0
+            tot[4] += b * su
+            tot[8] += b * bh
         if a and b:
-            tot[4] += a * b * s[0]
-        tot[6] += m * s[0]
-        tot[7] += m * (s[1] + a * s[0])
-        tot[8] += m * (s[2] + b * s[0])
+            tot[4] += a * b * s0
     return total.reshape(9, -1)
 
 
-def _solve_planes(sums: Array) -> tuple[Array, Array, Array, Array, NDArray[np.bool_]]:
-    """Per cell from its moment sums: the plane h = a + b du + c dv (cell units), (A^-1)_00, and a sound fit."""
+def _solve_planes(sums: Array, slopes: bool = True) -> tuple[Array, Array | None, Array | None, Array,
+                                                             NDArray[np.bool_]]:
+    """Per cell: the plane h = a + b du + c dv (cell units; b, c only with slopes), (A^-1)_00, a sound fit."""
     s0, su, sv, suu, suv, svv, bh, buh, bvh = sums
     # the adjugate of [[s0, su, sv], [su, suu, suv], [sv, suv, svv]] (symmetric), applied to (bh, buh, bvh)
     c00 = suu * svv - suv * suv
     c01 = sv * suv - su * svv
     c02 = su * suv - sv * suu
-    c11 = s0 * svv - sv * sv
-    c12 = sv * su - s0 * suv
-    c22 = s0 * suu - su * su
     det = s0 * c00 + su * c01 + sv * c02
     fit = (s0 >= PLANE_MIN_POINTS) & (det > PLANE_MIN_DET * s0 ** 3 / 144.0)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return ((bh * c00 + buh * c01 + bvh * c02) / det, (bh * c01 + buh * c11 + bvh * c12) / det,
-                (bh * c02 + buh * c12 + bvh * c22) / det, c00 / det, fit)
+        a = (bh * c00 + buh * c01 + bvh * c02) / det
+        if not slopes:
+            return a, None, None, c00 / det, fit
+        c12 = sv * su - s0 * suv
+        b = (bh * c01 + buh * (s0 * svv - sv * sv) + bvh * c12) / det
+        c = (bh * c02 + buh * c12 + bvh * (s0 * suu - su * su)) / det
+        return a, b, c, c00 / det, fit
 
 
 def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64], inside: NDArray[np.bool_],
@@ -253,13 +258,16 @@ def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64],
         sums[0] += np.bincount(key, minlength=n_cells)
         for i, x in enumerate((du, dv, du * du, du * dv, dv * dv, dh, du * dh, dv * dh), start=1):
             sums[i] += np.bincount(key, weights=x, minlength=n_cells)
-    a0, slope_u, slope_v, inv00, fit_own = _solve_planes(sums)
-    centre_own = np.where(fit_own, med + a0, med)
-    if neighbour_weight > 0:
-        plane = (centre_own, np.where(fit_own, slope_u, np.nan), np.where(fit_own, slope_v, np.nan))
-        a0, _, _, _, fit = _solve_planes(_with_neighbours(sums, med, plane, spec, neighbour_weight))
-        return np.where(fit, med + a0, med), np.where(fit_own, inv00, np.nan), fit_own
-    return centre_own, np.where(fit_own, inv00, np.nan), fit_own
+    a0, slope_u, slope_v, inv00, fit_own = _solve_planes(sums, slopes=neighbour_weight > 0)
+    centre = np.where(fit_own, med + a0, med)
+    if slope_u is not None and slope_v is not None:
+        plane = (centre, np.where(fit_own, slope_u, np.nan), np.where(fit_own, slope_v, np.nan))
+        del a0, slope_u, slope_v  # the grid stage's memory peak is here, in two threads
+        pooled = _with_neighbours(sums, med, plane, spec, neighbour_weight)
+        del plane
+        a0, _, _, _, fit = _solve_planes(pooled, slopes=False)
+        centre = np.where(fit, med + a0, med)
+    return centre, np.where(fit_own, inv00, np.nan), fit_own
 
 
 def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec: GridSpec,
