@@ -17,13 +17,14 @@ stable pair: NMAD of the normal difference 2.16 -> 1.88 cm at 0.28 m cells, 1.90
 the truth NMAD 3.33 -> 3.16 cm). Cells with fewer than 6 inliers, or points bunched on one side (moment
 determinant below 5 % of evenly spread points), keep the median (height="median" everywhere: precision
 1.2533 median(sigma) / sqrt(count), the standard error of a median).
-The plane also takes the points of the 8 neighbouring cells, weighted 0.25 (edge) and 0.0625 (corner): a
+The plane also takes the points of the 8 neighbouring cells, weighted 0.15 (edge) and 0.0225 (corner): a
 moving least-squares plane. A cell's own 16 pixels share most of their 7 px matching windows, so their errors
 are nearly one error; the neighbours' are partly independent (full-res twin, stable pair: normal difference RMS
-2.13 -> 1.60 cm, NMAD 1.73 -> 1.28 cm). A neighbour whose centre lies more than 4 robust scales off the cell's
-own plane is on other ground (a scarp, a boulder's edge) and is left out. Precision stays that of the cell's
-own points: the neighbours' correlated errors make it NMAD(difference / precision) 0.94 on that pair, against
-1.28 before with the cell's own points alone.
+2.13 -> 1.70 cm, NMAD 1.73 -> 1.38 cm; weight 0.25 gave 1.58 cm but followed fine relief less, DEM against the
+truth NMAD 4.18 against 3.89 cm at 0.15 and 3.41 cm with own points only). A neighbour whose centre lies more
+than 4 robust scales off the cell's own plane is on other ground (a scarp, a boulder's edge) and is left out.
+Precision stays that of the cell's own points: with the neighbours' correlated errors it describes the
+difference at NMAD(difference / precision) 1.02 on that pair, against 1.28 before with own points alone.
 Everything is vectorised with sorts and bincounts; memory is O(points).
 """
 
@@ -142,15 +143,21 @@ def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.in
     """
     vmin = float(values.min())
     span = float(values.max()) - vmin + 1.0
-    comp = np.sort(keys.astype(np.float64) * span + (values - vmin), kind="quicksort")
-    k = np.floor(comp / span + 0.5 / span)  # comp / span lies in [key, key + 1 - 1 / span]
-    vals = comp - k * span + vmin
+    comp = keys.astype(np.float64)
+    comp *= span
+    comp += values - vmin
+    comp.sort(kind="quicksort")
+    k = comp / span
+    k += 0.5 / span
+    np.floor(k, out=k)  # comp / span lies in [key, key + 1 - 1 / span]
     starts = np.flatnonzero(np.concatenate(([True], k[1:] != k[:-1])))
     counts = np.diff(np.append(starts, len(k)))
     uniq = k[starts].astype(np.int64)
     lo = starts + (counts - 1) // 2
     hi = starts + counts // 2
-    return uniq, 0.5 * (vals[lo] + vals[hi]), counts
+    vals_lo = comp[lo] - k[lo] * span + vmin  # the values back only where the medians need them
+    vals_hi = comp[hi] - k[hi] * span + vmin
+    return uniq, 0.5 * (vals_lo + vals_hi), counts
 
 
 def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
@@ -292,7 +299,7 @@ def grid_points(uvh_m: Array, sigma_m: F32, rgb: NDArray[np.uint8] | None, spec:
         cells, med, counts = _group_median(key, h)
         height[cells] = med
         count[cells] = counts
-        med_of_point = np.empty(n_cells)
+        med_of_point = np.full(n_cells, np.nan)  # NaN where a cell is empty: its neighbours gate nothing on it
         med_of_point[cells] = med
         _, mad, _ = _group_median(key, np.abs(h - med_of_point[key]))
         spread[cells] = NMAD_K * mad

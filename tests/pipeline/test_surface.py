@@ -104,6 +104,28 @@ def test_neighbour_points_halve_the_noise_of_a_cell_and_stop_at_a_scarp(monkeypa
         grid_points(uvh, sigma, None, spec, None, neighbour_weight=1.5)
 
 
+def test_empty_cells_take_no_part_in_the_neighbour_gate(monkeypatch):
+    rng = np.random.default_rng(8)
+    n = 400_000
+    u, v = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
+    h_true = 1000.0 + 0.4 * u + 0.1 * v + np.where(u >= 20.0, 1.0, 0.0)  # far from 0: garbage 0 is far off
+    kept_cells = rng.random((40, 40)) < 0.45  # most neighbour pairs of a filled cell have an empty side
+    inside = kept_cells[v.astype(int), u.astype(int)]
+    uvh = np.column_stack([u, v, h_true + rng.normal(0.0, 0.05, n)])[inside]
+    sigma = np.full(len(uvh), 0.05, np.float32)
+    spec = surface.GridSpec(0.0, 0.0, 1.0, 40, 40)
+    uu, vv = spec.centres()
+    truth = 1000.0 + 0.4 * uu + 0.1 * vv + np.where(uu >= 20.0, 1.0, 0.0)
+    clean = grid_points(uvh, sigma, None, spec, None, neighbour_weight=0.25)
+    edge = (np.abs(uu - 20.0) < 1.0) & np.isfinite(clean.height_m)
+    assert edge.sum() >= 20
+    assert float(np.max(np.abs((clean.height_m - truth)[edge]))) < 0.04  # the scarp's other side stays out
+    # whatever an empty cell's slot held before (here zeros), it is not ground the gate may measure against
+    monkeypatch.setattr(np, "empty", lambda shape, dtype=float, *a, **k: np.zeros(shape, dtype))
+    poisoned = grid_points(uvh, sigma, None, spec, None, neighbour_weight=0.25)
+    np.testing.assert_array_equal(poisoned.height_m, clean.height_m)
+
+
 def test_grid_cells_hold_exactly_their_points():
     uvh = np.array([[0.5, 0.5, 1.0], [0.7, 0.2, 3.0], [1.5, 0.5, 5.0], [0.5, 1.5, 7.0], [1.2, 1.9, 9.0]])
     spec = grid_spec_for(uvh[:, 0], uvh[:, 1], 1.0)
