@@ -61,9 +61,9 @@ class ChangeMaskParams:
     # (surface.py): a quarter 94.2 % / 0.00 %, 0.15 96.3 % / 0.00 % (stable pair 0.00 %), 0.1 97.0 % / 0.15 %;
     # on cells of their own points only 0.15 cost 0.21 % false area (stable pair 0.12 %)
     quarter_fraction: float = 0.15
-    # a quarter of 3 x 3 cells is 3 outliers, not a fraction of the ground: on the quarter-size twin's no-motion
-    # pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to 2718 m^2, and on the full-res stable
-    # pair at 1 m cells from 0.43 to 0.83 %
+    # the fraction of 3 x 3 cells is 2 outliers (3 at a quarter), not a fraction of the ground: at a quarter, on
+    # the quarter-size twin's no-motion pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to
+    # 2718 m^2, and on the full-res stable pair at 1 m cells from 0.43 to 0.83 %
     quarter_min_cells: int = 5
 
 

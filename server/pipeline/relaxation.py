@@ -45,7 +45,8 @@ class RelaxationParams:
     max_iterations: int = 300  # ambiguous features approach the 1e-4 criterion slowly; the flag reports it
     accept_residual_m: float = 0.09  # the seed's d: 3 lambda; a candidate farther off the fitted field is wrong
     # ... and d tightens to this many sigmas of the residuals themselves, sigma = median |e| / 1.538 (|e| of a
-    # 3D Gaussian: median 1.538 sigma, 99 % quantile 3.37 sigma), never below lambda; 0 = d alone
+    # 3D Gaussian: median 1.538 sigma, 99 % quantile 3.37 sigma), never below lambda; 0 = d alone. It takes the
+    # three components as equally noisy: were one to dominate, it would drop more good matches (up to 14 %)
     accept_residual_sigmas: float = 3.37
     ridge: float = 1e-3  # damps the higher-order terms where neighbours are few or nearly collinear
 

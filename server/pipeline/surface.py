@@ -22,7 +22,8 @@ moving least-squares plane. A cell's own 16 pixels share most of their 7 px matc
 are nearly one error; the neighbours' are partly independent (full-res twin, stable pair: normal difference RMS
 2.13 -> 1.70 cm, NMAD 1.73 -> 1.38 cm; weight 0.25 gave 1.58 cm but followed fine relief less, DEM against the
 truth NMAD 4.18 against 3.89 cm at 0.15 and 3.41 cm with own points only). A neighbour whose centre lies more
-than 4 robust scales off the cell's own plane is on other ground (a scarp, a boulder's edge) and is left out.
+than 4 robust scales off the cell's own plane is on other ground (a scarp, a boulder's edge) and is left out; a
+cell without a plane of its own is judged the other way round, its points against the neighbour's plane.
 Precision stays that of the cell's own points: with the neighbours' correlated errors it describes the
 difference at NMAD(difference / precision) 1.02 on that pair, against 1.28 before with own points alone.
 Everything is vectorised with sorts and bincounts; memory is O(points).
@@ -176,13 +177,19 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
     cell's own centre height and slopes (per cell, NaN slopes: no plane of its own); a neighbour whose centre
     is more than GATE_K robust scales of that offset (over the grid, per direction) off the cell's plane
     lies on other ground, across a scarp or a boulder's edge, and is left out. A cell without a plane of its
-    own takes all its neighbours.
+    own (few or bunched points) is judged the other way round: its points' mean height against the neighbour's
+    plane where they lie; a neighbour without a plane either is left out.
     """
     rows, cols = spec.rows, spec.cols
     own = sums.reshape(9, rows, cols)
     med_g = np.where(np.isfinite(med), med, 0.0).reshape(rows, cols)
     centre, slope_u, slope_v = (x.reshape(rows, cols) for x in plane)
     lone = ~np.isfinite(slope_u)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # where a lone cell's inliers lie about its centre (cell units) and their mean height: on plane ground
+        # the mean height is the plane's at the mean position, which a neighbour's plane predicts
+        cu, cv = own[1] / own[0], own[2] / own[0]
+        level = centre + own[6] / own[0]
     total = own.copy()
     for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)):
         t = (slice(max(-dr, 0), rows - max(dr, 0)), slice(max(-dc, 0), cols - max(dc, 0)))  # the cells ...
@@ -192,7 +199,9 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
             off = np.abs(centre[n] - (centre[t] + a * slope_u[t] + b * slope_v[t]))
             known = off[np.isfinite(off)][::4]  # every 4th offset is plenty for a median
             limit = max(GATE_K * NMAD_K * float(np.median(known)) if known.size else 0.0, PLANE_INLIER_MIN_M)
-            w = np.where(lone[t] | (off <= limit), weight ** (abs(dr) + abs(dc)), 0.0)
+            back = np.abs(level[t] - (centre[n] + (cu[t] - a) * slope_u[n] + (cv[t] - b) * slope_v[n]))
+            off = np.where(lone[t], back, off)  # NaN (left out) where neither cell has a plane
+            w = np.where(off <= limit, weight ** (abs(dr) + abs(dc)), 0.0)
         o, tot = own[(slice(None), *n)], total[(slice(None), *t)]
         s0, su, sv, bh = (o[i] * w for i in (0, 1, 2, 6))  # the four sums the moves need; the rest added in place
         for i in (3, 4, 5, 7, 8):
@@ -273,7 +282,7 @@ def _plane_centres(uvh_m: Array, row: NDArray[np.int64], col: NDArray[np.int64],
         pooled = _with_neighbours(sums, med, plane, spec, neighbour_weight)
         del plane
         a0, _, _, _, fit = _solve_planes(pooled, slopes=False)
-        centre = np.where(fit, med + a0, med)
+        centre = np.where(fit, med + a0, centre)  # a pooled fit that is not sound keeps the cell's own
     return centre, np.where(fit_own, inv00, np.nan), fit_own
 
 

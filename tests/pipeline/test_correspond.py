@@ -135,6 +135,26 @@ def test_relaxation_acceptance_tightens_to_the_residuals_own_spread() -> None:
     assert exact.accepted.all()
 
 
+def test_relaxation_acceptance_is_the_99_percent_quantile_of_the_residuals() -> None:
+    """Noise 1.2 cm per axis (limit about 4 cm, well above lambda), 10 % of the matches 6 cm off.
+
+    3.37 sigma keeps about 98 % of the good ones and drops most of the 6 cm ones; a sigma off by the factor
+    1.538 (limit 6 cm) would let them through, one 30 % too small would drop 10 % of the good ones.
+    """
+    rng = np.random.default_rng(6)
+    f = 400
+    xy = rng.uniform(0, 20, (f, 2))
+    pos = np.column_stack([xy, np.zeros(f)])
+    true = np.column_stack([0.3 + 0.01 * xy[:, 0], np.full(f, -0.2), np.full(f, -0.05)])
+    noise = rng.normal(0, 0.012, (f, 3))
+    off = rng.random(f) < 0.1
+    direction = rng.normal(size=(f, 3))
+    noise[off] = 0.06 * direction[off] / np.linalg.norm(direction[off], axis=1, keepdims=True)
+    res = relax(pos, (true + noise)[:, None, :], np.ones((f, 1)), np.ones((f, 1), dtype=bool))
+    assert res.accepted[off].mean() < 0.2
+    assert res.accepted[~off].mean() > 0.95
+
+
 def test_relaxation_empty_and_invalid_candidates() -> None:
     res = relax(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3), dtype=bool))
     assert res.best.size == 0 and res.converged

@@ -126,6 +126,47 @@ def test_empty_cells_take_no_part_in_the_neighbour_gate(monkeypatch):
     np.testing.assert_array_equal(poisoned.height_m, clean.height_m)
 
 
+def test_a_cell_without_a_plane_of_its_own_takes_only_its_own_side_of_a_scarp():
+    rng = np.random.default_rng(3)
+    n = 40 * 12 * 250
+    u, v = rng.uniform(0, 12, n), rng.uniform(0, 40, n)
+    col, row = u.astype(int), v.astype(int)
+    thin = np.isin(col, (5, 6)) & (row % 4 == 1)  # thin cells on both edges of the scarp: 3 points each
+    rank = np.zeros(n, int)
+    order = np.argsort(row * 12 + col, kind="stable")
+    key = (row * 12 + col)[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    rank[order] = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
+    keep = ~thin | (rank < 3)
+    u, v = u[keep], v[keep]
+    h = 0.4 * u + 0.1 * v + np.where(u >= 6.0, 1.0, 0.0) + rng.normal(0.0, 0.02, len(u))
+    spec = surface.GridSpec(0.0, 0.0, 1.0, 40, 12)
+    uu, vv = spec.centres()
+    truth = 0.4 * uu + 0.1 * vv + np.where(uu >= 6.0, 1.0, 0.0)
+    sigma = np.full(len(u), 0.02, np.float32)
+    own = grid_points(np.column_stack([u, v, h]), sigma, None, spec, None, neighbour_weight=0.0)
+    wide = grid_points(np.column_stack([u, v, h]), sigma, None, spec, None, neighbour_weight=0.15)
+    thin_cells = np.isin(np.arange(12), (5, 6))[None, :] & (np.arange(40) % 4 == 1)[:, None]
+    assert (own.count[thin_cells] == 3).all()
+    # alone, three points give their median, off the centre on a 0.4 slope; with the same side's
+    # neighbours the plane's centre value, and nothing from across the 1 m scarp
+    assert float(np.median(np.abs(own.height_m - truth)[thin_cells])) > 0.03
+    assert float(np.max(np.abs(wide.height_m - truth)[thin_cells])) < 0.02
+
+
+def test_a_cell_keeps_its_own_plane_when_the_pooled_points_are_unsound():
+    du = np.array([-0.4, 0.4, -0.4, 0.4, 0.3, 0.35])
+    dv = np.array([-0.4, -0.4, 0.4, 0.4, 0.3, 0.35])
+    line_u = np.linspace(2.05, 2.95, 4000)  # the right neighbour's points all on one row: no plane of its own
+    u = np.r_[1.5 + du, line_u]
+    v = np.r_[1.5 + dv, np.full(line_u.size, 1.5)]
+    h = 5.0 + 0.02 * u
+    spec = surface.GridSpec(0.0, 0.0, 1.0, 3, 3)
+    grid = grid_points(np.column_stack([u, v, h]), np.full(len(u), 0.01, np.float32), None, spec, None)
+    # the median of the centre cell's points lies 6.5 mm off its centre value; its own plane does not
+    assert abs(float(grid.height_m[1, 1]) - 5.03) < 1e-4
+
+
 def test_grid_cells_hold_exactly_their_points():
     uvh = np.array([[0.5, 0.5, 1.0], [0.7, 0.2, 3.0], [1.5, 0.5, 5.0], [0.5, 1.5, 7.0], [1.2, 1.9, 9.0]])
     spec = grid_spec_for(uvh[:, 0], uvh[:, 1], 1.0)
