@@ -23,7 +23,8 @@ are nearly one error; the neighbours' are partly independent (full-res twin, sta
 2.13 -> 1.70 cm, NMAD 1.73 -> 1.38 cm; weight 0.25 gave 1.58 cm but followed fine relief less, DEM against the
 truth NMAD 4.18 against 3.89 cm at 0.15 and 3.41 cm with own points only). A neighbour whose centre lies more
 than 4 robust scales off the cell's own plane is on other ground (a scarp, a boulder's edge) and is left out; a
-cell without a plane of its own is judged the other way round, its points against the neighbour's plane.
+cell without a plane of its own is judged the other way round, its points against the neighbour's plane (two
+such cells against each other along the grid's median slope: a quarter of the cells at 21 MP have no plane).
 Precision stays that of the cell's own points: with the neighbours' correlated errors it describes the
 difference at NMAD(difference / precision) 1.02 on that pair, against 1.28 before with own points alone.
 Everything is vectorised with sorts and bincounts; memory is O(points).
@@ -178,7 +179,7 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
     is more than GATE_K robust scales of that offset (over the grid, per direction) off the cell's plane
     lies on other ground, across a scarp or a boulder's edge, and is left out. A cell without a plane of its
     own (few or bunched points) is judged the other way round: its points' mean height against the neighbour's
-    plane where they lie; a neighbour without a plane either is left out.
+    plane where they lie; two cells without planes against each other along the grid's median slope.
     """
     rows, cols = spec.rows, spec.cols
     own = sums.reshape(9, rows, cols)
@@ -186,21 +187,28 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
     centre, slope_u, slope_v = (x.reshape(rows, cols) for x in plane)
     lone = ~np.isfinite(slope_u)
     with np.errstate(divide="ignore", invalid="ignore"):
-        # where a lone cell's inliers lie about its centre (cell units) and their mean height: on plane ground
-        # the mean height is the plane's at the mean position, which a neighbour's plane predicts
-        cu, cv = own[1] / own[0], own[2] / own[0]
-        level = centre + own[6] / own[0]
+        # a cell stands for its ground by a height at a position (cell units about its centre): its plane's
+        # centre value, or without a plane its inliers' mean height at their mean position (on plane ground
+        # the plane's height there); NaN for an empty cell
+        pu = np.where(lone, own[1] / own[0], 0.0)
+        pv = np.where(lone, own[2] / own[0], 0.0)
+        level = np.where(lone, centre + own[6] / own[0], centre)
+    ground_u, ground_v = (float(np.nanmedian(x)) if np.isfinite(x).any() else 0.0 for x in (slope_u, slope_v))
     total = own.copy()
     for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)):
         t = (slice(max(-dr, 0), rows - max(dr, 0)), slice(max(-dc, 0), cols - max(dc, 0)))  # the cells ...
         n = (slice(max(dr, 0), rows - max(-dr, 0)), slice(max(dc, 0), cols - max(-dc, 0)))  # ... their neighbours
         a, b = float(dc), float(dr if spec.rows_down_v else -dr)
         with np.errstate(invalid="ignore"):
-            off = np.abs(centre[n] - (centre[t] + a * slope_u[t] + b * slope_v[t]))
+            # the neighbour's ground against the cell's plane; a cell without a plane against the neighbour's,
+            # and two without against the grid's median slope
+            du, dv = a + pu[n] - pu[t], b + pv[n] - pv[t]
+            off = np.abs(level[n] - (level[t] + du * slope_u[t] + dv * slope_v[t]))
             known = off[np.isfinite(off)][::4]  # every 4th offset is plenty for a median
             limit = max(GATE_K * NMAD_K * float(np.median(known)) if known.size else 0.0, PLANE_INLIER_MIN_M)
-            back = np.abs(level[t] - (centre[n] + (cu[t] - a) * slope_u[n] + (cv[t] - b) * slope_v[n]))
-            off = np.where(lone[t], back, off)  # NaN (left out) where neither cell has a plane
+            back = np.abs(level[t] - (level[n] - du * slope_u[n] - dv * slope_v[n]))
+            both = np.abs(level[n] - (level[t] + du * ground_u + dv * ground_v))
+            off = np.where(lone[t], np.where(lone[n], both, back), off)
             w = np.where(off <= limit, weight ** (abs(dr) + abs(dc)), 0.0)
         o, tot = own[(slice(None), *n)], total[(slice(None), *t)]
         s0, su, sv, bh = (o[i] * w for i in (0, 1, 2, 6))  # the four sums the moves need; the rest added in place

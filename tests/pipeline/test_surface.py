@@ -132,12 +132,13 @@ def test_a_cell_without_a_plane_of_its_own_takes_only_its_own_side_of_a_scarp():
     u, v = rng.uniform(0, 12, n), rng.uniform(0, 40, n)
     col, row = u.astype(int), v.astype(int)
     thin = np.isin(col, (5, 6)) & (row % 4 == 1)  # thin cells on both edges of the scarp: 3 points each
+    block = (np.abs(col - 2) <= 1) & (np.abs(row - 22) <= 1)  # 3 x 3 cells of 5 points: no plane among them
     rank = np.zeros(n, int)
     order = np.argsort(row * 12 + col, kind="stable")
     key = (row * 12 + col)[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     rank[order] = np.arange(n) - np.repeat(starts, np.diff(np.r_[starts, n]))
-    keep = ~thin | (rank < 3)
+    keep = ~(thin | block) | (thin & (rank < 3)) | (block & (rank < 5))
     u, v = u[keep], v[keep]
     h = 0.4 * u + 0.1 * v + np.where(u >= 6.0, 1.0, 0.0) + rng.normal(0.0, 0.02, len(u))
     spec = surface.GridSpec(0.0, 0.0, 1.0, 40, 12)
@@ -152,6 +153,9 @@ def test_a_cell_without_a_plane_of_its_own_takes_only_its_own_side_of_a_scarp():
     # neighbours the plane's centre value, and nothing from across the 1 m scarp
     assert float(np.median(np.abs(own.height_m - truth)[thin_cells])) > 0.03
     assert float(np.max(np.abs(wide.height_m - truth)[thin_cells])) < 0.02
+    # cells without planes judge each other against the grid's median slope: the block's centre takes them
+    assert own.count[22, 2] == 5 and abs(float(own.height_m[22, 2] - truth[22, 2])) > 0.03
+    assert abs(float(wide.height_m[22, 2] - truth[22, 2])) < 0.015
 
 
 def test_a_cell_keeps_its_own_plane_when_the_pooled_points_are_unsound():
