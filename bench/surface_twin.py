@@ -3,6 +3,8 @@
 For one twin folder (rendered here unless --twin names one) it runs, each in its own process (so that peak
 memory is per variant):
   ours-c2f        surface_from_pair without a reference (coarse-to-fine band), epoch 0
+  ours-sgbm-levels  ours-c2f with the band's pyramid levels as before: SGBM only, holes filled from the
+                  farther side (SurfaceParams.coarse_refine False)
   ours-reference  surface_from_pair on epoch 0 guided by epoch 0's first surface as reference (the band a
                   reference gives; timed without the first pass)
   ours-median-cells  ours-c2f with each cell's height the median of its points (--cell-height median)
@@ -239,6 +241,8 @@ def _variant(name: str, twin: str, q: Any) -> None:
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
         if name == "ours-own-cells":
             params = replace(params, cell_neighbour_weight=0.0)
+        if name == "ours-sgbm-levels":
+            params = replace(params, coarse_refine=False)  # the band before: SGBM levels, background fill
         if name == "ours-keep-islands":
             params = replace(params, match=replace(params.match, segment_min_px=None))
         if name == "ours-lsm9":
@@ -289,7 +293,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
     ap.add_argument("--variants",
-                    default="ours-c2f,ours-reference,ours-median-cells,ours-own-cells,ours-keep-islands,ours-lsm9,"
+                    default="ours-c2f,ours-sgbm-levels,ours-reference,ours-median-cells,ours-own-cells,"
+                            "ours-keep-islands,ours-lsm9,"
                             "plain-sgbm")
     ap.add_argument("--tag", default=None)
     args = ap.parse_args()

@@ -313,6 +313,27 @@ def fill_background(d: F32) -> F32:
     return out
 
 
+def fill_smooth(d: F32) -> F32:
+    """Fill NaN holes by normalised convolution: Gaussian-weighted means of the valid values, the Gaussian
+    doubling (2, 4, 8, ... px) until no hole is left, so that a hole takes the surface across it (a slope
+    stays a slope) instead of one side's value. Valid values are kept; an all-NaN map stays NaN."""
+    out = np.array(d, np.float32)
+    sigma = 2.0
+    while sigma <= 2.0 * max(out.shape):
+        hole = ~np.isfinite(out)
+        if not hole.any() or hole.all():
+            return out
+        weight = np.asarray(cv2.GaussianBlur((~hole).astype(np.float32), (0, 0), sigma), np.float32)
+        total = np.asarray(cv2.GaussianBlur(np.where(hole, 0.0, out).astype(np.float32), (0, 0), sigma), np.float32)
+        reached = hole & (weight > 1e-4)
+        out[reached] = total[reached] / weight[reached]
+        sigma *= 2.0
+    hole = ~np.isfinite(out)
+    if hole.any() and not hole.all():  # a few valid pixels in a large map: their median
+        out[hole] = float(np.median(out[~hole]))
+    return out
+
+
 def _grey_u8(img: U8) -> U8:
     return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), np.uint8) if img.ndim == 3 else img
 

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.pipeline.feature_band import feature_disparities, interpolate_disparity
-from server.pipeline.match import MatchParams, MatchQC, fill_background, match_pair
+from server.pipeline.match import MatchParams, MatchQC, fill_background, fill_smooth, match_pair
 from server.pipeline.orthoimage import footprint_blur, projected_ortho
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
@@ -48,6 +48,11 @@ class SurfaceParams:
     strip_overlap_rows: int = 32
     coarse_max_range_px: float = 160.0
     level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
+    # pyramid levels refined by least squares, holes filled smoothly (fill_smooth), 5 px median; False: SGBM
+    # levels, background fill (fill_background) and median. Full-res twin: the full-res prediction's median
+    # error 1.00 -> 0.67 px, beyond the 7 px band 1.9 -> 0.7 % of the pixels (19 -> 6 % where matching
+    # failed); visible area covered 0.941 -> 0.959, points at gross error (> 1 m) 0.154 -> 0.127 %
+    coarse_refine: bool = True
     margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
     cell_m: float | None = None  # None: 4 ground pixels (twice the seed's 2 px spacing) or 2 x a coarser step
@@ -96,7 +101,10 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
     """Predicted full-resolution disparity from a pyramid (factor 4 per level) and the margin to use.
 
     The coarsest level, chosen so that the whole range spans at most coarse_max_range_px, searches it all;
-    every finer level searches +- level_margin_px around the level above (16 SGBM disparities).
+    every finer level searches +- level_margin_px around the level above (16 SGBM disparities). With
+    coarse_refine each level is refined to sub-pixel precision and its holes take the surface across them: a
+    level's error grows four-fold at the next, and a prediction off by more than the band, or with steps that
+    are not in the ground, leaves the residual search nothing to find.
     """
     span = max(d_hi - d_lo, 1.0)
     levels = 1
@@ -110,7 +118,7 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
         sx = size[0] / w
         ls = np.asarray(cv2.resize(left, size, interpolation=cv2.INTER_AREA), np.uint8)
         rs = np.asarray(cv2.resize(right, size, interpolation=cv2.INTER_AREA), np.uint8)
-        level_params = replace(p.match, refine=False, fill_holes=True)
+        level_params = replace(p.match, refine=p.coarse_refine, fill_holes=not p.coarse_refine)
         lo, hi = math.floor(d_lo * sx) - 1, math.ceil(d_hi * sx) + 1
         if pred is None:
             res = match_pair(ls, rs, lo, hi, level_params)
@@ -118,6 +126,8 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
             guess = np.asarray(cv2.resize(pred, size, interpolation=cv2.INTER_LINEAR), np.float32) * (sx / prev_sx)
             res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px)
         pred = res.disparity_px
+        if p.coarse_refine:
+            pred = np.asarray(cv2.medianBlur(fill_smooth(pred), 5), np.float32)
         prev_sx = sx
     assert pred is not None
     full = np.asarray(cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / prev_sx

@@ -13,6 +13,7 @@ from server.pipeline.match import (
     MatchParams,
     discontinuity_filter,
     fill_background,
+    fill_smooth,
     lr_check,
     match_pair,
     occluded,
@@ -149,6 +150,24 @@ def test_matcher_drops_small_free_standing_regions_unless_asked():
 def test_fill_background_takes_farther_side():
     row = np.array([[5.0, 5.0, np.nan, np.nan, 9.0, 9.0]], np.float32)
     np.testing.assert_array_equal(fill_background(row), [[5, 5, 5, 5, 9, 9]])
+
+
+def test_fill_smooth_carries_a_slope_across_a_hole_and_keeps_the_values():
+    yy, xx = np.mgrid[0:60, 0:90]
+    ramp = (30.0 + 0.2 * xx + 0.05 * yy).astype(np.float32)
+    d = ramp.copy()
+    d[20:40, 30:60] = np.nan  # 30 px across: 6 px of disparity change that one side's value would miss
+    d[0, :] = np.nan  # a hole at the border
+    filled = fill_smooth(d)
+    known = np.isfinite(d)
+    np.testing.assert_array_equal(filled[known], d[known])
+    assert np.isfinite(filled).all()
+    assert float(np.max(np.abs(filled - ramp)[20:40, 30:60])) < 2.0
+    assert float(np.max(np.abs(fill_background(d) - ramp)[20:40, 30:60])) > 4.0  # the row's farther end
+    assert np.isnan(fill_smooth(np.full((4, 4), np.nan, np.float32))).all()
+    lone = np.full((50, 50), np.nan, np.float32)
+    lone[3, 4] = 7.0
+    np.testing.assert_allclose(fill_smooth(lone), 7.0, rtol=1e-5)
 
 
 @pytest.mark.parametrize("mode", ["warp", "tiles"])

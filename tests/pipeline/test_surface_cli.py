@@ -148,11 +148,18 @@ def test_surface_command_prefilter_reaches_the_matcher(epoch):
     assert qc[0.5]["median_sigma_px"] == pytest.approx(qc[0.0]["median_sigma_px"], rel=0.2)
 
 
-def test_surface_command_island_size_reaches_the_matcher(epoch):
-    qc = {size: _surface_qc(epoch, "--island-min-px", size) for size in (0, 200, 5000)}
-    assert [qc[s]["island_min_px"] for s in (0, 200, 5000)] == [0, 200, 5000]
-    assert qc[0]["points"] >= qc[200]["points"] >= qc[5000]["points"]
-    assert qc[0]["discontinuity_rejected_fraction"] < qc[5000]["discontinuity_rejected_fraction"]
+def test_surface_command_island_size_reaches_the_matcher(epoch, capsys):
+    qc = {size: _surface_qc(epoch, "--island-min-px", size) for size in (0, 200)}
+    assert [qc[s]["island_min_px"] for s in (0, 200)] == [0, 200]
+    assert qc[0]["points"] >= qc[200]["points"] > 0
+    # the test pair matches as one surface (99.5 %, no islands): at a size above the whole of it every
+    # region is an island, and the command says so instead of writing products
+    tmp, site, _ = epoch
+    out = tmp / "islands-all"
+    assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                 str(tmp / "R.jpg"), "--out", str(out), "--island-min-px", "1000000"]) != 0
+    assert "matched" in capsys.readouterr().err
+    assert not (out / "report.json").exists()
 
 
 def test_surface_command_cell_neighbour_weight_reaches_the_grid(epoch):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -11,6 +12,7 @@ from server.pipeline.stereo_surface import (
     ReferenceSurface,
     SurfaceInputError,
     SurfaceParams,
+    _band_from_coarse,
     surface_from_pair,
 )
 from tests.pipeline.rendered_slope import cameras, render, scene
@@ -103,3 +105,23 @@ def test_unrelated_pictures_are_refused_with_what_the_filters_dropped(pair):
     ir_other = np.clip(rng.normal(128.0, 40.0, ir.shape), 0, 255).astype(np.uint8)
     with pytest.raises(SurfaceInputError, match=r"of the overlap matched \(left-right check rejected .*island"):
         surface_from_pair(il, ir_other, left, right, (450.0, 700.0))
+
+
+def test_pyramid_band_carries_the_slope_across_a_blank_patch():
+    """Where a pyramid level cannot match (a blank patch), the prediction follows the slope across it."""
+    h, w, pad = 384, 768, 120
+    yy, xx = np.mgrid[0:h, 0:w]
+    true_d = (60.0 + 0.04 * xx + 0.02 * yy).astype(np.float32)  # 10 px of change across the patch
+    rng = np.random.default_rng(3)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 2 * pad)).astype(np.float32), (0, 0), 1.5)
+    base[130:250, pad + 300:pad + 560] = 128.0  # snow, a wet slab: nothing to match
+    xs = (np.arange(w)[None, :] + pad - true_d).astype(np.float32)
+    ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
+    left = np.clip(cv2.remap(base, xs, ys, cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
+    right = np.clip(base[:, pad:pad + w], 0, 255).astype(np.uint8)
+    pred, margin = _band_from_coarse(left, right, 0.0, 120.0, SurfaceParams())
+    err = np.abs(pred - true_d)
+    patch = err[140:240, 400:660]
+    # background fill (coarse_refine=False) gave a median of 1.4 px and 9.4 px at worst: beyond the band
+    assert float(np.median(patch)) < 0.8 and float(patch.max()) < 0.5 * margin
+    assert float(np.median(err[:100])) < 0.3  # refined levels (the SGBM level alone: 0.56 px)
