@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -292,46 +293,44 @@ def occluded(d: F32, tolerance_px: float) -> BoolA:
     return hidden
 
 
-def fill_background(d: F32) -> F32:
-    """Fill NaN runs along each row with the smaller (farther) of the disparities at the run's two ends."""
+def _fill_rows(d: F32, between: Callable[[F32, F32, F32], F32]) -> F32:
+    """Fill NaN runs along each row from the values at the run's two ends (lv, rv: NaN where the run meets
+    the border) and the position t (0 .. 1) in the run; rows without any value from the columns the same way."""
     h, w = d.shape
     valid = np.isfinite(d)
-    if valid.all():
-        return d.astype(np.float32, copy=True)
+    if valid.all() or not valid.any():
+        return np.array(d, np.float32)
     idx = np.broadcast_to(np.arange(w)[None, :], (h, w))
     left_i = np.maximum.accumulate(np.where(valid, idx, -1), axis=1)
     right_i = np.minimum.accumulate(np.where(valid, idx, w)[:, ::-1], axis=1)[:, ::-1]
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
-    lv = np.where(left_i >= 0, d[rows, np.clip(left_i, 0, w - 1)], np.inf)
-    rv = np.where(right_i < w, d[rows, np.clip(right_i, 0, w - 1)], np.inf)
-    fill = np.minimum(lv, rv)
-    out = np.where(valid, d, np.where(np.isfinite(fill), fill, np.nan)).astype(np.float32)
-    # rows without any measurement: take the column-wise neighbour rows
-    if np.isnan(out).any():
-        t = fill_background(np.ascontiguousarray(out.T)).T if np.isfinite(out).any() else out
-        out = np.where(np.isnan(out), t, out).astype(np.float32)
+    lv = np.where(left_i >= 0, d[rows, np.clip(left_i, 0, w - 1)], np.nan).astype(np.float32)
+    rv = np.where(right_i < w, d[rows, np.clip(right_i, 0, w - 1)], np.nan).astype(np.float32)
+    t = ((idx - left_i) / np.maximum(right_i - left_i, 1)).astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        fill = between(lv, rv, t)
+    out = np.where(valid, d, fill).astype(np.float32)
+    if np.isnan(out).any():  # rows without any value
+        out = np.where(np.isnan(out), _fill_rows(np.ascontiguousarray(out.T), between).T, out).astype(np.float32)
     return out
 
 
-def fill_smooth(d: F32) -> F32:
-    """Fill NaN holes by normalised convolution: Gaussian-weighted means of the valid values, the Gaussian
-    doubling (2, 4, 8, ... px) until no hole is left, so that a hole takes the surface across it (a slope
-    stays a slope) instead of one side's value. Valid values are kept; an all-NaN map stays NaN."""
-    out = np.array(d, np.float32)
-    sigma = 2.0
-    while sigma <= 2.0 * max(out.shape):
-        hole = ~np.isfinite(out)
-        if not hole.any() or hole.all():
-            return out
-        weight = np.asarray(cv2.GaussianBlur((~hole).astype(np.float32), (0, 0), sigma), np.float32)
-        total = np.asarray(cv2.GaussianBlur(np.where(hole, 0.0, out).astype(np.float32), (0, 0), sigma), np.float32)
-        reached = hole & (weight > 1e-4)
-        out[reached] = total[reached] / weight[reached]
-        sigma *= 2.0
-    hole = ~np.isfinite(out)
-    if hole.any() and not hole.all():  # a few valid pixels in a large map: their median
-        out[hole] = float(np.median(out[~hole]))
-    return out
+def fill_background(d: F32) -> F32:
+    """Fill NaN runs along each row with the smaller (farther) of the disparities at the run's two ends."""
+    return _fill_rows(d, lambda lv, rv, t: np.fmin(lv, rv))
+
+
+def _interpolate(lv: F32, rv: F32, t: F32) -> F32:
+    """Linear between the two ends; a run at the border takes its one end's value."""
+    inner = lv + t * (rv - lv)
+    return np.where(np.isfinite(inner), inner, np.fmax(lv, rv)).astype(np.float32)
+
+
+def fill_rows_linear(d: F32) -> F32:
+    """Fill NaN runs along each row by linear interpolation between the run's two ends, so that a plane
+    stays a plane whichever way its disparity runs (a run at the border takes its one end's value); rows
+    without any value are filled the same way along the columns. Valid values are kept."""
+    return _fill_rows(d, _interpolate)
 
 
 def _grey_u8(img: U8) -> U8:

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.pipeline.feature_band import feature_disparities, interpolate_disparity
-from server.pipeline.match import MatchParams, MatchQC, fill_background, fill_smooth, match_pair
+from server.pipeline.match import MatchParams, MatchQC, fill_rows_linear, match_pair
 from server.pipeline.orthoimage import footprint_blur, projected_ortho
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
@@ -48,10 +48,12 @@ class SurfaceParams:
     strip_overlap_rows: int = 32
     coarse_max_range_px: float = 160.0
     level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
-    # pyramid levels refined by least squares, holes filled smoothly (fill_smooth), 5 px median; False: SGBM
-    # levels, background fill (fill_background) and median. Full-res twin: the full-res prediction's median
-    # error 1.00 -> 0.67 px, beyond the 7 px band 1.9 -> 0.7 % of the pixels (19 -> 6 % where matching
-    # failed); visible area covered 0.941 -> 0.959, points at gross error (> 1 m) 0.154 -> 0.127 %
+    # pyramid levels refined by least squares, holes interpolated along the rows (fill_rows_linear), 5 px
+    # median; False: SGBM levels, holes filled from the farther side along the row (fill_background) and
+    # median. Full-res twin: the full-res prediction's median error 1.00 -> 0.69 px, beyond the 7 px band
+    # 1.9 -> 0.6 % of the pixels (19 -> 5 % where matching failed); visible area covered 0.941 -> 0.959,
+    # points at gross error (> 1 m) 0.154 -> 0.125 %. A Gaussian fill across holes did as well on the twin
+    # but bent a plane's disparity inside large holes (4.8 px off in a test).
     coarse_refine: bool = True
     margin_px: float | None = None  # band half-width at full resolution; None: from the coarse scale
     reference_margin_m: float = 2.0  # expected change since the reference (the band must contain it)
@@ -102,7 +104,7 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
 
     The coarsest level, chosen so that the whole range spans at most coarse_max_range_px, searches it all;
     every finer level searches +- level_margin_px around the level above (16 SGBM disparities). With
-    coarse_refine each level is refined to sub-pixel precision and its holes take the surface across them: a
+    coarse_refine each level is refined to sub-pixel precision and its holes are interpolated across: a
     level's error grows four-fold at the next, and a prediction off by more than the band, or with steps that
     are not in the ground, leaves the residual search nothing to find.
     """
@@ -127,7 +129,7 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
             res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px)
         pred = res.disparity_px
         if p.coarse_refine:
-            pred = np.asarray(cv2.medianBlur(fill_smooth(pred), 5), np.float32)
+            pred = np.asarray(cv2.medianBlur(fill_rows_linear(pred), 5), np.float32)
         prev_sx = sx
     assert pred is not None
     full = np.asarray(cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / prev_sx
@@ -163,7 +165,9 @@ def _band_from_reference(rect: Rectification, ref: ReferenceSurface, p: SurfaceP
     if not np.isfinite(grid).any():
         raise SurfaceInputError("the reference surface does not project into the left image: "
                                 "is it a reference of another site or camera setup?")
-    filled = fill_background(grid)
+    # holes interpolated across and a 5-block median over the blocks' steps, as in the pyramid band (the
+    # farther side's value before)
+    filled = np.asarray(cv2.medianBlur(fill_rows_linear(grid), 5), np.float32)
     pred = np.asarray(cv2.resize(filled, (wb * block, hb * block), interpolation=cv2.INTER_LINEAR),
                       np.float32)[:h, :w]
     z_med = float(np.nanmedian(rect.focal_px * rect.baseline_m / np.maximum(d[ok] - rect.doffs_px, 1e-6)))

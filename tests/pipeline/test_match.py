@@ -13,7 +13,7 @@ from server.pipeline.match import (
     MatchParams,
     discontinuity_filter,
     fill_background,
-    fill_smooth,
+    fill_rows_linear,
     lr_check,
     match_pair,
     occluded,
@@ -152,22 +152,23 @@ def test_fill_background_takes_farther_side():
     np.testing.assert_array_equal(fill_background(row), [[5, 5, 5, 5, 9, 9]])
 
 
-def test_fill_smooth_carries_a_slope_across_a_hole_and_keeps_the_values():
+def test_fill_rows_linear_keeps_a_plane_a_plane_and_keeps_the_values():
     yy, xx = np.mgrid[0:60, 0:90]
-    ramp = (30.0 + 0.2 * xx + 0.05 * yy).astype(np.float32)
-    d = ramp.copy()
-    d[20:40, 30:60] = np.nan  # 30 px across: 6 px of disparity change that one side's value would miss
-    d[0, :] = np.nan  # a hole at the border
-    filled = fill_smooth(d)
-    known = np.isfinite(d)
-    np.testing.assert_array_equal(filled[known], d[known])
-    assert np.isfinite(filled).all()
-    assert float(np.max(np.abs(filled - ramp)[20:40, 30:60])) < 2.0
-    assert float(np.max(np.abs(fill_background(d) - ramp)[20:40, 30:60])) > 4.0  # the row's farther end
-    assert np.isnan(fill_smooth(np.full((4, 4), np.nan, np.float32))).all()
-    lone = np.full((50, 50), np.nan, np.float32)
-    lone[3, 4] = 7.0
-    np.testing.assert_allclose(fill_smooth(lone), 7.0, rtol=1e-5)
+    for plane in ((30.0 + 0.2 * xx + 0.05 * yy), (30.0 + 0.3 * yy)):  # disparity along the rows, across them
+        plane = plane.astype(np.float32)
+        d = plane.copy()
+        d[20:40, 30:60] = np.nan  # 30 px across
+        d[:, 85:] = np.nan  # runs that reach the border take their one end's value
+        filled = fill_rows_linear(d)
+        known = np.isfinite(d)
+        np.testing.assert_array_equal(filled[known], d[known])
+        np.testing.assert_allclose(filled[20:40, 30:60], plane[20:40, 30:60], atol=1e-4)
+        np.testing.assert_array_equal(filled[:, 85:], np.repeat(d[:, 84:85], 5, axis=1))
+    d = np.full((6, 8), np.nan, np.float32)
+    d[1, 2], d[4, 2] = 5.0, 8.0  # rows without values: filled along the columns
+    np.testing.assert_allclose(fill_rows_linear(d)[2:4, 2], [6.0, 7.0])
+    assert np.isfinite(fill_rows_linear(d)).all()
+    assert np.isnan(fill_rows_linear(np.full((4, 4), np.nan, np.float32))).all()
 
 
 @pytest.mark.parametrize("mode", ["warp", "tiles"])

@@ -13,6 +13,7 @@ from server.pipeline.stereo_surface import (
     SurfaceInputError,
     SurfaceParams,
     _band_from_coarse,
+    _band_from_reference,
     surface_from_pair,
 )
 from tests.pipeline.rendered_slope import cameras, render, scene
@@ -125,3 +126,22 @@ def test_pyramid_band_carries_the_slope_across_a_blank_patch():
     # background fill (coarse_refine=False) gave a median of 1.4 px and 9.4 px at worst: beyond the band
     assert float(np.median(patch)) < 0.8 and float(patch.max()) < 0.5 * margin
     assert float(np.median(err[:100])) < 0.3  # refined levels (the SGBM level alone: 0.56 px)
+
+
+def test_reference_band_interpolates_across_a_hole_in_the_reference(pair):
+    """Cells missing from the reference: the predicted disparity there follows the slope, not one side."""
+    _, left, right, il, ir = pair
+    first = surface_from_pair(il, ir, left, right, (450.0, 700.0))
+    grid = first.slope_grid
+    rows, cols = grid.height_m.shape
+    holed = grid.height_m.copy()
+    holed[rows // 3:rows // 3 + rows // 4, cols // 3:2 * cols // 3] = np.nan
+    whole, _ = _band_from_reference(first.rect, ReferenceSurface(first.frame, grid), SurfaceParams())
+    gap, _ = _band_from_reference(first.rect, ReferenceSurface(first.frame, replace(grid, height_m=holed)),
+                                  SurfaceParams())
+    err = np.abs(gap - whole)
+    ys, xs = np.nonzero(err > 0.05)
+    core = err[ys.min() + 20:ys.max() - 20, xs.min() + 20:xs.max() - 20]  # the hole's footprint, ~80 x 200 px
+    # disparity runs 0.32 px per row here; the farther side's value gave 1.1 px (median) and 3.8 px at worst,
+    # a Gaussian fill across the hole 4.8 and 8.9 px
+    assert float(np.median(core)) < 0.5 and float(err.max()) < 3.0
