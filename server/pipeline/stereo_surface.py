@@ -99,6 +99,11 @@ def _texture(img: U8) -> float:
     return float(np.std(np.asarray(lap)))
 
 
+def _filled_band(pred: F32) -> F32:
+    """A predicted disparity with its holes interpolated along the rows and a 5 px median over its steps."""
+    return np.asarray(cv2.medianBlur(fill_rows_linear(pred), 5), np.float32)
+
+
 def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams) -> tuple[F32, float]:
     """Predicted full-resolution disparity from a pyramid (factor 4 per level) and the margin to use.
 
@@ -129,7 +134,7 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
             res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px)
         pred = res.disparity_px
         if p.coarse_refine:
-            pred = np.asarray(cv2.medianBlur(fill_rows_linear(pred), 5), np.float32)
+            pred = _filled_band(pred)
         prev_sx = sx
     assert pred is not None
     full = np.asarray(cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / prev_sx
@@ -165,9 +170,7 @@ def _band_from_reference(rect: Rectification, ref: ReferenceSurface, p: SurfaceP
     if not np.isfinite(grid).any():
         raise SurfaceInputError("the reference surface does not project into the left image: "
                                 "is it a reference of another site or camera setup?")
-    # holes interpolated across and a 5-block median over the blocks' steps, as in the pyramid band (the
-    # farther side's value before)
-    filled = np.asarray(cv2.medianBlur(fill_rows_linear(grid), 5), np.float32)
+    filled = _filled_band(grid)  # the farther side's value before
     pred = np.asarray(cv2.resize(filled, (wb * block, hb * block), interpolation=cv2.INTER_LINEAR),
                       np.float32)[:h, :w]
     z_med = float(np.nanmedian(rect.focal_px * rect.baseline_m / np.maximum(d[ok] - rect.doffs_px, 1e-6)))
