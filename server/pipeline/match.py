@@ -213,7 +213,7 @@ def lr_check(d_left: F32, d_right: F32, tolerance_px: float) -> BoolA:
     """Pixels of the left disparity confirmed by the right-image disparity at x - d."""
     h, w = d_left.shape
     xr = np.arange(w, dtype=np.float32)[None, :] - d_left
-    xi = np.round(np.nan_to_num(xr, nan=-1.0)).astype(np.int64)
+    xi = np.rint(np.nan_to_num(xr, nan=-1.0)).astype(np.int64)
     inside = (xi >= 0) & (xi < w) & np.isfinite(d_left)
     rows = np.broadcast_to(np.arange(h)[:, None], (h, w))
     back = np.full((h, w), np.nan, np.float32)

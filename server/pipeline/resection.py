@@ -47,7 +47,7 @@ def resect(world_m: Array, image_px: Array, model: CameraModel, rng: np.random.G
         if not ok or inl is None:
             raise ValueError("resection failed: no consistent subset of control points")
         inliers = np.zeros(n, bool)
-        inliers[inl.ravel()] = True
+        inliers[inl.ravel().astype(np.intp)] = True
     else:
         ok, rvec, tvec = cv2.solvePnP(obj, uv, k, d, flags=cv2.SOLVEPNP_SQPNP)
         if not ok:

@@ -100,7 +100,8 @@ class Pose:
 
     def world_to_camera(self, xyz: Array) -> Array:
         """World points (N, 3) into the OpenCV camera frame."""
-        return (np.asarray(xyz, float) - self.centre_m) @ self.r_cw
+        out: Array = (np.asarray(xyz, float) - self.centre_m) @ self.r_cw
+        return out
 
 
 @dataclass(frozen=True)

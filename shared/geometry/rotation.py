@@ -75,7 +75,8 @@ def look_at_r_cw(centre: NDArray[np.float64], target: NDArray[np.float64], roll_
     right /= np.linalg.norm(right)
     down = np.cross(forward, right)
     r_cw = np.column_stack([right, down, forward])
-    return r_cw @ rz(roll_rad)
+    out: Mat3 = r_cw @ rz(roll_rad)
+    return out
 
 
 def small_rotation_cam(omega_rad: float, phi_rad: float, kappa_rad: float) -> Mat3:

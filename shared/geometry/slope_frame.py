@@ -70,16 +70,20 @@ class SlopeFrame:
 
     def to_slope(self, xyz_m: Array) -> Array:
         """World points (..., 3) to slope coordinates (u, v, w)."""
-        return (np.asarray(xyz_m, float) - self.origin_m) @ self.axes.T
+        out: Array = (np.asarray(xyz_m, float) - self.origin_m) @ self.axes.T
+        return out
 
     def to_world(self, uvw_m: Array) -> Array:
         """Slope coordinates (..., 3) to world points."""
-        return np.asarray(uvw_m, float) @ self.axes + self.origin_m
+        out: Array = np.asarray(uvw_m, float) @ self.axes + self.origin_m
+        return out
 
     def vectors_to_world(self, vec: Array) -> Array:
         """Slope-frame vectors (..., 3) to world vectors (no translation)."""
-        return np.asarray(vec, float) @ self.axes
+        out: Array = np.asarray(vec, float) @ self.axes
+        return out
 
     def vectors_to_slope(self, vec: Array) -> Array:
         """World vectors (..., 3) to slope-frame vectors (no translation)."""
-        return np.asarray(vec, float) @ self.axes.T
+        out: Array = np.asarray(vec, float) @ self.axes.T
+        return out
