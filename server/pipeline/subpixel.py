@@ -273,7 +273,7 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
     left = np.asarray(left, np.float32)
     right = np.asarray(right, np.float32)
     h, w = left.shape
-    if right.shape[0] != h or (col0 == 0 and right.shape[1] != w):
+    if right.shape[0] != h or right.shape[1] < col0 + w:
         raise ValueError(f"left {left.shape} and right {right.shape} do not share rows (col0 {col0})")
     grad = _x_gradient(right)
     raw: tuple[F32, F32, F32] | None = None

@@ -189,7 +189,8 @@ def test_band_mode_matches_full_range_with_fewer_evaluations(mode):
 
 
 @pytest.mark.parametrize("mode", ["warp", "tiles"])
-def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode):
+@pytest.mark.parametrize("cols", [(40, 150), (0, 160)])  # inside; against the left edge (a window at column 0)
+def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode, cols):
     """Pixels of interest in one corner: fewer SGBM evaluations, the same disparities there, NaN elsewhere."""
     h, w = 192, 384
     yy, xx = np.mgrid[0:h, 0:w]
@@ -198,13 +199,13 @@ def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode):
     params = replace(MatchParams(), tile_px=64, tile_overlap_px=16, band_mode=mode)
     predicted = (true_d + 1.0).astype(np.float32)
     roi = np.zeros((h, w), bool)
-    roi[20:90, 40:150] = True
+    roi[20:90, cols[0]:cols[1]] = True
     whole = match_pair(left, right, 0, 64, params, predicted_px=predicted, margin_px=6.0)
     part = match_pair(left, right, 0, 64, params, predicted_px=predicted, margin_px=6.0, roi=roi)
     assert part.qc.disparity_evaluations * 2 < whole.qc.disparity_evaluations
     assert not np.isfinite(part.disparity_px[~roi]).any()
     inner = np.zeros_like(roi)
-    inner[30:80, 50:140] = True  # away from the roi's edge, where the neighbourhood filters see the same
+    inner[30:80, 50:cols[1] - 10] = True  # away from the roi's edge, where the neighbourhood filters see the same
     a, b = whole.disparity_px[inner], part.disparity_px[inner]
     assert np.isfinite(b).mean() > 0.9
     both = np.isfinite(a) & np.isfinite(b)
