@@ -194,6 +194,10 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
         pv = np.where(lone, own[2] / own[0], 0.0)
         level = np.where(lone, centre + own[6] / own[0], centre)
     ground_u, ground_v = (float(np.nanmedian(x)) if np.isfinite(x).any() else 0.0 for x in (slope_u, slope_v))
+    # the slopes a pair is judged along: the cell's own; a cell without a plane takes the neighbour's, and two
+    # without the grid's median (a lone neighbour's entry below stands for the median)
+    judge_u = np.where(lone, ground_u, slope_u)
+    judge_v = np.where(lone, ground_v, slope_v)
     total = own.copy()
     for dr, dc in ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)):
         t = (slice(max(-dr, 0), rows - max(dr, 0)), slice(max(-dc, 0), cols - max(dc, 0)))  # the cells ...
@@ -203,24 +207,26 @@ def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array],
             # the neighbour's ground against the cell's plane; a cell without a plane against the neighbour's,
             # and two without against the grid's median slope
             du, dv = a + pu[n] - pu[t], b + pv[n] - pv[t]
-            off = np.abs(level[n] - (level[t] + du * slope_u[t] + dv * slope_v[t]))
-            known = off[np.isfinite(off)][::4]  # every 4th offset is plenty for a median
+            lone_t = lone[t]
+            s_u = np.where(lone_t, judge_u[n], judge_u[t])
+            s_v = np.where(lone_t, judge_v[n], judge_v[t])
+            off = np.abs(level[n] - (level[t] + du * s_u + dv * s_v))
+            # the scale from the cells with planes; every 4th offset is plenty for a median
+            known = off[np.isfinite(off) & ~lone_t][::4]
             limit = max(GATE_K * NMAD_K * float(np.median(known)) if known.size else 0.0, PLANE_INLIER_MIN_M)
-            back = np.abs(level[t] - (level[n] - du * slope_u[n] - dv * slope_v[n]))
-            both = np.abs(level[n] - (level[t] + du * ground_u + dv * ground_v))
-            off = np.where(lone[t], np.where(lone[n], both, back), off)
             w = np.where(off <= limit, weight ** (abs(dr) + abs(dc)), 0.0)
         o, tot = own[(slice(None), *n)], total[(slice(None), *t)]
         s0, su, sv, bh = (o[i] * w for i in (0, 1, 2, 6))  # the four sums the moves need; the rest added in place
         for i in (3, 4, 5, 7, 8):
             tot[i] += o[i] * w
         m = med_g[n] - med_g[t]
+        su_moved, sv_moved = su + a * s0, sv + b * s0
         tot[0] += s0
-        tot[1] += su + a * s0
-        tot[2] += sv + b * s0
+        tot[1] += su_moved
+        tot[2] += sv_moved
         tot[6] += bh + m * s0
-        tot[7] += m * (su + a * s0)
-        tot[8] += m * (sv + b * s0)
+        tot[7] += m * su_moved
+        tot[8] += m * sv_moved
         if a:
             tot[3] += 2 * a * su + a * a * s0
             tot[4] += a * sv
