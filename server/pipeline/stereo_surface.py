@@ -34,6 +34,9 @@ F32 = NDArray[np.float32]
 Array = NDArray[np.float64]
 
 
+LEVEL_ROI_HALO_PX = 8  # pyramid pixels matched around the roi at each level, so its filters see real matches
+
+
 class SurfaceInputError(ValueError):
     """The pair cannot give a surface (no overlap, blank images, reference of another place)."""
 
@@ -104,7 +107,8 @@ def _filled_band(pred: F32) -> F32:
     return np.asarray(cv2.medianBlur(fill_rows_linear(pred), 5), np.float32)
 
 
-def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams) -> tuple[F32, float]:
+def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams,
+                      roi: NDArray[np.bool_] | None = None) -> tuple[F32, float]:
     """Predicted full-resolution disparity from a pyramid (factor 4 per level) and the margin to use.
 
     The coarsest level, chosen so that the whole range spans at most coarse_max_range_px, searches it all;
@@ -127,11 +131,13 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
         rs = np.asarray(cv2.resize(right, size, interpolation=cv2.INTER_AREA), np.uint8)
         level_params = replace(p.match, refine=p.coarse_refine, fill_holes=not p.coarse_refine)
         lo, hi = math.floor(d_lo * sx) - 1, math.ceil(d_hi * sx) + 1
+        level_roi = None if roi is None else _level_roi(roi, size)
         if pred is None:
-            res = match_pair(ls, rs, lo, hi, level_params)
+            res = match_pair(ls, rs, lo, hi, level_params, roi=level_roi)
         else:
             guess = np.asarray(cv2.resize(pred, size, interpolation=cv2.INTER_LINEAR), np.float32) * (sx / prev_sx)
-            res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px)
+            res = match_pair(ls, rs, lo, hi, level_params, predicted_px=guess, margin_px=p.level_margin_px,
+                             roi=level_roi)
         pred = res.disparity_px
         if p.coarse_refine:
             pred = _filled_band(pred)
@@ -140,6 +146,13 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
     full = np.asarray(cv2.resize(pred, (w, h), interpolation=cv2.INTER_LINEAR), np.float32) / prev_sx
     margin = p.margin_px if p.margin_px is not None else p.level_margin_px
     return full, margin
+
+
+def _level_roi(roi: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool_]:
+    """The roi at a pyramid level's size (width, height), grown by LEVEL_ROI_HALO_PX there."""
+    small = np.asarray(cv2.resize(roi.astype(np.uint8), size, interpolation=cv2.INTER_AREA) > 0, np.uint8)
+    k = 2 * LEVEL_ROI_HALO_PX + 1
+    return np.asarray(cv2.dilate(small, np.ones((k, k), np.uint8)), bool)
 
 
 def _band_from_features(rect: Rectification, left: U8, right: U8, d_lo: float, d_hi: float,
@@ -227,7 +240,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     elif params.band == "features":
         pred, margin, n_features = _band_from_features(rect, left_img, right_img, d_lo, d_hi, roi, params)
     elif params.band == "pyramid":
-        pred, margin = _band_from_coarse(rl, rr, d_lo, d_hi, params)
+        pred, margin = _band_from_coarse(rl, rr, d_lo, d_hi, params, roi)
     else:
         raise ValueError(f"band '{params.band}': expected 'pyramid' or 'features'")
     timings["band_s"] = time.perf_counter() - t0

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from server.pipeline import stereo_surface
 from server.pipeline.stereo_surface import (
     ReferenceSurface,
     SurfaceInputError,
@@ -108,24 +109,59 @@ def test_unrelated_pictures_are_refused_with_what_the_filters_dropped(pair):
         surface_from_pair(il, ir_other, left, right, (450.0, 700.0))
 
 
-def test_pyramid_band_carries_the_slope_across_a_blank_patch():
-    """Where a pyramid level cannot match (a blank patch), the prediction follows the slope across it."""
+def _sloped_pair(blank: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rectified pair whose disparity runs 60-94 px over a plane, optionally with a blank patch; the truth."""
     h, w, pad = 384, 768, 120
     yy, xx = np.mgrid[0:h, 0:w]
     true_d = (60.0 + 0.04 * xx + 0.02 * yy).astype(np.float32)  # 10 px of change across the patch
     rng = np.random.default_rng(3)
     base = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + 2 * pad)).astype(np.float32), (0, 0), 1.5)
-    base[130:250, pad + 300:pad + 560] = 128.0  # snow, a wet slab: nothing to match
+    if blank:
+        base[130:250, pad + 300:pad + 560] = 128.0  # snow, a wet slab: nothing to match
     xs = (np.arange(w)[None, :] + pad - true_d).astype(np.float32)
     ys = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)).copy()
     left = np.clip(cv2.remap(base, xs, ys, cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
     right = np.clip(base[:, pad:pad + w], 0, 255).astype(np.uint8)
+    return left, right, true_d
+
+
+def test_pyramid_band_carries_the_slope_across_a_blank_patch():
+    """Where a pyramid level cannot match (a blank patch), the prediction follows the slope across it."""
+    left, right, true_d = _sloped_pair(blank=True)
     pred, margin = _band_from_coarse(left, right, 0.0, 120.0, SurfaceParams())
     err = np.abs(pred - true_d)
     patch = err[140:240, 400:660]
     # background fill (coarse_refine=False) gave a median of 1.4 px and 9.4 px at worst: beyond the band
     assert float(np.median(patch)) < 0.8 and float(patch.max()) < 0.5 * margin
     assert float(np.median(err[:100])) < 0.3  # refined levels (the SGBM level alone: 0.56 px)
+
+
+def test_pyramid_band_matches_each_level_only_around_the_area_of_interest(monkeypatch):
+    """With an roi, every pyramid level matches the roi grown by a halo, and the band inside is as good."""
+    left, right, true_d = _sloped_pair(blank=False)
+    roi = np.zeros(left.shape, bool)
+    roi[96:288, 200:456] = True  # a sixth of the image
+    params = replace(SurfaceParams(), coarse_max_range_px=40.0)  # two levels for this small pair
+    whole, _ = _band_from_coarse(left, right, 0.0, 200.0, params)
+    seen: list[np.ndarray | None] = []
+    real = stereo_surface.match_pair
+
+    def spy(ls, rs, lo, hi, params, **kw):  # type: ignore[no-untyped-def]
+        seen.append(kw.get("roi"))
+        return real(ls, rs, lo, hi, params, **kw)
+
+    monkeypatch.setattr(stereo_surface, "match_pair", spy)
+    part, _ = _band_from_coarse(left, right, 0.0, 200.0, params, roi)
+    assert len(seen) == 2  # the coarsest level (1/16) and one guided level (1/4)
+    for level_roi in seen:
+        assert level_roi is not None
+        h, w = level_roi.shape
+        small = cv2.resize(roi.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA) > 0
+        assert level_roi[small].all()  # the whole roi at every level
+    assert seen[-1] is not None and seen[-1].mean() < 0.4  # the finest level not the whole image (halo 8 px)
+    err, change = np.abs(part - true_d)[roi], np.abs(part - whole)[roi]
+    assert float(np.median(err)) < 0.3
+    assert float(np.median(change)) < 0.1
 
 
 def test_reference_band_interpolates_across_a_hole_in_the_reference(pair):
