@@ -70,11 +70,14 @@ def _load(twin: Path, epoch: int) -> tuple[Any, Any, Any, np.ndarray, np.ndarray
     return site, left, right, il, ir, aoi
 
 
-def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """Signed depth error (m) along the ray from centre of each point against the epoch-0 truth surface.
+def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> dict[str, np.ndarray]:
+    """Per point against the epoch-0 truth surface: depth error along the ray, incidence, height error (m).
 
     The truth is the twin's reference height grid along Ze (truth/000.npz); rendered with truth_cell_m equal
-    to the twin's 0.5 m height cells, its bilinear interpolation is exactly the rendered surface.
+    to the twin's 0.5 m height cells, its bilinear interpolation is exactly the rendered surface. 'depth_m' is
+    the signed error along the ray from centre (exact ray-surface intersection by Newton); 'cos_incidence' the
+    cosine between the ray and the true surface normal at the intersection (1 = face-on, 0 = grazing);
+    'height_m' the error along Ze at the point's own (u, v). Points whose intersection fails are left out.
     """
     from scipy.interpolate import RegularGridInterpolator
 
@@ -103,7 +106,26 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> np.ndarray:
         step = np.where(np.abs(der) > 1e-6, f(t) / der, 0.0)
         t = t - np.clip(np.nan_to_num(step), -5.0, 5.0)
     err = t_meas - t
-    return err[np.isfinite(err)]
+    hit = c + ray * t[:, None]
+    dh = 0.25  # half a truth cell: the gradient of the bilinear surface there
+    gu = (height(np.column_stack([hit[:, 1], hit[:, 0] + dh])) - height(np.column_stack([hit[:, 1], hit[:, 0] - dh])))
+    gv = (height(np.column_stack([hit[:, 1] + dh, hit[:, 0]])) - height(np.column_stack([hit[:, 1] - dh, hit[:, 0]])))
+    normal = np.column_stack([-gu / (2 * dh), -gv / (2 * dh), np.ones_like(gu)])
+    normal /= np.linalg.norm(normal, axis=1)[:, None]
+    cos_inc = np.abs(np.einsum("ij,ij->i", normal, ray))
+    dz = p[:, 2] - height(p[:, [1, 0]])
+    ok = np.isfinite(err) & np.isfinite(cos_inc) & np.isfinite(dz)
+    return {"depth_m": err[ok], "cos_incidence": cos_inc[ok], "height_m": dz[ok]}
+
+
+def incidence_classes(e: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Depth error statistics of the points seen face-on (cos >= 0.7, >= 0.5) and at grazing incidence (< 0.2)."""
+    out = {}
+    for name, sel in (("cos_ge_0.7", e["cos_incidence"] >= 0.7), ("cos_ge_0.5", e["cos_incidence"] >= 0.5),
+                      ("cos_lt_0.2", e["cos_incidence"] < 0.2)):
+        if sel.any():
+            out[name] = {"points_fraction": float(sel.mean()), **_stats(e["depth_m"][sel])}
+    return out
 
 
 def dem_errors(twin: Path, grid: Any) -> dict[str, Any]:
@@ -145,7 +167,7 @@ def _stats(err: np.ndarray) -> dict[str, float]:
     return {"rms_m": float(np.sqrt(np.mean(err ** 2))), "median_m": med, "mean_m": float(np.mean(err)),
             "nmad_m": float(1.4826 * np.median(np.abs(err - med))), "p95_abs_m": float(np.percentile(a, 95)),
             "rms_inliers_m": float(np.sqrt(np.mean(err[a < 1.0] ** 2))),
-            "gross_gt_1m_fraction": float(np.mean(a >= 1.0))}
+            "gross_gt_1m_fraction": float(np.mean(a >= 1.0)), "gross_gt_50cm_fraction": float(np.mean(a >= 0.5))}
 
 
 def _keep_mask(rect: Any, aoi: list[np.ndarray], grid_step_px: int = 1) -> np.ndarray:
@@ -266,11 +288,14 @@ def _variant(name: str, twin: str, q: Any) -> None:
         overlap = int(res.qc["overlap_pixels"])
         keep = _keep_mask(rect, aoi, params.grid_step_px)
     rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
-    err = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
+    errs = depth_errors(twin_p, left.pose.centre_m, cloud.xyz_m)
+    err = errs["depth_m"]
     dem = None if grid is None else dem_errors(twin_p, grid)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
     q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
-           **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err), "dem_error": dem,
+           **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
+           "depth_error_by_incidence": incidence_classes(errs), "height_error_ze": _stats(errs["height_m"]),
+           "dem_error": dem,
            "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
 
 
@@ -362,6 +387,21 @@ def main() -> int:
             lines.append(f"| {name} | {a['cells']} | {a['rms_m']:.3f} | {a['nmad_m']:.4f} | "
                          f"{100 * a['gt_10cm']:.2f}% | {100 * a['gt_50cm']:.2f}% | {u['cells']} | {u['rms_m']:.3f} | "
                          f"{u['nmad_m']:.4f} |")
+    lines += ["", "Depth error by incidence (cosine between the ray and the true surface normal; grazing rays "
+              "turn a disparity error into a long error along the ray) and the points' height error along Ze:", "",
+              "| variant | cos >= 0.7: points, RMS m, NMAD m | cos >= 0.5: points, RMS m, NMAD m | "
+              "cos < 0.2: points, RMS m | height along Ze: RMS m, NMAD m, > 0.5 m |",
+              "|---|---|---|---|---|"]
+    for name, r in results.items():
+        b, z = r.get("depth_error_by_incidence", {}), r.get("height_error_ze")
+        if not b or not z:
+            continue
+        cells = [f"{100 * b[k]['points_fraction']:.1f}%, {b[k]['rms_m']:.3f}, {b[k]['nmad_m']:.3f}" if k in b
+                 else "n/a" for k in ("cos_ge_0.7", "cos_ge_0.5")]
+        g = b.get("cos_lt_0.2")
+        graze = f"{100 * g['points_fraction']:.1f}%, {g['rms_m']:.3f}" if g else "n/a"
+        lines.append(f"| {name} | {cells[0]} | {cells[1]} | {graze} | {z['rms_m']:.3f}, {z['nmad_m']:.3f}, "
+                     f"{100 * z['gross_gt_50cm_fraction']:.3f}% |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out_json} and .md")
     return 0
