@@ -45,7 +45,7 @@ def base_jpeg(width: int, height: int, seed: int) -> bytes:
     rng = np.random.default_rng(seed)
     small = rng.integers(0, 255, size=(height // 16, width // 16), dtype=np.uint8)
     image = cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
-    image = cv2.add(image, rng.integers(0, 40, size=image.shape, dtype=np.uint8))
+    image = cv2.add(image, np.asarray(rng.integers(0, 40, size=image.shape, dtype=np.uint8)))
     ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
     assert ok
     return bytes(data.tobytes())

@@ -144,7 +144,8 @@ def _apply_to_points(h: np.ndarray, cam: CameraModel, uv: np.ndarray) -> np.ndar
 
 def _bearings(cam: CameraModel, uv: np.ndarray) -> np.ndarray:
     b = np.column_stack([cam.pixels_to_normalised(uv), np.ones(len(uv))])
-    return b / np.linalg.norm(b, axis=1, keepdims=True)
+    out: np.ndarray = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return out
 
 
 BELVEDERE_MASKS = ROOT / "bench" / "data" / "belvedere_masks.json"

@@ -42,7 +42,7 @@ from tests.station.sshd_peer import USER, SshdPeer, start_sshd  # noqa: E402
 
 
 def station_config(base: Path, peer: SshdPeer, port: int, image_bytes: int, fast_poll: bool = True) -> Path:
-    cfg = {
+    cfg: dict[str, Any] = {
         "station_id": "left", "spool_dir": str(base / "spool"), "state_dir": str(base / "state"),
         "camera": {"type": "fake", "image_bytes": image_bytes, "capture_timeout_s": 20},
         "schedule": {"capture_cron": "0 0 1 1 *"}, "clock": {"enabled": False}, "sensors": {"type": "fake"},

@@ -46,6 +46,7 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
 from server.pipeline.rectify import original_to_rectified, rectify_pair, remap_image  # noqa: E402
 from shared.config.loader import load_config  # noqa: E402
 from shared.config.site import SiteConfig  # noqa: E402
@@ -92,7 +93,8 @@ def attitude_only(cam: Camera, centre: np.ndarray, xyz: np.ndarray, uv: np.ndarr
 
     def resid(rv: np.ndarray) -> np.ndarray:
         c = Camera(cam.model, Pose(centre, Rotation.from_rotvec(rv).as_matrix()))
-        return (c.project(xyz) - uv).ravel()
+        out: np.ndarray = (c.project(xyz) - uv).ravel()
+        return out
 
     sol = least_squares(resid, r0, xtol=1e-14, ftol=1e-14)
     res = sol.x - r0
@@ -103,7 +105,7 @@ def attitude_only(cam: Camera, centre: np.ndarray, xyz: np.ndarray, uv: np.ndarr
 
 def tie_points(rect: Any, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
     """SIFT on the rectified pair, candidates on the same row (+-1.5 px), ratio test 0.8 among them."""
-    sift = cv2.SIFT_create(20000)
+    sift = cv2.SIFT.create(20000)
     ka, da = sift.detectAndCompute(left, None)
     kb, db = sift.detectAndCompute(right, None)
     pa = np.array([k.pt for k in ka])
@@ -285,7 +287,7 @@ def main() -> int:
     availability = {c: {str(e): sorted(read_csv(ASSETS / "targets" / f"{Path(n).stem}.csv"))
                         for e, n in image_list(c).items()} for c in (LEFT, RIGHT)}
 
-    size = cv2.imread(str(img_paths[LEFT])).shape[1::-1]
+    size = read_image(img_paths[LEFT], "left picture").shape[1::-1]
     cams: dict[str, Any] = {}
     scaled_uv: dict[str, dict[str, np.ndarray]] = {}
     factor = 0.0
@@ -353,8 +355,8 @@ def main() -> int:
     tgt_rect = {s: original_to_rectified(rect, s, cam[c].project(t_xyz)).round(1).tolist()
                 for s, c in (("left", LEFT), ("right", RIGHT))}
     tgt_depth = ((t_xyz - cam[LEFT].pose.centre_m) @ rect.r_cw_rect[:, 2]).round(1).tolist()
-    gl = remap_image(cv2.imread(str(img_paths[LEFT]), cv2.IMREAD_GRAYSCALE), rect.map_left)
-    gr = remap_image(cv2.imread(str(img_paths[RIGHT]), cv2.IMREAD_GRAYSCALE), rect.map_right)
+    gl = remap_image(read_image(img_paths[LEFT], "left picture", gray=True), rect.map_left)
+    gr = remap_image(read_image(img_paths[RIGHT], "right picture", gray=True), rect.map_right)
     t0 = time.perf_counter()
     ties = tie_points(rect, gl, gr)
     t_ties = time.perf_counter() - t0
@@ -412,8 +414,8 @@ def main() -> int:
     t_r = original_to_rectified(prect, "right", pcam[RIGHT].project(tie_xyz))
     aoi_fit = original_to_rectified(prect, "left", np.array(aoi["glacier_terminus"], float))
     in_aoi = inside(aoi_fit, t_l)
-    pgl = remap_image(cv2.imread(str(img_paths[LEFT]), cv2.IMREAD_GRAYSCALE), prect.map_left)
-    pgr = remap_image(cv2.imread(str(img_paths[RIGHT]), cv2.IMREAD_GRAYSCALE), prect.map_right)
+    pgl = remap_image(read_image(img_paths[LEFT], "left picture", gray=True), prect.map_left)
+    pgr = remap_image(read_image(img_paths[RIGHT], "right picture", gray=True), prect.map_right)
     pair["ties_in_aoi"] = int(in_aoi.sum())
     pair["tie_depth_in_aoi_m"] = pct((tie_xyz[in_aoi] - pcam[LEFT].pose.centre_m) @ prect.r_cw_rect[:, 2])
     pair["window_correlation"] = window_correlation(prect, pgl, pgr, t_l[in_aoi], t_l[in_aoi, 0] - t_r[in_aoi, 0])

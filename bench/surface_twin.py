@@ -46,6 +46,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
 from server.pipeline.match import plain_sgbm  # noqa: E402
 from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
 from server.pipeline.stereo_surface import (  # noqa: E402
@@ -64,8 +65,7 @@ def _load(twin: Path, epoch: int) -> tuple[Any, Any, Any, np.ndarray, np.ndarray
     site = load_config(twin / "site.toml", SiteConfig)
     left, right = camera_from_site(site.cameras["left"]), camera_from_site(site.cameras["right"])
     e = twin / "epochs" / f"{epoch:03d}"
-    il = cv2.imread(str(e / "left.jpg"), cv2.IMREAD_COLOR)
-    ir = cv2.imread(str(e / "right.jpg"), cv2.IMREAD_COLOR)
+    il, ir = read_image(e / "left.jpg", "left picture"), read_image(e / "right.jpg", "right picture")
     aoi = [np.array(p.vertices_px, float) for p in site.areas_of_interest if p.camera == "left" and p.name == "slope"]
     return site, left, right, il, ir, aoi
 
@@ -97,7 +97,8 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> dict[str, n
 
     def f(t: np.ndarray) -> np.ndarray:
         q = c + ray * t[:, None]
-        return q[:, 2] - height(np.column_stack([q[:, 1], q[:, 0]]))
+        out: np.ndarray = q[:, 2] - height(np.column_stack([q[:, 1], q[:, 0]]))
+        return out
 
     t = t_meas.copy()
     for _ in range(8):

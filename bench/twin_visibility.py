@@ -90,7 +90,8 @@ def _on_surface(grid: GridField, s: NDArray[np.float32]) -> Mask:
     ok = np.asarray(np.all(np.isfinite(s), axis=1), bool)
     res = np.full(len(s), np.inf, np.float32)
     res[ok] = np.abs(s[ok, 2] - grid.sample(s[ok, 0], s[ok, 1]))
-    return ok & (res < HIT_TOL_M)
+    hit: Mask = ok & (res < HIT_TOL_M)
+    return hit
 
 
 @dataclass(frozen=True)
