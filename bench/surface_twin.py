@@ -95,9 +95,14 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> dict[str, n
     t_meas = np.linalg.norm(ray, axis=1)
     ray /= t_meas[:, None]
 
+    def w_at(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The true height along Ze at slope coordinates (u, v); NaN outside the truth grid."""
+        out: np.ndarray = height(np.column_stack([v, u]))
+        return out
+
     def f(t: np.ndarray) -> np.ndarray:
         q = c + ray * t[:, None]
-        out: np.ndarray = q[:, 2] - height(np.column_stack([q[:, 1], q[:, 0]]))
+        out: np.ndarray = q[:, 2] - w_at(q[:, 0], q[:, 1])
         return out
 
     t = t_meas.copy()
@@ -109,12 +114,13 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> dict[str, n
     err = t_meas - t
     hit = c + ray * t[:, None]
     dh = 0.25  # half a truth cell: the gradient of the bilinear surface there
-    gu = (height(np.column_stack([hit[:, 1], hit[:, 0] + dh])) - height(np.column_stack([hit[:, 1], hit[:, 0] - dh])))
-    gv = (height(np.column_stack([hit[:, 1] + dh, hit[:, 0]])) - height(np.column_stack([hit[:, 1] - dh, hit[:, 0]])))
-    normal = np.column_stack([-gu / (2 * dh), -gv / (2 * dh), np.ones_like(gu)])
+    hu, hv = hit[:, 0], hit[:, 1]
+    gu = (w_at(hu + dh, hv) - w_at(hu - dh, hv)) / (2 * dh)
+    gv = (w_at(hu, hv + dh) - w_at(hu, hv - dh)) / (2 * dh)
+    normal = np.column_stack([-gu, -gv, np.ones_like(gu)])
     normal /= np.linalg.norm(normal, axis=1)[:, None]
     cos_inc = np.abs(np.einsum("ij,ij->i", normal, ray))
-    dz = p[:, 2] - height(p[:, [1, 0]])
+    dz = p[:, 2] - w_at(p[:, 0], p[:, 1])
     ok = np.isfinite(err) & np.isfinite(cos_inc) & np.isfinite(dz)
     return {"depth_m": err[ok], "cos_incidence": cos_inc[ok], "height_m": dz[ok]}
 
