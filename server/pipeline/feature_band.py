@@ -1,8 +1,8 @@
-"""A search band from sparse features: SIFT tie points of a rectified pair, their disparities interpolated.
+"""A search band from sparse features: affine-invariant tie points of a pair, their disparities interpolated.
 
-For strongly convergent pairs (the two views foreshortened very differently) a coarse SGBM pass fails; SIFT
-copes with the different scale and shear, and its disparities, interpolated over the left image, predict the
-surface well enough for a narrow residual search (the right image warped by the prediction).
+For strongly convergent pairs (the two views foreshortened very differently) a coarse SGBM pass fails; affine
+SIFT copes with the different scale and shear, and its disparities, interpolated over the left image, predict
+the surface well enough for a narrow residual search (the right image warped by the prediction).
 """
 
 from __future__ import annotations
@@ -14,88 +14,64 @@ from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
 from scipy.spatial import cKDTree
 
 from server.pipeline.rectify import Rectification, original_to_rectified
+from server.pipeline.tie_points import affine_tie_points
 
 U8 = NDArray[np.uint8]
 F32 = NDArray[np.float32]
 Array = NDArray[np.float64]
 
 
-def _gray(img: U8) -> U8:
-    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img, np.uint8)
-
-
-def _best_two(dist: Array, axis: int) -> tuple[NDArray[np.int64], Array, Array]:
-    """Index of the smallest distance along an axis, the smallest and the second smallest distance."""
-    order = np.argsort(dist, axis=axis)
-    first = np.take(order, 0, axis=axis)
-    d1 = np.take_along_axis(dist, np.expand_dims(first, axis), axis).squeeze(axis)
-    if dist.shape[axis] < 2:
-        return first, d1, np.full_like(d1, np.inf)
-    d2 = np.take_along_axis(dist, np.expand_dims(np.take(order, 1, axis=axis), axis), axis).squeeze(axis)
-    return first, d1, d2
-
-
-def match_rows(pa: Array, da: Array, pb: Array, db: Array, d_lo: float, d_hi: float, row_tol_px: float = 1.5,
-               ratio: float = 0.8, band_rows: int = 64) -> tuple[Array, Array]:
-    """Mutual, ratio-tested matches between left (pa, da) and right (pb, db) keypoints on the same row.
-
-    Candidates: |row difference| <= row_tol_px and disparity x_left - x_right within [d_lo, d_hi]. Rows are
-    processed in bands (the right keypoints of a band plus row_tol_px either side).
-    """
-    out_a, out_b = [], []
-    top = float(max(pa[:, 1].max(initial=0.0), pb[:, 1].max(initial=0.0)))
-    for y0 in np.arange(0.0, top + 1.0, band_rows):
-        ia = np.flatnonzero((pa[:, 1] >= y0) & (pa[:, 1] < y0 + band_rows))
-        ib = np.flatnonzero((pb[:, 1] >= y0 - row_tol_px) & (pb[:, 1] < y0 + band_rows + row_tol_px))
-        if ia.size == 0 or ib.size == 0:
+def _plane_residuals(pts: Array, disp: Array, idx: NDArray[np.int64], use: NDArray[np.bool_]) -> Array:
+    """|d - plane(x, y)| per point, the plane fitted by least squares to its usable neighbours idx."""
+    out = np.full(len(disp), np.inf)
+    for i, nb in enumerate(idx):
+        nb = nb[use[nb]]
+        if len(nb) < 3:
             continue
-        a, b = da[ia].astype(np.float64), db[ib].astype(np.float64)
-        dist = np.sqrt(np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T, 0.0))
-        disp = pa[ia, 0][:, None] - pb[ib, 0][None, :]
-        ok = (np.abs(pa[ia, 1][:, None] - pb[ib, 1][None, :]) <= row_tol_px) & (disp >= d_lo) & (disp <= d_hi)
-        dist[~ok] = np.inf
-        j, d1, d2 = _best_two(dist, 1)
-        i_back, _, _ = _best_two(dist, 0)
-        good = np.isfinite(d1) & (d1 < ratio * d2) & (i_back[j] == np.arange(ia.size))
-        out_a.append(ia[good])
-        out_b.append(ib[j[good]])
-    if not out_a:
-        return np.empty((0, 2)), np.empty((0, 2))
-    sel_a, sel_b = np.concatenate(out_a), np.concatenate(out_b)
-    return pa[sel_a], pb[sel_b]
+        a = np.column_stack([np.ones(len(nb)), pts[nb] - pts[i]])
+        coef, _, rank, _ = np.linalg.lstsq(a, disp[nb], rcond=None)
+        out[i] = abs(disp[i] - coef[0]) if rank == 3 else abs(disp[i] - np.median(disp[nb]))
+    return out
 
 
-def consistent(pts: Array, disp: Array, k: int = 8, tol_px: float = 3.0, slope: float = 0.3) -> NDArray[np.bool_]:
-    """Tie points whose disparity agrees with the median of their k nearest neighbours (a gradient limit)."""
+def consistent(pts: Array, disp: Array, k: int = 8, tol_px: float = 3.0, slope: float = 0.1) -> NDArray[np.bool_]:
+    """Tie points whose disparity agrees with the plane of their k nearest neighbours (twice, outliers out).
+
+    A plane, not the neighbours' median: in a convergent pair the disparity changes by 1-3 px per pixel
+    across the image (Belvedere), and a median test dropped 141 of 246 good ties there. The tolerance grows
+    by slope px per px of the neighbours' mean distance (the surface is not a plane).
+    """
     if len(disp) <= k:
         return np.ones(len(disp), bool)
     dist, idx = cKDTree(pts).query(pts, k + 1)
-    med = np.median(disp[idx[:, 1:]], axis=1)
-    return np.asarray(np.abs(disp - med) <= tol_px + slope * dist[:, 1:].mean(1), bool)
+    tol = tol_px + slope * dist[:, 1:].mean(1)
+    keep = _plane_residuals(pts, disp, idx[:, 1:], np.ones(len(disp), bool)) <= tol
+    return np.asarray(_plane_residuals(pts, disp, idx[:, 1:], keep) <= tol, bool)
 
 
 def feature_disparities(rect: Rectification, left: U8, right: U8, d_lo: float, d_hi: float,
-                        roi: NDArray[np.bool_] | None = None, max_features: int = 20000,
-                        contrast: float = 0.01) -> tuple[Array, Array]:
-    """Rectified left positions (N, 2) and disparities (N,) of consistent SIFT tie points (left in roi).
+                        roi: NDArray[np.bool_] | None = None, row_tol_px: float = 1.5) -> tuple[Array, Array]:
+    """Rectified left positions (N, 2) and disparities (N,) of consistent tie points (left in roi).
 
-    Keypoints are detected in the original images (no resampling blur, whatever the rectified canvas) and
-    matched in rectified coordinates.
+    The ties are affine-invariant SIFT matches between the original images (tie_points.py: no resampling
+    blur, whatever the rectified canvas); kept are those on the same rectified row (+- row_tol_px: the known
+    orientation's epipolar check), with a disparity in [d_lo, d_hi], and agreeing with their neighbours.
+    Plain SIFT matched along the rows found 61 ties in the Belvedere area of interest, 10 px (median) off
+    the affine ties' surface; too far for a 7 px band.
     """
-    sift = cv2.SIFT.create(nfeatures=max_features, contrastThreshold=contrast)
-    ka, da = sift.detectAndCompute(_gray(left), None)
-    kb, db = sift.detectAndCompute(_gray(right), None)
-    if da is None or db is None or len(ka) < 2 or len(kb) < 2:
+    try:
+        pa, pb = affine_tie_points(left, right, max_ties=5000)
+    except ValueError:  # too few keypoints or matches: the caller names the count it needed
         return np.empty((0, 2)), np.empty(0)
-    pa = original_to_rectified(rect, "left", np.array([kp.pt for kp in ka], float))
-    pb = original_to_rectified(rect, "right", np.array([kp.pt for kp in kb], float))
-    if roi is not None:
-        c, r = np.round(pa[:, 0]).astype(np.int64), np.round(pa[:, 1]).astype(np.int64)
-        ok = (c >= 0) & (c < roi.shape[1]) & (r >= 0) & (r < roi.shape[0])
-        ok[ok] = roi[r[ok], c[ok]]
-        pa, da = pa[ok], da[ok]
-    a, b = match_rows(pa, np.asarray(da, float), pb, np.asarray(db, float), d_lo, d_hi)
+    a = original_to_rectified(rect, "left", pa)
+    b = original_to_rectified(rect, "right", pb)
     disp = a[:, 0] - b[:, 0]
+    ok = (np.abs(a[:, 1] - b[:, 1]) <= row_tol_px) & (disp >= d_lo) & (disp <= d_hi)
+    if roi is not None:
+        c, r = np.round(a[:, 0]).astype(np.int64), np.round(a[:, 1]).astype(np.int64)
+        ok &= (c >= 0) & (c < roi.shape[1]) & (r >= 0) & (r < roi.shape[0])
+        ok[ok] = roi[r[ok], c[ok]]
+    a, disp = a[ok], disp[ok]
     keep = consistent(a, disp)
     return a[keep], disp[keep]
 

@@ -69,7 +69,7 @@ class SurfaceParams:
     max_median_sigma_px: float = 0.2  # clear twin and synthetic pairs: 0.03-0.09 px; fog: 0.25 px
     seed: int = 0
     rectify_frame: str = "centre"  # "centre": the left image's size; "fit": both whole footprints (convergent)
-    band: str = "pyramid"  # without a reference: "pyramid" (coarse-to-fine) or "features" (SIFT tie points)
+    band: str = "pyramid"  # without a reference: "pyramid" (coarse-to-fine) or "features" (affine-SIFT ties)
     feature_margin_px: float = 7.0  # band half-width around the interpolated tie-point disparities
     min_feature_matches: int = 30
 
@@ -157,7 +157,7 @@ def _level_roi(roi: NDArray[np.bool_], size: tuple[int, int]) -> NDArray[np.bool
 
 def _band_from_features(rect: Rectification, left: U8, right: U8, d_lo: float, d_hi: float,
                         roi: NDArray[np.bool_] | None, p: SurfaceParams) -> tuple[F32, float, int]:
-    """Predicted disparity interpolated between SIFT tie points (original images), the margin, the count."""
+    """Predicted disparity interpolated between affine-SIFT tie points (original images), the margin, the count."""
     pts, disp = feature_disparities(rect, left, right, d_lo, d_hi, roi)
     if len(disp) < p.min_feature_matches:
         raise SurfaceInputError(f"only {len(disp)} feature matches between the rectified images (at least "

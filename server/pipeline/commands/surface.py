@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "'fit': both images' whole footprints (strongly convergent pairs)")
     parser.add_argument("--band", choices=("pyramid", "features"), default="pyramid",
                         help="search band without --reference: a coarse-to-fine pyramid (default), or "
-                             "'features': interpolated SIFT tie points (strongly convergent pairs)")
+                             "'features': interpolated affine-SIFT tie points (strongly convergent pairs)")
     parser.add_argument("--lsm-window-px", type=int, default=SubpixelParams().window_px,
                         help="least-squares sub-pixel window, odd, px (default 7; larger: smaller noise, fine "
                              "relief and small changes smoothed away)")
