@@ -17,8 +17,10 @@ reference centres held fixed (8 observations, 3 unknowns: a check with real redu
 (SIFT on the rectified pair, same-row constraint) for the depth range and as an independent check ->
 `slopewatch pipeline surface` at the default precision gate and with a relaxed gate -> sanity checks ->
 `slopewatch pipeline orient-pair` (both orientations from the targets and affine-SIFT ties; each target left
-out in turn as a check point) -> the surface again with the adjusted orientations -> window correlation at
-the tie points (can any window matcher see the true disparity on this pair?).
+out in turn as a check point) -> the surface again with the adjusted orientations ('fit' frame, affine-SIFT
+band; with the default island test and with islands kept: the delivered model) -> its band and dense match
+against tie points left out of the band -> window correlation at the tie points, the windows slanted about
+the neighbouring ties' plane and about the fronto-parallel window.
 Writes bench/reports/surface_belvedere.json and .md; scratch files in bench/out/surface_belvedere/.
 """
 
@@ -47,7 +49,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
+from server.pipeline.feature_band import feature_disparities, interpolate_disparity  # noqa: E402
+from server.pipeline.match import MatchParams, match_pair  # noqa: E402
 from server.pipeline.rectify import original_to_rectified, rectify_pair, remap_image  # noqa: E402
+from server.pipeline.stereo_surface import SurfaceParams, _aoi_mask  # noqa: E402
 from shared.config.loader import load_config  # noqa: E402
 from shared.config.site import SiteConfig  # noqa: E402
 from shared.fsutil import atomic_write_text  # noqa: E402
@@ -139,7 +144,7 @@ def pct(v: np.ndarray, qs: tuple[int, ...] = (5, 25, 50, 75, 95)) -> dict[str, f
 
 
 def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | None, frame: str = "centre",
-                band: str = "pyramid") -> dict[str, Any]:
+                band: str = "pyramid", island_min_px: int | None = None) -> dict[str, Any]:
     if out.exists():
         shutil.rmtree(out)
     args = ["pipeline", "surface", "--site", str(site), "--left", str(left), "--right", str(right),
@@ -147,9 +152,12 @@ def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | No
             "--rectify-frame", frame, "--band", band]
     if gate is not None:
         args += ["--max-median-sigma-px", str(gate)]
+    if island_min_px is not None:
+        args += ["--island-min-px", str(island_min_px)]
     rc, stdout, stderr, wall = run_cli(args)
     row: dict[str, Any] = {"name": out.name, "rectify_frame": frame, "band": band,
                            "max_median_sigma_px": gate if gate is not None else 0.2, "exit": rc,
+                           "island_min_px": island_min_px if island_min_px is not None else 200,
                            "wall_s": round(wall, 2), "message": stderr}
     if rc == 0:
         rep = json.loads(stdout)
@@ -157,8 +165,9 @@ def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | No
     return row
 
 
-def dense_checks(cloud_txt: Path, left: Camera, rect: Any, depth_range: tuple[float, float], ties: dict[str, Any],
-                 tie_in_aoi: np.ndarray, targets: dict[str, np.ndarray]) -> dict[str, Any]:
+def dense_checks(cloud_txt: Path, left: Camera, rect: Any, depth_range: tuple[float, float], tie_left_px: np.ndarray,
+                 tie_depth_m: np.ndarray, targets: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Dense points against the search limits, tie points within 3 px (rectified left) and the targets."""
     xyz = np.loadtxt(cloud_txt, comments=("#", "//"))[:, :3]
     depth = (xyz - left.pose.centre_m) @ rect.r_cw_rect[:, 2]
     near, far = depth_range
@@ -169,7 +178,7 @@ def dense_checks(cloud_txt: Path, left: Camera, rect: Any, depth_range: tuple[fl
     uv = original_to_rectified(rect, "left", left.project(xyz))
     tree = cKDTree(uv)
     diffs = []
-    for p, d in zip(ties["rect_left"][tie_in_aoi], ties["depth_m"][tie_in_aoi], strict=True):
+    for p, d in zip(tie_left_px, tie_depth_m, strict=True):
         nb = tree.query_ball_point(p, 3.0)
         if nb:
             diffs.append(float(np.median(depth[nb])) - float(d))
@@ -216,13 +225,23 @@ def orient_pair_runs(site: Path, work: Path, img_paths: dict[str, Path], labels:
     return result
 
 
-def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.ndarray, disp: np.ndarray,
+def local_slopes(left_px: np.ndarray, disp: np.ndarray, k: int = 8) -> np.ndarray:
+    """(N, 2) disparity slopes along x and y per tie point: the plane of its k nearest other ties."""
+    _, idx = cKDTree(left_px).query(left_px, k + 1)
+    out = np.zeros((len(disp), 2))
+    for i, nb in enumerate(idx[:, 1:]):
+        a = np.column_stack([np.ones(k), left_px[nb] - left_px[i]])
+        out[i] = np.linalg.lstsq(a, disp[nb], rcond=None)[0][1:]
+    return out
+
+
+def window_correlation(gl: np.ndarray, gr: np.ndarray, left_px: np.ndarray, disp: np.ndarray,
                        radius: int = 5, wrong_px: float = 10.0) -> dict[str, Any]:
     """ZNCC of (2r+1)^2 windows at tie points: at the tie's disparity and at +-wrong_px, best of 81 slants.
 
-    The slant (a, b) stretches and shears the right window (d + a dx + b dy), so a plane at any orientation
-    within +-0.8 px/px is matched as well as a window can; if the true disparity does not stand out even so,
-    no window matcher can find it.
+    The slant (a, b) stretches and shears the right window (d + a dx + b dy). Slants span +-0.8 px/px about
+    the plane of the neighbouring ties ('local'), and about the fronto-parallel window ('fronto'): in this
+    pair the disparity changes by about -1.3 px per px along x and +2 along y, outside the fronto span.
     """
     from scipy.ndimage import map_coordinates
 
@@ -230,16 +249,18 @@ def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.nd
     dx, dy = dx.ravel(), dy.ravel()
     lx = left_px[:, 0:1] + dx[None, :]
     ly = left_px[:, 1:2] + dy[None, :]
-    grf = gr.astype(float)  # once: the right picture is sampled 3 x 81 times
+    grf = gr.astype(float)  # once: the right picture is sampled 3 x 81 times per centre
     lv = map_coordinates(gl.astype(float), [ly, lx], order=1)
     lv = lv - lv.mean(1, keepdims=True)
-    slants = np.linspace(-0.8, 0.8, 9)
+    span = np.linspace(-0.8, 0.8, 9)
+    slopes = local_slopes(left_px, disp)
 
-    def best(d: np.ndarray) -> np.ndarray:
+    def best(d: np.ndarray, centre: np.ndarray) -> np.ndarray:
         out = np.full(len(d), -1.0)
-        for a in slants:
-            for b in slants:
-                rx = lx - (d[:, None] + a * dx[None, :] + b * dy[None, :])
+        for a in span:
+            for b in span:
+                sa, sb = centre[:, 0:1] + a, centre[:, 1:2] + b
+                rx = lx - (d[:, None] + sa * dx[None, :] + sb * dy[None, :])
                 rv = map_coordinates(grf, [ly, rx], order=1)
                 rv = rv - rv.mean(1, keepdims=True)
                 den = np.sqrt((lv * lv).sum(1) * (rv * rv).sum(1))
@@ -247,12 +268,64 @@ def window_correlation(rect: Any, gl: np.ndarray, gr: np.ndarray, left_px: np.nd
                 out = np.maximum(out, z)
         return out
 
-    true_z = best(disp)
-    wrong_z = np.maximum(best(disp - wrong_px), best(disp + wrong_px))
-    return {"ties": len(disp), "window_px": 2 * radius + 1, "wrong_offset_px": wrong_px,
-            "zncc_true": pct(true_z, (10, 25, 50, 75, 90)), "zncc_wrong": pct(wrong_z, (10, 25, 50, 75, 90)),
-            "true_beats_wrong": round(float(np.mean(true_z > wrong_z)), 3),
-            "true_above_0.8": round(float(np.mean(true_z > 0.8)), 3)}
+    result: dict[str, Any] = {"ties": len(disp), "window_px": 2 * radius + 1, "wrong_offset_px": wrong_px,
+                              "tie_slope_x": pct(slopes[:, 0], (10, 50, 90)),
+                              "tie_slope_y": pct(slopes[:, 1], (10, 50, 90))}
+    for name, centre in (("local", slopes), ("fronto", np.zeros_like(slopes))):
+        true_z = best(disp, centre)
+        wrong_z = np.maximum(best(disp - wrong_px, centre), best(disp + wrong_px, centre))
+        result[name] = {"zncc_true": pct(true_z, (10, 25, 50, 75, 90)),
+                        "zncc_wrong": pct(wrong_z, (10, 25, 50, 75, 90)),
+                        "true_beats_wrong": round(float(np.mean(true_z > wrong_z)), 3),
+                        "true_above_0.8": round(float(np.mean(true_z > 0.8)), 3)}
+    return result
+
+
+def held_out_ties(rect: Any, left: np.ndarray, right: np.ndarray, aoi_px: list[np.ndarray],
+                  depth_range: tuple[float, float], folds: int = 5) -> dict[str, Any]:
+    """The features band and the dense match (islands kept) against tie points left out of the band.
+
+    The same stages as `pipeline surface --band features --island-min-px 0` (feature_disparities, then
+    match_pair in the residual domain), with every folds-th tie point left out of the interpolation in turn;
+    a left-out tie is compared with the band at its pixel and with the median of the dense disparities
+    within 2 px. The ties are the most distinctive points of the pair, often on the ice cliff's top edge.
+    """
+    params = SurfaceParams()
+    aoi = _aoi_mask(rect, aoi_px)
+    assert aoi is not None
+    roi = cv2.dilate(aoi.astype(np.uint8), np.ones((33, 33), np.uint8)) > 0
+    near, far = depth_range
+    d_hi, d_lo = rect.disparity_for_depth(near * 0.95), rect.disparity_for_depth(far * 1.05)
+    rl, rr = remap_image(left, rect.map_left), remap_image(right, rect.map_right)
+    pts, disp = feature_disparities(rect, left, right, d_lo, d_hi, roi)
+    mp = MatchParams(segment_min_px=None)
+    fold = np.arange(len(disp)) % folds
+    band_err, dense_err, band_at_dense, measured = [], [], [], []
+    for f in range(folds):
+        out = fold == f
+        pred = interpolate_disparity(pts[~out], disp[~out], (rect.height_px, rect.width_px))
+        res = match_pair(rl, rr, d_lo, d_hi, mp, predicted_px=pred, margin_px=params.feature_margin_px, roi=roi)
+        measured.append(float((res.measured & aoi).sum() / aoi.sum()))
+        for (x, y), d in zip(pts[out], disp[out], strict=True):
+            c, r = round(float(x)), round(float(y))
+            e = float(pred[r, c] - d)
+            band_err.append(e)
+            near_d = res.disparity_px[max(0, r - 2):r + 3, max(0, c - 2):c + 3]
+            near_d = near_d[np.isfinite(near_d)]
+            if near_d.size:
+                dense_err.append(float(np.median(near_d)) - d)
+                band_at_dense.append(e)
+    depth = rect.focal_px * rect.baseline_m / (disp - rect.doffs_px)
+    m_per_px = float(np.median(depth ** 2 / (rect.focal_px * rect.baseline_m)))  # dZ/dd at the ties
+    ab = np.abs(np.array(band_err))
+    ad, abd = np.abs(np.array(dense_err)), np.abs(np.array(band_at_dense))
+    return {"ties": len(disp), "folds": folds, "depth_per_px_m": round(m_per_px, 4),
+            "measured_fraction": round(float(np.mean(measured)), 4),
+            "band_abs_error_px": pct(ab, (50, 75, 90)),
+            "ties_with_dense_points": len(ad),
+            "dense_abs_error_px": pct(ad, (50, 75, 90)) if len(ad) else {},
+            "band_abs_error_at_those_px": pct(abd, (50, 75, 90)) if len(abd) else {},
+            "dense_signed_error_median_px": round(float(np.median(dense_err)), 3) if dense_err else None}
 
 
 def machine() -> dict[str, Any]:
@@ -385,8 +458,8 @@ def main() -> int:
     checks = None
     for run, name, rng in ((runs[1], "surface_relaxed_gate", depth_range), (diag, "surface_iqr_range", iqr)):
         if run["exit"] == 0:
-            checks = {"run": name, **dense_checks(work / name / "cloud.txt", cam[LEFT], rect, rng, ties,
-                                                  tie_in, world)}
+            checks = {"run": name, **dense_checks(work / name / "cloud.txt", cam[LEFT], rect, rng,
+                                                  ties["rect_left"][tie_in], ties["depth_m"][tie_in], world)}
             break
     # 4. the convergent-pair options: SIFT-guided band (residual search), then also the 'fit' rectified frame
     for frame, band, gate in (("centre", "features", args.relaxed_gate_px), ("fit", "features", None),
@@ -394,18 +467,12 @@ def main() -> int:
         name = f"surface_{band}_{frame}_{'default' if gate is None else 'relaxed'}_gate"
         run = surface_run(site, img_paths[LEFT], img_paths[RIGHT], work / name, gate, frame, band)
         if run["exit"] == 0:  # the rectified axis is the same in both frames: the checks use the centred one
-            run["checks"] = dense_checks(work / name / "cloud.txt", cam[LEFT], rect, depth_range, ties, tie_in, world)
+            run["checks"] = dense_checks(work / name / "cloud.txt", cam[LEFT], rect, depth_range,
+                                         ties["rect_left"][tie_in], ties["depth_m"][tie_in], world)
         runs.append(run)
     # 5. both orientations adjusted together (targets + affine-SIFT ties), targets left out in turn; the
     # surface again with the adjusted orientations; how well windows correlate at the tied points
     pair = orient_pair_runs(site, work, img_paths, sorted(world))
-    run = surface_run(Path(pair["site"]), img_paths[LEFT], img_paths[RIGHT], work / "surface_adjusted_fit_relaxed_gate",
-                      args.relaxed_gate_px, "fit", "features")
-    run["orientation"] = "orient-pair"
-    if run["exit"] == 0:
-        run["checks"] = dense_checks(work / run["name"] / "cloud.txt", cam[LEFT], rect, depth_range, ties, tie_in,
-                                     world)
-    runs.append(run)
     pcfg = load_config(Path(pair["site"]), SiteConfig)
     pcam = {c: camera_from_site(pcfg.cameras[c]) for c in (LEFT, RIGHT)}
     prect = rectify_pair(pcam[LEFT], pcam[RIGHT], frame="fit")
@@ -414,11 +481,25 @@ def main() -> int:
     t_r = original_to_rectified(prect, "right", pcam[RIGHT].project(tie_xyz))
     aoi_fit = original_to_rectified(prect, "left", np.array(aoi["glacier_terminus"], float))
     in_aoi = inside(aoi_fit, t_l)
+    tie_depth = (tie_xyz - pcam[LEFT].pose.centre_m) @ prect.r_cw_rect[:, 2]
+    # the surface with the adjusted orientations: the default island test, then islands kept (the delivered run)
+    for islands, name in ((None, "surface_adjusted_fit_relaxed_gate"),
+                          (0, "surface_adjusted_fit_relaxed_gate_islands_kept")):
+        run = surface_run(Path(pair["site"]), img_paths[LEFT], img_paths[RIGHT], work / name, args.relaxed_gate_px,
+                          "fit", "features", islands)
+        run["orientation"] = "orient-pair"
+        if run["exit"] == 0:  # checked against the adjusted ties (not independent: the band is made of them)
+            run["checks"] = dense_checks(work / name / "cloud.txt", pcam[LEFT], prect, depth_range, t_l[in_aoi],
+                                         tie_depth[in_aoi], world)
+        runs.append(run)
+    colour = {c: read_image(img_paths[c], f"{c} picture") for c in (LEFT, RIGHT)}
+    pair["held_out"] = held_out_ties(prect, colour[LEFT], colour[RIGHT], [np.array(aoi["glacier_terminus"], float)],
+                                     depth_range)
     pgl = remap_image(read_image(img_paths[LEFT], "left picture", gray=True), prect.map_left)
     pgr = remap_image(read_image(img_paths[RIGHT], "right picture", gray=True), prect.map_right)
     pair["ties_in_aoi"] = int(in_aoi.sum())
-    pair["tie_depth_in_aoi_m"] = pct((tie_xyz[in_aoi] - pcam[LEFT].pose.centre_m) @ prect.r_cw_rect[:, 2])
-    pair["window_correlation"] = window_correlation(prect, pgl, pgr, t_l[in_aoi], t_l[in_aoi, 0] - t_r[in_aoi, 0])
+    pair["tie_depth_in_aoi_m"] = pct(tie_depth[in_aoi])
+    pair["window_correlation"] = window_correlation(pgl, pgr, t_l[in_aoi], t_l[in_aoi, 0] - t_r[in_aoi, 0])
     fit = rectify_pair(cam[LEFT], cam[RIGHT], frame="fit")
     fit_tgt = {s: original_to_rectified(fit, s, cam[c].project(t_xyz)) for s, c in (("left", LEFT), ("right", RIGHT))}
     fit_inside = [bool(all(0 <= u[0] <= fit.width_px - 1 and 0 <= u[1] <= fit.height_px - 1 for u in (a, b)))
@@ -485,7 +566,7 @@ def conclusion(r: dict[str, Any]) -> list[str]:
     elif ok:
         out.append(f"- Surface written: {ok[-1]['points']} points; check the sanity numbers above.")
     else:
-        out.append("- No surface run wrote products: see the messages above.")
+        out.append("- The pyramid band (centred frame) wrote no products: see the messages above.")
     new = [run for run in r["surface_runs"] if run.get("band") == "features"]
     fit = r["geometry"]["fit_frame"]
     held = [k for k, v in fit["targets_inside_both"].items() if v]
@@ -498,12 +579,12 @@ def conclusion(r: dict[str, Any]) -> list[str]:
             continue
         q, c = run["qc"], run["checks"]
         tv = c["targets_vs_model"]
-        out.append(f"- {run['name']}: {q['feature_matches']} SIFT tie points for the band, {run['points']} points, "
+        out.append(f"- {run['name']}: {q['feature_matches']} affine-SIFT ties for the band, {run['points']} points, "
                    f"{q['measured_fraction_of_overlap']:.3f} of the area measured, median sigma "
                    f"{q['median_sigma_px']:.2f} px, LR rejection {q['lr_rejected_fraction']:.2f}; dense minus tie "
                    f"depth median |diff| {c['dense_minus_tie_abs_median_m']} m over "
-                   f"{c['tie_points_with_dense_neighbours']} tie points (not independent: the band comes from "
-                   "similar SIFT matches); dense points within 5 m of the targets: "
+                   f"{c['tie_points_with_dense_neighbours']} tie points (not independent: the band is made of "
+                   "such matches); dense points within 5 m of the targets: "
                    + ", ".join(f"{k} {v['points_within_5m']}" for k, v in sorted(tv.items())) + ".")
     op = r.get("orient_pair")
     if op:
@@ -517,17 +598,40 @@ def conclusion(r: dict[str, Any]) -> list[str]:
                    + " at 140-150 m" + "".join(f"; {c['label']} (the lone far target, {c['range_m']:.0f} m, "
                                               f"extrapolated from three targets within 20 m) {c['error_3d_m']:.1f} m"
                                               for c in far) + ".")
-    if new:
-        out.append("- Still NO dense glacier surface. With the adjusted orientation the rows agree, but windows do "
-                   f"not correlate at the true correspondences: at the {w['ties']} tie points in the area, the best "
-                   f"of 81 slanted {w['window_px']} x {w['window_px']} px windows reaches a median ZNCC of "
-                   f"{w['zncc_true']['p50']} at the tie's disparity against {w['zncc_wrong']['p50']} at +-"
-                   f"{w['wrong_offset_px']:.0f} px, and beats the wrong disparity at only "
-                   f"{100 * w['true_beats_wrong']:.0f} % of them. These are the most distinctive points of the "
-                   "pair; the debris and ice between them correlate worse. The images are 1/5 of the full 6000 x "
-                   "4000 px and seen 45 deg apart at 1:1.4 scale: what a window sees differs between the views, so "
-                   "window matching, fronto-parallel (SGBM) or slanted, cannot build a surface from them. What "
-                   "is delivered on this pair is the sparse model: the adjusted tie points (`ties.txt`).")
+    delivered = [run for run in r["surface_runs"] if run["name"].endswith("islands_kept")]
+    if op and delivered and delivered[0]["exit"] == 0:
+        run, h, w = delivered[0], op["held_out"], op["window_correlation"]
+        q, loc, fro = run["qc"], w["local"], w["fronto"]
+        mpp = h["depth_per_px_m"]
+        out.append(f"- **Surface model written** (adjusted orientations, `--rectify-frame fit --band features "
+                   f"--island-min-px 0`): {run['points']} points over {100 * q['measured_fraction_of_overlap']:.1f} % "
+                   f"of the area of interest (the ice cliff; the debris does not match), slope grid "
+                   f"{q['cell_m']:.2f} m cells, {100 * q['slope_grid_coverage']:.1f} % filled, median sigma "
+                   f"{q['median_sigma_px']:.2f} px. With the default island test (200 px) the matches are too "
+                   f"scattered and the epoch is refused.")
+        out.append(f"- Its accuracy against {h['ties']} tie points left out of the band in turn ({h['folds']} folds; "
+                   f"1 px is {100 * mpp:.1f} cm of depth there): the band alone is off by a median "
+                   f"{h['band_abs_error_px']['p50']} px ({100 * mpp * h['band_abs_error_px']['p50']:.0f} cm); at the "
+                   f"{h['ties_with_dense_points']} ties with dense points within 2 px, the dense match is off by "
+                   f"{h['dense_abs_error_px'].get('p50')} px (p75 {h['dense_abs_error_px'].get('p75')}) where the "
+                   f"band is off by {h['band_abs_error_at_those_px'].get('p50')} px: on this pair the window "
+                   "matcher measures the cliff about as well as the tie points' interpolation, no better. Both "
+                   "figures hold the ties' own error along the rows: a keypoint found at different scales in "
+                   "views foreshortened this differently moves along its ray, which the adjustment cannot see, "
+                   "so they bound the model's error rather than measure it.")
+        out.append(f"- Windows do correlate on this pair once slanted to the surface: the disparity changes by "
+                   f"{w['tie_slope_x']['p50']} px per px along x and {w['tie_slope_y']['p50']} along y (the right "
+                   f"view is foreshortened about {1 - w['tie_slope_x']['p50']:.1f}x); slanted about the neighbouring "
+                   f"ties' plane, 11 x 11 px windows reach a median ZNCC of {loc['zncc_true']['p50']} at the ties "
+                   f"and beat +-{w['wrong_offset_px']:.0f} px at {100 * loc['true_beats_wrong']:.0f} % of them, "
+                   f"against {fro['zncc_true']['p50']} and {100 * fro['true_beats_wrong']:.0f} % for slants about "
+                   "the fronto-parallel window (the span the earlier reports tried, which led them to conclude that "
+                   "no window matcher could work here). The dense matcher gets the slant from the band's warp; "
+                   "over the debris, a few pixels per stone at 1/5 size, its matches fail the left-right and "
+                   "neighbour tests.")
+    elif new:
+        out.append("- Still NO dense glacier surface: see the refusals above. What is delivered on this pair is "
+                   "the sparse model: the adjusted tie points (`ties.txt`).")
     return out
 
 
@@ -581,6 +685,8 @@ def markdown(r: dict[str, Any]) -> str:
     for run in r["surface_runs"]:
         rng = run.get("depth_range_m", r["depth_range_m"])
         fb = f"{run.get('rectify_frame', 'centre')} / {run.get('band', 'pyramid')}"
+        fb += " / adjusted" if run.get("orientation") == "orient-pair" else ""
+        fb += " / islands kept" if run.get("island_min_px") == 0 else ""
         if run["exit"] == 0:
             q = run["qc"]
             lines.append(f"| {fb} | {rng} | {run['max_median_sigma_px']} | 0 | {run['points']} | "
@@ -646,12 +752,26 @@ def markdown(r: dict[str, Any]) -> str:
             e = c["error_m"]
             lines.append(f"| {c['label']} | {c['range_m']:.1f} | {e['x']:.3f} / {e['y']:.3f} / {e['z']:.3f} | "
                          f"{c['error_3d_m']:.3f} |")
-        w = op["window_correlation"]
+        w, h = op["window_correlation"], op["held_out"]
         lines += ["", f"Window correlation at the {w['ties']} tie points in the area ({w['window_px']} x "
-                  f"{w['window_px']} px windows in the adjusted rectified pair, best of 81 slants): ZNCC at the "
-                  f"tie's disparity {w['zncc_true']}, at +-{w['wrong_offset_px']:.0f} px {w['zncc_wrong']}; the "
-                  f"true disparity scores higher at {100 * w['true_beats_wrong']:.1f} % of the ties, above 0.8 at "
-                  f"{100 * w['true_above_0.8']:.1f} %."]
+                  f"{w['window_px']} px windows in the adjusted rectified pair, best of 81 slants within +-0.8 px/px; "
+                  f"the ties' local disparity slope x {w['tie_slope_x']} and y {w['tie_slope_y']} px/px):", "",
+                  "| slants about | ZNCC at the tie | ZNCC at +-10 px | tie scores higher | tie above 0.8 |",
+                  "|---|---|---|---:|---:|"]
+        for name, label in (("local", "the neighbouring ties' plane"), ("fronto", "fronto-parallel")):
+            c = w[name]
+            lines.append(f"| {label} | {c['zncc_true']} | {c['zncc_wrong']} | {100 * c['true_beats_wrong']:.1f} % | "
+                         f"{100 * c['true_above_0.8']:.1f} % |")
+        lines += ["", f"Tie points left out of the band ({h['folds']} folds over {h['ties']} ties of the "
+                  f"features band; 1 px = {h['depth_per_px_m']} m of depth at the ties; dense match with islands "
+                  f"kept, {100 * h['measured_fraction']:.1f} % of the area measured):", "",
+                  "| | ties | abs error px p50 / p75 / p90 |", "|---|---:|---|",
+                  f"| band (interpolated ties) | {h['ties']} | " + " / ".join(str(v) for v in
+                                                                     h['band_abs_error_px'].values()) + " |",
+                  f"| dense match (median within 2 px) | {h['ties_with_dense_points']} | "
+                  + " / ".join(str(v) for v in h['dense_abs_error_px'].values()) + " |",
+                  f"| band at those ties | {h['ties_with_dense_points']} | "
+                  + " / ".join(str(v) for v in h['band_abs_error_at_those_px'].values()) + " |"]
     lines += ["", "## Conclusion", "", *r.get("conclusion", ["(see the numbers above)"]), ""]
     return "\n".join(lines)
 
