@@ -51,6 +51,17 @@ def test_affine_tie_points_lie_on_the_scene(rendered):
     assert np.median(err) < 0.6 and np.percentile(err, 90) < 1.5  # SIFT on an aliased texture: ~0.5 px
 
 
+def test_large_pictures_are_matched_downscaled_and_tied_in_their_own_pixels(rendered):
+    frame, left, right, il, ir, _ = rendered
+    ta, tb = affine_tie_points(il, ir, max_side_px=max(il.shape[:2]) // 2)
+    assert len(ta) >= 50
+    assert ta[:, 0].max() > 0.7 * il.shape[1] and tb[:, 0].max() > 0.7 * ir.shape[1]
+    rays = left.rays(ta)
+    t = ((frame.origin_m - left.pose.centre_m) @ frame.normal) / (rays @ frame.normal)
+    err = np.hypot(*(right.project(left.pose.centre_m + rays * t[:, None]) - tb).T)
+    assert np.median(err) < 1.2  # twice the full-size figure: matched at half size
+
+
 def test_affine_tie_points_refuse_a_blank_picture(rendered):
     _, _, _, il, _, _ = rendered
     with pytest.raises(ValueError, match=r"keypoints|matches"):
