@@ -49,7 +49,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
-from server.pipeline.feature_band import feature_disparities, interpolate_disparity  # noqa: E402
+from server.pipeline.feature_band import (  # noqa: E402
+    feature_disparities,
+    interpolate_disparity,
+    neighbour_planes,
+)
 from server.pipeline.match import MatchParams, match_pair  # noqa: E402
 from server.pipeline.rectify import original_to_rectified, rectify_pair, remap_image  # noqa: E402
 from server.pipeline.stereo_surface import SurfaceParams, _aoi_mask  # noqa: E402
@@ -228,11 +232,7 @@ def orient_pair_runs(site: Path, work: Path, img_paths: dict[str, Path], labels:
 def local_slopes(left_px: np.ndarray, disp: np.ndarray, k: int = 8) -> np.ndarray:
     """(N, 2) disparity slopes along x and y per tie point: the plane of its k nearest other ties."""
     _, idx = cKDTree(left_px).query(left_px, k + 1)
-    out = np.zeros((len(disp), 2))
-    for i, nb in enumerate(idx[:, 1:]):
-        a = np.column_stack([np.ones(k), left_px[nb] - left_px[i]])
-        out[i] = np.linalg.lstsq(a, disp[nb], rcond=None)[0][1:]
-    return out
+    return neighbour_planes(left_px, disp, idx[:, 1:])[:, 1:]
 
 
 def window_correlation(gl: np.ndarray, gr: np.ndarray, left_px: np.ndarray, disp: np.ndarray,

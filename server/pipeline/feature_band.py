@@ -21,17 +21,26 @@ F32 = NDArray[np.float32]
 Array = NDArray[np.float64]
 
 
-def _plane_residuals(pts: Array, disp: Array, idx: NDArray[np.int64], use: NDArray[np.bool_]) -> Array:
-    """|d - plane(x, y)| per point, the plane fitted by least squares to its usable neighbours idx."""
-    out = np.full(len(disp), np.inf)
+def neighbour_planes(pts: Array, disp: Array, idx: NDArray[np.int64], use: NDArray[np.bool_] | None = None) -> Array:
+    """(N, 3) disparity plane (value at the point, slope along x, along y) fitted to each point's neighbours.
+
+    idx (N, k) are the neighbours, use marks those allowed to take part; fewer than 3 of them give NaN, and
+    neighbours in a line give their median with no slope.
+    """
+    out = np.full((len(disp), 3), np.nan)
     for i, nb in enumerate(idx):
-        nb = nb[use[nb]]
+        nb = nb if use is None else nb[use[nb]]
         if len(nb) < 3:
             continue
         a = np.column_stack([np.ones(len(nb)), pts[nb] - pts[i]])
         coef, _, rank, _ = np.linalg.lstsq(a, disp[nb], rcond=None)
-        out[i] = abs(disp[i] - coef[0]) if rank == 3 else abs(disp[i] - np.median(disp[nb]))
+        out[i] = coef if rank == 3 else (np.median(disp[nb]), 0.0, 0.0)
     return out
+
+
+def _plane_residuals(pts: Array, disp: Array, idx: NDArray[np.int64], use: NDArray[np.bool_]) -> Array:
+    """|d - plane(x, y)| per point against its usable neighbours' plane (inf without one)."""
+    return np.nan_to_num(np.abs(disp - neighbour_planes(pts, disp, idx, use)[:, 0]), nan=np.inf)
 
 
 def consistent(pts: Array, disp: Array, k: int = 8, tol_px: float = 3.0, slope: float = 0.1) -> NDArray[np.bool_]:
