@@ -39,7 +39,7 @@ def _twin_epochs(demo: Path, n_epochs: int) -> dict[int, int]:
 
 def main(demo: Path) -> int:
     """Run, score, write the report."""
-    from server.pipeline.commands import change
+    from server.commands.pipeline import change
     from shared.config import load_config
     from shared.config.site import SiteConfig
     from shared.twin.api import load_twin_config

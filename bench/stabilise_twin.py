@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from server.pipeline.commands._stabilise_io import camera_model_of, stable_mask_from_site  # noqa: E402
+from server.epoch.files import camera_model_of, stable_mask_from_site  # noqa: E402
 from server.pipeline.stabilise import stabilise  # noqa: E402
 from shared.fsutil import atomic_write_text  # noqa: E402
 from shared.twin.api import render_capture  # noqa: E402

@@ -48,7 +48,7 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
+from server.epoch.files import read_image  # noqa: E402
 from server.pipeline.feature_band import (  # noqa: E402
     feature_disparities,
     interpolate_disparity,

@@ -46,7 +46,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from server.pipeline.commands._stabilise_io import read_image  # noqa: E402
+from server.epoch.files import read_image  # noqa: E402
 from server.pipeline.match import plain_sgbm  # noqa: E402
 from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
 from server.pipeline.stereo_surface import (  # noqa: E402

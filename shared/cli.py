@@ -22,8 +22,8 @@ class Group:
 
 GROUPS: dict[str, Group] = {
     "station": Group("station.cli", "station", "run and operate a camera station (on the box)"),
-    "server": Group("server.cli", "server", "run and operate the control-centre server"),
-    "pipeline": Group("server.pipeline.cli", "server", "photogrammetric stages on files: stabilise, match, ..."),
+    "server": Group("server.commands.server", "server", "run and operate the control-centre server"),
+    "pipeline": Group("server.commands.pipeline", "server", "photogrammetric stages on files: stabilise, match, ..."),
     "twin": Group("shared.twin.cli", "twin", "render the digital twin: synthetic stations with exact truth"),
     "demo": Group("server.demo", "server,station,twin", "run the whole system end to end on this machine"),
 }

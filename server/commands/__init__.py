@@ -1,1 +1,1 @@
-"""One module per `slopewatch server` command."""
+"""The command-line groups of the server distribution: `slopewatch server ...` and `slopewatch pipeline ...`."""

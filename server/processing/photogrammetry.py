@@ -138,7 +138,7 @@ def corrected_orientation(orientation: dict[str, Any], rotation: NDArray[np.floa
 
 def surface_stage(ctx: EpochContext) -> StageResult:
     """Surface model of the epoch from its (stabilised) pair: `slopewatch pipeline surface`."""
-    from server.pipeline.commands import surface
+    from server.commands.pipeline import surface
 
     if set(ctx.captures) < {"left", "right"}:
         raise EpochRejected("a surface needs both the left and the right picture")
@@ -158,7 +158,7 @@ def surface_stage(ctx: EpochContext) -> StageResult:
 
 def change_stage(ctx: EpochContext) -> StageResult:
     """Displacement against the reference surface: `slopewatch pipeline change` (seed 000 sect. 3)."""
-    from server.pipeline.commands import change
+    from server.commands.pipeline import change
 
     if _is_reference(ctx):
         return StageResult(qc={"skipped": "reference epoch: nothing to compare with"})

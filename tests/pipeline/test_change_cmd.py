@@ -154,7 +154,7 @@ def test_previous_change_folders_extend_the_series(twin: dict[str, Any], tmp_pat
 
 
 def test_series_of_rows_drops_a_40cm_gross_error(tmp_path: Path) -> None:
-    from server.pipeline.commands.change import _write_series
+    from server.commands.pipeline.change import _write_series
 
     rng = np.random.default_rng(4)
     rows = []

@@ -102,7 +102,7 @@ def test_cells_with_few_points_are_left_out_of_the_comparison() -> None:
     """A cell under a quarter of the median count (a hole's edge) loses its height; the others keep theirs."""
     from types import SimpleNamespace
 
-    from server.pipeline.commands.change import _drop_weak_cells
+    from server.commands.pipeline.change import _drop_weak_cells
 
     height = np.full((4, 4), 1.0)
     count = np.full((4, 4), 16.0)

@@ -12,7 +12,7 @@ import pytest
 import tomli_w
 from scipy.spatial.transform import Rotation
 
-from server.pipeline.commands._calibration_io import write_orientations
+from server.commands.pipeline._calibration_io import write_orientations
 from server.pipeline.pair_adjustment import adjust_pair, midpoint
 from server.pipeline.tie_points import affine_tie_points
 from server.products.pointcloud_txt import read_points_txt

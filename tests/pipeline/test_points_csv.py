@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from server.pipeline.commands._calibration_io import read_points_csv
+from server.commands.pipeline._calibration_io import read_points_csv
 from shared.errors import SlopewatchError
 
 

@@ -102,3 +102,21 @@ def test_missing_extra_gives_one_clear_line(
     assert err.count("\n") == 0
     assert "'gphoto2' is not installed" in err
     assert "pip install 'slopewatch[station]'" in err
+
+
+def _server_imports(path: Path) -> set[str]:
+    """Every server.* module a file imports, at the top or inside a function."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names if alias.name.startswith("server.")}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 and node.module.startswith("server."):
+            names.add(node.module)
+    return names
+
+
+def test_pipeline_stages_import_no_service_code() -> None:
+    """server/pipeline/ holds pure stages: it imports only itself from server (no files, DB, queue or CLI)."""
+    offenders = {str(p.relative_to(ROOT)): sorted(m for m in _server_imports(p) if not m.startswith("server.pipeline"))
+                 for p in (ROOT / "server" / "pipeline").rglob("*.py")}
+    assert {k: v for k, v in offenders.items() if v} == {}

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from server.pipeline.commands._stabilise_io import (
+from server.epoch.files import (
     camera_model_of,
     check_same_camera,
     load_site_camera,

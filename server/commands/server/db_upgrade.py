@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.db.migrate import current_revision, head_revision, upgrade
 from shared.clitools import print_json
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands._common import add_config
+from server.commands.server._common import add_config
 from server.service import serve
 from shared.log import setup_logging
 

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from server.commands.pipeline._calibration_io import update_site_camera
+from server.epoch.files import read_image
 from server.pipeline.calibration import (
     CalibrationOptions,
     IntrinsicCalibration,
@@ -19,8 +21,6 @@ from server.pipeline.calibration import (
     find_charuco_corners,
     stereo_calibrate,
 )
-from server.pipeline.commands._calibration_io import update_site_camera
-from server.pipeline.commands._stabilise_io import read_image
 from shared.clitools import print_json
 from shared.errors import SlopewatchError
 from shared.geometry.camera import CameraModel

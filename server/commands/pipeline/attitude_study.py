@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from server.epoch.files import load_site_camera
 from server.pipeline.attitude import (
     AXES,
     SEED_002_SIGMA_DEG,
@@ -17,7 +18,6 @@ from server.pipeline.attitude import (
     saxe_geometry,
     table_statistics,
 )
-from server.pipeline.commands._stabilise_io import load_site_camera
 from shared.clitools import print_json
 from shared.errors import SlopewatchError
 from shared.geometry.rotation import opk_deg_to_r_cw

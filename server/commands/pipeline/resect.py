@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from server.pipeline.commands._calibration_io import read_points_csv, write_orientations
-from server.pipeline.commands._stabilise_io import camera_model_of, load_site_camera
+from server.commands.pipeline._calibration_io import read_points_csv, write_orientations
+from server.epoch.files import camera_model_of, load_site_camera
 from server.pipeline.eccentricity import prism_position
 from server.pipeline.resection import Resection, resect
 from shared.clitools import print_json

@@ -13,7 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from server.pipeline.commands._surface_io import discard, publish, read_reference, staging_dir, write_epoch
+from server.epoch.surface_folder import discard, publish, read_reference, staging_dir, write_epoch
 from server.pipeline.match import MatchParams
 from server.pipeline.rectify import RectifyError
 from server.pipeline.stereo_surface import SurfaceInputError, SurfaceParams, surface_from_pair

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from server.pipeline.commands._calibration_io import read_points_csv, update_site_camera
-from server.pipeline.commands._stabilise_io import camera_model_of, load_site_camera
-from server.pipeline.commands.resect import matched_points
+from server.commands.pipeline._calibration_io import read_points_csv, update_site_camera
+from server.commands.pipeline.resect import matched_points
+from server.epoch.files import camera_model_of, load_site_camera
 from server.pipeline.eccentricity import estimate_eccentricity
 from server.pipeline.resection import resect
 from shared.clitools import print_json

@@ -127,10 +127,10 @@ def _read_folder(folder: Path, frame: str, min_cell_fraction: float = 0.0) -> tu
 
 def run(args: argparse.Namespace) -> int:
     """Read, compare, write the products folder, print the report."""
+    from server.epoch.surface_folder import discard, jsonable, publish, staging_dir
     from server.pipeline.area_correlation import AreaCorrelationParams
     from server.pipeline.change import ChangeParams, change_report, measure_change
     from server.pipeline.change_mask import ChangeMaskParams
-    from server.pipeline.commands._surface_io import discard, jsonable, publish, staging_dir
     from server.pipeline.coregister import CoregistrationError
     from server.pipeline.correspond import EpochGrid, MatchParams
     from server.pipeline.icp import VoxelIcpParams

@@ -1,4 +1,4 @@
-"""`slopewatch server`: commands in server/commands/, one module each."""
+"""`slopewatch server`: run and operate the control-centre server (one module per command)."""
 
 from __future__ import annotations
 
@@ -9,4 +9,4 @@ from shared.clitools import run_commands
 
 def main(argv: Sequence[str], prog: str = "slopewatch server") -> int:
     """Run one server command."""
-    return run_commands("server.commands", __doc__ or "", argv, prog)
+    return run_commands(__name__, __doc__ or "", argv, prog)

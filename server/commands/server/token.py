@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.tokens import ROLES, create_token, list_tokens, revoke_token
 from shared.clitools import print_json
 from shared.errors import SlopewatchError

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.reference import promote_reference, reference_epoch
 from server.reference_proposal import reference_proposal
 from shared.clitools import print_json

@@ -1,4 +1,4 @@
-"""`slopewatch pipeline`: the photogrammetric stages run on files (one module per command in commands/)."""
+"""`slopewatch pipeline`: the photogrammetric stages run on files (one module per command)."""
 
 from __future__ import annotations
 
@@ -9,4 +9,4 @@ from shared.clitools import run_commands
 
 def main(argv: Sequence[str], prog: str = "slopewatch pipeline") -> int:
     """Run one pipeline command."""
-    return run_commands("server.pipeline.commands", __doc__ or "", argv, prog)
+    return run_commands(__name__, __doc__ or "", argv, prog)

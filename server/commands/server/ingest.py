@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from shared.clitools import print_json

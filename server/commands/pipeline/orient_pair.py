@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from server.pipeline.commands._calibration_io import read_points_csv, write_orientations
-from server.pipeline.commands._stabilise_io import load_site_camera, read_image
+from server.commands.pipeline._calibration_io import read_points_csv, write_orientations
+from server.epoch.files import load_site_camera, read_image
 from server.pipeline.pair_adjustment import PairAdjustment, adjust_pair, midpoint
 from server.pipeline.rectify import rectifying_rotation, row_difference_px
 from server.pipeline.tie_points import affine_tie_points

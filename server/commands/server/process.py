@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.processing.worker import process_available, worker_loop
 from shared.clitools import print_json
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from server.alerts.engine import evaluate
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.mail import send_pending
 from shared.clitools import print_json
 

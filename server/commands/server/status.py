@@ -6,7 +6,7 @@ import argparse
 
 from sqlalchemy import func, select
 
-from server.commands._common import add_config, open_ctx
+from server.commands.server._common import add_config, open_ctx
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined
 from shared.clitools import print_json
 
