@@ -24,12 +24,19 @@ from typing import Any
 
 from apscheduler.schedulers.background import BackgroundScheduler
 from apscheduler.triggers.cron import CronTrigger
+from pydantic import ValidationError
 
 from shared.config import ConfigError, load_config
 from shared.config.station import StationConfig
 from shared.fsutil import atomic_write_text
 from shared.log import KeyValueFormatter, get_logger
-from shared.wire import SensorReadings, format_utc
+from shared.wire import (
+    SensorReadings,
+    TelemetryDocument,
+    dump_telemetry,
+    format_utc,
+    validation_to_format_error,
+)
 from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
@@ -284,11 +291,15 @@ class Daemon:
         with self.device_lock:
             self.last_sensors = self.sensors.read()
             self.last_modem = self.modem.status().as_dict()
-        doc = self.status()
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        try:
+            doc = telemetry_document(self.status())
+        except ValidationError as exc:
+            log.error("telemetry_invalid", error=str(validation_to_format_error("telemetry", exc)))
+            self.write_status()
+            return
+        stamp = doc.updated_at_utc.strftime("%Y%m%dT%H%M%SZ")
         outbox = self.spool.outbox_dir
-        atomic_write_text(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json",
-                          json.dumps({"kind": "telemetry", **doc}, sort_keys=True, default=str) + "\n")
+        atomic_write_text(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json", dump_telemetry(doc))
         old = sorted(p for p in outbox.glob("telemetry-*.json"))
         for path in old[:-OUTBOX_MAX_FILES]:
             path.unlink()
@@ -389,3 +400,13 @@ class Daemon:
             write_status(self.paths, self.status(running))
         except OSError as exc:
             log.error("status_not_written", error=str(exc))
+
+
+TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", "queue")
+
+
+def telemetry_document(status: dict[str, Any]) -> TelemetryDocument:
+    """The status as the telemetry document the server reads (the untyped rest under `details`)."""
+    typed = {key: status[key] for key in TELEMETRY_TYPED if key in status}
+    details = json.loads(json.dumps({k: v for k, v in status.items() if k not in TELEMETRY_TYPED}, default=str))
+    return TelemetryDocument.model_validate({**typed, "details": details})

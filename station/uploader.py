@@ -3,7 +3,7 @@
 Per file: write NAME.part, resuming from the server's contiguous prefix after a cut (its tail is compared
 with the local bytes and cut back to what matches), fsync, check the size, rename to NAME. The picture goes
 first, its sidecar last (the server treats the sidecar as "complete"). The local copy is deleted only when
-receipts/<capture_id>.json carries the same sha256 (station/receipts.py).
+receipts/<capture_id>.json carries the same sha256 (shared/wire.py Receipt).
 """
 
 from __future__ import annotations
@@ -18,15 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from shared.config.station import UploadSection
+from shared.errors import FormatError
 from shared.log import get_logger
-from station.receipts import RECEIPT_DIR, ReceiptError, parse_receipt, receipt_name
+from shared.wire import RECEIPT_DIR, TELEMETRY_DIR, parse_receipt, receipt_name
 from station.spool import QueuedCapture, Spool
 from station.transport import Transport, TransportError
 
 log = get_logger("station.uploader")
 
 TAIL_WINDOW_BYTES = 65536
-TELEMETRY_DIR = "telemetry"
 
 
 class UploadAbandoned(Exception):
@@ -216,7 +216,7 @@ class Uploader:
                 continue
             try:
                 receipt = parse_receipt(data, receipt_name(capture.capture_id))
-            except ReceiptError as exc:
+            except FormatError as exc:
                 log.warning("bad_receipt", capture_id=capture.capture_id, error=str(exc))
                 continue
             if receipt.capture_id != capture.capture_id:

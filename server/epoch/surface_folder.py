@@ -31,6 +31,7 @@ from server.products.pointcloud_txt import write_points_txt
 from shared.errors import FormatError, SlopewatchError
 from shared.fsutil import atomic_write_text, fsync_dir
 from shared.geometry.slope_frame import SlopeFrame
+from shared.versions import document_version
 
 SURFACE_FORMAT = "slopewatch-surface"
 SURFACE_FORMAT_VERSION = 1
@@ -140,10 +141,7 @@ def read_reference(folder: Path, site_id: str) -> ReferenceSurface:
         raise FormatError(str(meta_path), "json", str(exc)) from None
     if meta.get("format") != SURFACE_FORMAT:
         raise FormatError(str(meta_path), "format", f"expected {SURFACE_FORMAT!r}")
-    version = meta.get("format_version")
-    if not isinstance(version, int) or version > SURFACE_FORMAT_VERSION:
-        raise FormatError(str(meta_path), "format_version",
-                          f"{version!r} is newer than this reader ({SURFACE_FORMAT_VERSION})")
+    document_version(meta, str(meta_path), SURFACE_FORMAT_VERSION)
     if meta.get("site_id") != site_id:
         raise SlopewatchError(f"--reference {folder}: belongs to site {meta.get('site_id')!r}, not {site_id!r}")
     try:

@@ -10,11 +10,9 @@ from datetime import datetime
 from pathlib import Path
 
 from shared.fsutil import atomic_write_bytes, fsync_dir
-from shared.wire import CAPTURE_ID_PATTERN, compact_utc, format_utc
+from shared.wire import RECEIPT_DIR, Receipt, compact_utc, dump_receipt, format_utc
 
-RECEIPT_FORMAT_VERSION = 1
 QUARANTINE_FORMAT_VERSION = 1
-RECEIPT_DIR = "receipts"
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]")
 
 
@@ -40,15 +38,13 @@ def archive_file(source: Path, target: Path) -> None:
 
 def write_receipt(inbox: Path, capture_id: str, sha256: str, received_at: datetime, status: str,
                   reason: str | None) -> Path:
-    """Write receipts/<capture_id>.json atomically into a station's inbox (format_version 1)."""
-    if not re.fullmatch(CAPTURE_ID_PATTERN, capture_id):
-        raise ValueError(f"refusing a receipt for an odd capture id {capture_id!r}")
+    """Write receipts/<capture_id>.json atomically into a station's inbox (shared/wire.py Receipt)."""
+    receipt = Receipt.model_validate({"capture_id": capture_id, "sha256": sha256, "received_at_utc": received_at,
+                                      "status": status, "reason": reason})
     folder = inbox / RECEIPT_DIR
     folder.mkdir(exist_ok=True)
-    doc = {"format_version": RECEIPT_FORMAT_VERSION, "capture_id": capture_id, "sha256": sha256,
-           "received_at_utc": format_utc(received_at), "status": status, "reason": reason}
-    path = folder / f"{capture_id}.json"
-    atomic_write_bytes(path, (json.dumps(doc, sort_keys=True) + "\n").encode())
+    path = folder / f"{receipt.capture_id}.json"
+    atomic_write_bytes(path, dump_receipt(receipt))
     return path
 
 

@@ -23,10 +23,9 @@ from server.context import ServerContext, now_utc
 from server.db.models import Capture, Quarantined, Station, Telemetry
 from server.db.session import transaction
 from server.ingest.imagecheck import ImageRefused, read_header
-from server.ingest.store import RECEIPT_DIR, archive_file, archive_path, quarantine_files, write_receipt
+from server.ingest.store import archive_file, archive_path, quarantine_files, write_receipt
 from server.ingest.telemetry import (
     MAX_BYTES,
-    TELEMETRY_DIR,
     TelemetryRefused,
     keep,
     parse_telemetry,
@@ -35,7 +34,15 @@ from server.ingest.telemetry import (
 from shared.errors import FormatError
 from shared.fsutil import fsync_dir, sha256_file
 from shared.log import get_logger
-from shared.wire import CAPTURE_ID_PATTERN, FILE_NAME_PATTERN, SIDECAR_SUFFIX, CaptureSidecar, load_sidecar
+from shared.wire import (
+    CAPTURE_ID_PATTERN,
+    FILE_NAME_PATTERN,
+    RECEIPT_DIR,
+    SIDECAR_SUFFIX,
+    TELEMETRY_DIR,
+    CaptureSidecar,
+    load_sidecar,
+)
 
 log = get_logger("server.ingest")
 _NAME = re.compile(FILE_NAME_PATTERN)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.errors import FormatError
+from shared.versions import document_version
 
 Array = NDArray[np.float64]
 REFERENCES_FORMAT_VERSION = 1
@@ -139,12 +139,7 @@ class ReferenceSet:
     @staticmethod
     def from_dict(d: dict[str, Any], source: str = "references") -> ReferenceSet:
         """Inverse of to_dict; refuses files written by a newer version."""
-        version = d.get("format_version")
-        if not isinstance(version, int) or version < 1:
-            raise FormatError(source, "format_version", f"expected a positive integer, got {version!r}")
-        if version > REFERENCES_FORMAT_VERSION:
-            raise FormatError(source, "format_version",
-                              f"{version} is newer than this reader ({REFERENCES_FORMAT_VERSION}); upgrade")
+        document_version(d, source, REFERENCES_FORMAT_VERSION)
         refs = tuple(
             Reference(r["id"], datetime.fromisoformat(r["captured_utc"]), np.array(r["rotation_to_master"], float),
                       np.array(r["covariance_rad2"], float), r["parent_id"], int(r["depth"]),

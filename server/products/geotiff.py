@@ -22,6 +22,7 @@ from rasterio.transform import Affine
 
 from shared.errors import FormatError, SlopewatchError
 from shared.fsutil import fsync_dir
+from shared.versions import check_version
 
 FORMAT_NAME = "slopewatch-raster"
 FORMAT_VERSION = 1
@@ -135,9 +136,7 @@ def read_geotiff(path: str | Path, band: int | None = 1) -> Raster:
                     number = int(version)
                 except ValueError as exc:
                     raise FormatError(source, TAG_VERSION, f"not an integer: {version!r}") from exc
-                if number > FORMAT_VERSION:
-                    raise FormatError(source, TAG_VERSION,
-                                      f"version {number} is newer than this reader ({FORMAT_VERSION})")
+                check_version(number, source, FORMAT_VERSION, field=TAG_VERSION)
             if band is not None and not 1 <= band <= src.count:
                 raise SlopewatchError(f"{source}: has {src.count} band(s), band {band} requested")
             raw = src.read(band if band is not None else None, masked=True)

@@ -17,6 +17,7 @@ from rasterio.crs import CRS
 
 from shared.errors import FormatError
 from shared.fsutil import atomic_writer
+from shared.versions import check_version
 
 FORMAT_VERSION = 1
 VLR_USER = "slopewatch"
@@ -59,9 +60,7 @@ def read_las(path: str | Path) -> tuple[laspy.LasData, int | None]:
                 version = int(bytes(vlr.record_data).decode("ascii"))
             except ValueError as exc:
                 raise FormatError(str(path), "format_version", "unreadable slopewatch VLR") from exc
-            if version > FORMAT_VERSION:
-                raise FormatError(str(path), "format_version",
-                                  f"version {version} is newer than this reader ({FORMAT_VERSION})")
+            check_version(version, str(path), FORMAT_VERSION)
     epsg = None
     for vlr in las.header.vlrs:
         if isinstance(vlr, WktCoordinateSystemVlr):

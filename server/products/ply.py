@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from shared.errors import FormatError
 from shared.fsutil import atomic_writer
+from shared.versions import check_version
 
 FORMAT_VERSION = 1
 POINTS_FORMAT = "pointcloud"
@@ -124,9 +125,8 @@ def read_ply(path: str | Path) -> PlyData:
                 elements[-1][2].append(("list", f"{parts[2]} {parts[3]}"))
             else:
                 elements[-1][2].append((parts[2], parts[1]))
-    if fmt_version is not None and fmt_version > FORMAT_VERSION:
-        raise FormatError(source, "slopewatch_format",
-                          f"version {fmt_version} is newer than this reader ({FORMAT_VERSION})")
+    if fmt_version is not None:
+        check_version(fmt_version, source, FORMAT_VERSION, field="slopewatch_format")
     out: dict[str, NDArray[np.void]] = {}
     faces: NDArray[np.int32] | None = None
     for name, count, props in elements:

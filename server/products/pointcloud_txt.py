@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from shared.errors import FormatError
 from shared.fsutil import atomic_write_text, atomic_writer
+from shared.versions import document_version
 
 FORMAT_NAME = "slopewatch-pointcloud-txt"
 FORMAT_VERSION = 1
@@ -139,9 +140,7 @@ def read_points_txt(path: str | Path) -> tuple[NDArray[np.float64], NDArray[np.u
     side = sidecar_path(path)
     if side.exists():
         meta = json.loads(side.read_text())
-        version = meta.get("format_version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
-            raise FormatError(str(side), "format_version", f"{version!r} is not a version this reader knows")
+        document_version(meta, str(side), FORMAT_VERSION)
     data = np.loadtxt(path, ndmin=2)
     if data.size == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)

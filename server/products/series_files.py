@@ -15,6 +15,7 @@ from matplotlib.figure import Figure
 
 from shared.errors import FormatError
 from shared.fsutil import atomic_write_bytes, atomic_write_text
+from shared.versions import document_version
 
 FORMAT_NAME = "slopewatch-series"
 FORMAT_VERSION = 1
@@ -56,8 +57,7 @@ def read_series_json(path: str | Path) -> dict[str, Any]:
     doc = json.loads(Path(path).read_text(encoding="utf-8"))
     if doc.get("format") != FORMAT_NAME:
         raise FormatError(str(path), "format", f"expected {FORMAT_NAME}")
-    if int(doc.get("format_version", 0)) > FORMAT_VERSION:
-        raise FormatError(str(path), "format_version", f"newer than this reader ({FORMAT_VERSION})")
+    document_version(doc, str(path), FORMAT_VERSION)
     return dict(doc)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from shared.errors import FormatError
 from shared.fsutil import atomic_write_text
+from shared.versions import check_version
 
 FORMAT_NAME = "slopewatch-vectors"
 FORMAT_VERSION = 1
@@ -70,9 +71,11 @@ def read_vectors_csv(path: str | Path) -> dict[str, np.ndarray]:
     text = Path(path).read_text(encoding="utf-8").splitlines()
     if not text or not text[0].startswith(f"# {FORMAT_NAME} "):
         raise FormatError(str(path), "header", f"not a {FORMAT_NAME} file")
-    version = int(text[0].split()[2])
-    if version > FORMAT_VERSION:
-        raise FormatError(str(path), "format_version", f"{version} is newer than this reader ({FORMAT_VERSION})")
+    try:
+        version = int(text[0].split()[2])
+    except (IndexError, ValueError):
+        raise FormatError(str(path), "header", f"no format version after {FORMAT_NAME}") from None
+    check_version(version, str(path), FORMAT_VERSION)
     reader = csv.DictReader(text[1:])
     cols: dict[str, list[float]] = {k: [] for k in CSV_FIELDS}
     for row in reader:

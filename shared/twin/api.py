@@ -38,6 +38,7 @@ from shared.twin.products import (
     truth_document,
 )
 from shared.twin.scene import CAMERA_KEYS, Scene, scene_for
+from shared.versions import document_version
 from shared.wire import dump_sidecar, sidecar_name
 
 TWIN_FILE = "twin.json"
@@ -142,9 +143,7 @@ def load_twin_config(twin_dir: str | Path) -> TwinConfig:
         data = json.loads(path.read_text("utf-8"))
     except (OSError, ValueError) as exc:
         raise FormatError(str(path), "<document>", f"cannot read the twin config: {exc}") from None
-    version = data.get("format_version") if isinstance(data, dict) else None
-    if not isinstance(version, int) or version > TWIN_FORMAT_VERSION:
-        raise FormatError(str(path), "format_version", f"expected an integer <= {TWIN_FORMAT_VERSION}")
+    document_version(data, str(path), TWIN_FORMAT_VERSION)
     return TwinConfig.model_validate(data)
 
 
@@ -173,9 +172,7 @@ def load_truth(twin_dir: str | Path, epoch: int,
     """Read truth/NNN.npz (all arrays, or only `names`) and truth/NNN.json (refused when newer)."""
     base = Path(twin_dir) / "truth" / f"{epoch:03d}"
     doc = json.loads(base.with_suffix(".json").read_text("utf-8"))
-    if int(doc.get("format_version", 0)) > TRUTH_FORMAT_VERSION:
-        raise FormatError(str(base.with_suffix(".json")), "format_version",
-                          f"newer than this reader ({TRUTH_FORMAT_VERSION}): upgrade slopewatch")
+    document_version(doc, str(base.with_suffix(".json")), TRUTH_FORMAT_VERSION)
     with np.load(base.with_suffix(".npz")) as npz:
         arrays = {k: npz[k] for k in (npz.files if names is None else names)}
     return arrays, doc

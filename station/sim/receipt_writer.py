@@ -10,8 +10,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from shared.fsutil import atomic_write_bytes, sha256_file
-from shared.wire import load_sidecar
-from station.receipts import RECEIPT_DIR, Receipt, dump_receipt
+from shared.wire import RECEIPT_DIR, Receipt, ReceiptStatus, dump_receipt, load_sidecar
 
 
 def process_inbox(inbox: Path, archive: Path) -> list[Receipt]:
@@ -25,7 +24,7 @@ def process_inbox(inbox: Path, archive: Path) -> list[Receipt]:
             continue
         sidecar = load_sidecar(side.read_bytes(), str(side))
         digest = sha256_file(image)
-        status = "stored"
+        status: ReceiptStatus = "stored"
         reason = None
         if digest != sidecar.image.sha256:
             status, reason = "quarantined", "sha256 mismatch"
@@ -38,8 +37,8 @@ def process_inbox(inbox: Path, archive: Path) -> list[Receipt]:
         else:
             os.replace(image, archive / image.name)
             os.replace(side, archive / side.name)
-        receipt = Receipt(sidecar.capture_id, digest, datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-                          status, reason)  # type: ignore[arg-type]
+        receipt = Receipt(capture_id=sidecar.capture_id, sha256=digest, received_at_utc=datetime.now(UTC),
+                          status=status, reason=reason)
         atomic_write_bytes(inbox / RECEIPT_DIR / f"{sidecar.capture_id}.json", dump_receipt(receipt))
         out.append(receipt)
     return out

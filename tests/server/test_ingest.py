@@ -18,6 +18,7 @@ from server.db.models import Capture, Epoch, Quarantined, Telemetry
 from server.ingest.imagecheck import ImageRefused, jpeg_header
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
+from shared.wire import dump_telemetry
 from tests.server.factory import (
     HEIGHT,
     STATIONS,
@@ -380,13 +381,18 @@ def test_jpeg_header_skips_exif_thumbnail() -> None:
 
 
 def _telemetry_doc(station: str, stamp: str, battery: float) -> dict[str, Any]:
-    """A status document as the station daemon writes it (station/daemon.py telemetry_job)."""
-    return {"kind": "telemetry", "station_id": station, "updated_at_utc": stamp, "running": True,
-            "sensors": {"battery_v": battery, "box_temperature_c": 21.5, "camera_temperature_c": 24.0,
-                        "humidity_pct": 55.0, "ok": True, "error": None},
-            "modem": {"ok": True, "csq": 17, "rssi_dbm": -79, "registration": "home"},
-            "clock": {"offset_s": 0.012, "synced": True, "source": "pool.ntp.org", "error": None},
-            "queue": {"count": 0}, "evictions": 0}
+    """A status document as the station daemon writes it (station/daemon.py telemetry_document)."""
+    from station.daemon import telemetry_document
+
+    status = {"station_id": station, "updated_at_utc": stamp, "running": True, "pid": 4242,
+              "sensors": {"battery_v": battery, "box_temperature_c": 21.5, "camera_temperature_c": 24.0,
+                          "humidity_pct": 55.0, "ok": True, "error": None},
+              "modem": {"ok": True, "csq": 17, "rssi_dbm": -79, "registration": "home"},
+              "clock": {"offset_s": 0.012, "synced": True, "source": "pool.ntp.org", "error": None},
+              "queue": {"count": 0, "bytes": 0, "free_bytes": 10**9, "quota_bytes": None, "fraction": 0.0},
+              "evictions": 0}
+    doc: dict[str, Any] = json.loads(dump_telemetry(telemetry_document(status)))
+    return doc
 
 
 def test_station_telemetry_documents_become_rows(tmp_path: Path, db_url: str) -> None:

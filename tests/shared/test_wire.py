@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from datetime import UTC, datetime, timedelta, timezone
 from typing import Any
 
@@ -11,12 +12,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.errors import FormatError
+from shared.versions import check_version, document_version
 from shared.wire import (
     SIDECAR_FORMAT_VERSION,
     CaptureSidecar,
+    Receipt,
+    dump_receipt,
     dump_sidecar,
+    dump_telemetry,
     load_sidecar,
     make_capture_id,
+    parse_json_object,
+    parse_receipt,
+    parse_telemetry,
 )
 
 T0 = datetime(2026, 5, 1, 12, 0, 0, 250000, tzinfo=UTC)
@@ -159,3 +167,78 @@ def test_model_is_immutable() -> None:
     sidecar = CaptureSidecar.model_validate(sidecar_dict())
     with pytest.raises(Exception, match="frozen"):
         sidecar.station_id = "right"  # type: ignore[misc]
+
+
+# -- strict JSON, receipts, telemetry, versions ------------------------------------------------------------
+
+CID = "20260501T120000000Z-left-cam-0007"
+
+
+@pytest.mark.parametrize(("text", "problem"), [
+    ('{"a": 1, "a": 2}', "field 'a': duplicate key"),
+    ('{"a": NaN}', "not valid JSON"),
+    ('{"a": Infinity}', "not valid JSON"),
+    ("[1]", "expected a JSON object"),
+    ('{"a": ' + "[" * 17 + "]" * 17 + "}", "nested deeper than 16"),
+    ('{"a": ' + "[" * 200_000 + "]" * 200_000 + "}", "nested too deeply"),
+])
+def test_strict_json_refuses_what_python_json_accepts(text: str, problem: str) -> None:
+    with pytest.raises(FormatError, match=re.escape(problem)):
+        parse_json_object(text, "doc")
+
+
+def test_receipt_round_trip_and_refusals() -> None:
+    receipt = Receipt(capture_id=CID, sha256="a" * 64, received_at_utc="2026-05-01T12:00:03Z", status="stored")
+    back = parse_receipt(dump_receipt(receipt))
+    assert back == receipt and back.confirms("a" * 64) and not back.confirms("b" * 64)
+    doc = json.loads(dump_receipt(receipt))
+    for change, field in (({"format_version": 2}, "format_version"), ({"status": "kept"}, "status"),
+                          ({"capture_id": "../x"}, "capture_id"), ({"extra": 1}, "extra"),
+                          ({"received_at_utc": "2026-05-01T12:00:03"}, "received_at_utc")):
+        with pytest.raises(FormatError, match=f"field '{field}'"):
+            parse_receipt(json.dumps({**doc, **change}))
+
+
+def _telemetry(**changes: object) -> dict[str, object]:
+    doc: dict[str, object] = {
+        "format_version": 1, "kind": "telemetry", "station_id": "box-left", "updated_at_utc": "2026-05-01T12:15:00Z",
+        "sensors": {"battery_v": 12.4, "box_temperature_c": -9.5, "ok": True},
+        "modem": {"ok": True, "csq": 17, "rssi_dbm": -79},
+        "clock": {"offset_s": None, "synced": False},
+        "queue": {"count": 2, "bytes": 20_000_000, "free_bytes": 10**9, "fraction": 0.1},
+        "details": {"running": True},
+    }
+    doc.update(changes)
+    return doc
+
+
+def test_telemetry_round_trip() -> None:
+    doc = parse_telemetry(json.dumps(_telemetry()))
+    assert doc.clock.offset_s is None and doc.modem is not None and doc.modem.csq == 17
+    assert parse_telemetry(dump_telemetry(doc)) == doc
+
+
+@pytest.mark.parametrize(("changes", "field"), [
+    ({"format_version": 2}, "format_version"),
+    ({"sensors": {"battery_v": 1e308 * 10}}, "sensors.battery_v"),
+    ({"sensors": {"battery_v": 250.0}}, "sensors.battery_v"),
+    ({"modem": {"ok": True, "csq": 2**70}}, "modem.csq"),
+    ({"clock": {"offset_s": 1e9, "synced": True}}, "clock.offset_s"),
+    ({"queue": {"count": -1, "bytes": 0, "free_bytes": 0, "fraction": 0}}, "queue.count"),
+    ({"updated_at_utc": "2026-05-01T12:15:00+02:00"}, "updated_at_utc"),
+    ({"station_id": "../etc"}, "station_id"),
+    ({"surprise": True}, "surprise"),
+])
+def test_telemetry_refuses_values_the_database_cannot_hold(changes: dict[str, object], field: str) -> None:
+    text = json.dumps(_telemetry(**changes)).replace("Infinity", "1e999")
+    with pytest.raises(FormatError, match=re.escape(f"field '{field}'")):
+        parse_telemetry(text)
+
+
+def test_one_version_check() -> None:
+    assert check_version(1, "f", 1) == 1 and document_version({}, "f", 1, default=1) == 1
+    for bad in (True, "1", 0, None, 1.0):
+        with pytest.raises(FormatError, match="positive integer"):
+            check_version(bad, "f", 1)
+    with pytest.raises(FormatError, match="newer than this reader"):
+        document_version({"format_version": 3}, "f", 2)

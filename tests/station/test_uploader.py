@@ -11,13 +11,16 @@ from pathlib import Path
 import pytest
 
 from shared.config.station import SpoolSection, UploadSection
+from shared.errors import FormatError
 from shared.fsutil import sha256_file
-from station.receipts import Receipt, ReceiptError, dump_receipt, parse_receipt
+from shared.wire import Receipt, dump_receipt, parse_receipt
 from station.sim.receipt_writer import process_inbox
 from station.spool import Spool
 from station.transport_folder import FolderTransport
 from station.uploader import RateLimiter, Uploader, in_window, send_file
 from tests.station.helpers import store_fake_capture
+
+T_RECEIVED = "2026-05-01T08:00:00Z"
 
 
 def test_resume_from_a_matching_prefix_sends_only_the_rest(tmp_path: Path) -> None:
@@ -70,9 +73,11 @@ def test_receipt_with_the_same_sha_deletes_and_a_different_one_does_not(tmp_path
     inbox = tmp_path / "inbox"
     (inbox / "receipts").mkdir(parents=True)
     (inbox / "receipts" / f"{good.capture_id}.json").write_bytes(
-        dump_receipt(Receipt(good.capture_id, good.sha256, "2026-05-01T08:00:00Z", "stored")))
+        dump_receipt(Receipt(capture_id=good.capture_id, sha256=good.sha256, received_at_utc=T_RECEIVED,
+                             status="stored")))
     (inbox / "receipts" / f"{other.capture_id}.json").write_bytes(
-        dump_receipt(Receipt(other.capture_id, "0" * 64, "2026-05-01T08:00:00Z", "stored")))
+        dump_receipt(Receipt(capture_id=other.capture_id, sha256="0" * 64, received_at_utc=T_RECEIVED,
+                             status="stored")))
     uploader = Uploader(spool, lambda: FolderTransport(inbox), UploadSection())
     result = uploader.run_round()
     assert result.confirmed == [good.capture_id]
@@ -86,8 +91,8 @@ def test_quarantine_receipt_keeps_the_local_copy(tmp_path: Path) -> None:
     inbox = tmp_path / "inbox"
     (inbox / "receipts").mkdir(parents=True)
     (inbox / "receipts" / f"{capture.capture_id}.json").write_bytes(
-        dump_receipt(Receipt(capture.capture_id, capture.sha256, "2026-05-01T08:00:00Z", "quarantined",
-                             "unknown station")))
+        dump_receipt(Receipt(capture_id=capture.capture_id, sha256=capture.sha256, received_at_utc=T_RECEIVED,
+                             status="quarantined", reason="unknown station")))
     result = Uploader(spool, lambda: FolderTransport(inbox), UploadSection()).run_round()
     assert result.quarantined == [capture.capture_id]
     assert spool.state(capture.capture_id)["quarantined"] is True
@@ -141,7 +146,10 @@ def test_bandwidth_cap_paces_the_bytes() -> None:
 def test_bad_windows_and_receipts_are_refused() -> None:
     with pytest.raises(ValueError, match="HH:MM"):
         UploadSection(windows_utc=["9-11"])
-    with pytest.raises(ReceiptError, match="sha256"):
-        parse_receipt(b'{"format_version":1,"capture_id":"x","sha256":"abc","received_at_utc":"t","status":"stored"}')
-    with pytest.raises(ReceiptError, match="newer"):
+    with pytest.raises(FormatError, match="sha256"):
+        parse_receipt(b'{"format_version":1,"capture_id":"20260501T080000000Z-left-cam-0001","sha256":"abc",'
+                      b'"received_at_utc":"2026-05-01T08:00:00Z","status":"stored"}')
+    with pytest.raises(FormatError, match="duplicate key"):
+        parse_receipt(b'{"format_version":1,"format_version":1}')
+    with pytest.raises(FormatError, match="newer"):
         parse_receipt(b'{"format_version":2}')

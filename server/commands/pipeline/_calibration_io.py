@@ -16,6 +16,7 @@ from shared.config.site import SITE_FORMAT_VERSION, SiteConfig
 from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_bytes
 from shared.geometry.camera import Pose, orientation_from_pose
+from shared.versions import document_version
 
 
 def update_site_camera(path: str | Path, camera: str, values: dict[str, Any],
@@ -38,9 +39,7 @@ def update_site_cameras(path: str | Path, values: dict[str, dict[str, Any]],
         raise SlopewatchError(f"{p}: no such site file") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SlopewatchError(f"{p}: not valid TOML: {exc}") from None
-    version = data.get("format_version", 1)
-    if isinstance(version, int) and version > SITE_FORMAT_VERSION:
-        raise SlopewatchError(f"{p}: format_version {version} is newer than this program ({SITE_FORMAT_VERSION})")
+    document_version(data, str(p), SITE_FORMAT_VERSION, default=1)
     cams = data.setdefault("cameras", {})
     for camera, vals in values.items():
         if camera not in cams:

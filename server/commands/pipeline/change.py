@@ -28,8 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from server.epoch.surface_folder import SURFACE_FORMAT_VERSION
 from shared.errors import FormatError, SlopewatchError
 from shared.fsutil import atomic_write_text
+from shared.versions import document_version
 
 NAME = "change"
 HELP = "compare an epoch's surface model with the reference: difference, change mask, vectors, grids, series"
@@ -111,8 +113,7 @@ def _read_folder(folder: Path, frame: str, min_cell_fraction: float = 0.0) -> tu
         raise FormatError(str(meta_path), "json", str(exc)) from None
     if meta.get("format") != "slopewatch-surface":
         raise FormatError(str(meta_path), "format", "expected 'slopewatch-surface'")
-    if not isinstance(meta.get("format_version"), int) or meta["format_version"] > 1:
-        raise FormatError(str(meta_path), "format_version", f"{meta.get('format_version')!r} is newer than 1")
+    document_version(meta, str(meta_path), SURFACE_FORMAT_VERSION)
     surface = read_geotiff(folder / f"surface_{frame}.tif", band=None)
     ortho = read_geotiff(folder / f"ortho_{frame}.tif", band=None)
     if surface.array.ndim != 3 or ortho.array.shape[-2:] != surface.array.shape[-2:]:
