@@ -83,6 +83,9 @@ class ServerContext:
         """Load server.toml and the site file it names."""
         path = Path(config_path)
         config = load_config(path, ServerConfig)
+        from server.processing.stages import check_stages  # the registry imports the stage contract only
+
+        check_stages(config, str(path))
         site_path = Path(config.site_file)
         if not site_path.is_absolute():
             site_path = path.parent / site_path

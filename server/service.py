@@ -134,7 +134,7 @@ class BackgroundServer:
 
     In the demo: `with BackgroundServer(config_path) as srv: ...; srv.url`. With workers=0 the scheduler
     processes epochs itself, so stages registered with register_stage() in this process are found; worker
-    processes (spawned) only find stages named 'module:function' or registered by processing.plugin_modules.
+    processes (spawned) find the built-in stages, 'module:function' ones and those processing.plugin_modules register.
     """
 
     def __init__(self, config_path: str | Path, *, workers: int | None = None, api: bool = True) -> None:

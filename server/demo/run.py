@@ -23,7 +23,7 @@ from server.context import ServerContext
 from server.demo.mailsink import MailSink, free_port
 from server.demo.report import epoch_rows, print_summary
 from server.demo.sftp import LocalSshd, start_local_sshd
-from server.reference import promote_reference, reference_epoch
+from server.reference import reference_epoch
 from server.service import BackgroundServer, init_server
 from server.tokens import create_token
 from shared.errors import SlopewatchError
@@ -158,9 +158,7 @@ def run_demo(o: DemoOptions) -> int:
             api_port = free_port()
             config_path = init_server(
                 out / "server", twin_dir / "site.toml", recipients=RECIPIENTS, smtp_port=mail.port,
-                listen_port=api_port, stages=["verify", "stabilise", "surface", "change"],
-                processing={"plugin_modules": ["server.processing.photogrammetry"], "workers": 0,
-                            "backoff_s": 2.0},
+                listen_port=api_port, processing={"workers": 0, "backoff_s": 2.0},
                 ingest={"poll_interval_s": 1.0},
                 pairing={"timeout_s": 4.0 * period_s},
                 alerts={"rules": [{"name": "lobe-displacement", "quantity": "displacement", "zone": "lobe-1",
@@ -171,7 +169,7 @@ def run_demo(o: DemoOptions) -> int:
             token = create_token(ctx, "demo-hazard-manager", "read")
             with BackgroundServer(config_path) as server:
                 say(f"server up: REST API {server.url}, SQLite {ctx.config.database_url}, "
-                    f"processing inline (stages verify, stabilise, surface, change)")
+                    f"processing inline (stages {', '.join(ctx.config.processing.stages)})")
                 sshd, how = start_local_sshd(out / "sshd", ctx.paths.station_inbox(STATIONS[0]))
                 if sshd is None:
                     how = f"folder transport into the server inboxes ({how})"
@@ -204,12 +202,13 @@ def run_demo(o: DemoOptions) -> int:
 
 def _follow(ctx: ServerContext, epochs: int, started: float, timeout_s: float,
             children: list[subprocess.Popen[bytes]], last_slot_end: datetime) -> str:
-    """Wait for the captures, then for every epoch's processing and the alert mail; promote the reference."""
+    """Wait for the captures, then for every epoch's processing and the alert mail; announce the reference."""
     from sqlalchemy import select
 
     from server.db.models import Epoch, Notification
 
     seen: dict[int, str] = {}
+    announced = False
     stations_stopped = False
     finished_at: float | None = None
     while True:
@@ -232,11 +231,10 @@ def _follow(ctx: ServerContext, epochs: int, started: float, timeout_s: float,
             if seen.get(epoch_id) != state:
                 say(f"epoch {epoch_id}: {state}")
                 seen[epoch_id] = state
-        done = [i for i, s in states.items() if s == "done"]
-        if done and reference_epoch(ctx) is None:
-            first = min(done)
-            again = promote_reference(ctx, first, reprocess_later=True)
-            say(f"epoch {first} promoted to reference" + (f"; epochs {again} queued again" if again else ""))
+        reference = reference_epoch(ctx)
+        if reference is not None and not announced:
+            say(f"epoch {reference} is the reference (the first good epoch, chosen automatically)")
+            announced = True
         busy = [i for i, s in states.items() if s in {"new", "queued", "processing"}]
         if stations_stopped and states and not busy and reference_epoch(ctx) is not None:
             if mailed:

@@ -1,4 +1,4 @@
-"""File I/O shared by the stabilisation and calibration commands: images, masks, site cameras."""
+"""File I/O of the epoch service and the pipeline commands: pictures, masks, site cameras, sidecars."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from server.epoch.refusals import EpochRefused
 from shared.config.loader import load_config
 from shared.config.site import CameraSection, SiteConfig
 from shared.errors import SlopewatchError
@@ -113,3 +114,14 @@ def check_same_camera(reference: str | Path, image: str | Path) -> None:
     for name in (n for n in _EXIF_IDENTITY.values() if n in ea and n in eb and ea[n] != eb[n]):
         raise SlopewatchError(f"images of different cameras: reference {reference} has {name} '{ea[name]}', "
                               f"image {image} has '{eb[name]}' (EXIF)")
+
+
+def read_picture(path: str | Path, what: str = "picture") -> NDArray[np.uint8]:
+    """An epoch's picture in colour: a missing file is a fault, one that does not decode is a refusal."""
+    p = Path(path)
+    if not p.is_file():
+        raise SlopewatchError(f"{what} {p}: no such file")
+    try:
+        return read_image(p, what)
+    except SlopewatchError as exc:
+        raise EpochRefused(str(exc), "undecodable") from None

@@ -37,12 +37,20 @@ SURFACE_FORMAT = "slopewatch-surface"
 SURFACE_FORMAT_VERSION = 1
 
 
-def staging_dir(out: Path) -> Path:
-    """A fresh staging folder beside out; out must not exist or be empty."""
+def check_out(out: Path) -> None:
+    """Refuse an output folder that exists and is not empty, or whose parent is missing (before computing)."""
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise SlopewatchError(f"--out {out}: exists and is not an empty folder (products are never overwritten)")
     if not out.parent.is_dir():
         raise SlopewatchError(f"--out {out}: parent folder {out.parent} does not exist")
+
+
+def staging_dir(out: Path, *, replace: bool = False) -> Path:
+    """A fresh staging folder beside out; out must not exist or be empty unless replace (a reprocessed epoch)."""
+    if replace:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        check_out(out)
     stage = out.parent / f".{out.name}.partial-{os.getpid()}"
     if stage.exists():
         shutil.rmtree(stage)
@@ -51,11 +59,20 @@ def staging_dir(out: Path) -> Path:
 
 
 def publish(stage: Path, out: Path) -> None:
-    """Rename the complete staging folder to its final name."""
+    """Rename the complete staging folder to its final name (an earlier folder of that name goes after)."""
+    old = None
     if out.exists():
-        out.rmdir()
+        if out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        else:
+            old = out.parent / f".{out.name}.old-{os.getpid()}"
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(out, old)
     os.replace(stage, out)
     fsync_dir(out.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def discard(stage: Path) -> None:

@@ -7,7 +7,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from server.processing.stages import EpochContext, EpochRejected, ProductOut, StageResult, register_stage
+from server.processing.stage_types import EpochContext, EpochRejected, ProductOut, StageResult
 from shared.fsutil import atomic_write_bytes
 
 PREVIEW_REDUCTION = 8
@@ -24,18 +24,19 @@ def verify(ctx: EpochContext) -> StageResult:
         data = np.fromfile(cap.path, dtype=np.uint8)
         image = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
         if image is None:
-            raise EpochRejected(f"picture {cap.capture_id} cannot be decoded")
+            raise EpochRejected(f"picture {cap.capture_id} cannot be decoded", "undecodable")
         expected = (-(-cap.height_px // PREVIEW_REDUCTION), -(-cap.width_px // PREVIEW_REDUCTION))
         if abs(image.shape[0] - expected[0]) > 1 or abs(image.shape[1] - expected[1]) > 1:
             raise EpochRejected(f"picture {cap.capture_id} decodes to {image.shape[1]}x{image.shape[0]} at 1/8, "
-                                f"expected about {expected[1]}x{expected[0]}")
+                                f"expected about {expected[1]}x{expected[0]}", "input")
         mean, std = float(image.mean()), float(image.std())
         qc[key] = {"capture_id": cap.capture_id, "mean_grey": round(mean, 3), "std_grey": round(std, 3),
                    "preview_px": [int(image.shape[1]), int(image.shape[0])]}
         if mean < DARK_MEAN:
-            raise EpochRejected(f"picture {cap.capture_id} is dark (mean grey {mean:.1f}): night?")
+            raise EpochRejected(f"picture {cap.capture_id} is dark (mean grey {mean:.1f}): night?", "dark")
         if std < FLAT_STD:
-            raise EpochRejected(f"picture {cap.capture_id} is featureless (grey sd {std:.2f}): fog or snow?")
+            raise EpochRejected(f"picture {cap.capture_id} is featureless (grey sd {std:.2f}): fog or snow?",
+                                "low_texture")
         ok, png = cv2.imencode(".png", image)
         if not ok:
             raise RuntimeError("PNG encoding failed")
@@ -47,5 +48,3 @@ def verify(ctx: EpochContext) -> StageResult:
         qc["pair_dt_s"] = abs((max(dts) - min(dts)).total_seconds())
     return StageResult(qc=qc, products=products)
 
-
-register_stage("verify", verify)

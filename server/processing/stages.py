@@ -1,140 +1,77 @@
 """The stage registry: a stage is a callable taking an EpochContext and returning a StageResult.
 
-Stages are named in server.toml `[processing] stages = [...]` either by a registered name or as
-`package.module:function` / `/path/to/file.py:function`, so that worker processes can find them.
-Stages that do photogrammetry are thin adapters: they read the files named in the context, call the pure
-functions of server.pipeline and write their products (temp + rename) into context.product_dir.
+Stages are named in server.toml `[processing] stages = [...]` by a built-in name (BUILTIN_STAGES: the
+measuring chain, imported only when a stage runs), a name a plugin module registers (`plugin_modules`), or
+`package.module:function` / `/path/to/file.py:function`, so that worker processes can find them. Every
+name is checked when the configuration is loaded (check_stages), not when a job runs.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.util
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from datetime import datetime
 from pathlib import Path
-from typing import Any
 
-from shared.config.server import ServerConfig
-from shared.config.site import SiteConfig
+from server.processing.stage_types import (
+    CaptureInfo,
+    EpochContext,
+    EpochRejected,
+    ProductOut,
+    ReferenceInfo,
+    SeriesOut,
+    StabilisationOut,
+    StageFn,
+    StageResult,
+)
+from shared.config.server import DEFAULT_STAGES, ServerConfig
 from shared.errors import SlopewatchError
 
+__all__ = ["BUILTIN_STAGES", "CaptureInfo", "EpochContext", "EpochRejected", "ProductOut", "ReferenceInfo",
+           "SeriesOut", "StabilisationOut", "StageFn", "StageResult", "check_stages", "load_plugins",
+           "register_stage", "registered_stages", "resolve_stage"]  # the stage contract, re-exported for plugins
 
-@dataclass(frozen=True)
-class CaptureInfo:
-    """One archived picture of the epoch."""
-
-    capture_id: str
-    station_id: str
-    camera_key: str
-    path: Path
-    captured_at_utc: datetime
-    width_px: int
-    height_px: int
-    sidecar: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class ReferenceInfo:
-    """The promoted reference epoch: its pictures, product folder and stage QC."""
-
-    epoch_id: int
-    captures: dict[str, CaptureInfo]
-    product_dir: Path
-    results: dict[str, dict[str, Any]]
-
-
-@dataclass(frozen=True)
-class EpochContext:
-    """What a stage may read: the epoch's pictures, the site, earlier stages' QC, the reference."""
-
-    epoch_id: int
-    t_utc: datetime
-    complete: bool
-    captures: dict[str, CaptureInfo]
-    site: SiteConfig
-    config: ServerConfig
-    product_dir: Path
-    results: dict[str, dict[str, Any]]
-    reference: ReferenceInfo | None
-    attempt: int
-
-
-@dataclass(frozen=True)
-class ProductOut:
-    """A file a stage wrote under product_dir."""
-
-    name: str
-    path: Path
-    kind: str
-    stats: dict[str, Any] | None = None
-
-
-@dataclass(frozen=True)
-class StabilisationOut:
-    """The rotation found for one camera."""
-
-    camera_key: str
-    omega_deg: float
-    phi_deg: float
-    kappa_deg: float
-    inliers: int
-    residual_rms_px: float
-
-
-@dataclass(frozen=True)
-class SeriesOut:
-    """Displacement of one virtual point at this epoch, metres (velocity/acceleration derived by the server)."""
-
-    point_id: str
-    displacement_m: float
-    zone: str | None = None
-    dx_m: float | None = None
-    dy_m: float | None = None
-    dz_m: float | None = None
-
-
-@dataclass(frozen=True)
-class StageResult:
-    """A stage's QC numbers (JSON-ready, readable by later stages) and what it produced."""
-
-    qc: dict[str, Any] = field(default_factory=dict)
-    products: list[ProductOut] = field(default_factory=list)
-    stabilisations: list[StabilisationOut] = field(default_factory=list)
-    series: list[SeriesOut] = field(default_factory=list)
-
-
-class EpochRejected(SlopewatchError):
-    """A stage refuses the epoch for a reason in the data (fog, night, too few inliers): no retry."""
-
-
-StageFn = Callable[[EpochContext], StageResult]
+# the built-in stages by name and where they live (imported on first use: no registration at import time)
+BUILTIN_STAGES: dict[str, str] = {
+    "verify": "server.processing.builtin:verify",
+    "stabilise": "server.processing.photogrammetry:stabilise_stage",
+    "surface": "server.processing.photogrammetry:surface_stage",
+    "change": "server.processing.photogrammetry:change_stage",
+}
+assert tuple(BUILTIN_STAGES) == DEFAULT_STAGES
 
 _REGISTRY: dict[str, StageFn] = {}
 
 
 def register_stage(name: str, fn: StageFn, *, replace: bool = False) -> None:
     """Make a stage available under a name (call at import time of a plugin module)."""
-    if name in _REGISTRY and _REGISTRY[name] is not fn and not replace:
+    taken = name in BUILTIN_STAGES or (name in _REGISTRY and _REGISTRY[name] is not fn)
+    if taken and not replace:
         raise SlopewatchError(f"stage {name!r} is already registered")
     _REGISTRY[name] = fn
 
 
 def registered_stages() -> list[str]:
-    """Names of the registered stages."""
-    _load_builtin()
-    return sorted(_REGISTRY)
+    """Names of the built-in and registered stages."""
+    return sorted(set(BUILTIN_STAGES) | set(_REGISTRY))
 
 
 def resolve_stage(spec: str) -> StageFn:
-    """Find a stage by registered name, 'module:function' or '/file.py:function'."""
-    _load_builtin()
+    """Find a stage by registered or built-in name, 'module:function' or '/file.py:function'."""
     if spec in _REGISTRY:
         return _REGISTRY[spec]
+    if spec in BUILTIN_STAGES:
+        fn = _load(BUILTIN_STAGES[spec], spec)
+        _REGISTRY.setdefault(spec, fn)
+        return _REGISTRY[spec]
     if ":" not in spec:
-        raise SlopewatchError(f"unknown stage {spec!r}; registered: {sorted(_REGISTRY)}")
-    where, _, attr = spec.rpartition(":")
+        raise SlopewatchError(f"unknown stage {spec!r}; known: {registered_stages()}")
+    fn = _load(spec, spec)
+    _REGISTRY[spec] = fn
+    return fn
+
+
+def _load(target: str, spec: str) -> StageFn:
+    where, _, attr = target.rpartition(":")
     try:
         if where.endswith(".py"):
             module_name = "slopewatch_stage_" + Path(where).stem
@@ -150,7 +87,6 @@ def resolve_stage(spec: str) -> StageFn:
         raise SlopewatchError(f"stage {spec!r} cannot be loaded: {exc}") from None
     if not callable(fn):
         raise SlopewatchError(f"stage {spec!r} is not callable")
-    _REGISTRY[spec] = fn
     return fn  # type: ignore[no-any-return]
 
 
@@ -163,6 +99,16 @@ def load_plugins(modules: list[str]) -> None:
             raise SlopewatchError(f"processing plugin module {name!r} cannot be imported: {exc}") from None
 
 
-def _load_builtin() -> None:
-    if "verify" not in _REGISTRY:
-        from server.processing import builtin  # noqa: F401 - registers the built-in stages
+def check_stages(config: ServerConfig, source: str) -> None:
+    """Refuse a configuration naming a stage that is neither built-in, registered by a plugin nor loadable."""
+    load_plugins(config.processing.plugin_modules)
+    for i, spec in enumerate(config.processing.stages):
+        if spec in BUILTIN_STAGES or spec in _REGISTRY:
+            continue
+        if ":" not in spec:
+            raise SlopewatchError(f"{source}: processing.stages[{i}] = {spec!r}: unknown stage; known: "
+                                  f"{registered_stages()} (or 'package.module:function')")
+        try:
+            resolve_stage(spec)
+        except SlopewatchError as exc:
+            raise SlopewatchError(f"{source}: processing.stages[{i}]: {exc}") from None

@@ -20,16 +20,11 @@ from sqlalchemy import func, select, update
 from server.context import ServerContext, now_utc
 from server.db.models import Capture, Epoch, Job, Product, Stabilisation, StageRun
 from server.db.session import transaction
+from server.epoch.refusals import classify
 from server.processing.queue import claim, fail, heartbeat, release_dead_local
-from server.processing.stages import (
-    CaptureInfo,
-    EpochContext,
-    EpochRejected,
-    ReferenceInfo,
-    StageResult,
-    load_plugins,
-    resolve_stage,
-)
+from server.processing.stage_types import CaptureInfo, EpochContext, ReferenceInfo, StageResult
+from server.processing.stages import load_plugins, resolve_stage
+from server.reference import settle_reference
 from server.series_store import add_series_values
 from shared.log import get_logger
 
@@ -37,7 +32,7 @@ log = get_logger("server.worker")
 
 MEDIA_TYPES = {"png": "image/png", "tif": "image/tiff", "tiff": "image/tiff", "json": "application/json",
                "geojson": "application/geo+json", "csv": "text/csv", "ply": "application/octet-stream",
-               "las": "application/octet-stream", "txt": "text/plain", "jpg": "image/jpeg"}
+               "las": "application/octet-stream", "txt": "text/plain", "jpg": "image/jpeg", "toml": "application/toml"}
 
 
 class StageTimeout(Exception):
@@ -170,18 +165,21 @@ def run_job(ctx: ServerContext, job: Job, worker: str) -> str:
                 _store_result(ctx, session, epoch, run, stage, result, now_utc())
             results[stage] = dict(result.qc)
             log.info("stage_done", epoch=epoch_id, stage=stage, duration_s=round(duration, 3))
-        except EpochRejected as exc:
-            _finish_failed_stage(ctx, run, time.perf_counter() - t0, str(exc))
-            with transaction(ctx.sessions) as session:
-                session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
-                    state="rejected", reason=f"{stage}: {exc}", processed_at=now_utc(),
-                    qc={"stages": results, "rejected_by": stage}))
-                session.execute(update(Job).where(Job.id == job.id).values(state="done", lease_until=None,
-                                                                          last_error=str(exc)))
-            log.warning("epoch_rejected", epoch=epoch_id, stage=stage, reason=str(exc))
-            return "rejected"
         except Exception as exc:
-            error = f"{stage}: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+            outcome = classify(exc)
+            if outcome.verdict == "rejected":
+                reason = f"{stage}: {outcome.reason}"
+                _finish_failed_stage(ctx, run, time.perf_counter() - t0, reason)
+                with transaction(ctx.sessions) as session:
+                    session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
+                        state="rejected", reason=reason, processed_at=now_utc(),
+                        qc={"stages": results, "rejected_by": stage, "cause": outcome.cause}))
+                    session.execute(update(Job).where(Job.id == job.id).values(state="done", lease_until=None,
+                                                                              last_error=reason))
+                log.warning("epoch_rejected", epoch=epoch_id, stage=stage, cause=outcome.cause,
+                            reason=outcome.reason)
+                return "rejected"
+            error = f"{stage}: {outcome.reason}\n{traceback.format_exc(limit=8)}"
             _finish_failed_stage(ctx, run, time.perf_counter() - t0, error)
             with transaction(ctx.sessions) as session:
                 row = session.get(Job, job.id)
@@ -189,13 +187,15 @@ def run_job(ctx: ServerContext, job: Job, worker: str) -> str:
                 state = fail(session, row, error, now_utc(), cfg.max_attempts, cfg.backoff_s)
                 session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
                     state="failed" if state == "failed" else "queued"))
-            log.error("stage_failed", epoch=epoch_id, stage=stage, error=str(exc), job_state=state)
+            log.error("stage_failed", epoch=epoch_id, stage=stage, cause=outcome.cause, error=outcome.reason,
+                      job_state=state)
             return "failed" if state == "failed" else "retry"
     with transaction(ctx.sessions) as session:
         session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
             state="done", processed_at=now_utc(), qc={"stages": results}))
         session.execute(update(Job).where(Job.id == job.id).values(state="done", lease_until=None))
     log.info("epoch_done", epoch=epoch_id)
+    settle_reference(ctx, epoch_id, epoch.reference)
     return "done"
 
 

@@ -47,12 +47,18 @@ class PairingSection(ConfigModel):
     right_camera: str = Field(default="right", description="key of the right camera in site.toml [cameras]")
 
 
+# the measuring chain a fresh install runs (server/processing/stages.py BUILTIN_STAGES); series values and
+# alert rules follow from the change stage's output without a stage of their own
+DEFAULT_STAGES = ("verify", "stabilise", "surface", "change")
+
+
 class ProcessingSection(ConfigModel):
     """The durable epoch queue and its worker processes."""
 
     stages: list[str] = Field(
-        default_factory=lambda: ["verify"],
-        description="stage names in order: registered names or 'package.module:function'",
+        default_factory=lambda: list(DEFAULT_STAGES),
+        description="stage names in order: built-in (verify, stabilise, surface, change), registered by a "
+                    "plugin module, or 'package.module:function'",
     )
     plugin_modules: list[str] = Field(
         default_factory=list, description="modules imported by every worker so that they can register stages"

@@ -84,7 +84,12 @@ def make_server(tmp: Path, database_url: str, **sections: Any) -> ServerContext:
     (tmp / "site.toml").write_text(site_text())
     data: dict[str, Any] = {"data_dir": str(tmp / "data"), "database_url": database_url,
                             "site_file": str(tmp / "site.toml")}
+    # the factory's pictures are noise at toy size: queue, API and alert tests run the 'verify' stage only
+    # unless they name stages (the measuring chain, the default, is tested end to end in test_fresh_install)
+    data["processing"] = {"stages": ["verify"]}
     data.update(sections)
+    if "stages" not in data["processing"]:
+        data["processing"] = {"stages": ["verify"], **data["processing"]}
     config = parse_config(data, ServerConfig, "test server.toml")
     import tomli_w
     (tmp / "server.toml").write_bytes(tomli_w.dumps(config.model_dump(exclude_none=True)).encode())

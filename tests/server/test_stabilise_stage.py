@@ -47,8 +47,7 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
     monkeypatch.setattr(factory, "WIDTH", W)
     monkeypatch.setattr(factory, "HEIGHT", H)
     ctx = factory.make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
-                              processing={"stages": ["verify", "stabilise"],
-                                          "plugin_modules": ["server.processing.photogrammetry"]},
+                              processing={"stages": ["verify", "stabilise"]},
                               alerts={"health": {"rotation_jump_deg": 0.05}})
     scenes = {"box-left": scene(1), "box-right": scene(2)}
     for i, phi in enumerate([0.0, 0.0, 0.3]):

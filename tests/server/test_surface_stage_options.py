@@ -1,34 +1,38 @@
-"""The server's surface stage passes the configured point spacing to `pipeline surface`."""
+"""The server's surface stage passes its configured cameras and point spacing to build_surface."""
 
 from __future__ import annotations
 
-import json
+from datetime import UTC, datetime
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
+from server.epoch.results import SurfaceResult
 from server.processing import photogrammetry
-from shared.config.server import ProcessingSection
+from shared.config.server import PairingSection, ProcessingSection
 
 
-def test_point_spacing_reaches_the_surface_command(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    seen: list[list[str]] = []
+def test_point_spacing_reaches_build_surface(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    seen: list[dict[str, Any]] = []
 
-    def fake_run(module: object, argv: list[str]) -> None:
-        seen.append(argv)
-        out = Path(argv[argv.index("--out") + 1])
-        out.mkdir(parents=True)
-        (out / "report.json").write_text(json.dumps({"points": 1, "coverage": 1.0, "timings_s": {}}))
+    def fake_build(site: object, left: Path, right: Path, out: Path, options: Any, **kw: Any) -> SurfaceResult:
+        seen.append({"left": left, "right": right, "out": out, "options": options, **kw})
+        return SurfaceResult(out, 1, {"measured_fraction_of_overlap": 1.0}, {}, {}, {}, [])
 
-    monkeypatch.setattr(photogrammetry, "_run_command", fake_run)
-    pic = SimpleNamespace(path=tmp_path / "x.jpg")
-    ctx = SimpleNamespace(captures={"left": pic, "right": pic}, product_dir=tmp_path / "p", reference=None,
-                          epoch_id=1, config=SimpleNamespace(site_file=str(tmp_path / "site.toml"),
-                                                             processing=ProcessingSection(point_spacing_px=2)))
-    photogrammetry.surface_stage(ctx)  # type: ignore[arg-type]
-    argv = seen[0]
-    assert argv[argv.index("--grid-step-px") + 1] == "2"
+    monkeypatch.setattr(photogrammetry, "build_surface", fake_build)
+    monkeypatch.setattr(photogrammetry, "write_manifest", lambda *a, **k: None)
+    pics = {k: SimpleNamespace(path=tmp_path / f"{k}.jpg") for k in ("left", "right")}
+    ctx = SimpleNamespace(captures=pics, product_dir=tmp_path / "p", reference=None, epoch_id=1,
+                          t_utc=datetime(2026, 1, 1, tzinfo=UTC), site=SimpleNamespace(site_id="s"),
+                          config=SimpleNamespace(processing=ProcessingSection(point_spacing_px=2),
+                                                 pairing=PairingSection()))
+    result = photogrammetry.surface_stage(ctx)  # type: ignore[arg-type]
+    call = seen[0]
+    assert call["options"].grid_step_px == 2 and call["reference_surface"] is None and call["replace_out"]
+    assert (call["left"], call["right"]) == (tmp_path / "left.jpg", tmp_path / "right.jpg")
+    assert call["out"] == tmp_path / "p" / "surface" and result.qc["points"] == 1
     assert ProcessingSection().point_spacing_px == 1
     with pytest.raises(ValueError, match="point_spacing_px"):
         ProcessingSection(point_spacing_px=0)
