@@ -120,7 +120,7 @@ def read_picture(path: str | Path, what: str = "picture") -> NDArray[np.uint8]:
     """An epoch's picture in colour: a missing file is a fault, one that does not decode is a refusal."""
     p = Path(path)
     if not p.is_file():
-        raise SlopewatchError(f"{what} {p}: no such file")
+        raise SlopewatchError(f"{what} {p}: file does not exist")
     try:
         return read_image(p, what)
     except SlopewatchError as exc:

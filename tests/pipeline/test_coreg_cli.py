@@ -144,3 +144,17 @@ def test_reference_and_dem_in_different_crs_are_reconciled(tmp_path: Path) -> No
     assert math.hypot(rep["shift_m"]["x"], rep["shift_m"]["y"]) == pytest.approx(
         math.hypot(geo["shift_m"]["x"], geo["shift_m"]["y"]), abs=40.0)  # 40 m = 1/6 of a 240 m pixel
     assert rep["after"]["nmad"] < 0.3 * rep["before"]["nmad"]
+
+
+def test_unconverged_fit_exits_4_and_writes_nothing(tmp_path: Path) -> None:
+    """One iteration cannot reach 1e-6 px on a shifted DEM: exit 4 (not 0), no aligned DEM, the reason said."""
+    res = 0.0001
+    tr = Affine(res, 0.0, 7.0, 0.0, -res, 46.01)
+    lon, lat = centres(tr, (120, 120))
+    write_geotiff(tmp_path / "r.tif", hills(lon, lat), tr, 4326)
+    write_geotiff(tmp_path / "d.tif", hills(lon + 3.0 * res, lat - 2.0 * res), tr, 4326)
+    proc = run_cli(str(tmp_path / "r.tif"), str(tmp_path / "d.tif"), "--out", str(tmp_path / "a.tif"),
+                   "--max-iterations", "1", "--tolerance-px", "0.000001", "--json")
+    assert proc.returncode == 4, (proc.returncode, proc.stderr)
+    assert "not converged after 1 iterations" in proc.stderr and "nothing written" in proc.stderr
+    assert proc.stdout == "" and not (tmp_path / "a.tif").exists()

@@ -141,11 +141,12 @@ def test_bad_inputs(pair: tuple[Path, Path], tmp_path: Path, capsys: pytest.Capt
 
 def test_rejected_pair_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out_img = tmp_path / "never.png"
-    code, out, _ = _run(["--reference", str(DATA / "leuven/leuvenA.jpg"), "--image",
-                         str(DATA / "leuven/leuvenB.jpg"), "--focal-px", str(FX), "--output", str(out_img),
-                         "--json"], capsys)
+    code, out, err = _run(["--reference", str(DATA / "leuven/leuvenA.jpg"), "--image",
+                           str(DATA / "leuven/leuvenB.jpg"), "--focal-px", str(FX), "--output", str(out_img),
+                           "--json"], capsys)
     d = json.loads(out)
-    assert code == 0 and d["verdict"] == "rejected" and d["reason"]
+    # a rejection is not a success: exit 3 (the data refused), the report still on stdout, the reason on stderr
+    assert code == 3 and d["verdict"] == "rejected" and d["reason"] and d["reason"] in err
     assert d["rotation_deg"]["omega"] is None
     assert not out_img.exists()
 

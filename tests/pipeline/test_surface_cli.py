@@ -200,9 +200,25 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
         out = tmp_path / "out"
         code = main(["pipeline", "surface", "--site", str(site), *extra, "--out", str(out)])
         err = capsys.readouterr().err
-        assert code == 1 and message in err, (extra, err)
+        # the data refusing the pair (no texture, a picture not of the calibrated size) exits 3 as the queue
+        # rejects it; bad options and files exit 1
+        assert code == (3 if message in {"texture", "calibration says"} else 1) and message in err, (extra, err)
         assert not out.exists()
         assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_surface_refuses_a_non_empty_out_before_computing(epoch, capsys, tmp_path, monkeypatch):
+    from server.epoch import surface as service
+
+    tmp, site, _ = epoch
+    out = tmp_path / "full"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    monkeypatch.setattr(service, "surface_from_pair", lambda *a, **k: pytest.fail("computed before refusing"))
+    code = main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                 str(tmp / "R.jpg"), "--out", str(out)])
+    assert code == 1 and "exists and is not an empty folder" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
 def test_disparity_command_on_cones(tmp_path, capsys):
@@ -234,6 +250,8 @@ def test_disparity_command_on_cones(tmp_path, capsys):
 
     shutil.copy(CONES / "left.png", tmp_path / "l.png")
     for args, message in [(["--range", "10", "5"], "MIN < MAX"),
+                          (["--range", "0", "1e9"], "px wide, at most 4096 px"),
+                          (["--range", "-500", "64"], "smaller than the image width (450 px)"),
                           (["--range", "0", "64", "--out", str(tmp_path / "nodir" / "x.pfm")], "does not exist")]:
         full = ["pipeline", "disparity", str(tmp_path / "l.png"), str(CONES / "right.png"), *args]
         if "--out" not in args:

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from server.commands.pipeline._exits import EXIT_OK, EXIT_UNCONVERGED
 from shared.clitools import print_json
 from shared.errors import SlopewatchError
 
@@ -28,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Read both DEMs, bring the reference onto the DEM grid, fit, write the aligned DEM, report."""
+    """Read both DEMs, bring the reference onto the DEM grid, fit, write the aligned DEM, report; exit 4 (nothing
+    written) when the fit did not converge."""
     from server.pipeline.coregister import CoregistrationError, coregister_dem
     from server.pipeline.nuth_kaab import NuthKaabParams
     from server.pipeline.resample import GridMismatchError, geometry_of, resample_onto
@@ -62,6 +65,13 @@ def run(args: argparse.Namespace) -> int:
     except CoregistrationError as exc:
         raise SlopewatchError(f"cannot co-register {args.dem} to {args.reference}: {exc}") from exc
     report = result.report()
+    if not result.fit.converged:
+        # an unconverged fit can be off by kilometres: write nothing, say so, exit with its own code
+        s, m = report["shift_px"], report["shift_m"]
+        print(f"slopewatch pipeline coregister: not converged after {result.fit.iterations} iterations "
+              f"(last shift x={s['x']:.3f} px y={s['y']:.3f} px, east {m['x']:.1f} m north {m['y']:.1f} m; "
+              f"--tolerance-px {args.tolerance_px:g}); nothing written to {args.out}", file=sys.stderr)
+        return EXIT_UNCONVERGED
     tags = {"source_dem": args.dem.name, "reference": args.reference.name,
             "coregistration": "nuth_kaab_2011",
             "shift_px": f"{result.fit.x_px:.6f},{result.fit.y_px:.6f}",
@@ -79,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"coregister: shift x={s['x']:.3f} px y={s['y']:.3f} px "
               f"(east {m['x']:.3f} m, north {m['y']:.3f} m, up {m['z']:.3f} m); NMAD {b['nmad']:.3f} -> "
               f"{a['nmad']:.3f} m; wrote {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def _finite(obj: object) -> object:

@@ -23,6 +23,8 @@ NAME = "disparity"
 HELP = "dense disparity of a rectified pair (Middlebury PFM: right x = left x - d, invalid = +inf)"
 SIDECAR_FORMAT = "slopewatch-disparity"
 SIDECAR_FORMAT_VERSION = 1
+# widest search range accepted (SGBM's cost volume grows with it: 4096 px at 21 MP would need ~170 GB)
+MAX_RANGE_PX = 4096.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,7 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("left", type=Path, help="left rectified image (PNG, PPM, JPEG, TIFF)")
     parser.add_argument("right", type=Path, help="right rectified image, same size")
     parser.add_argument("--range", nargs=2, type=float, required=True, metavar=("MIN", "MAX"),
-                        help="disparity search range in pixels")
+                        help="disparity search range in pixels (|MIN|, |MAX| below the image width; at most "
+                        "4096 px wide)")
     parser.add_argument("--out", type=Path, required=True, help="output disparity, PFM")
     parser.add_argument("--fill", action="store_true",
                         help="infill holes (occlusions, rejected pixels) by background propagation")
@@ -75,12 +78,17 @@ def run(args: argparse.Namespace) -> int:
     d_min, d_max = args.range
     if not (math.isfinite(d_min) and math.isfinite(d_max) and d_max > d_min):
         raise SlopewatchError(f"--range {d_min} {d_max}: expected finite MIN < MAX")
+    if d_max - d_min > MAX_RANGE_PX:
+        raise SlopewatchError(f"--range {d_min} {d_max}: {d_max - d_min:g} px wide, at most {MAX_RANGE_PX:g} px")
     if not args.out.parent.is_dir():
         raise SlopewatchError(f"--out {args.out}: folder {args.out.parent} does not exist")
     left, right = _read_image(args.left), _read_image(args.right)
     if left.shape[:2] != right.shape[:2]:
         raise SlopewatchError(f"left {args.left} is {left.shape[1]}x{left.shape[0]} px but right {args.right} "
                               f"is {right.shape[1]}x{right.shape[0]} px: a rectified pair has one size")
+    if max(abs(d_min), abs(d_max)) >= left.shape[1]:
+        raise SlopewatchError(f"--range {d_min} {d_max}: a disparity must be smaller than the image width "
+                              f"({left.shape[1]} px)")
     if left.ndim != right.ndim:
         left = left if left.ndim == 2 else cv2.cvtColor(left, cv2.COLOR_BGR2GRAY)
         right = right if right.ndim == 2 else cv2.cvtColor(right, cv2.COLOR_BGR2GRAY)

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from server.commands.pipeline._exits import EXIT_OK, rejected
 from server.epoch.files import (
     camera_model_of,
     check_same_camera,
@@ -41,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Estimate, print the result; write the corrected image only when asked and accepted."""
+    """Estimate, print the result; write the corrected image only when asked and accepted; exit 3 when rejected."""
     if (args.site is None) == (args.focal_px is None):
         raise SlopewatchError("give either --site with --camera, or --focal-px")
     if args.site is not None and args.camera is None:
@@ -91,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"model {result.model}: omega {so} phi {sp} kappa {sk} deg; "
               f"{result.inliers} inliers of {result.matches} matches, residual {result.residual_px:.3f} px RMS, "
               f"coverage {result.coverage:.0%}")
-    return 0
+    if result.verdict != "ok":
+        return rejected(NAME, "not_stabilised", result.reason or result.verdict)
+    return EXIT_OK
 
 
 def _finite(obj: object) -> object:

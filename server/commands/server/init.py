@@ -20,8 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--smtp-host", default="127.0.0.1")
     parser.add_argument("--smtp-port", type=int, default=25)
     parser.add_argument("--port", type=int, default=8080, help="API port")
-    parser.add_argument("--stage", action="append", help="processing stage (repeatable; default: the measuring chain verify, stabilise, "
-                        "surface, change)")
+    parser.add_argument("--stage", action="append",
+                        help="processing stage (repeatable; default: the measuring chain verify, stabilise, "
+                             "surface, change)")
     parser.add_argument("--force", action="store_true", help="replace an existing server.toml")
 
 
