@@ -183,7 +183,7 @@ def _tracks(site: SiteConfig, reference: SurfaceSide, epoch: SurfaceSide, points
         info["note"] = "tracking in the pictures switched off"
         return None, info
     if reference.pictures is None or epoch.pictures is None:
-        info["note"] = "pictures not at hand; measured on the grids"
+        info["note"] = "pictures not found (none given, none named by the surfaces); measured on the grids"
         return None, info
     cams, images = [], []
     for side in (reference, epoch):

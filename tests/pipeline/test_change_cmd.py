@@ -116,7 +116,7 @@ def test_refuses_nonempty_out_wrong_site_and_no_stable(twin: dict[str, Any], tmp
     sr = read_geotiff(ref / "surface_slope.tif")
     write_geotiff(mask, np.zeros(sr.shape), sr.transform, None)
     proc = run_change(twin, tmp_path / "o2", "--stable", str(mask))
-    assert proc.returncode == 1 and "no stable area" in proc.stderr
+    assert proc.returncode == 3 and "no stable area" in proc.stderr  # refused by the data, as the queue does
     assert not (tmp_path / "o2").exists() and not list(tmp_path.glob(".o2.partial-*"))
 
     bad = tmp_path / "badref"
@@ -185,5 +185,5 @@ def test_picture_options_refuse_missing_or_wrong_size_pictures(twin: dict[str, A
     assert proc.returncode == 1 and "nope.png: no such picture" in proc.stderr
     proc = run_change(twin, tmp_path / "o2", "--reference-pictures", str(small), str(small),
                       "--epoch-pictures", str(small), str(small))
-    assert proc.returncode == 1 and "30 x 20 px, but camera" in proc.stderr
+    assert proc.returncode == 3 and "30 x 20 px, but camera" in proc.stderr  # the data refuses: exit 3
     assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
