@@ -187,3 +187,44 @@ def test_picture_options_refuse_missing_or_wrong_size_pictures(twin: dict[str, A
                       "--epoch-pictures", str(small), str(small))
     assert proc.returncode == 3 and "30 x 20 px, but camera" in proc.stderr  # the data refuses: exit 3
     assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
+
+
+def test_change_products_open_georeferenced(twin: dict[str, Any], tmp_path: Path) -> None:
+    """difference/change_mask/displacement_map.tif are in the site's EPSG and put each value where the
+    slope-frame cell lies on the ground; the slope-frame rasters carry the frame's definition."""
+    import rasterio
+
+    out = tmp_path / "geo"
+    assert run_change(twin, out).returncode == 0
+    site = load_config(twin["site"], SiteConfig)
+    frame = SlopeFrame(np.array(twin["frame"]["origin_m"]), np.array(twin["frame"]["axes"]))
+    with rasterio.open(out / "difference.tif") as ds:
+        tags = ds.tags()
+        slope_diff, slope_tr = ds.read(1), ds.transform
+    assert json.loads(tags["origin_m"]) == pytest.approx(list(frame.origin_m))
+    assert np.array(json.loads(tags["axes_rows_xe_ye_ze"])) == pytest.approx(frame.axes)
+    assert tags["world_crs_epsg"] == str(site.crs_epsg)
+    heights = read_geotiff(Path(twin["epochs"][0]) / "surface_slope.tif", band=None).array[0]
+    rows, cols = np.nonzero(np.isfinite(slope_diff) & np.isfinite(heights))
+    pick = np.random.default_rng(0).choice(len(rows), 400, replace=False)
+    r, c = rows[pick], cols[pick]
+    u = slope_tr.a * (c + 0.5) + slope_tr.c
+    v = slope_tr.e * (r + 0.5) + slope_tr.f
+    world = frame.to_world(np.column_stack([u, v, heights[r, c]]))
+    for name in ("difference_map.tif", "change_mask_map.tif", "displacement_map.tif"):
+        with rasterio.open(out / name) as ds:
+            assert ds.crs is not None and ds.crs.to_epsg() == site.crs_epsg, name
+            left, bottom, right, top = ds.bounds
+            # on the ground: every slope cell's world position falls inside the map raster
+            assert (world[:, 0] > left).all() and (world[:, 0] < right).all(), name
+            assert (world[:, 1] > bottom).all() and (world[:, 1] < top).all(), name
+            assert ds.transform.e < 0 and abs(ds.transform.b) == 0.0, name  # north up
+            if name == "difference_map.tif":
+                values = np.array([v[0] for v in ds.sample(world[:, :2])])
+    # the map cell at a slope cell's ground position holds about that cell's difference (the difference
+    # varies over metres, a map cell is 0.25 m)
+    ok = np.isfinite(values)
+    assert ok.mean() > 0.9
+    assert float(np.median(np.abs(values[ok] - slope_diff[r, c][ok]))) < 0.01
+    gj = json.loads((out / "vectors_relaxation.geojson").read_text())
+    assert gj["crs"]["properties"]["name"] == f"urn:ogc:def:crs:EPSG::{site.crs_epsg}"
