@@ -108,4 +108,10 @@ def health_observations(session: Session, alerts: AlertsSection, site: SiteConfi
         bad = not any(recent)
         add("incomplete_epochs", site.site_id, "site", bad, float(sum(1 for c in recent if not c)),
             f"the last {h.incomplete_epochs} epochs lack a left or right picture")
+    finished = session.execute(select(Epoch.state, Epoch.reason).where(Epoch.state.in_(("done", "rejected", "failed")))
+                               .order_by(Epoch.t_utc.desc()).limit(h.no_measurement_epochs)).all()
+    if len(finished) == h.no_measurement_epochs:
+        refused = [reason or state for state, reason in finished if state != "done"]
+        add("no_measurement", site.site_id, "site", len(refused) == len(finished), float(len(refused)),
+            f"no measurement for {h.no_measurement_epochs} epochs (latest: {refused[0] if refused else 'ok'})")
     return out

@@ -39,8 +39,9 @@ def health_body(ctx: ServerContext) -> bytes:
         session.execute(text("select 1"))
         queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
         last = session.scalar(select(func.max(Station.last_capture_at)))
+        reference = session.scalar(select(Epoch.id).where(Epoch.is_reference.is_(True)))
     return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
-                     last_capture_at=last).model_dump_json().encode()
+                     last_capture_at=last, reference_epoch_id=reference).model_dump_json().encode()
 
 
 def create_app(ctx: ServerContext) -> LatestFastPath:

@@ -205,6 +205,7 @@ class HealthOut(BaseModel):
     database: str
     queue: dict[str, int]
     last_capture_at: datetime | None = None
+    reference_epoch_id: int | None = None  # the first good epoch unless an operator promoted another
 
 
 class QuarantinedOut(BaseModel):

@@ -91,6 +91,10 @@ def classify(exc: BaseException) -> Outcome:
         if isinstance(exc, kind):
             text = str(exc)
             return Outcome("rejected", next((c for part, c in MESSAGE_CAUSES if part in text), cause), text)
+    from sqlalchemy.exc import DBAPIError
+
+    if isinstance(exc, DBAPIError):  # the database went away or refused a connection: it comes back
+        return Outcome("retry", "database", f"{type(exc).__name__}: {exc}")
     for kind, cause in TRANSIENT_CAUSES:
         if isinstance(exc, kind):
             return Outcome("retry", cause, f"{type(exc).__name__}: {exc}")

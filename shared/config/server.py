@@ -118,6 +118,9 @@ class HealthSection(ConfigModel):
     )
     min_inliers: int = Field(default=50, ge=0, description="stabilisation inliers below this: collapse")
     incomplete_epochs: int = Field(default=3, ge=1, description="this many incomplete epochs in a row")
+    no_measurement_epochs: int = Field(
+        default=3, ge=1, description="this many processed epochs in a row rejected or failed: no measurement"
+    )
     level: AlertLevel = Field(default="attention", description="level of every health alert")
 
 

@@ -228,3 +228,45 @@ def test_promoting_a_reference_reprocesses_later_epochs_against_it(tmp_path: Pat
         assert sorted(r.epoch_id for r in superseded) == [2, 2, 3, 3]
         assert len(s.scalars(select(SeriesValue).where(SeriesValue.point_id == "p1")).all()) == 3
     ctx.close()
+
+
+def test_the_first_good_epoch_becomes_the_reference_and_status_says_so(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    from server.reference import comparison_state, reference_epoch
+    from shared.cli import main
+
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                      processing={"stages": ["verify", "test_displacement"]})
+    state = comparison_state(ctx)
+    assert state["reference"] is None and "no epoch yet" in state["why"]
+    _epochs(ctx, 1)
+    assert process_available(ctx) == ["done"]
+    assert reference_epoch(ctx) == 1
+    state = comparison_state(ctx)
+    assert state["reference"]["chosen"] == "automatic" and "nothing has been compared" in state["why"]
+    upload_pair(ctx, T0 + timedelta(hours=6), 1)
+    InboxWatcher(ctx).run_once()
+    pair_pending(ctx)
+    assert process_available(ctx) == ["done"]
+    with ctx.sessions() as s:
+        run = s.scalar(select(StageRun).where(StageRun.epoch_id == 2, StageRun.stage == "test_displacement"))
+        assert run is not None and (run.qc or {})["reference"] == 1  # compared with the automatic reference
+    assert main(["server", "status", "--config", str(tmp_path / "server.toml")]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["comparison"] == {"reference": {"epoch_id": 1, "t_utc": status["comparison"]["reference"]["t_utc"],
+                                                  "chosen": "automatic"}, "compared_epochs": 1, "can_compare": True}
+    ctx.close()
+
+
+def test_unknown_stage_names_are_refused_when_the_configuration_is_loaded(tmp_path: Path) -> None:
+    make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}").close()
+    text = (tmp_path / "server.toml").read_text()
+    text = text.replace('stages = [\n    "verify",\n]', 'stages = ["verify", "stabilize"]')
+    text = text.replace('stages = ["verify"]', 'stages = ["verify", "stabilize"]')
+    (tmp_path / "server.toml").write_text(text)
+    assert "stabilize" in text
+    with pytest.raises(SlopewatchError, match=r"processing.stages\[1\] = 'stabilize': unknown stage; known: .*"
+                                              r"'change'.*'stabilise'.*'surface'.*'verify'"):
+        ServerContext.open(tmp_path / "server.toml")

@@ -8,10 +8,12 @@ from sqlalchemy import func, select
 
 from server.commands.server._common import add_config, open_ctx
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined
+from server.reference import comparison_state
 from shared.clitools import print_json
 
 NAME = "status"
-HELP = "print counts of captures, epochs by state, jobs, quarantined inputs, active alerts and unsent mail"
+HELP = ("print counts of captures, epochs by state, jobs, quarantined inputs, active alerts and unsent mail, the "
+        "reference epoch and, when nothing can be compared yet, why")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
                 "unsent_mail": s.scalar(select(func.count()).select_from(Notification)
                                         .where(Notification.sent_at.is_(None))),
             }
+        out["comparison"] = comparison_state(ctx)
     finally:
         ctx.close()
     print_json(out)
