@@ -76,7 +76,10 @@ def test_auth_is_required_and_errors_are_json(served: tuple[ServerContext, httpx
                                                            "detail": None}}
     r = client.get("/api/v1/epochs?limit=0", headers=h(read))
     assert r.status_code == 422 and r.json()["error"]["reason"].startswith("query.limit")
-    assert client.get("/health").json()["status"] == "ok"
+    health = client.get("/health").json()
+    assert health["status"] == "ok" and health["reference_epoch_id"] == 1  # the first good epoch, automatically
+    epochs = client.get("/api/v1/epochs", headers=h(read)).json()["items"]
+    assert [e["id"] for e in epochs if e["is_reference"]] == [1]
     revoke_token(ctx, "hazard")
     client.app.state.tokens = type(client.app.state.tokens)()  # type: ignore[attr-defined]
     assert client.get("/api/v1/epochs", headers=h(read)).status_code == 401
