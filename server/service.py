@@ -27,6 +27,7 @@ from server.db.migrate import upgrade
 from server.ingest.watcher import InboxWatcher
 from server.mail import send_pending
 from server.pairing import pair_pending
+from server.processing.stages import check_stages
 from server.processing.worker import process_available, worker_loop
 from shared.config import load_config, parse_config
 from shared.config.server import ServerConfig
@@ -66,6 +67,7 @@ def init_server(data_dir: str | Path, site_file: str | Path, *, database_url: st
         else:
             doc[key] = value
     config = parse_config(doc, ServerConfig, str(target))
+    check_stages(config, str(target))  # an unknown stage is refused before anything is written
     data.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(target, tomli_w.dumps(config.model_dump(exclude_none=True)).encode())
     ctx = ServerContext.open(target)

@@ -76,12 +76,15 @@ def test_init_token_ingest_status(tmp_path: Path, capsys: pytest.CaptureFixture[
     report = json.loads(out)
     assert code == 0 and len(report["stored"]) == 2 and report["new_epochs"] == [1]
     code, out, _ = _cli(["process", "--config", config], capsys)
-    assert code == 0 and json.loads(out)["outcomes"] == ["done"]
-    code, out, _ = _cli(["reference", "promote", "--epoch", "1", "--config", config], capsys)
-    assert code == 0 and json.loads(out)["reference_epoch_id"] == 1
+    # the default measuring chain on the test site (noise pictures, cameras without orientation): refused
+    # once, with the reason (tests/server/test_fresh_install.py runs the defaults on the twin)
+    assert code == 0 and json.loads(out)["outcomes"] == ["rejected"]
+    code, _, err = _cli(["reference", "promote", "--epoch", "1", "--config", config], capsys)
+    assert code == 1 and "is rejected" in err
     code, out, _ = _cli(["status", "--config", config], capsys)
     status = json.loads(out)
-    assert status["captures"] == 2 and status["epochs"] == {"done": 1} and status["quarantined"] == 0
+    assert status["captures"] == 2 and status["epochs"] == {"rejected": 1} and status["quarantined"] == 0
+    assert status["comparison"]["reference"] is None and "no complete epoch" in status["comparison"]["why"]
     code, out, _ = _cli(["db-upgrade", "--config", config], capsys)
     assert code == 0 and json.loads(out)["to"] == json.loads(out)["head"]
 
@@ -132,7 +135,9 @@ def test_serve_runs_api_ingest_queue_and_scheduler(tmp_path: Path, capsys: pytes
             time.sleep(0.2)
         assert health.get("queue") == {"done": 2}, (tmp_path / "serve.log").read_text()[-3000:]
         page = httpx.get(f"{url}/api/v1/epochs", headers={"Authorization": f"Bearer {token}"}).json()
-        assert page["total"] == 2 and {e["state"] for e in page["items"]} == {"done"}
+        # the default chain refuses the test site's noise pictures (cameras without orientation) once each
+        assert page["total"] == 2 and {e["state"] for e in page["items"]} == {"rejected"}
+        assert all("has no [cameras.left.orientation]" in e["reason"] for e in page["items"]), page["items"]
         assert (ctx.paths.station_inbox(STATIONS["left"]) / "receipts").is_dir()
     finally:
         proc.send_signal(signal.SIGTERM)
