@@ -27,6 +27,7 @@ from server.db.migrate import upgrade
 from server.ingest.watcher import InboxWatcher
 from server.mail import send_pending
 from server.pairing import pair_pending
+from server.processing.stages import check_stages
 from server.processing.worker import process_available, worker_loop
 from shared.config import load_config, parse_config
 from shared.config.server import ServerConfig
@@ -66,6 +67,7 @@ def init_server(data_dir: str | Path, site_file: str | Path, *, database_url: st
         else:
             doc[key] = value
     config = parse_config(doc, ServerConfig, str(target))
+    check_stages(config, str(target))  # an unknown stage is refused before anything is written
     data.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(target, tomli_w.dumps(config.model_dump(exclude_none=True)).encode())
     ctx = ServerContext.open(target)
@@ -134,7 +136,7 @@ class BackgroundServer:
 
     In the demo: `with BackgroundServer(config_path) as srv: ...; srv.url`. With workers=0 the scheduler
     processes epochs itself, so stages registered with register_stage() in this process are found; worker
-    processes (spawned) only find stages named 'module:function' or registered by processing.plugin_modules.
+    processes (spawned) find the built-in stages, 'module:function' ones and those processing.plugin_modules register.
     """
 
     def __init__(self, config_path: str | Path, *, workers: int | None = None, api: bool = True) -> None:
