@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from server.pipeline.aggregate import fit_cubic_field, grid_medians
-from server.pipeline.series import days_since, displacement_at, robust_moving_average, velocity_acceleration
+from server.pipeline.series import (
+    days_since,
+    displacement_at,
+    estimate_kinematics,
+    kinematics_at,
+    robust_moving_average,
+)
 
 
 def test_moving_average_survives_single_40cm_gross_error() -> None:
@@ -34,15 +40,59 @@ def test_velocity_and_acceleration_with_uncertainty() -> None:
     v0, acc = 0.004, 0.0001
     truth = v0 * t + 0.5 * acc * t**2
     sig = np.full(t.size, 0.01)
-    kin = velocity_acceleration(t, truth + rng.normal(0, 0.01, t.size), sig, window_days=30.0)
+    kin = estimate_kinematics(t, truth + rng.normal(0, 0.01, t.size), sig, window_days=30.0)
     mid = 45
     assert kin.velocity[mid] == pytest.approx(v0 + acc * t[mid], abs=3 * kin.velocity_sigma[mid])
     assert kin.acceleration[mid] == pytest.approx(acc, abs=3 * kin.acceleration_sigma[mid])
-    assert 0 < kin.velocity_sigma[mid] < 0.001
-    exact = velocity_acceleration(t, truth, None, window_days=30.0)
-    np.testing.assert_allclose(exact.velocity[5:-5], v0 + acc * t[5:-5], atol=1e-9)
-    few = velocity_acceleration(np.array([0.0, 1.0]), np.array([0.0, 1.0]))
-    assert np.isnan(few.velocity).all()
+    assert 0 < kin.velocity_sigma[mid] < 0.001 and 0 < kin.acceleration_sigma[mid] < 0.0001
+    exact = estimate_kinematics(t, truth, None, window_days=30.0)
+    np.testing.assert_allclose(exact.velocity[15:-15], v0 + acc * t[15:-15], atol=1e-9)
+    np.testing.assert_allclose(exact.acceleration, acc, atol=1e-9)
+    few = estimate_kinematics(np.array([0.0, 1.0]), np.array([0.0, 1.0]))
+    assert np.isnan(few.velocity).all() and few.notes[0] == "2 point(s) in the 30-day window; need 3"
+
+
+def test_gappy_series_give_no_estimate_with_the_reason_never_an_exception() -> None:
+    """Today's fit raised "math domain error" here: one sample in a window, a quadratic on two times."""
+    t = np.array([0.0, 1.0, 20.0, 40.0, 41.0, 41.0, 41.0, 41.0, 80.0])
+    y = 0.01 * t
+    kin = estimate_kinematics(t, y, np.full(t.size, 0.01), window_days=14.0)
+    assert np.isnan(kin.velocity[2]) and "1 point(s) in the 14-day window" in str(kin.notes[2])
+    at_41 = kinematics_at(t, y, 41.0, window_days=14.0)
+    assert at_41.velocity_m_per_day == pytest.approx(0.01) and at_41.acceleration_m_per_day2 is None
+    assert at_41.note is not None and "5 good point(s) at 2 time(s)" in at_41.note and "need 5 at 3" in at_41.note
+    same_time = kinematics_at(np.array([5.0, 5.0, 5.0]), np.array([0.0, 0.1, 0.2]), 5.0)
+    assert same_time.velocity_m_per_day is None and "share one time" in str(same_time.note)
+    nothing = kinematics_at(np.array([1.0, 2.0]), np.array([np.nan, np.nan]), 2.0)
+    assert nothing.note == "no finite values"
+    with pytest.raises(ValueError, match="differ"):
+        kinematics_at(np.arange(3.0), np.arange(4.0), 1.0)
+
+
+def test_a_40cm_gross_error_gets_no_weight_and_is_flagged() -> None:
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 60.0, 2.0)
+    y = 0.01 * t + rng.normal(0, 0.02, t.size)
+    clean = estimate_kinematics(t, y)
+    y[15] -= 0.40  # seed 002 sect. 5
+    kin = estimate_kinematics(t, y)
+    assert kin.outlier[15] and kin.outlier.sum() <= 2  # the 40 cm one and at most one 3.3-sigma noise point
+    assert np.all(np.abs(kin.velocity - clean.velocity) < 0.5 * clean.velocity_sigma)
+    edge = (t >= 30.0) & (t <= 60.0)  # the window of t = 44 days: the gross error at its edge
+    plain = np.polyfit(t[edge], y[edge], 1)[0]
+    assert abs(plain - 0.01) > 0.004 > 4 * abs(kin.velocity[22] - 0.01)
+
+
+def test_given_sigmas_are_used_unless_the_residuals_refute_them() -> None:
+    rng = np.random.default_rng(4)
+    t = np.arange(0.0, 30.0, 1.0)
+    y = 0.005 * t + rng.normal(0, 0.02, t.size)
+    honest = kinematics_at(t, y, 15.0, np.full(t.size, 0.02))
+    expected = 0.02 / np.sqrt(np.sum((t - t.mean()) ** 2))  # the line's slope sigma with known noise
+    assert honest.velocity_sigma_m_per_day == pytest.approx(expected, rel=0.05)
+    optimistic = kinematics_at(t, y, 15.0, np.full(t.size, 0.002))  # 10x too small: the chi-square test says so
+    assert optimistic.velocity_sigma_m_per_day is not None
+    assert optimistic.velocity_sigma_m_per_day > 5 * 0.002 / np.sqrt(np.sum((t - t.mean()) ** 2))
 
 
 def test_days_since() -> None:

@@ -14,7 +14,8 @@ into --out (staged beside it, renamed when complete):
                                          tracked in the stereo pictures when they are at hand (NCC + ray
                                          intersection), else dense area correlation of the grids within 6 m
   virtual_points_series.{csv,json,png}   with --previous: all epochs, robust weekly moving average (seed 002),
-                                         velocity and acceleration with uncertainty
+                                         velocity and acceleration with uncertainty (server.pipeline.series
+                                         kinematics_at, 30-day window)
   report.json                            format version, co-registration, statistics, matcher comparison
 """
 
@@ -289,8 +290,8 @@ def _previous_rows(folders: list[Path], site_id: str) -> list[dict[str, Any]]:
 
 
 def _write_series(stage: Path, rows: list[dict[str, Any]], site_id: str) -> dict[str, Any]:
-    """Per virtual point: robust moving average, velocity, acceleration of |dF| over all epochs."""
-    from server.pipeline.series import robust_moving_average, velocity_acceleration
+    """Per virtual point: robust moving average (display), velocity and acceleration of |dF| over all epochs."""
+    from server.pipeline.series import DEFAULT_WINDOW_DAYS, estimate_kinematics, robust_moving_average
     from server.products.series_files import write_series, write_series_png
 
     def when(row: dict[str, Any]) -> datetime:
@@ -307,21 +308,24 @@ def _write_series(stage: Path, rows: list[dict[str, Any]], site_id: str) -> dict
         pr = [dict(r) for r in dated if r["point"] == point]
         t = np.array([(when(r) - t0).total_seconds() / 86400.0 for r in pr])
         mag = np.array([np.nan if r.get("magnitude_m") is None else float(r["magnitude_m"]) for r in pr])
-        ma = robust_moving_average(t, mag, window_days=7.0)  # seed 002: weekly
-        kin = velocity_acceleration(t, ma.value, ma.sigma if np.isfinite(ma.sigma).any() else None,
-                                    window_days=14.0, exclude=ma.rejected)
+        sig = np.array([np.nan if r.get("sigma_m") is None else float(r["sigma_m"]) for r in pr])
+        ma = robust_moving_average(t, mag, window_days=7.0)  # seed 002: weekly, for display
+        kin = estimate_kinematics(t, mag, sig if bool(np.all(np.isfinite(sig) & (sig > 0))) else None)
         for i, r in enumerate(pr):
-            r.update({"smoothed_m": ma.value[i], "smoothed_sigma_m": ma.sigma[i], "gross_error": bool(ma.rejected[i]),
+            r.update({"smoothed_m": ma.value[i], "smoothed_sigma_m": ma.sigma[i],
+                      "gross_error": bool(kin.outlier[i] or ma.rejected[i]),
                       "velocity_m_per_day": kin.velocity[i], "velocity_sigma_m_per_day": kin.velocity_sigma[i],
                       "acceleration_m_per_day2": kin.acceleration[i],
                       "acceleration_sigma_m_per_day2": kin.acceleration_sigma[i]})
         out_rows += pr
         plot[point] = (t.tolist(), mag.tolist(), ma.value.tolist())
-        summary[point] = {"epochs": len(pr), "gross_errors": int(ma.rejected.sum()),
+        summary[point] = {"epochs": len(pr), "gross_errors": int(np.sum(kin.outlier | ma.rejected)),
                           "latest_smoothed_m": float(ma.value[-1]),
-                          "latest_velocity_m_per_day": float(kin.velocity[-1])}
+                          "latest_velocity_m_per_day": float(kin.velocity[-1]),
+                          "latest_velocity_sigma_m_per_day": float(kin.velocity_sigma[-1]),
+                          "latest_note": kin.notes[-1]}
     write_series(stage, "virtual_points_series", out_rows, meta={"site_id": site_id, "window_days": 7.0,
-                                                                 "kinematics_window_days": 14.0})
+                                                                 "kinematics_window_days": DEFAULT_WINDOW_DAYS})
     write_series_png(stage / "virtual_points_series.png", plot, f"Virtual points, site {site_id}")
     return {"points": len(summary), "per_point": summary}
 
