@@ -1,38 +1,62 @@
-"""Time series of virtual-point displacement: store a value, derive velocity and acceleration."""
+"""Time series of virtual-point displacement: store a value, estimate velocity and acceleration with sigmas."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from datetime import datetime
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.db.models import SeriesValue
+from server.pipeline.series import DEFAULT_WINDOW_DAYS, kinematics_at
 from server.processing.stages import SeriesOut
 
 SECONDS_PER_DAY = 86_400.0
+NOTE_CHARS = 200  # SeriesValue.kinematics_note
 
 
-def add_series_values(session: Session, epoch_id: int, t_utc: datetime, values: Sequence[SeriesOut]) -> None:
-    """Store each point's displacement with velocity and acceleration by backward differences (per day)."""
+def add_series_values(session: Session, epoch_id: int, t_utc: datetime, values: Sequence[SeriesOut],
+                      window_days: float = DEFAULT_WINDOW_DAYS) -> None:
+    """Store each point's displacement, then re-estimate the kinematics of the epochs whose window holds it."""
     for value in values:
         old = session.scalar(select(SeriesValue).where(SeriesValue.point_id == value.point_id,
                                                        SeriesValue.epoch_id == epoch_id))
         if old is not None:
             session.delete(old)
             session.flush()
-        prev = session.scalar(select(SeriesValue).where(SeriesValue.point_id == value.point_id,
-                                                        SeriesValue.t_utc < t_utc)
-                              .order_by(SeriesValue.t_utc.desc()).limit(1))
-        velocity = acceleration = None
-        if prev is not None:
-            days = (t_utc - prev.t_utc).total_seconds() / SECONDS_PER_DAY
-            if days > 0:
-                velocity = (value.displacement_m - prev.displacement_m) / days
-                if prev.velocity_m_per_day is not None:
-                    acceleration = (velocity - prev.velocity_m_per_day) / days
         session.add(SeriesValue(point_id=value.point_id, zone=value.zone, epoch_id=epoch_id, t_utc=t_utc,
                                 dx_m=value.dx_m, dy_m=value.dy_m, dz_m=value.dz_m,
-                                displacement_m=value.displacement_m, velocity_m_per_day=velocity,
-                                acceleration_m_per_day2=acceleration))
+                                displacement_m=value.displacement_m))
+        session.flush()
+        update_kinematics(session, value.point_id, t_utc, window_days)
+
+
+def update_kinematics(session: Session, point_id: str, around: datetime,
+                      window_days: float = DEFAULT_WINDOW_DAYS) -> int:
+    """Velocity, acceleration and sigmas (server.pipeline.series.kinematics_at on |dF|) of the point's values
+    within window_days of `around`: the only ones a value at that time can change. Returns how many were set.
+
+    Each epoch gets the estimate from all values known now, so the newest epoch (the one the alert rules read)
+    is fitted on the last window_days and earlier ones are refined as later epochs arrive.
+    """
+    rows = list(session.scalars(select(SeriesValue).where(SeriesValue.point_id == point_id)
+                                .order_by(SeriesValue.t_utc, SeriesValue.id)).all())
+    if not rows:
+        return 0
+    t0 = rows[0].t_utc
+    t = np.array([(r.t_utc - t0).total_seconds() / SECONDS_PER_DAY for r in rows])
+    y = np.array([r.displacement_m for r in rows], dtype=np.float64)
+    at = (around - t0).total_seconds() / SECONDS_PER_DAY
+    changed = 0
+    for row, ti in zip(rows, t, strict=True):
+        if abs(ti - at) > window_days:
+            continue
+        est = kinematics_at(t, y, float(ti), None, window_days)
+        row.velocity_m_per_day, row.velocity_sigma_m_per_day = est.velocity_m_per_day, est.velocity_sigma_m_per_day
+        row.acceleration_m_per_day2 = est.acceleration_m_per_day2
+        row.acceleration_sigma_m_per_day2 = est.acceleration_sigma_m_per_day2
+        row.kinematics_note = None if est.note is None else est.note[:NOTE_CHARS]
+        changed += 1
+    return changed

@@ -16,6 +16,18 @@ MOVEMENT_GROUP = "movement"
 UNITS = {"displacement": "m", "velocity": "m/day", "acceleration": "m/day²"}
 _FIELD = {"displacement": "displacement_m", "velocity": "velocity_m_per_day",
           "acceleration": "acceleration_m_per_day2"}
+_SIGMA = {"velocity": "velocity_sigma_m_per_day", "acceleration": "acceleration_sigma_m_per_day2"}
+
+
+def quantity_of(row: SeriesValue, quantity: str) -> tuple[float | None, float | None]:
+    """A series value's alert quantity and its 1-sigma error (server.series_store: the robust series estimate).
+
+    Velocity and acceleration come from server.pipeline.series.kinematics_at over the point's epochs, never from
+    a difference of two epochs; None where the series is too thin to estimate them (the row says why).
+    """
+    value = getattr(row, _FIELD[quantity])
+    sigma = getattr(row, _SIGMA[quantity]) if quantity in _SIGMA else None
+    return (None if value is None else float(value)), (None if sigma is None else float(sigma))
 
 
 def threshold_level(rule: ThresholdRule, value: float) -> str | None:
@@ -43,16 +55,17 @@ def threshold_observations(session: Session, alerts: AlertsSection, site: SiteCo
             members = [pid for pid, zone in zone_of.items() if zone == rule.zone]
             members += [r.point_id for r in rows if r.zone == rule.zone and r.point_id not in members]
             subject = f"zone:{rule.zone}"
-        values = [(pid, getattr(by_point[pid], _FIELD[rule.quantity])) for pid in members if pid in by_point]
-        values = [(pid, v) for pid, v in values if v is not None]
+        found = [(pid, *quantity_of(by_point[pid], rule.quantity)) for pid in members if pid in by_point]
+        values = [(pid, v, sig) for pid, v, sig in found if v is not None]
         if not values:
             continue
-        pid, value = max(values, key=lambda item: abs(item[1]))
+        pid, value, sigma = max(values, key=lambda item: abs(item[1]))
         level = threshold_level(rule, value)
         unit = UNITS[rule.quantity]
         where = f"point {pid}" if rule.point else f"zone {rule.zone} (largest at {pid})"
+        spread = "" if sigma is None else f" ± {sigma:.4f}"
         out.append(Observation(rule=rule.name, subject=subject, group=MOVEMENT_GROUP, level=level, value=value,
-                               message=f"{rule.quantity} {value:+.4f} {unit} at {where}",
+                               message=f"{rule.quantity} {value:+.4f}{spread} {unit} at {where}",
                                confirm=rule.confirm_epochs))
     return out
 

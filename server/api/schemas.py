@@ -109,6 +109,10 @@ class PointValue(BaseModel):
     dz_m: float | None = None
     velocity_m_per_day: float | None = None
     acceleration_m_per_day2: float | None = None
+    velocity_sigma_m_per_day: float | None = Field(default=None, description="1-sigma error of the velocity")
+    acceleration_sigma_m_per_day2: float | None = Field(default=None,
+                                                        description="1-sigma error of the acceleration")
+    kinematics_note: str | None = Field(default=None, description="why velocity or acceleration is missing")
 
 
 class LatestDisplacement(BaseModel):

@@ -221,6 +221,9 @@ class SeriesValue(Base):
     displacement_m: Mapped[float] = mapped_column(Float)
     velocity_m_per_day: Mapped[float | None] = mapped_column(Float)
     acceleration_m_per_day2: Mapped[float | None] = mapped_column(Float)
+    velocity_sigma_m_per_day: Mapped[float | None] = mapped_column(Float)
+    acceleration_sigma_m_per_day2: Mapped[float | None] = mapped_column(Float)
+    kinematics_note: Mapped[str | None] = mapped_column(String(200), doc="why velocity/acceleration are missing")
 
 
 class Telemetry(Base):

@@ -94,9 +94,10 @@ def test_stages_store_products_qc_timings_and_series(tmp_path: Path, db_url: str
         series = s.scalars(select(SeriesValue).where(SeriesValue.point_id == "p1")
                            .order_by(SeriesValue.t_utc)).all()
         assert [round(v.displacement_m, 6) for v in series] == [0.002, 0.008, 0.018]
-        assert series[0].velocity_m_per_day is None
-        assert series[1].velocity_m_per_day == pytest.approx(0.006 / 0.25)
-        assert series[2].acceleration_m_per_day2 == pytest.approx((0.010 / 0.25 - 0.006 / 0.25) / 0.25)
+        slope = np.polyfit([0.0, 0.25, 0.5], [0.002, 0.008, 0.018], 1)[0]  # the robust series' line, 3 epochs
+        assert [v.velocity_m_per_day for v in series] == pytest.approx([slope] * 3)
+        assert all(v.velocity_sigma_m_per_day is not None and v.velocity_sigma_m_per_day > 0 for v in series)
+        assert all(v.acceleration_m_per_day2 is None and "need 5" in str(v.kinematics_note) for v in series)
         assert s.scalars(select(Stabilisation)).all()[0].inliers == 400
         assert {e.state for e in s.scalars(select(Epoch)).all()} == {"done"}
     ctx.close()

@@ -52,7 +52,9 @@ def _summary(e: Epoch) -> EpochSummary:
 def _point(v: SeriesValue) -> PointValue:
     return PointValue(point_id=v.point_id, zone=v.zone, epoch_id=v.epoch_id, t_utc=v.t_utc,
                       displacement_m=v.displacement_m, dx_m=v.dx_m, dy_m=v.dy_m, dz_m=v.dz_m,
-                      velocity_m_per_day=v.velocity_m_per_day, acceleration_m_per_day2=v.acceleration_m_per_day2)
+                      velocity_m_per_day=v.velocity_m_per_day, acceleration_m_per_day2=v.acceleration_m_per_day2,
+                      velocity_sigma_m_per_day=v.velocity_sigma_m_per_day,
+                      acceleration_sigma_m_per_day2=v.acceleration_sigma_m_per_day2, kinematics_note=v.kinematics_note)
 
 
 @router.get("/epochs", response_model=EpochPage)

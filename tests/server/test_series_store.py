@@ -1,0 +1,57 @@
+"""The server's series: velocity and acceleration with sigmas from the robust estimator, not epoch differences."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from server.db.migrate import upgrade
+from server.db.models import Epoch, SeriesValue
+from server.db.session import make_engine, make_sessionmaker, transaction
+from server.pipeline.series import kinematics_at
+from server.processing.stages import SeriesOut
+from server.series_store import add_series_values
+
+T0 = datetime(2026, 5, 1, 10, tzinfo=UTC)
+
+
+def test_stored_velocity_is_the_robust_estimate_with_sigma(db_url: str) -> None:
+    engine = make_engine(db_url)
+    upgrade(engine)
+    sessions = make_sessionmaker(engine)
+    rng = np.random.default_rng(23)
+    days = np.array([d for d in np.arange(0.0, 80.0, 2.0) if not 30.0 <= d < 42.0])  # a 12-day fog gap
+    truth = 0.006 * days + 0.00004 * days**2  # accelerating, metres
+    obs = truth + rng.normal(0, 0.02, days.size)
+    obs[20] += 0.40  # a gross error (seed 002 sect. 5)
+    for i, (d, value) in enumerate(zip(days, obs, strict=True)):
+        t = T0 + timedelta(days=float(d))
+        with transaction(sessions) as session:
+            epoch = Epoch(t_utc=t, complete=True, state="done", is_reference=i == 0, created_at=t, alerts_done=False)
+            session.add(epoch)
+            session.flush()
+            add_series_values(session, epoch.id, t, [SeriesOut("p1", float(value), zone="lobe")])
+            if i == 1:
+                first = session.scalars(select(SeriesValue).order_by(SeriesValue.t_utc)).all()
+                assert first[1].velocity_m_per_day is None and "2 point(s)" in str(first[1].kinematics_note)
+    with sessions() as session:
+        rows = session.scalars(select(SeriesValue).order_by(SeriesValue.t_utc)).all()
+    assert len(rows) == days.size
+    vel = np.array([np.nan if r.velocity_m_per_day is None else r.velocity_m_per_day for r in rows])
+    sig = np.array([np.nan if r.velocity_sigma_m_per_day is None else r.velocity_sigma_m_per_day for r in rows])
+    for k in (5, 20, -1):  # what the estimator gives on the whole series (earlier epochs refined by later ones)
+        expected = kinematics_at(days, obs, float(days[k]))
+        assert vel[k] == pytest.approx(expected.velocity_m_per_day, rel=1e-9)
+        assert sig[k] == pytest.approx(expected.velocity_sigma_m_per_day, rel=1e-9)
+    newest = rows[-1]
+    assert newest.acceleration_m_per_day2 is not None and newest.acceleration_sigma_m_per_day2 is not None
+    assert newest.acceleration_m_per_day2 == pytest.approx(0.00008, abs=3 * newest.acceleration_sigma_m_per_day2)
+    true_v = 0.006 + 0.00008 * days
+    backward = np.diff(obs) / np.diff(days)  # what was stored before
+    rms = float(np.sqrt(np.nanmean((vel - true_v) ** 2)))
+    assert rms < 0.25 * float(np.sqrt(np.mean((backward - true_v[1:]) ** 2)))
+    assert np.nanmean(np.abs(vel - true_v) <= 1.96 * sig) > 0.8
+    engine.dispose()
