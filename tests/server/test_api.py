@@ -172,8 +172,12 @@ def test_latest_series_stations_alerts(served: tuple[ServerContext, httpx.Client
     series = client.get("/api/v1/points/p1/series", headers=h(read)).json()
     assert [round(v["displacement_m"], 3) for v in series["values"]] == [0.01, 0.02, 0.03]
     assert series["values"][1]["velocity_m_per_day"] == pytest.approx(0.01 * 24, rel=1e-3)
+    assert series["values"][1]["velocity_sigma_m_per_day"] == pytest.approx(0.0, abs=1e-9)  # an exact line
+    assert series["values"][1]["acceleration_sigma_m_per_day2"] is None  # 3 epochs: no acceleration, and why
+    assert "acceleration" in series["values"][1]["kinematics_note"]
     csv = client.get("/api/v1/points/p1/series?format=csv", headers=h(read))
     assert csv.headers["content-type"].startswith("text/csv") and csv.text.count("\n") == 4
+    assert "velocity_sigma_m_per_day,acceleration_sigma_m_per_day2" in csv.text.splitlines()[0]
     assert client.get("/api/v1/points/nope/series", headers=h(read)).status_code == 404
     stations = client.get("/api/v1/stations", headers=h(read)).json()
     assert [s["id"] for s in stations] == sorted(STATIONS.values()) and stations[0]["captures"] == 3

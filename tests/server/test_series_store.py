@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+import tomllib
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
 from sqlalchemy import select
 
+from server.alerts.rules import threshold_observations
 from server.db.migrate import upgrade
 from server.db.models import Epoch, SeriesValue
 from server.db.session import make_engine, make_sessionmaker, transaction
 from server.pipeline.series import kinematics_at
 from server.processing.stages import SeriesOut
 from server.series_store import add_series_values
+from shared.config import parse_config
+from shared.config.server import AlertsSection, ThresholdRule
+from shared.config.site import SiteConfig
+from tests.server.factory import site_text
 
 T0 = datetime(2026, 5, 1, 10, tzinfo=UTC)
 
@@ -54,4 +60,10 @@ def test_stored_velocity_is_the_robust_estimate_with_sigma(db_url: str) -> None:
     rms = float(np.sqrt(np.nanmean((vel - true_v) ** 2)))
     assert rms < 0.25 * float(np.sqrt(np.mean((backward - true_v[1:]) ** 2)))
     assert np.nanmean(np.abs(vel - true_v) <= 1.96 * sig) > 0.8
+    rule = ThresholdRule(name="p1_speed", quantity="velocity", point="p1", attention=0.001, alarm=1.0)
+    site = parse_config(tomllib.loads(site_text()), SiteConfig, "site.toml")
+    with sessions() as session:
+        (obs_v,) = threshold_observations(session, AlertsSection(rules=[rule]), site, newest.epoch_id)
+    assert obs_v.value == pytest.approx(newest.velocity_m_per_day) and obs_v.level == "attention"
+    assert f"± {newest.velocity_sigma_m_per_day:.4f} m/day" in obs_v.message
     engine.dispose()
