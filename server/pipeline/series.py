@@ -313,7 +313,7 @@ def _fit(t_days: FloatArray, values: FloatArray, at_days: float, sigma: FloatArr
                 break
             coef_i = np.linalg.lstsq(design * np.sqrt(w)[:, None], v * np.sqrt(w), rcond=None)[0]
             u_new = (v - design @ coef_i) * np.sqrt(w_prior)
-            if np.allclose(u_new, u, atol=1e-6 * scale, rtol=0.0):
+            if float(np.max(np.abs(u_new - u))) <= 1e-6 * scale:
                 u = u_new
                 break
             u = u_new
