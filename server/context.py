@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from server.db.models import Camera, Station
 from server.db.session import make_engine, make_sessionmaker, transaction
 from shared.config import load_config
+from shared.config.context import check_context
 from shared.config.server import ServerConfig
 from shared.config.site import CameraSection, SiteConfig
 from shared.errors import SlopewatchError
@@ -87,6 +88,7 @@ class ServerContext:
         if not site_path.is_absolute():
             site_path = path.parent / site_path
         site = load_config(site_path, SiteConfig)
+        check_context(config, site, str(path), str(site_path))
         return cls(config, site, path, read_only_engine=read_only_engine)
 
     def ensure_layout(self) -> None:

@@ -14,7 +14,7 @@ import multiprocessing
 import signal
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ from server.mail import send_pending
 from server.pairing import pair_pending
 from server.processing.worker import process_available, worker_loop
 from shared.config import load_config, parse_config
+from shared.config.context import check_context
 from shared.config.server import ServerConfig
 from shared.config.site import SiteConfig
 from shared.errors import SlopewatchError
@@ -49,7 +50,7 @@ def init_server(data_dir: str | Path, site_file: str | Path, *, database_url: st
     """
     data = Path(data_dir).resolve()
     site_path = Path(site_file).resolve()
-    load_config(site_path, SiteConfig)
+    site = load_config(site_path, SiteConfig)
     target = data / "server.toml"
     if target.exists() and not overwrite:
         raise SlopewatchError(f"{target} exists already; pass overwrite to replace it")
@@ -66,6 +67,7 @@ def init_server(data_dir: str | Path, site_file: str | Path, *, database_url: st
         else:
             doc[key] = value
     config = parse_config(doc, ServerConfig, str(target))
+    check_context(config, site, str(target), str(site_path))
     data.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(target, tomli_w.dumps(config.model_dump(exclude_none=True)).encode())
     ctx = ServerContext.open(target)
@@ -94,15 +96,33 @@ def prepare(ctx: ServerContext) -> None:
 
 def tick(ctx: ServerContext, now: datetime | None = None, *, process: bool = True, health: bool = True,
          mail: bool = True) -> dict[str, Any]:
-    """One round: ingest, pair, process due epochs (in this process), evaluate alerts, send mail."""
-    report: dict[str, Any] = {"ingest": InboxWatcher(ctx).run_once(now).as_dict()}
-    report["new_epochs"] = pair_pending(ctx, now)
+    """One round: ingest, pair, process due epochs (in this process), evaluate alerts, send mail.
+
+    Each step runs even when an earlier one failed (a broken ingest must not silence the alerts); the
+    failures are logged and listed under "errors" by step.
+    """
+    report: dict[str, Any] = {}
+    errors: dict[str, str] = {}
+
+    def step(name: str, action: Callable[[], Any]) -> None:
+        try:
+            report[name] = action()
+        except Exception as exc:
+            errors[name] = f"{type(exc).__name__}: {exc}"[:500]
+            log.error("step_failed", step=name, exc_info=True, error=errors[name])
+
+    step("ingest", lambda: InboxWatcher(ctx).run_once(now).as_dict())
+    step("new_epochs", lambda: pair_pending(ctx, now))
     if process:
-        report["processed"] = process_available(ctx)
-    report["notifications"] = evaluate(ctx, now, health=health)
+        step("processed", lambda: process_available(ctx))
+    step("notifications", lambda: evaluate(ctx, now, health=health))
     if mail:
-        sent = send_pending(ctx, now)
-        report["mail"] = {"sent": sent.sent, "waiting": sent.failed, "error": sent.error}
+        def _mail() -> dict[str, Any]:
+            sent = send_pending(ctx, now)
+            return {"sent": sent.sent, "waiting": sent.failed, "error": sent.error}
+        step("mail", _mail)
+    if errors:
+        report["errors"] = errors
     return report
 
 

@@ -15,9 +15,10 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from server.api.deps import ReadDep, SessionDep, TokenCache, require_read
 from server.api.fastpath import LatestCache, LatestFastPath
 from server.api.routes import alerts, epochs, stations
-from server.api.schemas import ErrorResponse, HealthOut
+from server.api.schemas import ErrorResponse, HealthOut, IngestHealthOut
 from server.context import ServerContext, now_utc
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, StageRun, Station
+from server.ingest.status import ingest_health
 from shared import __version__
 from shared.log import get_logger
 
@@ -39,8 +40,11 @@ def health_body(ctx: ServerContext) -> bytes:
         session.execute(text("select 1"))
         queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
         last = session.scalar(select(func.max(Station.last_capture_at)))
-    return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
-                     last_capture_at=last).model_dump_json().encode()
+    found = ingest_health(ctx.paths.data_dir)
+    ingest = IngestHealthOut.model_validate(found) if found is not None else None
+    status = "degraded" if ingest is not None and ingest.problem_count else "ok"
+    return HealthOut(status=status, database="ok", queue={str(k): int(v) for k, v in queue.items()},
+                     last_capture_at=last, ingest=ingest).model_dump_json().encode()
 
 
 def create_app(ctx: ServerContext) -> LatestFastPath:

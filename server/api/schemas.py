@@ -198,13 +198,22 @@ class AlertsOut(BaseModel):
     notifications: list[NotificationOut]
 
 
+class IngestHealthOut(BaseModel):
+    """The last ingest pass: when it ran and the inputs it could not handle (left in the inbox, retried)."""
+
+    pass_at_utc: str | None = None
+    problem_count: int = 0
+    problems: list[dict[str, str]] = []
+
+
 class HealthOut(BaseModel):
-    """Liveness and a few signs of life."""
+    """Liveness and a few signs of life; status 'degraded' while ingest has problems."""
 
     status: str
     database: str
     queue: dict[str, int]
     last_capture_at: datetime | None = None
+    ingest: IngestHealthOut | None = None
 
 
 class QuarantinedOut(BaseModel):

@@ -1,4 +1,4 @@
-"""Cheap picture checks before any decoding: JPEG/PNG header dimensions and structure, no decompression."""
+"""Picture checks: JPEG/PNG header dimensions and structure (cheap, first), then one full decode."""
 
 from __future__ import annotations
 
@@ -102,4 +102,37 @@ def read_header(path: Path, media_type: str) -> ImageHeader:
         return jpeg_header(head, tail)
     if media_type == "image/png":
         return png_header(head, tail)
+    raise ImageRefused(f"unsupported media type {media_type}: the server ingests image/jpeg and image/png")
+
+
+def decode_check(path: Path, media_type: str) -> None:
+    """Decode the whole picture once and refuse it when the decoder reports any damage.
+
+    JPEG: libjpeg-turbo (simplejpeg) in strict mode, so that its recoverable warnings ("Corrupt JPEG data:
+    premature end of data segment", "extraneous bytes before marker", bad Huffman codes) are errors: a
+    lenient decoder (Pillow, OpenCV) fills damaged blocks with grey and says nothing. No checksum protects
+    the entropy-coded data, so a flip that still decodes to valid codes cannot be seen; the sha256 in the
+    sidecar covers the way from the box, this covers what the camera wrote. PNG: every chunk CRC and the
+    zlib stream (Pillow).
+    """
+    data = path.read_bytes()
+    if media_type == "image/jpeg":
+        import simplejpeg
+
+        try:
+            simplejpeg.decode_jpeg(data, colorspace="GRAY", strict=True)
+        except ValueError as exc:
+            raise ImageRefused(f"JPEG data does not decode cleanly: {exc}") from None
+        return
+    if media_type == "image/png":
+        import io
+
+        from PIL import Image
+
+        try:
+            with Image.open(io.BytesIO(data)) as image:
+                image.load()
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise ImageRefused(f"PNG data does not decode cleanly: {exc}") from None
+        return
     raise ImageRefused(f"unsupported media type {media_type}: the server ingests image/jpeg and image/png")

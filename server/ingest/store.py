@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
 import shutil
+import stat
 from datetime import datetime
 from pathlib import Path
 
-from shared.fsutil import atomic_write_bytes, fsync_dir
+from shared.fsutil import atomic_write_bytes, fsync_dir, move_path
 from shared.wire import RECEIPT_DIR, Receipt, compact_utc, dump_receipt, format_utc
 
 QUARANTINE_FORMAT_VERSION = 1
@@ -42,7 +44,11 @@ def write_receipt(inbox: Path, capture_id: str, sha256: str, received_at: dateti
     receipt = Receipt.model_validate({"capture_id": capture_id, "sha256": sha256, "received_at_utc": received_at,
                                       "status": status, "reason": reason})
     folder = inbox / RECEIPT_DIR
-    folder.mkdir(exist_ok=True)
+    try:
+        folder.mkdir()
+    except FileExistsError:
+        if not stat.S_ISDIR(os.lstat(folder).st_mode):  # never write through a link or over a station's file
+            raise NotADirectoryError(errno.ENOTDIR, f"{folder} is not a folder: receipts cannot be written") from None
     path = folder / f"{receipt.capture_id}.json"
     atomic_write_bytes(path, dump_receipt(receipt))
     return path
@@ -56,7 +62,10 @@ def safe_component(name: str) -> str:
 
 def quarantine_files(quarantine_dir: Path, station_dir_name: str, files: list[Path], code: str, reason: str,
                      at: datetime, extra: dict[str, object] | None = None) -> Path:
-    """Move refused files (never delete) into quarantine/<station>/<time>-<code>-<n>/ with reason.json."""
+    """Move refused files (never delete) into quarantine/<station>/<time>-<code>-<n>/ with reason.json.
+
+    The inbox may sit on another filesystem (shared/fsutil.py move_path copies, fsyncs, renames, unlinks).
+    """
     base = quarantine_dir / safe_component(station_dir_name)
     base.mkdir(parents=True, exist_ok=True)
     stem = f"{compact_utc(at)}-{code}"
@@ -73,8 +82,16 @@ def quarantine_files(quarantine_dir: Path, station_dir_name: str, files: list[Pa
            "station_folder": station_dir_name, "at_utc": format_utc(at),
            "files": [{"original_name": src.name, "stored_as": dst.name} for src, dst in moves], **(extra or {})}
     atomic_write_bytes(folder / "reason.json", (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
-    for src, dst in moves:
-        os.rename(src, dst)
+    moved = 0
+    try:
+        for src, dst in moves:
+            move_path(src, dst)
+            moved += 1
+    except BaseException:
+        if moved == 0:  # nothing of the input is here: leave no empty quarantine folder behind
+            (folder / "reason.json").unlink(missing_ok=True)
+            folder.rmdir()
+        raise
     fsync_dir(folder)
     fsync_dir(base)
     if files:

@@ -7,7 +7,6 @@ DATA_DIR/telemetry/<station>/ (kept, never deleted); a refused one goes to quara
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from sqlalchemy import select
 from server.db.models import Station, Telemetry
 from server.db.session import transaction
 from shared.errors import FormatError
-from shared.fsutil import fsync_dir
+from shared.fsutil import fsync_dir, move_path
 from shared.wire import TELEMETRY_NAME_PATTERN
 from shared.wire import parse_telemetry as wire_parse_telemetry
 
@@ -25,7 +24,11 @@ MAX_BYTES = 1 << 20
 
 
 class TelemetryRefused(ValueError):
-    """A telemetry document is malformed; the message says why."""
+    """A telemetry document is refused; the message says why, the code is the quarantine code."""
+
+    def __init__(self, reason: str, code: str = "bad_telemetry") -> None:
+        super().__init__(reason)
+        self.code = code
 
 
 def parse_telemetry(raw: bytes, station: str, name: str) -> dict[str, Any]:
@@ -62,6 +65,6 @@ def record_telemetry(sessions: Any, station: str, fields: dict[str, Any]) -> boo
 def keep(path: Path, store: Path) -> None:
     """Move a processed document out of the inbox into the telemetry store."""
     store.mkdir(parents=True, exist_ok=True)
-    os.replace(path, store / path.name)
+    move_path(path, store / path.name)
     fsync_dir(store)
     fsync_dir(path.parent)

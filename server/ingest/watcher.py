@@ -8,21 +8,23 @@ id) -> receipt -> inbox files removed. A rerun finds the row and acknowledges th
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import stat
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DataError, IntegrityError, StatementError
 
 from server.context import ServerContext, now_utc
 from server.db.models import Capture, Quarantined, Station, Telemetry
 from server.db.session import transaction
-from server.ingest.imagecheck import ImageRefused, read_header
+from server.ingest.imagecheck import ImageRefused, decode_check, read_header
+from server.ingest.status import ProblemLog
 from server.ingest.store import archive_file, archive_path, quarantine_files, write_receipt
 from server.ingest.telemetry import (
     MAX_BYTES,
@@ -41,7 +43,9 @@ from shared.wire import (
     SIDECAR_SUFFIX,
     TELEMETRY_DIR,
     CaptureSidecar,
+    format_utc,
     load_sidecar,
+    parse_json_object,
 )
 
 log = get_logger("server.ingest")
@@ -51,18 +55,19 @@ _CAPTURE_ID = re.compile(CAPTURE_ID_PATTERN)
 
 @dataclass
 class IngestReport:
-    """What one pass did."""
+    """What one pass did; `problems` are inputs left in the inbox because of the server (retried next pass)."""
 
     stored: list[str] = field(default_factory=list)
     duplicates: list[str] = field(default_factory=list)
     quarantined: list[dict[str, str]] = field(default_factory=list)
     waiting: int = 0
     telemetry: int = 0
+    problems: list[dict[str, str]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready summary."""
         return {"stored": self.stored, "duplicates": self.duplicates, "quarantined": self.quarantined,
-                "waiting": self.waiting, "telemetry": self.telemetry}
+                "waiting": self.waiting, "telemetry": self.telemetry, "problems": self.problems}
 
 
 class Refused(Exception):
@@ -73,60 +78,119 @@ class Refused(Exception):
         self.code, self.reason, self.capture_id, self.sha256 = code, reason, capture_id, sha256
 
 
+_CONTENT_ERRORS = (ValueError, OverflowError, RecursionError)
+
+
+def is_poison(exc: BaseException) -> bool:
+    """True when an error comes from the input's content (quarantine it), not from the server (retry it).
+
+    Values no column can hold (SQLite's int64 overflow arrives wrapped in a StatementError, PostgreSQL's as
+    a DataError), undecodable text, absurd nesting. A database that is down, a full disk or a permission
+    problem are the server's: the input stays and is tried again.
+    """
+    if isinstance(exc, DataError):
+        return True
+    if isinstance(exc, StatementError):
+        return isinstance(exc.orig, _CONTENT_ERRORS)
+    return isinstance(exc, _CONTENT_ERRORS)
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}"[:500]
+
+
 class InboxWatcher:
-    """Scan the inbox folders and ingest what is complete."""
+    """Scan the inbox folders and ingest what is complete, each input on its own."""
 
     def __init__(self, ctx: ServerContext) -> None:
         self.ctx = ctx
         self.cfg = ctx.config.ingest
+        self._problems: ProblemLog | None = None
 
     def run_once(self, now: datetime | None = None) -> IngestReport:
-        """One pass over every station folder."""
+        """One pass over every station folder; one input's failure never stops another's ingest."""
         report = IngestReport()
-        inbox = self.ctx.paths.inbox
-        if not inbox.is_dir():
-            return report
-        for name in sorted(os.listdir(inbox)):
-            path = inbox / name
-            st = os.lstat(path)
-            if not stat.S_ISDIR(st.st_mode):
-                self._quarantine(report, "_inbox_root", [path], "stray_file",
-                                 f"{name!r} is not a station folder", None, None, now)
-                continue
-            folder = self.ctx.paths.station_inbox(name)
-            if folder != path and not folder.is_dir():
-                continue
-            self._scan_station(name, folder, report, now)
+        self._problems = ProblemLog(self.ctx.paths.data_dir, now or now_utc())
+        try:
+            self._scan_inbox(report, now)
+        finally:
+            self._problems.write(len(report.quarantined), len(report.stored))
+            self._problems = None
         return report
+
+    def _scan_inbox(self, report: IngestReport, now: datetime | None) -> None:
+        inbox = self.ctx.paths.inbox
+        try:
+            if not inbox.is_dir():
+                return
+            names = sorted(os.listdir(inbox))
+        except OSError as exc:
+            self._problem(report, "_inbox", str(inbox), exc)
+            return
+        for name in names:
+            path = inbox / name
+            self._isolated(report, "_inbox_root", [path], self._scan_entry, report, path, name, now)
+
+    def _scan_entry(self, report: IngestReport, path: Path, name: str, now: datetime | None) -> None:
+        st = os.lstat(path)
+        if not stat.S_ISDIR(st.st_mode):
+            self._quarantine(report, "_inbox_root", [path], "stray_file", f"{name!r} is not a station folder", now)
+            return
+        folder = self.ctx.paths.station_inbox(name)
+        if folder != path and not folder.is_dir():
+            return
+        self._scan_station(name, folder, report, now)
+
+    def _isolated(self, report: IngestReport, station: str, paths: list[Path], action: Callable[..., object],
+                  *args: Any) -> None:
+        """Run action(*args) for one input; a failure is recorded for that input alone and the pass goes on."""
+        try:
+            action(*args)
+        except Exception as exc:
+            if isinstance(exc, FileNotFoundError) and not all(os.path.lexists(p) for p in paths):
+                log.info("upload_vanished", station=station, files=", ".join(p.name for p in paths))
+                return  # another ingest process took this upload meanwhile
+            self._problem(report, station, ", ".join(p.name for p in paths), exc)
+
+    def _problem(self, report: IngestReport, station: str, files: str, exc: BaseException) -> None:
+        error = _describe(exc)
+        report.problems.append({"station": station, "files": files, "error": error})
+        if self._problems is not None:
+            self._problems.add(station, files, error)
 
     # -- one station -------------------------------------------------------------------------------------
 
     def _scan_station(self, station: str, folder: Path, report: IngestReport, at: datetime | None) -> None:
         now = at or now_utc()
+        self._receipts_folder(station, folder, report, at)
         files: dict[str, os.stat_result] = {}
         for name in sorted(os.listdir(folder)):
             path = folder / name
-            st = os.lstat(path)
+            try:
+                st = os.lstat(path)
+            except FileNotFoundError:
+                continue
             if name == RECEIPT_DIR and stat.S_ISDIR(st.st_mode):
                 continue
             if name == TELEMETRY_DIR and stat.S_ISDIR(st.st_mode):
-                self._take_telemetry(station, path, report, at)
+                self._isolated(report, station, [path], self._take_telemetry, station, path, report, at)
                 continue
             if not stat.S_ISREG(st.st_mode):
-                self._quarantine(report, station, [path], "not_regular",
-                                 f"{name!r} is not a regular file (symlink, folder or device)", None, None, at)
+                self._isolated(report, station, [path], self._quarantine, report, station, [path], "not_regular",
+                               f"{name!r} is not a regular file (symlink, folder or device)", at)
                 continue
             if name.endswith(".part"):
                 if now.timestamp() - st.st_mtime > self.cfg.stale_part_s:
-                    self._quarantine(report, station, [path], "abandoned_part",
-                                     f"partial upload {name!r} untouched for over {self.cfg.stale_part_s:.0f} s",
-                                     None, None, at)
+                    self._isolated(report, station, [path], self._quarantine, report, station, [path],
+                                   "abandoned_part",
+                                   f"partial upload {name!r} untouched for over {self.cfg.stale_part_s:.0f} s", at)
                 else:
                     report.waiting += 1
                 continue
             if not _NAME.fullmatch(name):
-                self._quarantine(report, station, [path], "odd_name",
-                                 f"file name {name!r} is not allowed (letters, digits, . _ - only)", None, None, at)
+                self._isolated(report, station, [path], self._quarantine, report, station, [path], "odd_name",
+                               f"file name {name!r} is not allowed (letters, digits, . _ - only)", at)
                 continue
             files[name] = st
         taken: set[str] = set()
@@ -137,31 +201,48 @@ class InboxWatcher:
             if image + SIDECAR_SUFFIX != name or (image not in files and image.endswith(SIDECAR_SUFFIX)):
                 continue
             if image not in files:
-                if self._settle_orphan_sidecar(station, folder / name, report, at):
-                    taken.add(name)
-                elif now.timestamp() - files[name].st_mtime > self.cfg.stale_part_s:
-                    self._quarantine(report, station, [folder / name], "sidecar_alone",
-                                     f"sidecar {name!r} without its picture", None, None, at)
-                    taken.add(name)
-                else:
-                    report.waiting += 1
+                taken.add(name)
+                self._isolated(report, station, [folder / name], self._lone_sidecar, station, folder / name,
+                               files[name], report, at)
                 continue
             taken.update({image, name})
-            try:
-                self._take_pair(station, folder, image, name, report, at)
-            except FileNotFoundError as exc:  # another ingest process took this upload meanwhile
-                log.warning("upload_vanished", station=station, file=name, error=str(exc))
+            self._isolated(report, station, [folder / image, folder / name], self._take_pair, station, folder,
+                           image, name, report, at)
         for name, st in files.items():
             if name in taken:
                 continue
             if now.timestamp() - st.st_mtime > self.cfg.stale_part_s:
-                self._quarantine(report, station, [folder / name], "no_sidecar",
-                                 f"picture {name!r} without a sidecar", None, None, at)
+                self._isolated(report, station, [folder / name], self._quarantine, report, station, [folder / name],
+                               "no_sidecar", f"picture {name!r} without a sidecar", at)
             else:
                 report.waiting += 1
 
+    def _receipts_folder(self, station: str, folder: Path, report: IngestReport, at: datetime | None) -> None:
+        """The server writes receipts/ in each inbox: a file or link the station put there goes to quarantine."""
+        path = folder / RECEIPT_DIR
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            return  # write_receipt creates it when a receipt is due
+        if stat.S_ISDIR(st.st_mode):
+            return
+        self._isolated(report, station, [path], self._quarantine, report, station, [path], "receipts_replaced",
+                       f"{RECEIPT_DIR!r} must be the server's folder of receipts, the station put a "
+                       f"{'symlink' if stat.S_ISLNK(st.st_mode) else 'file or device'} there", at)
+
+    def _lone_sidecar(self, station: str, path: Path, st: os.stat_result, report: IngestReport,
+                      at: datetime | None) -> None:
+        now = at or now_utc()
+        if self._settle_orphan_sidecar(station, path, st, report, at):
+            return
+        if now.timestamp() - st.st_mtime > self.cfg.stale_part_s:
+            self._quarantine(report, station, [path], "sidecar_alone", f"sidecar {path.name!r} without its picture",
+                             at)
+        else:
+            report.waiting += 1
+
     def _take_telemetry(self, station: str, folder: Path, report: IngestReport, at: datetime | None) -> None:
-        """Record every complete telemetry document of a known station."""
+        """Record every complete telemetry document of a known station, each on its own."""
         if station not in self.ctx.stations:
             return  # its pictures are refused as unknown_station; telemetry waits for the operator
         store = self.ctx.paths.data_dir / "telemetry" / station
@@ -169,28 +250,59 @@ class InboxWatcher:
             path = folder / name
             if name.endswith(".part") or name.startswith("."):
                 continue
-            st = os.lstat(path)
-            try:
-                if not stat.S_ISREG(st.st_mode):
-                    raise TelemetryRefused("not a regular file")
-                if st.st_size > MAX_BYTES:
-                    raise TelemetryRefused(f"{st.st_size} bytes, over {MAX_BYTES}")
-                fields = parse_telemetry(path.read_bytes(), station, name)
-            except TelemetryRefused as exc:
-                self._quarantine(report, station, [path], "bad_telemetry", str(exc), None, None, at)
-                continue
-            if record_telemetry(self.ctx.sessions, station, fields):
-                report.telemetry += 1
-            keep(path, store)
+            self._isolated(report, station, [path], self._take_document, station, path, name, store, report, at)
+
+    def _take_document(self, station: str, path: Path, name: str, store: Path, report: IngestReport,
+                       at: datetime | None) -> None:
+        st = os.lstat(path)
+        try:
+            if not stat.S_ISREG(st.st_mode):
+                raise TelemetryRefused("not a regular file")
+            if st.st_size > MAX_BYTES:
+                raise TelemetryRefused(f"{st.st_size} bytes, over {MAX_BYTES}")
+            fields = parse_telemetry(path.read_bytes(), station, name)
+            self._plausible_time(fields["t_utc"], "telemetry document", at, TelemetryRefused)
+            inserted = record_telemetry(self.ctx.sessions, station, fields)
+        except TelemetryRefused as exc:
+            self._quarantine(report, station, [path], exc.code, str(exc), at)
+            return
+        except Exception as exc:
+            if not is_poison(exc):
+                raise
+            self._quarantine(report, station, [path], "bad_telemetry", f"could not be recorded: {_describe(exc)}",
+                             at)
+            return
+        if inserted:
+            report.telemetry += 1
+        keep(path, store)
+
+    def _plausible_time(self, t_utc: datetime, what: str, at: datetime | None,
+                        error: Callable[[str, str], Exception]) -> None:
+        """Refuse a time beyond now + the clock tolerance or before the site's installation date."""
+        now = at or now_utc()
+        latest = now + timedelta(seconds=self.cfg.clock_tolerance_s)
+        if t_utc > latest:
+            raise error(f"{what} is dated {format_utc(t_utc)}, after the server's time {format_utc(now)} plus the "
+                        f"clock tolerance of {self.cfg.clock_tolerance_s:g} s", "time_in_future")
+        installed = self.ctx.site.installed_utc
+        if installed is not None and t_utc < installed:
+            raise error(f"{what} is dated {format_utc(t_utc)}, before the site's installed_utc "
+                        f"{format_utc(installed)}", "before_installation")
 
     def _take_pair(self, station: str, folder: Path, image: str, sidecar_name: str, report: IngestReport,
                    at: datetime | None) -> None:
         paths = [folder / image, folder / sidecar_name]
         try:
-            sidecar, sha = self._check(station, folder, image, sidecar_name)
+            sidecar, sha = self._check(station, folder, image, sidecar_name, at)
             status = self._record(station, paths[0], sidecar, sha, at)
         except Refused as exc:
-            self._quarantine(report, station, paths, exc.code, exc.reason, exc.capture_id, exc.sha256, at)
+            self._quarantine(report, station, paths, exc.code, exc.reason, at, exc.capture_id, exc.sha256, paths[0])
+            return
+        except Exception as exc:
+            if not is_poison(exc):
+                raise
+            self._quarantine(report, station, paths, "unprocessable", f"could not be ingested: {_describe(exc)}", at,
+                             _capture_id_of(paths[1]), None, paths[0])
             return
         write_receipt(folder, sidecar.capture_id, sha, at or now_utc(), status, None)
         for path in paths:
@@ -199,7 +311,8 @@ class InboxWatcher:
         (report.stored if status == "stored" else report.duplicates).append(sidecar.capture_id)
         log.info("ingested", station=station, capture_id=sidecar.capture_id, status=status)
 
-    def _check(self, station: str, folder: Path, image: str, sidecar_name: str) -> tuple[CaptureSidecar, str]:
+    def _check(self, station: str, folder: Path, image: str, sidecar_name: str,
+               at: datetime | None) -> tuple[CaptureSidecar, str]:
         """Every refusal rule, cheapest first; returns the sidecar and the verified sha256."""
         cfg = self.cfg
         side_path, image_path = folder / sidecar_name, folder / image
@@ -207,7 +320,7 @@ class InboxWatcher:
         if side_size > cfg.max_sidecar_bytes:
             raise Refused("sidecar_too_large", f"sidecar is {side_size} bytes, over {cfg.max_sidecar_bytes}")
         raw = side_path.read_bytes()
-        capture_id = _capture_id_of(raw)
+        capture_id = _capture_id_in(raw)
         if station not in self.ctx.stations:
             raise Refused("unknown_station", f"inbox folder {station!r} is not a station of site "
                           f"{self.ctx.site.site_id!r} (known: {sorted(self.ctx.stations)})")
@@ -248,11 +361,17 @@ class InboxWatcher:
         if sha != sidecar.image.sha256:
             raise Refused("hash_mismatch", f"sha256 of the picture is {sha}, sidecar says {sidecar.image.sha256}",
                           cid, sha)
+        try:
+            decode_check(image_path, sidecar.image.media_type)
+        except ImageRefused as exc:
+            raise Refused("corrupt_image", str(exc), cid, sha) from None
         if cfg.require_clock_synced and not sidecar.clock.synced:
             raise Refused("clock_not_synced", "station clock was not synced when the picture was taken", cid, sha)
         if abs(sidecar.clock.offset_s) > cfg.clock_tolerance_s:
             raise Refused("clock_offset", f"station clock offset {sidecar.clock.offset_s:+.3f} s exceeds the "
                           f"tolerance of {cfg.clock_tolerance_s} s", cid, sha)
+        self._plausible_time(sidecar.captured_at_utc, "picture", at,
+                             lambda reason, code: Refused(code, reason, cid, sha))
         return sidecar, sha
 
     def _record(self, station: str, image_path: Path, sidecar: CaptureSidecar, sha: str,
@@ -302,8 +421,11 @@ class InboxWatcher:
         raise Refused("duplicate_id", f"capture id {sidecar.capture_id} was already stored with sha256 "
                       f"{existing_sha}; this upload has {sha}", sidecar.capture_id, sha)
 
-    def _settle_orphan_sidecar(self, station: str, path: Path, report: IngestReport, at: datetime | None) -> bool:
+    def _settle_orphan_sidecar(self, station: str, path: Path, st: os.stat_result, report: IngestReport,
+                               at: datetime | None) -> bool:
         """A sidecar whose picture is gone because a pass died after removing it: finish that pass."""
+        if st.st_size > self.cfg.max_sidecar_bytes:
+            return False
         try:
             sidecar = load_sidecar(path.read_bytes(), source=path.name)
         except (FormatError, OSError):
@@ -318,41 +440,43 @@ class InboxWatcher:
         return True
 
     def _quarantine(self, report: IngestReport, station: str, paths: list[Path], code: str, reason: str,
-                    capture_id: str | None, sha: str | None, at: datetime | None) -> None:
+                    at: datetime | None, capture_id: str | None = None, sha: str | None = None,
+                    picture: Path | None = None) -> None:
+        """Move an input to quarantine with its reason; a refused capture gets a receipt with the hash of the
+        bytes that arrived (deploy/station/PROTOCOL.md), never the hash the station claimed."""
         when = at or now_utc()
         present = [p for p in paths if os.path.lexists(p)]
+        if capture_id and sha is None and picture is not None and picture in present and picture.is_file() \
+                and not picture.is_symlink():
+            sha = sha256_file(picture)
         folder = quarantine_files(self.ctx.paths.quarantine, station, present, code, reason, when,
                                   {"capture_id": capture_id, "sha256": sha})
         with transaction(self.ctx.sessions) as session:
             session.add(Quarantined(station_id=station[:64], file_name=", ".join(p.name for p in present)[:1000],
-                                    reason=reason, code=code, path=self.ctx.paths.relative(folder), at_utc=when))
+                                    reason=reason[:4000], code=code, path=self.ctx.paths.relative(folder),
+                                    at_utc=when))
         station_dir = self.ctx.paths.station_inbox(station)
-        if capture_id and station in self.ctx.stations and station_dir.is_dir():
-            receipt_sha = sha or _sidecar_sha(folder) or "0" * 64
-            write_receipt(station_dir, capture_id, receipt_sha, when, "quarantined", f"{code}: {reason}")
+        if capture_id and sha and station in self.ctx.stations and station_dir.is_dir():
+            write_receipt(station_dir, capture_id, sha, when, "quarantined", f"{code}: {reason}"[:4000])
         report.quarantined.append({"files": ", ".join(p.name for p in present), "code": code, "reason": reason})
         log.warning("quarantined", station=station, code=code, reason=reason)
 
 
-def _capture_id_of(raw: bytes) -> str | None:
+def _capture_id_in(raw: bytes) -> str | None:
     """The capture id of a sidecar we may refuse, when it is well formed (for the receipt)."""
     try:
-        doc = json.loads(raw)
-    except (ValueError, UnicodeDecodeError):
+        doc = parse_json_object(raw, "sidecar")
+    except FormatError:
         return None
-    cid = doc.get("capture_id") if isinstance(doc, dict) else None
+    cid = doc.get("capture_id")
     return cid if isinstance(cid, str) and _CAPTURE_ID.fullmatch(cid) else None
 
 
-def _sidecar_sha(folder: Path) -> str | None:
-    """The sha256 a quarantined sidecar claimed, for a receipt when the picture was never hashed."""
-    for path in folder.iterdir():
-        if path.name.endswith(".json") and path.name != "reason.json":
-            try:
-                doc = json.loads(path.read_bytes())
-                value = doc["image"]["sha256"]
-            except (ValueError, KeyError, TypeError, OSError):
-                continue
-            if isinstance(value, str) and re.fullmatch(r"[0-9a-f]{64}", value):
-                return value
-    return None
+def _capture_id_of(sidecar: Path) -> str | None:
+    """The capture id in a sidecar file, when it can be read and is well formed."""
+    try:
+        if os.lstat(sidecar).st_size > 1 << 20:
+            return None
+        return _capture_id_in(sidecar.read_bytes())
+    except OSError:
+        return None

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from typing import Annotated
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from shared.config.loader import ConfigModel
 from shared.wire import ID_PATTERN
@@ -107,6 +108,18 @@ class SiteConfig(ConfigModel):
     control_points: list[ControlPoint] = Field(
         default_factory=list, description="optional ground control points (world coordinates, metres)"
     )
+    installed_utc: datetime | None = Field(
+        default=None, description="when the stations were installed (UTC, e.g. 2026-04-01T00:00:00Z): ingest "
+                                  "refuses pictures and telemetry dated before it; None = no lower bound")
+
+    @field_validator("installed_utc")
+    @classmethod
+    def _aware_utc(cls, value: datetime | None) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None or value.utcoffset() is None:
+            raise ValueError("give a UTC time with its zone, e.g. 2026-04-01T00:00:00Z")
+        return value.astimezone(UTC)
 
     @model_validator(mode="after")
     def _polygons_name_cameras(self) -> SiteConfig:
@@ -116,6 +129,12 @@ class SiteConfig(ConfigModel):
                     f"polygon '{polygon.name}' names camera '{polygon.camera}', "
                     f"which is not one of {sorted(self.cameras)}"
                 )
+        stations: dict[str, str] = {}
+        for key, camera in self.cameras.items():
+            if camera.station_id in stations:
+                raise ValueError(f"cameras '{stations[camera.station_id]}' and '{key}' both name station_id "
+                                 f"'{camera.station_id}': each camera has its own station (box)")
+            stations[camera.station_id] = key
         near, far = self.depth_range_m
         if not 0.0 < near < far:
             raise ValueError(f"depth_range_m {self.depth_range_m}: expected 0 < near < far")

@@ -9,6 +9,9 @@ from server.commands.server._common import add_config, open_ctx
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from shared.clitools import print_json
+from shared.log import get_logger
+
+log = get_logger("server.ingest")
 
 NAME = "ingest"
 HELP = "take complete uploads from the station inboxes, archive them, write receipts and pair epochs"
@@ -26,7 +29,12 @@ def run(args: argparse.Namespace) -> int:
     watcher = InboxWatcher(ctx)
     try:
         while True:
-            report = watcher.run_once().as_dict()
+            report: dict[str, object] = {}
+            try:
+                report.update(watcher.run_once().as_dict())
+            except Exception as exc:  # pairing still runs: what did arrive is paired
+                log.error("ingest_failed", exc_info=True, error=str(exc))
+                report["error"] = f"{type(exc).__name__}: {exc}"[:500]
             report["new_epochs"] = pair_pending(ctx)
             if not args.loop:
                 print_json(report)
