@@ -14,9 +14,9 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
 class ConfigModel(BaseModel):
-    """Base for every configuration section: unknown keys are refused, values are checked on assignment."""
+    """Base for every configuration section: unknown keys and inf/nan refused, values checked on assignment."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 class ConfigError(SlopewatchError):

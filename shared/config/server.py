@@ -114,6 +114,13 @@ class HealthSection(ConfigModel):
     incomplete_epochs: int = Field(default=3, ge=1, description="this many incomplete epochs in a row")
     level: AlertLevel = Field(default="attention", description="level of every health alert")
 
+    @model_validator(mode="after")
+    def _temperature_range(self) -> HealthSection:
+        if self.temperature_min_c >= self.temperature_max_c:
+            raise ValueError(f"temperature_min_c {self.temperature_min_c:g} is not below temperature_max_c "
+                             f"{self.temperature_max_c:g}: the temperature alert would never clear")
+        return self
+
 
 class InhibitRule(ConfigModel):
     """While `source` is active for a subject, notifications of `target` for the same subject are muted."""
@@ -132,6 +139,8 @@ class SmtpSection(ConfigModel):
     username: str | None = None
     password_file: str | None = Field(default=None, description="file holding the password (not the password)")
     ca_file: str | None = Field(default=None, description="CA bundle to verify the server's certificate")
+    allow_plaintext_login: bool = Field(
+        default=False, description="log in (send the password) without ssl or starttls; only on a trusted link")
     sender: str = "slopewatch@localhost"
     timeout_s: float = Field(default=20.0, gt=0.0)
     retry_s: float = Field(default=60.0, ge=0.0, description="first retry delay of an unsent message, s")

@@ -6,7 +6,7 @@ import re
 from datetime import datetime
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from shared.config.loader import ConfigModel
 from shared.wire import ID_PATTERN
@@ -114,8 +114,15 @@ class UploadSection(ConfigModel):
     @classmethod
     def _check_windows(cls, value: list[str]) -> list[str]:
         for window in value:
-            if not _WINDOW.match(window):
+            match = _WINDOW.match(window)
+            if not match:
                 raise ValueError(f"window {window!r} is not 'HH:MM-HH:MM' (UTC)")
+            start_h, start_m, end_h, end_m = (int(g) for g in match.groups())
+            if end_h == 24 and end_m:
+                raise ValueError(f"window {window!r} ends after 24:00")
+            if (start_h, start_m) == (end_h % 24, end_m):
+                raise ValueError(f"window {window!r} is empty (starts where it ends); leave windows_utc empty "
+                                 "to upload at any time")
         return value
 
 
@@ -179,6 +186,14 @@ class RulesSection(ConfigModel):
     min_battery_v: float | None = Field(default=11.5, description="skip below this battery voltage")
     min_temperature_c: float | None = Field(default=None, description="skip below this box temperature")
     max_temperature_c: float | None = Field(default=None, description="skip above this box temperature")
+
+    @model_validator(mode="after")
+    def _range(self) -> RulesSection:
+        low, high = self.min_temperature_c, self.max_temperature_c
+        if low is not None and high is not None and low >= high:
+            raise ValueError(f"min_temperature_c {low:g} is not below max_temperature_c {high:g}: every capture "
+                             "would be skipped")
+        return self
 
 
 class StationConfig(ConfigModel):
