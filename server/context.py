@@ -73,7 +73,8 @@ class ServerContext:
         data_dir = Path(config.data_dir)
         inbox = Path(config.ingest.inbox_dir) if config.ingest.inbox_dir else data_dir / "inbox"
         self.paths = Paths(data_dir=data_dir, inbox=inbox, station_subdir=config.ingest.station_subdir)
-        self.engine: Engine = make_engine(config.database_url, immediate=not read_only_engine)
+        self.engine: Engine = make_engine(config.database_url, immediate=not read_only_engine,
+                                          where=str(config_path or "server.toml"))
         self.sessions: sessionmaker[Session] = make_sessionmaker(self.engine)
         self.stations: dict[str, tuple[str, CameraSection]] = {
             cam.station_id: (key, cam) for key, cam in site.cameras.items()

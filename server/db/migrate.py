@@ -9,6 +9,9 @@ from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
+from sqlalchemy.exc import SQLAlchemyError
+
+from server.db.session import DatabaseProblem, database_problem, shown_url
 
 ALEMBIC_DIR = Path(__file__).with_name("alembic")
 
@@ -47,3 +50,28 @@ def alembic_config_no_engine() -> Config:
     cfg = Config()
     cfg.set_main_option("script_location", str(ALEMBIC_DIR))
     return cfg
+
+
+def check_database(engine: Engine, where: str = "server.toml", *, need_schema: bool = True) -> None:
+    """Raise DatabaseProblem (one line naming database_url) when the database is unreachable or not migrated."""
+    url = engine.url.render_as_string(hide_password=False)
+    try:
+        current = current_revision(engine)
+    except SQLAlchemyError as exc:
+        raise database_problem(url, exc, where) from None
+    if not need_schema:
+        return
+    head = head_revision()
+    upgrade_hint = f"run `slopewatch server db-upgrade --config {where}`"
+    if current is None:
+        raise DatabaseProblem(f"database_url {shown_url(url)!r} ({where}): the schema is not migrated (no "
+                              f"slopewatch tables); {upgrade_hint}")
+    if current != head:
+        script = ScriptDirectory.from_config(alembic_config_no_engine())
+        known = {rev.revision for rev in script.walk_revisions()}
+        if current not in known:
+            raise DatabaseProblem(f"database_url {shown_url(url)!r} ({where}): the schema is at revision "
+                                  f"{current!r}, which this slopewatch does not know (a newer version migrated "
+                                  "it); upgrade slopewatch")
+        raise DatabaseProblem(f"database_url {shown_url(url)!r} ({where}): the schema is at revision {current!r}, "
+                              f"this slopewatch needs {head!r}; {upgrade_hint}")

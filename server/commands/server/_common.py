@@ -6,6 +6,7 @@ import argparse
 import os
 
 from server.context import ServerContext
+from server.db.migrate import check_database
 from shared.log import setup_logging
 
 DEFAULT_CONFIG = "/etc/slopewatch/server.toml"
@@ -17,8 +18,13 @@ def add_config(parser: argparse.ArgumentParser) -> None:
                         help="server.toml (default: $SLOPEWATCH_SERVER_CONFIG or %(default)s)")
 
 
-def open_ctx(args: argparse.Namespace) -> ServerContext:
-    """Load the config named by --config and set up logging."""
+def open_ctx(args: argparse.Namespace, *, need_schema: bool = True) -> ServerContext:
+    """Load the config named by --config, check the database (reachable, migrated) and set up logging."""
     ctx = ServerContext.open(args.config)
+    try:
+        check_database(ctx.engine, args.config, need_schema=need_schema)
+    except BaseException:
+        ctx.close()
+        raise
     setup_logging(ctx.config.log_level)
     return ctx

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Migrate."""
-    ctx = open_ctx(args)
+    ctx = open_ctx(args, need_schema=False)
     try:
         before = current_revision(ctx.engine)
         upgrade(ctx.engine, args.revision)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from server.commands.server._common import add_config
+from server.commands.server._common import add_config, open_ctx
 from server.service import serve
 from shared.log import setup_logging
 
@@ -19,6 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Serve."""
+    """Serve (after checking that the database can be reached: serve migrates it itself)."""
+    open_ctx(args, need_schema=False).close()
     setup_logging("info")
     return serve(args.config, workers=args.workers)
