@@ -60,7 +60,12 @@ def _tls_context(cfg: SmtpSection) -> ssl.SSLContext:
 
 
 def open_smtp(cfg: SmtpSection) -> smtplib.SMTP:
-    """Connect, upgrade with STARTTLS when asked and log in when a user is configured."""
+    """Connect, upgrade with STARTTLS when asked and log in when a user is configured (never in clear unless
+    smtp.allow_plaintext_login says so)."""
+    if cfg.username and not (cfg.ssl or cfg.starttls) and not cfg.allow_plaintext_login:
+        raise SlopewatchError(f"alerts.smtp: username {cfg.username!r} is set but neither ssl nor starttls is: "
+                              "the password would cross the network in clear; set starttls = true (or ssl = "
+                              "true), or allow_plaintext_login = true on a trusted link")
     client: smtplib.SMTP
     if cfg.ssl:
         client = smtplib.SMTP_SSL(cfg.host, cfg.port, timeout=cfg.timeout_s, context=_tls_context(cfg))

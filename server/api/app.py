@@ -12,7 +12,7 @@ from sqlalchemy import func, select, text
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api.deps import ReadDep, SessionDep, TokenCache, require_read
+from server.api.deps import FailureLimiter, ReadDep, SessionDep, TokenCache, require_read
 from server.api.fastpath import LatestCache, LatestFastPath
 from server.api.routes import alerts, epochs, stations
 from server.api.schemas import ErrorResponse, HealthOut, IngestHealthOut
@@ -55,6 +55,7 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
                   responses={422: {"model": ErrorResponse}, 500: {"model": ErrorResponse}})
     app.state.ctx = ctx
     app.state.tokens = TokenCache()
+    app.state.auth_failures = FailureLimiter()
     app.state.latest = LatestCache(lambda: epochs.latest_body(ctx), epochs.LATEST_TTL_S, 10 * epochs.LATEST_TTL_S)
     app.state.health = LatestCache(lambda: health_body(ctx), HEALTH_TTL_S, HEALTH_MAX_AGE_S)
 

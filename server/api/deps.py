@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import asyncio
+import math
+import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BeforeValidator
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from server.context import ServerContext
-from server.tokens import hash_token, role_of_hash
+from server.tokens import hash_token, lookup_hash
 
 bearer = HTTPBearer(auto_error=False, description="read token (hazard managers) or admin token (operations)")
 TOKEN_CACHE_S = 5.0
@@ -39,7 +43,7 @@ class TokenCache:
     """
 
     def __init__(self) -> None:
-        self._entries: dict[str, tuple[float, str | None]] = {}
+        self._entries: dict[str, tuple[float, str | None, bool]] = {}  # seen at, role, ever issued
         self._refreshing: dict[str, asyncio.Task[str | None]] = {}
 
     def cached_role(self, key: str, ctx: ServerContext | None = None) -> str | None:
@@ -57,13 +61,18 @@ class TokenCache:
     async def _load(self, ctx: ServerContext, key: str) -> str | None:
         try:
             now = time.monotonic()
-            role = await run_in_threadpool(role_of_hash, ctx, key)
+            role, issued = await run_in_threadpool(lookup_hash, ctx, key)
             if len(self._entries) > 10_000:
                 self._entries.clear()
-            self._entries[key] = (now, role)
+            self._entries[key] = (now, role, issued)
             return role
         finally:
             self._refreshing.pop(key, None)
+
+    def issued(self, key: str) -> bool:
+        """Whether the token hash, last looked up, belonged to a token ever issued (revoked or expired now)."""
+        hit = self._entries.get(key)
+        return hit is not None and hit[2]
 
     async def role(self, ctx: ServerContext, token: str) -> str | None:
         """The token's role, from the cache or (in a worker thread) the database."""
@@ -79,14 +88,76 @@ class TokenCache:
         return await asyncio.shield(task)
 
 
+class FailureLimiter:
+    """Wrong tokens per client: the first `free` cost nothing, then each one blocks the client for a delay that
+    doubles (base_s, 2 base_s, ... up to max_s); a blocked client gets 429 without its token being looked at.
+
+    A token already known valid (in the TokenCache) still works from a blocked address, so a guesser behind
+    the same NAT as a hazard manager does not lock them out. Counts are forgotten after forget_s without a
+    failure; at most max_clients addresses are tracked (the oldest are dropped).
+    """
+
+    def __init__(self, free: int = 5, base_s: float = 1.0, max_s: float = 300.0, forget_s: float = 900.0,
+                 max_clients: int = 10_000, clock: Callable[[], float] = time.monotonic) -> None:
+        self.free, self.base_s, self.max_s, self.forget_s = free, base_s, max_s, forget_s
+        self.max_clients = max_clients
+        self.clock = clock
+        self._clients: dict[str, tuple[int, float, float]] = {}  # failures, last failure, blocked until
+
+    def retry_after(self, client: str) -> float:
+        """Seconds this client must wait before its next token is checked (0 when it may go on)."""
+        entry = self._clients.get(client)
+        if entry is None:
+            return 0.0
+        now = self.clock()
+        if now - entry[1] > self.forget_s:
+            del self._clients[client]
+            return 0.0
+        return max(0.0, entry[2] - now)
+
+    def failed(self, client: str) -> float:
+        """Record a wrong token; returns the delay it imposes (0 while within the free failures)."""
+        now = self.clock()
+        count, last, _ = self._clients.pop(client, (0, now, now))
+        if now - last > self.forget_s:
+            count = 0
+        count += 1
+        delay = 0.0 if count <= self.free else min(self.max_s, self.base_s * 2 ** (count - self.free - 1))
+        self._clients[client] = (count, now, now + delay)
+        while len(self._clients) > self.max_clients:
+            del self._clients[next(iter(self._clients))]
+        return delay
+
+
+def _client(request: Request) -> str:
+    return request.client.host if request.client is not None else "unknown"
+
+
+def _too_many(wait_s: float) -> HTTPException:
+    seconds = max(1, math.ceil(wait_s))
+    return HTTPException(429, f"too many wrong tokens from this address: try again in {seconds} s",
+                         headers={"Retry-After": str(seconds)})
+
+
 async def _role(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:
     if credentials is None or credentials.scheme.lower() != "bearer" or not credentials.credentials:
         raise HTTPException(401, "missing token: send 'Authorization: Bearer <token>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    role = await request.app.state.tokens.role(request.app.state.ctx, credentials.credentials)
+    tokens: TokenCache = request.app.state.tokens
+    limiter: FailureLimiter = request.app.state.auth_failures
+    client = _client(request)
+    wait_s = limiter.retry_after(client)
+    if wait_s > 0 and tokens.cached_role(hash_token(credentials.credentials)) is None:
+        raise _too_many(wait_s)
+    role = await tokens.role(request.app.state.ctx, credentials.credentials)
     if role is None:
-        raise HTTPException(401, "unknown or revoked token", headers={"WWW-Authenticate": "Bearer"})
-    return str(role)
+        if tokens.issued(hash_token(credentials.credentials)):  # revoked or expired: not a guess
+            raise HTTPException(401, "unknown, expired or revoked token", headers={"WWW-Authenticate": "Bearer"})
+        delay = limiter.failed(client)
+        if delay > 0:
+            raise _too_many(delay)
+        raise HTTPException(401, "unknown, expired or revoked token", headers={"WWW-Authenticate": "Bearer"})
+    return str(role)  # a valid token does not clear the count: a read token must not reset admin guesses
 
 
 async def require_read(request: Request,
@@ -103,6 +174,19 @@ async def require_admin(request: Request,
         raise HTTPException(403, "this needs an admin token")
     return role
 
+
+_ISO_TIME = re.compile(r"^\d{4}-\d{2}-\d{2}([T ]\d{2}:\d{2}(:\d{2}(\.\d{1,9})?)?)?(Z|[+-]\d{2}:?\d{2})?$")
+
+
+def _iso_time_only(value: object) -> object:
+    """Refuse a number where a time belongs (pydantic would read ?until=0.5 as 1970-01-01T00:00:00.5Z)."""
+    if isinstance(value, str) and not _ISO_TIME.match(value):
+        raise ValueError(f"{value[:40]!r} is not an ISO 8601 time; give e.g. 2026-05-01T00:00:00Z")
+    return value
+
+
+TimeQuery = Annotated[datetime | None, BeforeValidator(_iso_time_only)]
+"""A since/until query parameter: ISO 8601 only (numbers are refused, not taken as Unix time)."""
 
 SAFE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 IdPath = Annotated[str, Path(pattern=SAFE_NAME, max_length=64, description="station or virtual point id")]

@@ -116,7 +116,8 @@ def _server(tmp: Path, url: str, port: int, **smtp: Any) -> ServerContext:
     return make_server(tmp, url, processing={"stages": ["test_lobe"]},
                        alerts={"rules": RULES, "recipients": ["hazard@example.org"], "repeat_interval_s": 7200,
                                "smtp": {"host": "127.0.0.1", "port": port, "username": "slope",
-                                        "password_file": str(pw), "retry_s": 0.0, "timeout_s": 5.0, **smtp}})
+                                        "password_file": str(pw), "retry_s": 0.0, "timeout_s": 5.0,
+                                        "allow_plaintext_login": True, **smtp}})
 
 
 def _run_epochs(ctx: ServerContext, n: int) -> None:

@@ -69,7 +69,7 @@ def test_auth_is_required_and_errors_are_json(served: tuple[ServerContext, httpx
         assert r.status_code == 401 and r.json()["error"]["reason"].startswith("missing token")
         assert r.headers["www-authenticate"] == "Bearer"
     r = client.get("/api/v1/epochs", headers=h("nonsense"))
-    assert r.status_code == 401 and r.json()["error"]["reason"] == "unknown or revoked token"
+    assert r.status_code == 401 and r.json()["error"]["reason"] == "unknown, expired or revoked token"
     assert client.post("/api/v1/epochs/1/reference", headers=h(read)).status_code == 403
     r = client.get("/api/v1/epochs/999", headers=h(read))
     assert r.status_code == 404 and r.json() == {"error": {"status": 404, "reason": "epoch 999 does not exist",

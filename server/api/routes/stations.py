@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import Response
 from sqlalchemy import func, select
 
-from server.api.deps import IdPath, ReadDep, SessionDep
+from server.api.deps import IdPath, ReadDep, SessionDep, TimeQuery
 from server.api.routes.epochs import _point
 from server.api.schemas import ErrorResponse, PointValue, SeriesOut, StationOut, TelemetryOut, TelemetryPage
 from server.db.models import Capture, SeriesValue, Station, Telemetry
@@ -42,7 +42,7 @@ def list_stations(session: SessionDep, _: ReadDep) -> list[StationOut]:
 
 @router.get("/stations/{station_id}/telemetry", response_model=TelemetryPage)
 def station_telemetry(station_id: IdPath, session: SessionDep, _: ReadDep,
-                      since: datetime | None = None, until: datetime | None = None,
+                      since: TimeQuery = None, until: TimeQuery = None,
                       limit: Annotated[int, Query(ge=1, le=10_000)] = 500) -> TelemetryPage:
     """Sensor readings of a station, newest first, optionally within [since, until]."""
     if session.get(Station, station_id) is None:
@@ -64,8 +64,8 @@ def _aware(value: datetime, name: str) -> datetime:
 
 @router.get("/points/{point_id}/series", response_model=SeriesOut,
             responses={200: {"content": {"text/csv": {}}}})
-def point_series(point_id: IdPath, session: SessionDep, _: ReadDep, since: datetime | None = None,
-                 until: datetime | None = None, format: Literal["json", "csv"] = "json",
+def point_series(point_id: IdPath, session: SessionDep, _: ReadDep, since: TimeQuery = None,
+                 until: TimeQuery = None, format: Literal["json", "csv"] = "json",
                  limit: Annotated[int, Query(ge=1, le=100_000)] = 10_000) -> SeriesOut | Response:
     """Displacement, velocity and acceleration of a virtual point in time order (JSON or CSV)."""
     query = select(SeriesValue).where(SeriesValue.point_id == point_id)
