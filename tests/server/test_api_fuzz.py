@@ -12,6 +12,7 @@ import schemathesis  # a dev dependency: missing, this test errors instead of sk
 from hypothesis import HealthCheck, settings
 
 from server.api.app import create_app
+from server.api.deps import FailureLimiter
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from server.processing.worker import process_available
@@ -39,6 +40,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     process_available(ctx)
     admin = create_token(ctx, "fuzz", "admin")
     app = create_app(ctx)
+    # schemathesis sends wrong tokens on purpose and expects 401 each time; the limit is tested in test_access.py
+    app.state.auth_failures = FailureLimiter(free=10**9)
     with LiveServer(app) as server:
         yield Live(server.url, admin, app)
     ctx.close()
