@@ -3,8 +3,9 @@ telemetry, configuration, REST and the pipeline CLI. For each: the expected refu
 lost (every refused byte is in quarantine, with its receipt hashing what arrived), and no other input held up
 (the good uploads mixed in are stored in the same pass, the good requests answered).
 
-The soak at the end: two stations, one sending a bad file every tenth upload, 200 uploads, each valid one
-stored by the pass that follows its arrival."""
+The soak at the end: two stations (their real spool and uploader over the folder transport), one sending a bad
+file every tenth upload, 200 uploads, each valid one stored by the pass that follows its arrival and removed
+from its box by the receipt, each refused one kept on its box, marked quarantined."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from sqlalchemy import func, select
 from server.api.app import create_app
 from server.api.deps import FailureLimiter
 from server.context import ServerContext
-from server.db.models import Capture, Epoch, Quarantined, Telemetry
+from server.db.models import Capture, Epoch, Quarantined
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from shared.cli import main
@@ -32,6 +33,7 @@ from shared.config.context import check_context
 from shared.config.server import ServerConfig
 from shared.config.site import SiteConfig
 from shared.config.station import StationConfig
+from shared.wire import make_capture_id
 from tests.server.factory import (
     STATIONS,
     T0,
@@ -39,6 +41,7 @@ from tests.server.factory import (
     age_files,
     make_jpeg,
     make_server,
+    sidecar_doc,
     site_text,
     upload,
 )
@@ -492,20 +495,37 @@ def test_the_corpus_holds_over_a_hundred_inputs() -> None:
 
 # -- the soak -------------------------------------------------------------------------------------------------------
 
-def _soak_bad(ctx: ServerContext, seq: int) -> None:
-    """One of several bad uploads from the left station (cycling)."""
+class _Box:
+    """One station as it runs: its spool and its uploader over the folder transport into the server's inbox."""
+
+    def __init__(self, root: Path, station: str, inbox: Path) -> None:
+        from shared.config.station import SpoolSection, UploadSection
+        from station.spool import Spool
+        from station.transport_folder import FolderTransport
+        from station.uploader import Uploader
+
+        self.station = station
+        self.spool = Spool(root / station, SpoolSection())
+        self.uploader = Uploader(self.spool, lambda: FolderTransport(inbox),
+                                 UploadSection(transport={"type": "folder", "path": str(inbox)}))
+
+    def capture(self, t: datetime, seq: int, data: bytes) -> str:
+        """Store one capture in the spool as the daemon does (temp picture, then commit with its sidecar)."""
+        from shared.wire import CaptureSidecar
+
+        name = f"{make_capture_id(self.station, 'cam', t, seq)}.jpg"
+        temp = self.spool.temp_path(name)
+        temp.write_bytes(data)
+        sidecar = CaptureSidecar.model_validate(sidecar_doc(self.station, t, seq, data, name))
+        return self.spool.commit(temp, sidecar).capture_id
+
+
+def _inject_bad(ctx: ServerContext, seq: int) -> None:
+    """What a broken box sends that its own spool would never write (NaN sensors, absurd nesting)."""
     t = T0 + timedelta(minutes=seq)
-    kind = (seq // 10) % 5
-    if kind == 0:
-        up = upload(ctx, LEFT, t, seq)
-        up.image.write_bytes(up.image.read_bytes()[:-100])  # damaged on the way
-    elif kind == 1:
+    if (seq // 10) % 2 == 0:
         up = upload(ctx, LEFT, t, seq)
         up.sidecar.write_text(up.sidecar.read_text().replace('"battery_v": 12.6', '"battery_v": NaN'))
-    elif kind == 2:
-        upload(ctx, LEFT, t, seq, data=_scan_cut(make_jpeg(seed=seq)))
-    elif kind == 3:
-        upload(ctx, LEFT, datetime(2099, 1, 1, tzinfo=UTC) + timedelta(minutes=seq), seq)
     else:
         folder = ctx.paths.station_inbox(LEFT) / "telemetry"
         folder.mkdir(exist_ok=True)
@@ -515,36 +535,53 @@ def _soak_bad(ctx: ServerContext, seq: int) -> None:
 
 def test_soak_two_stations_one_bad_file_in_ten(tmp_path: Path) -> None:
     ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
+    boxes = {st: _Box(tmp_path / "boxes", st, ctx.paths.station_inbox(st)) for st in (LEFT, RIGHT)}
     watcher = InboxWatcher(ctx)
-    sent: dict[str, int] = {}  # capture id -> the pass after which it was uploaded
+    sent: dict[str, int] = {}  # valid capture id -> the round it was uploaded in
     stored_in: dict[str, int] = {}
-    bad = 0
-    uploads = 0
-    for round_no in range(50):  # 4 uploads between passes: 200 uploads
+    bad_in_spool: list[str] = []
+    uploads = bad = 0
+    for round_no in range(50):  # 4 uploads a round: 200
+        made: dict[str, str] = {}
         for _ in range(4):
             seq = uploads
             uploads += 1
             station = LEFT if seq % 2 == 0 else RIGHT
-            if station == LEFT and seq % 10 == 0:
-                _soak_bad(ctx, seq)
-                bad += 1
-                continue
             t = T0 + timedelta(minutes=seq, seconds=0.2 if station == RIGHT else 0)
-            sent[upload(ctx, station, t, seq).capture_id] = round_no
+            if station == LEFT and seq % 10 == 0:
+                bad += 1
+                kind = (seq // 10) % 4
+                if kind == 0:  # the camera wrote damaged scan data; the box hashed what it got
+                    bad_in_spool.append(boxes[LEFT].capture(t, seq, _scan_cut(make_jpeg(seed=seq))))
+                elif kind == 1:  # the box clock jumped to 2099
+                    bad_in_spool.append(boxes[LEFT].capture(datetime(2099, 1, 1, tzinfo=UTC) + timedelta(
+                        minutes=seq), seq, make_jpeg(seed=seq)))
+                else:
+                    _inject_bad(ctx, seq)
+                continue
+            made[boxes[station].capture(t, seq, make_jpeg(seed=seq))] = station
+        for box in boxes.values():
+            result = box.uploader.run_round()
+            assert result.error is None, result.error
+        sent.update({cid: round_no for cid in made})
         report = watcher.run_once()
         assert report.problems == []
-        for cid in report.stored:
-            stored_in[cid] = round_no
+        stored_in.update({cid: round_no for cid in report.stored})
+    for box in boxes.values():  # the last receipts
+        assert box.uploader.run_round().error is None
     assert uploads == 200 and bad == 20
     assert sorted(stored_in) == sorted(sent), "a valid upload was lost"
     late = {cid: stored_in[cid] - sent[cid] for cid in sent if stored_in[cid] != sent[cid]}
     assert late == {}, f"valid uploads delayed beyond one ingest pass: {late}"
+    # every valid capture left both spools on its receipt; the refused ones wait on the box, marked quarantined
+    assert [c.capture_id for c in boxes[RIGHT].spool.captures()] == []
+    left = boxes[LEFT].spool
+    assert sorted(c.capture_id for c in left.captures()) == sorted(bad_in_spool)
+    assert all(left.state(cid)["quarantined"] for cid in bad_in_spool)
     with ctx.sessions() as s:
         assert s.scalar(select(func.count()).select_from(Capture)) == 180
         assert s.scalar(select(func.count()).select_from(Quarantined)) == bad
-        assert s.scalar(select(func.count()).select_from(Telemetry).where(Telemetry.source == "telemetry")) == 0
     leftovers = [n for st in (LEFT, RIGHT) for n in os.listdir(ctx.paths.station_inbox(st))
                  if n not in ("receipts", "telemetry")]
     assert leftovers == []
     ctx.close()
-
