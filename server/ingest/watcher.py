@@ -155,6 +155,7 @@ class InboxWatcher:
 
     def _problem(self, report: IngestReport, station: str, files: str, exc: BaseException) -> None:
         error = _describe(exc)
+        station, files = _shown(station), _shown(files)
         report.problems.append({"station": station, "files": files, "error": error})
         if self._problems is not None:
             self._problems.add(station, files, error)
@@ -451,15 +452,20 @@ class InboxWatcher:
             sha = sha256_file(picture)
         folder = quarantine_files(self.ctx.paths.quarantine, station, present, code, reason, when,
                                   {"capture_id": capture_id, "sha256": sha})
+        names = _shown(", ".join(p.name for p in present))
         with transaction(self.ctx.sessions) as session:
-            session.add(Quarantined(station_id=station[:64], file_name=", ".join(p.name for p in present)[:1000],
-                                    reason=reason[:4000], code=code, path=self.ctx.paths.relative(folder),
-                                    at_utc=when))
+            session.add(Quarantined(station_id=_shown(station)[:64], file_name=names[:1000], reason=reason[:4000],
+                                    code=code, path=self.ctx.paths.relative(folder), at_utc=when))
         station_dir = self.ctx.paths.station_inbox(station)
         if capture_id and sha and station in self.ctx.stations and station_dir.is_dir():
             write_receipt(station_dir, capture_id, sha, when, "quarantined", f"{code}: {reason}"[:4000])
-        report.quarantined.append({"files": ", ".join(p.name for p in present), "code": code, "reason": reason})
-        log.warning("quarantined", station=station, code=code, reason=reason)
+        report.quarantined.append({"files": names, "code": code, "reason": reason})
+        log.warning("quarantined", station=_shown(station), code=code, reason=reason)
+
+
+def _shown(name: str) -> str:
+    """A file or folder name as text any database and log takes (undecodable bytes as \\xNN escapes)."""
+    return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
 
 
 def _capture_id_in(raw: bytes) -> str | None:

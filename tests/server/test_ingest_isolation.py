@@ -188,3 +188,21 @@ def test_telemetry_nan_inf_and_out_of_range_values_are_refused_with_the_field(tm
     assert sum("battery_v" in r or "NaN" in r or "Infinity" in r for r in reasons) >= 2
     assert _count(ctx, Telemetry) == 1
     ctx.close()
+
+
+def test_undecodable_file_names_are_quarantined_with_a_row(tmp_path: Path, db_url: str) -> None:
+    ctx = make_server(tmp_path, db_url)
+    inbox = os.fsencode(ctx.paths.station_inbox(LEFT))
+    with open(os.path.join(inbox, b"bad\xff\xfename.jpg"), "wb") as handle:
+        handle.write(b"x" * 10)
+    ghost = os.path.join(os.fsencode(ctx.paths.inbox), b"ghost\xff")
+    os.mkdir(ghost)
+    good = upload(ctx, RIGHT, T0, 1)
+    report = InboxWatcher(ctx).run_once()
+    assert report.stored == [good.capture_id] and report.problems == []
+    assert [(q["files"], q["code"]) for q in report.quarantined] == [("bad\\xff\\xfename.jpg", "odd_name")]
+    with ctx.sessions() as s:
+        row = s.scalars(select(Quarantined)).one()
+        assert row.file_name == "bad\\xff\\xfename.jpg" and row.station_id == LEFT
+    assert os.listdir(inbox) == [b"receipts"]
+    ctx.close()
