@@ -20,10 +20,12 @@ from pathlib import Path
 from typing import Any
 
 import tomli_w
+from sqlalchemy.exc import SQLAlchemyError
 
 from server.alerts.engine import evaluate
 from server.context import ServerContext, now_utc
 from server.db.migrate import upgrade
+from server.db.session import database_problem
 from server.ingest.watcher import InboxWatcher
 from server.mail import send_pending
 from server.pairing import pair_pending
@@ -75,6 +77,8 @@ def init_server(data_dir: str | Path, site_file: str | Path, *, database_url: st
         upgrade(ctx.engine)
         ctx.ensure_layout()
         ctx.sync_stations()
+    except SQLAlchemyError as exc:
+        raise database_problem(config.database_url, exc, str(target)) from None
     finally:
         ctx.close()
     return target

@@ -66,3 +66,13 @@ def test_a_schema_from_a_newer_version_is_named(tmp_path: Path, capsys: pytest.C
     engine.dispose()
     code, err = _run(["status"], config, capsys)
     assert code == 1 and "'9999'" in err and "upgrade slopewatch" in err
+
+
+def test_init_with_an_unreachable_database_names_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "site.toml").write_text(site_text())
+    code = main(["server", "init", "--data-dir", str(tmp_path / "srv"), "--site", str(tmp_path / "site.toml"),
+                 "--database-url", "postgresql+psycopg://postgres@127.0.0.1:1/test?connect_timeout=2"])
+    err = capsys.readouterr().err
+    assert code == 1 and "sqlalchemy.exc" not in err
+    assert "database_url 'postgresql+psycopg://postgres@127.0.0.1:1/test" in err and "cannot be used" in err
+    assert str(tmp_path / "srv" / "server.toml") in err
