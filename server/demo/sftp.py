@@ -108,7 +108,7 @@ UsePAM no
 StrictModes no
 AllowTcpForwarding no
 X11Forwarding no
-Subsystem sftp internal-sftp
+Subsystem sftp internal-sftp -P symlink,hardlink
 LogLevel ERROR
 """)
     log_path = folder / "sshd.log"
