@@ -7,6 +7,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from server.ingest.imagecheck import ImageRefused, decode_jpeg_strict
 from server.processing.stages import EpochContext, EpochRejected, ProductOut, StageResult, register_stage
 from shared.fsutil import atomic_write_bytes
 
@@ -16,13 +17,20 @@ FLAT_STD = 1.0
 
 
 def verify(ctx: EpochContext) -> StageResult:
-    """Decode every picture at 1/8 size (all entropy-coded data is read), check it and write a preview PNG."""
+    """Decode every picture at 1/8 size (all entropy-coded data is read, strictly), check it, write a preview."""
     qc: dict[str, Any] = {}
     products = []
     ctx.product_dir.mkdir(parents=True, exist_ok=True)
     for key, cap in sorted(ctx.captures.items()):
         data = np.fromfile(cap.path, dtype=np.uint8)
-        image = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
+        image: Any
+        if data[:2].tobytes() == b"\xff\xd8":  # JPEG: strict, so damaged scan data is not painted grey
+            try:
+                image = decode_jpeg_strict(data.tobytes(), PREVIEW_REDUCTION)[:, :, 0]
+            except ImageRefused as exc:
+                raise EpochRejected(f"picture {cap.capture_id}: {exc}") from None
+        else:
+            image = cv2.imdecode(data, cv2.IMREAD_REDUCED_GRAYSCALE_8)
         if image is None:
             raise EpochRejected(f"picture {cap.capture_id} cannot be decoded")
         expected = (-(-cap.height_px // PREVIEW_REDUCTION), -(-cap.width_px // PREVIEW_REDUCTION))

@@ -213,3 +213,26 @@ def test_corrupt_png_is_quarantined(tmp_path: Path) -> None:
     report = InboxWatcher(ctx).run_once()
     assert _codes(report) == ["corrupt_image"] and "PNG" in report.quarantined[0]["reason"]
     ctx.close()
+
+
+def test_verify_rejects_an_archived_picture_with_corrupt_scan_data(tmp_path: Path) -> None:
+    """A picture archived before ingest decoded strictly (or damaged in the archive) is rejected by verify."""
+    from server.db.models import Epoch
+    from server.pairing import pair_pending
+    from server.processing.worker import process_available
+    from tests.server.factory import upload_pair
+
+    ctx = _sqlite(tmp_path)
+    upload_pair(ctx, T0, 0)
+    InboxWatcher(ctx).run_once()
+    with ctx.sessions() as s:
+        cap = s.scalars(select(Capture).where(Capture.station_id == LEFT)).one()
+        archived = ctx.paths.resolve(cap.archive_path)
+    archived.write_bytes(_scan_cut(archived.read_bytes()))
+    assert cv2.imdecode(np.frombuffer(archived.read_bytes(), np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+    pair_pending(ctx, T0 + timedelta(minutes=30))
+    assert process_available(ctx) == ["rejected"]
+    with ctx.sessions() as s:
+        epoch = s.scalars(select(Epoch)).one()
+        assert cap.capture_id in (epoch.reason or "") and "does not decode cleanly" in (epoch.reason or "")
+    ctx.close()
