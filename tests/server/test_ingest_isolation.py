@@ -20,6 +20,7 @@ from server.ingest import watcher as watcher_module
 from server.ingest.status import read_status
 from server.ingest.watcher import InboxWatcher
 from server.service import tick
+from shared.cli import main
 from tests.server.factory import STATIONS, T0, make_server, upload, upload_pair
 from tests.server.test_ingest import _telemetry_doc
 
@@ -97,7 +98,8 @@ def test_a_value_no_column_can_hold_quarantines_that_document_only(tmp_path: Pat
 
 def test_a_server_fault_leaves_the_input_reports_it_once_and_retries(tmp_path: Path,
                                                                       monkeypatch: pytest.MonkeyPatch,
-                                                                      caplog: pytest.LogCaptureFixture) -> None:
+                                                                      caplog: pytest.LogCaptureFixture,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
     ctx = _sqlite(tmp_path)
     bad = upload(ctx, LEFT, T0, 3)
     good = [upload(ctx, LEFT, T0 + timedelta(minutes=1), 4), upload(ctx, RIGHT, T0, 5)]
@@ -122,6 +124,8 @@ def test_a_server_fault_leaves_the_input_reports_it_once_and_retries(tmp_path: P
     assert status is not None and status["problem_count"] == 1 and "disk I/O error" in status["problems"][0]["error"]
     health = json.loads(health_body(ctx))
     assert health["status"] == "degraded" and health["ingest"]["problem_count"] == 1
+    assert main(["server", "status", "--config", str(ctx.config_path)]) == 0
+    assert json.loads(capsys.readouterr().out)["ingest_problems"] == 1
     broken["on"] = False
     report = InboxWatcher(ctx).run_once()
     assert report.stored == [bad.capture_id] and report.problems == []

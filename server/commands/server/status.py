@@ -8,10 +8,12 @@ from sqlalchemy import func, select
 
 from server.commands.server._common import add_config, open_ctx
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined
+from server.ingest.status import read_status
 from shared.clitools import print_json
 
 NAME = "status"
-HELP = "print counts of captures, epochs by state, jobs, quarantined inputs, active alerts and unsent mail"
+HELP = ("print counts of captures, epochs by state, jobs, quarantined inputs, active alerts, unsent mail and "
+        "inputs ingest could not handle")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,6 +35,8 @@ def run(args: argparse.Namespace) -> int:
                 "unsent_mail": s.scalar(select(func.count()).select_from(Notification)
                                         .where(Notification.sent_at.is_(None))),
             }
+        ingest = read_status(ctx.paths.data_dir) or {}
+        out["ingest_problems"] = int(ingest.get("problem_count", 0))  # inputs left in the inbox, retried
     finally:
         ctx.close()
     print_json(out)
