@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from server.db.models import Camera, Station
 from server.db.session import make_engine, make_sessionmaker, transaction
 from shared.config import load_config
+from shared.config.context import check_context
 from shared.config.server import ServerConfig
 from shared.config.site import CameraSection, SiteConfig
 from shared.errors import SlopewatchError
@@ -72,7 +73,8 @@ class ServerContext:
         data_dir = Path(config.data_dir)
         inbox = Path(config.ingest.inbox_dir) if config.ingest.inbox_dir else data_dir / "inbox"
         self.paths = Paths(data_dir=data_dir, inbox=inbox, station_subdir=config.ingest.station_subdir)
-        self.engine: Engine = make_engine(config.database_url, immediate=not read_only_engine)
+        self.engine: Engine = make_engine(config.database_url, immediate=not read_only_engine,
+                                          where=str(config_path or "server.toml"))
         self.sessions: sessionmaker[Session] = make_sessionmaker(self.engine)
         self.stations: dict[str, tuple[str, CameraSection]] = {
             cam.station_id: (key, cam) for key, cam in site.cameras.items()
@@ -90,6 +92,7 @@ class ServerContext:
         if not site_path.is_absolute():
             site_path = path.parent / site_path
         site = load_config(site_path, SiteConfig)
+        check_context(config, site, str(path), str(site_path))
         return cls(config, site, path, read_only_engine=read_only_engine)
 
     def ensure_layout(self) -> None:

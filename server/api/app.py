@@ -12,12 +12,13 @@ from sqlalchemy import func, select, text
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.api.deps import ReadDep, SessionDep, TokenCache, require_read
+from server.api.deps import FailureLimiter, ReadDep, SessionDep, TokenCache, require_read
 from server.api.fastpath import LatestCache, LatestFastPath
 from server.api.routes import alerts, epochs, stations
-from server.api.schemas import ErrorResponse, HealthOut
+from server.api.schemas import ErrorResponse, HealthOut, IngestHealthOut
 from server.context import ServerContext, now_utc
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, StageRun, Station
+from server.ingest.status import ingest_health
 from shared import __version__
 from shared.log import get_logger
 
@@ -40,8 +41,11 @@ def health_body(ctx: ServerContext) -> bytes:
         queue = dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
         last = session.scalar(select(func.max(Station.last_capture_at)))
         reference = session.scalar(select(Epoch.id).where(Epoch.is_reference.is_(True)))
-    return HealthOut(status="ok", database="ok", queue={str(k): int(v) for k, v in queue.items()},
-                     last_capture_at=last, reference_epoch_id=reference).model_dump_json().encode()
+    found = ingest_health(ctx.paths.data_dir)
+    ingest = IngestHealthOut.model_validate(found) if found is not None else None
+    status = "degraded" if ingest is not None and ingest.problem_count else "ok"
+    return HealthOut(status=status, database="ok", queue={str(k): int(v) for k, v in queue.items()},
+                     last_capture_at=last, reference_epoch_id=reference, ingest=ingest).model_dump_json().encode()
 
 
 def create_app(ctx: ServerContext) -> LatestFastPath:
@@ -52,6 +56,7 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
                   responses={422: {"model": ErrorResponse}, 500: {"model": ErrorResponse}})
     app.state.ctx = ctx
     app.state.tokens = TokenCache()
+    app.state.auth_failures = FailureLimiter()
     app.state.latest = LatestCache(lambda: epochs.latest_body(ctx), epochs.LATEST_TTL_S, 10 * epochs.LATEST_TTL_S)
     app.state.health = LatestCache(lambda: health_body(ctx), HEALTH_TTL_S, HEALTH_MAX_AGE_S)
 

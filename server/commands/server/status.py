@@ -8,12 +8,13 @@ from sqlalchemy import func, select
 
 from server.commands.server._common import add_config, open_ctx
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined
+from server.ingest.status import read_status
 from server.reference import comparison_state
 from shared.clitools import print_json
 
 NAME = "status"
-HELP = ("print counts of captures, epochs by state, jobs, quarantined inputs, active alerts and unsent mail, the "
-        "reference epoch and, when nothing can be compared yet, why")
+HELP = ("print counts of captures, epochs by state, jobs, quarantined inputs, active alerts, unsent mail and "
+        "inputs ingest could not handle, the reference epoch and, when nothing can be compared yet, why")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
                                         .where(Notification.sent_at.is_(None))),
             }
         out["comparison"] = comparison_state(ctx)
+        ingest = read_status(ctx.paths.data_dir) or {}
+        out["ingest_problems"] = int(ingest.get("problem_count", 0))  # inputs left in the inbox, retried
     finally:
         ctx.close()
     print_json(out)
