@@ -356,6 +356,14 @@ class TelemetryQueue(_Open):
     fraction: float = Field(ge=0.0, le=1000.0, allow_inf_nan=False)
 
 
+class TelemetrySpoolWrite(_Open):
+    """The station's last failure to write a picture to its spool (disk full); absent once one is stored."""
+
+    at_utc: str = Field(max_length=64)
+    error: str = Field(max_length=4000)
+    free_bytes: int | None = Field(default=None, ge=0, le=2**60)
+
+
 class TelemetryDocument(_Open):
     """telemetry/telemetry-<station>-<YYYYMMDDTHHMMSSZ>.json: the station's status as the server stores it."""
 
@@ -367,6 +375,7 @@ class TelemetryDocument(_Open):
     modem: TelemetryModem | None = None
     clock: TelemetryClock
     queue: TelemetryQueue
+    spool_write: TelemetrySpoolWrite | None = None
     details: dict[str, Any] = Field(default_factory=dict,
                                     description="the rest of the station's status, for people (not read)")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import time
 from dataclasses import dataclass, field
@@ -12,8 +13,11 @@ from shared import __version__
 from shared.config.station import RulesSection
 from shared.log import get_logger
 from shared.wire import CaptureSidecar, ClockState, ImageFile, SensorReadings, format_utc, make_capture_id
-from station.hardware.camera.supervisor import CaptureSupervisor
-from station.spool import Spool
+from station.estimate import estimate_shot_bytes
+from station.hardware.camera.supervisor import DISK_FULL, CaptureSupervisor
+from station.spool import Spool, is_disk_full
+
+SPOOL_WRITE_RETRY_S = 3600.0  # after a full-disk failure, try again at least this often even with no room back
 
 log = get_logger("station.capture")
 
@@ -51,13 +55,47 @@ class Capturer:
     """Takes captures into the spool."""
 
     def __init__(self, station_id: str, supervisor: CaptureSupervisor, spool: Spool, rules: RulesSection,
-                 expected_bytes: int = 30_000_000) -> None:
+                 configured_bytes: int = 30_000_000) -> None:
+        """`configured_bytes`: the first-shot size estimate from the camera's quality (station/estimate.py)."""
         self.station_id = station_id
         self.supervisor = supervisor
         self.spool = spool
         self.rules = rules
-        self.expected_bytes = expected_bytes
+        self.configured_bytes = configured_bytes
+        self.recent_sizes: collections.deque[int] = collections.deque(
+            (q.byte_size for q in spool.captures()[-5:]), maxlen=5)
         self.sequence = 0
+        self.spool_write_fault: dict[str, Any] | None = None  # the last full-disk failure, until a shot is stored
+        self._fault_free_bytes = 0
+        self._fault_monotonic = 0.0
+
+    @property
+    def expected_bytes(self) -> int:
+        """Bytes the next picture is expected to need (largest recent shot + margin, else configured)."""
+        return estimate_shot_bytes(self.recent_sizes, self.configured_bytes)
+
+    def _disk_full(self) -> bool:
+        free = self.spool.free_bytes()
+        return free is not None and free < self.expected_bytes
+
+    def _throttled(self) -> bool:
+        """After a full-disk failure, skip slots until room came back (or SPOOL_WRITE_RETRY_S passed)."""
+        if self.spool_write_fault is None:
+            return False
+        free = self.spool.free_bytes() or 0
+        if free >= self._fault_free_bytes + self.expected_bytes:
+            return False
+        return time.monotonic() - self._fault_monotonic < SPOOL_WRITE_RETRY_S
+
+    def _spool_write_failed(self, capture_id: str, error: str, steps: list[str]) -> CaptureOutcome:
+        free = self.spool.free_bytes()
+        free_text = "unknown" if free is None else f"{free / 1e6:.1f} MB"
+        reason = f"spool_write: {error} ({free_text} free on the spool volume {self.spool.root})"
+        self.spool_write_fault = {"at_utc": format_utc(datetime.now(UTC)), "error": reason, "free_bytes": free}
+        self._fault_free_bytes = free or 0
+        self._fault_monotonic = time.monotonic()
+        log.error("capture_not_stored", capture_id=capture_id, error=reason, camera="not reset (healthy)")
+        return CaptureOutcome("failed", reason, capture_id, steps=steps)
 
     def capture(self, slot_utc: datetime, sensors: SensorReadings, clock: ClockState,
                 honour_rules: bool = True) -> CaptureOutcome:
@@ -68,6 +106,9 @@ class Capturer:
                 log.warning("capture_skipped", reason=reason, battery_v=sensors.battery_v,
                             box_temperature_c=sensors.box_temperature_c)
                 return CaptureOutcome("skipped", reason)
+        if self._throttled():
+            log.warning("capture_skipped", reason="spool_write_throttled")
+            return CaptureOutcome("skipped", "spool_write_throttled")
         admission = self.spool.admit(slot_utc, self.expected_bytes)
         if not admission.capture:
             log.warning("capture_skipped", reason=admission.reason)
@@ -79,9 +120,11 @@ class Capturer:
         self.sequence += 1
         temp = self.spool.temp_path(f"{capture_id}.img")
         try:
-            report = self.supervisor.shoot(temp)
+            report = self.supervisor.shoot(temp, disk_full=self._disk_full)
             if not report.ok or report.info is None:
                 self.spool.discard_temp(temp)
+                if report.last_fault == DISK_FULL:
+                    return self._spool_write_failed(capture_id, "No space left on device", report.steps)
                 return CaptureOutcome("failed", report.last_fault, capture_id, steps=report.steps)
             info = report.info
             digest, size = _hash(temp)
@@ -94,9 +137,12 @@ class Capturer:
                 sensors=sensors, software_version=__version__,
             )
             self.spool.commit(temp, sidecar)
-            self.expected_bytes = max(size, 1)
+            self.recent_sizes.append(size)
+            self.spool_write_fault = None
         except OSError as exc:  # ENOSPC and friends: nothing half-written stays under a final name
             self.spool.discard_temp(temp)
+            if is_disk_full(exc):
+                return self._spool_write_failed(capture_id, exc.strerror or str(exc), [])
             log.error("capture_not_stored", capture_id=capture_id, error=str(exc))
             return CaptureOutcome("failed", f"spool_write: {exc.strerror or exc}", capture_id)
         return CaptureOutcome("stored", None, capture_id, steps=report.steps)

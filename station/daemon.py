@@ -14,6 +14,7 @@ import json
 import logging
 import logging.handlers
 import os
+import queue
 import signal
 import threading
 import time
@@ -41,6 +42,7 @@ from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
 from station.control import Paths, pending_requests, read_status, write_result, write_status
+from station.estimate import configured_shot_bytes
 from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
 from station.hardware.camera.supervisor import CaptureSupervisor
 from station.hardware.modem.serial import LinkManager
@@ -94,7 +96,7 @@ class Daemon:
         self.tick = threading.Event()
         self.wake_upload = threading.Event()
         self.reload_requested = False
-        self.spool = Spool(cfg.spool_dir, cfg.spool)
+        self.spool = Spool(cfg.spool_dir, cfg.spool, repair=True)
         self.clock = ClockWatch(cfg.clock.sntp_server if cfg.clock.enabled else None, cfg.clock.sntp_port,
                                 cfg.clock.timeout_s, cfg.clock.tolerance_s)
         self.sensors = make_sensors(cfg.sensors)
@@ -102,7 +104,8 @@ class Daemon:
         self.link = self._make_link(cfg)
         retries, delay = camera_retries(cfg)
         self.supervisor = CaptureSupervisor(make_camera(cfg), retries, delay, stop=self.stop)
-        self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules)
+        self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules,
+                                 configured_shot_bytes(cfg.camera))
         self.uploader = Uploader(self.spool, lambda: make_transport(self.cfg), cfg.upload, stop=self.stop) \
             if cfg.upload.transport is not None else None
         self.device_lock = threading.Lock()
@@ -116,6 +119,11 @@ class Daemon:
             "coalesce": True, "max_instances": 1, "misfire_grace_time": cfg.schedule.misfire_grace_s})
         self._upload_thread: threading.Thread | None = None
         self._taken: set[str] = set()  # requests handed to a job in this process
+        # reloads run on their own thread: swapping the camera waits for a running (maybe hung) shot, and
+        # the main loop must keep pinging the watchdog meanwhile
+        self.longest_pause_s = 0.0  # longest gap between two main-loop turns (watchdog pings) so far
+        self._reloads: queue.Queue[str | None] = queue.Queue()
+        self._reload_thread: threading.Thread | None = None
         self._log_handler: logging.Handler | None = None
 
     def _make_link(self, cfg: StationConfig) -> LinkManager | None:
@@ -135,6 +143,7 @@ class Daemon:
         self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
         atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
         self.spool.recover()
+        self.spool.ensure_reserve()
         signal.signal(signal.SIGTERM, self._on_stop)
         signal.signal(signal.SIGINT, self._on_stop)
         signal.signal(signal.SIGHUP, self._on_reload)
@@ -152,15 +161,19 @@ class Daemon:
         sdnotify.notify("READY=1\nSTATUS=capturing on schedule")
         watchdog = sdnotify.watchdog_interval_s()
         last_status = 0.0
+        last_ping = time.monotonic()
         try:
             while not self.stop.is_set():
                 self.tick.wait(min(1.0, watchdog or 1.0))
                 self.tick.clear()
+                now = time.monotonic()
+                self.longest_pause_s = max(self.longest_pause_s, now - last_ping)
+                last_ping = now
                 if watchdog:
                     sdnotify.notify("WATCHDOG=1")
                 if self.reload_requested:
                     self.reload_requested = False
-                    self.reload()
+                    self._request_reload(None)
                 try:
                     self._handle_requests()
                     if time.monotonic() - last_status >= STATUS_EVERY_S:
@@ -204,6 +217,27 @@ class Daemon:
         self._log_handler = handler
         logging.getLogger("apscheduler").setLevel(logging.WARNING)
 
+    def _request_reload(self, request_id: str | None) -> None:
+        """Hand a reload to the reload thread (started on first use); never blocks the caller."""
+        self._reloads.put(request_id)
+        if self._reload_thread is None or not self._reload_thread.is_alive():
+            self._reload_thread = threading.Thread(target=self._reload_loop, name="reloader", daemon=True)
+            self._reload_thread.start()
+
+    def _reload_loop(self) -> None:
+        while not self.stop.is_set():
+            try:
+                request_id = self._reloads.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            try:
+                ok = self.reload()
+            except Exception:  # a failed reload keeps the running configuration
+                log.error("reload_error", exc_info=True)
+                ok = False
+            if request_id is not None:
+                write_result(self.paths, request_id, {"result": "ok" if ok else "refused"})
+
     def _on_stop(self, signum: int, frame: FrameType | None) -> None:
         self.stop.set()
         self.tick.set()
@@ -230,6 +264,7 @@ class Daemon:
         self.cfg = new
         self.spool.cfg = new.spool
         self.capturer.rules = new.rules
+        self.capturer.configured_bytes = configured_shot_bytes(new.camera)
         if new.camera != old.camera:
             with self.capture_lock:
                 self.supervisor.camera.close()
@@ -299,7 +334,10 @@ class Daemon:
             return
         stamp = doc.updated_at_utc.strftime("%Y%m%dT%H%M%SZ")
         outbox = self.spool.outbox_dir
-        atomic_write_text(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json", dump_telemetry(doc))
+        try:
+            self.spool.write_small(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json", dump_telemetry(doc))
+        except OSError as exc:  # names the file and the free space; the next document tries again
+            log.error("telemetry_not_written", error=str(exc))
         old = sorted(p for p in outbox.glob("telemetry-*.json"))
         for path in old[:-OUTBOX_MAX_FILES]:
             path.unlink()
@@ -357,7 +395,7 @@ class Daemon:
                     self.uploader.failures = 0
                 write_result(self.paths, request_id, {"result": "ok"})
             elif kind == "reload":
-                write_result(self.paths, request_id, {"result": "ok" if self.reload() else "refused"})
+                self._request_reload(request_id)
             else:
                 write_result(self.paths, request_id, {"result": "error", "reason": f"unknown request {kind!r}"})
 
@@ -387,6 +425,8 @@ class Daemon:
             "next_capture_utc": nxt,
             "upload": self.uploader.status() if self.uploader else None,
             "camera_lost": self.supervisor.lost,
+            "spool_write": self.capturer.spool_write_fault,
+            "main_loop_longest_pause_s": round(self.longest_pause_s, 3),
         }
 
     def write_status(self, running: bool = True) -> None:
@@ -402,7 +442,7 @@ class Daemon:
             log.error("status_not_written", error=str(exc))
 
 
-TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", "queue")
+TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", "queue", "spool_write")
 
 
 def telemetry_document(status: dict[str, Any]) -> TelemetryDocument:

@@ -4,14 +4,18 @@ Layout under spool_dir (see deploy/station/README.md):
   queue/<capture_id>.<ext>        the picture (written first: temp -> fsync -> rename -> fsync folder)
   queue/<capture_id>.<ext>.json   its CaptureSidecar (written last; a picture counts only with its sidecar)
   state/<capture_id>.json         upload bookkeeping (attempts, sent time, quarantine)
-  orphans/                        pictures found without a sidecar after a crash (kept, reported)
+  orphans/                        pictures found without a sidecar after a crash, or with a damaged one
+                                  (kept beside it as NAME.json.damaged; never deleted, counted in status)
   outbox/                         telemetry documents waiting for upload
   evicted.jsonl                   one line per evicted picture (only with eviction = "oldest_non_reference")
+  reserve                         RESERVE_BYTES set aside at start: released when the volume is full so
+                                  bookkeeping and telemetry can still be written while the queue drains
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -21,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.config.station import SpoolSection
+from shared.errors import FormatError
 from shared.fsutil import atomic_write_text, fsync_dir
 from shared.log import get_logger
 from shared.wire import CaptureSidecar, dump_sidecar, load_sidecar, sidecar_name
@@ -30,6 +35,25 @@ log = get_logger("station.spool")
 STATE_FORMAT_VERSION = 1
 TEMP_MARK = ".tmp-"
 PENDING_SUFFIX = ".pending"
+DAMAGED_SUFFIX = ".damaged"
+RESERVE_NAME = "reserve"
+RESERVE_BYTES = 1 << 20  # ~300 bookkeeping files or telemetry documents
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """True for 'no space left' and 'quota exceeded' errors."""
+    return isinstance(exc, OSError) and exc.errno in FULL_ERRNOS
+
+
+class SpoolWriteError(OSError):
+    """A write on the spool volume failed; the message names the file and the free space left."""
+
+    def __init__(self, path: Path, cause: OSError, free_bytes: int | None) -> None:
+        free = "unknown" if free_bytes is None else f"{free_bytes / 1e6:.1f} MB"
+        super().__init__(cause.errno, f"{cause.strerror or cause} (local spool file {path}; {free} free "
+                                      "on the spool volume)", str(path))
+        self.free_bytes = free_bytes
 
 
 @dataclass(frozen=True)
@@ -102,16 +126,85 @@ def decide_admission(
 class Spool:
     """Durable queue of captures on local disk."""
 
-    def __init__(self, root: str | Path, cfg: SpoolSection) -> None:
+    def __init__(self, root: str | Path, cfg: SpoolSection, repair: bool = False) -> None:
+        """Open the spool; `repair` (the daemon) moves pictures with a damaged sidecar to orphans/."""
         self.root = Path(root)
         self.cfg = cfg
+        self.repair = repair
         self.queue_dir = self.root / "queue"
         self.state_dir = self.root / "state"
         self.orphan_dir = self.root / "orphans"
         self.outbox_dir = self.root / "outbox"
+        self.reserve_path = self.root / RESERVE_NAME
         self._cache: dict[str, QueuedCapture] = {}  # sidecar name -> parsed capture (files never change)
+        self.unreadable: dict[str, str] = {}  # sidecar name -> why it could not be read (logged once)
+        self._unsaved: dict[str, dict[str, Any]] = {}  # bookkeeping kept in memory while it cannot be written
         for folder in (self.queue_dir, self.state_dir, self.orphan_dir, self.outbox_dir):
             folder.mkdir(parents=True, exist_ok=True)
+
+    # ---- room for bookkeeping on a full volume -------------------------------------------------------
+
+    def free_bytes(self) -> int | None:
+        """Free bytes on the spool volume for this user, or None when it cannot be asked."""
+        try:
+            return shutil.disk_usage(self.root).free
+        except OSError:
+            return None
+
+    def ensure_reserve(self) -> bool:
+        """Set RESERVE_BYTES aside (a real allocation) when it is missing and the volume has room for it."""
+        if self.reserve_path.exists():
+            return True
+        free = self.free_bytes()
+        if free is None or free < RESERVE_BYTES + self.cfg.min_free_bytes + RESERVE_BYTES:
+            return False
+        temp = self.root / f".{RESERVE_NAME}{TEMP_MARK}{os.getpid()}"
+        try:
+            fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            try:
+                try:
+                    os.posix_fallocate(fd, 0, RESERVE_BYTES)
+                except OSError as exc:  # file systems without fallocate: write the blocks
+                    if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL):
+                        raise
+                    os.write(fd, b"\0" * RESERVE_BYTES)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(temp, self.reserve_path)
+        except OSError as exc:
+            with contextlib.suppress(FileNotFoundError):
+                temp.unlink()
+            log.warning("reserve_not_made", path=str(self.reserve_path), error=exc.strerror or str(exc))
+            return False
+        return True
+
+    def release_reserve(self) -> bool:
+        """Give the reserve back to the volume (the volume is full); False when there was none."""
+        try:
+            self.reserve_path.unlink()
+        except FileNotFoundError:
+            return False
+        log.warning("reserve_released", path=str(self.reserve_path), free_bytes=self.free_bytes())
+        return True
+
+    def write_small(self, path: Path, text: str) -> None:
+        """Atomically write a small file on the spool volume, using the reserve when the volume is full.
+
+        Raises SpoolWriteError (an OSError naming the file and the free space) when it still cannot be written.
+        """
+        try:
+            atomic_write_text(path, text)
+            return
+        except OSError as exc:
+            first = exc
+        if is_disk_full(first) and self.release_reserve():
+            try:
+                atomic_write_text(path, text)
+                return
+            except OSError as exc:
+                first = exc
+        raise SpoolWriteError(path, first, self.free_bytes()) from first
 
     # ---- writing ---------------------------------------------------------------------------------
 
@@ -169,10 +262,16 @@ class Spool:
             seen.add(side.name)
             cached = self._cache.get(side.name)
             if cached is None:
+                if side.name in self.unreadable:
+                    continue
                 try:
                     sidecar = load_sidecar(side.read_bytes(), str(side))
-                except Exception as exc:  # a damaged sidecar must not stop the queue
-                    log.error("bad_sidecar", path=str(side), error=str(exc))
+                except OSError as exc:
+                    self._unreadable(side, image, f"cannot read: {exc.strerror or exc}", damaged=False)
+                    continue
+                except FormatError as exc:  # a damaged sidecar must not stop (or flood) the queue
+                    newer = exc.field == "format_version" and "newer" in str(exc)
+                    self._unreadable(side, image, str(exc), damaged=not newer)
                     continue
                 cached = self._cache[side.name] = _queued(image, side, sidecar)
             out.append(cached)
@@ -180,8 +279,25 @@ class Spool:
             del self._cache[name]
         return sorted(out, key=lambda q: q.capture_id)
 
+    def _unreadable(self, side: Path, image: Path, why: str, damaged: bool) -> None:
+        """Log a sidecar that cannot be used once; the daemon keeps a damaged one's picture in orphans/."""
+        self.unreadable[side.name] = why
+        if damaged and self.repair:
+            try:
+                os.replace(image, self.orphan_dir / image.name)
+                os.replace(side, self.orphan_dir / f"{side.name}{DAMAGED_SUFFIX}")
+                fsync_dir(self.queue_dir)
+                fsync_dir(self.orphan_dir)
+            except OSError as exc:
+                log.error("bad_sidecar", path=str(side), error=why, not_moved=exc.strerror or str(exc))
+                return
+            log.error("bad_sidecar", path=str(side), error=why, picture_kept=str(self.orphan_dir / image.name))
+            del self.unreadable[side.name]
+            return
+        log.error("bad_sidecar", path=str(side), error=why, picture=str(image))
+
     def usage(self) -> SpoolUsage:
-        """Count, bytes and free disk right now."""
+        """Count, bytes and free disk right now (the reserve is not free: it is kept for bookkeeping)."""
         items = self.captures()
         free = shutil.disk_usage(self.root).free
         return SpoolUsage(
@@ -208,6 +324,7 @@ class Spool:
 
     def remove(self, capture: QueuedCapture) -> None:
         """Delete a capture the server has receipted: picture first, then sidecar, then its state."""
+        self._unsaved.pop(capture.capture_id, None)
         for path in (capture.image_path, capture.sidecar_path, self._state_path(capture.capture_id)):
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
@@ -219,10 +336,12 @@ class Spool:
         line = json.dumps({"format_version": 1, "capture_id": capture.capture_id, "sha256": capture.sha256,
                            "byte_size": capture.byte_size,
                            "evicted_at_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")})
-        with open(self.root / "evicted.jsonl", "a", encoding="utf-8") as handle:
-            handle.write(line + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
+        try:
+            _append_line(self.root / "evicted.jsonl", line)
+        except OSError as exc:
+            if not (is_disk_full(exc) and self.release_reserve()):
+                raise SpoolWriteError(self.root / "evicted.jsonl", exc, self.free_bytes()) from exc
+            _append_line(self.root / "evicted.jsonl", line)
         log.warning("evicted", capture_id=capture.capture_id, bytes=capture.byte_size)
         self.remove(capture)
 
@@ -287,24 +406,46 @@ class Spool:
                                  "resend_clean": False}
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
-        except (FileNotFoundError, json.JSONDecodeError):
-            return blank
-        if not isinstance(data, dict) or data.get("format_version", 0) > STATE_FORMAT_VERSION:
-            return blank
-        blank.update(data)
+        except (OSError, json.JSONDecodeError):
+            data = {}
+        if isinstance(data, dict) and data.get("format_version", 0) <= STATE_FORMAT_VERSION:
+            blank.update(data)
+        blank.update(self._unsaved.get(capture_id, {}))
         return blank
 
     def set_state(self, capture_id: str, **changes: Any) -> dict[str, Any]:
-        """Update and durably write one capture's upload bookkeeping."""
+        """Update one capture's upload bookkeeping, durably when the volume lets us.
+
+        Bookkeeping never blocks an upload: when it cannot be written (full or read-only volume) it is kept in
+        memory, logged once naming the file and the free space, and written with the next change that fits.
+        Lost on a restart it only costs a re-send, which the server answers with `duplicate`.
+        """
         data = self.state(capture_id)
         data.update(changes)
-        atomic_write_text(self._state_path(capture_id), json.dumps(data, sort_keys=True) + "\n")
+        path = self._state_path(capture_id)
+        try:
+            self.write_small(path, json.dumps(data, sort_keys=True) + "\n")
+        except OSError as exc:
+            if not self._unsaved:
+                log.error("bookkeeping_not_saved", path=str(path), error=str(exc), kept="in memory")
+            self._unsaved[capture_id] = data
+            return data
+        if self._unsaved.pop(capture_id, None) is not None and not self._unsaved:
+            log.info("bookkeeping_saved_again", path=str(path))
         return data
 
     def clear_state(self, capture_id: str) -> None:
         """Forget attempts, sent time and quarantine (operator `queue retry`)."""
+        self._unsaved.pop(capture_id, None)
         with contextlib.suppress(FileNotFoundError):
             self._state_path(capture_id).unlink()
+
+
+def _append_line(path: Path, line: str) -> None:
+    with open(path, "a", encoding="utf-8") as handle:
+        handle.write(line + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def _queued(image: Path, side: Path, sidecar: CaptureSidecar) -> QueuedCapture:

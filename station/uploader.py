@@ -191,6 +191,7 @@ class Uploader:
             log.warning("upload_failed", error=str(exc), retry_in_s=round(self.backoff_s(), 1))
         finally:
             transport.close()
+            self.spool.ensure_reserve()  # set bookkeeping room aside again once the queue has drained
             self.next_try_monotonic = time.monotonic() + self.backoff_s()
             result.bytes_sent = limiter.total
             self.bytes_sent_total += limiter.total

@@ -35,3 +35,23 @@ def sshd() -> Iterator[SshdPeer]:
 def start_daemon() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
     """Start `slopewatch station run` subprocesses (waits for pid and status); all are killed at teardown."""
     yield from daemon_starter()
+
+
+@pytest.fixture
+def small_volume(tmp_path: Path) -> Iterator[Callable[[int], Path]]:
+    """Mount real tmpfs volumes of a given size (bytes) under tmp_path: a disk that really fills up."""
+    mounted: list[Path] = []
+
+    def mount(size_bytes: int) -> Path:
+        target = tmp_path / f"volume{len(mounted)}"
+        target.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_bytes}", "tmpfs", str(target)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.strip()}")
+        mounted.append(target)
+        return target
+
+    yield mount
+    for target in reversed(mounted):
+        subprocess.run(["umount", "-l", str(target)], capture_output=True)

@@ -110,3 +110,21 @@ def daemon_starter() -> Iterator[Callable[..., subprocess.Popen[bytes]]]:
             proc.wait()
 
 
+
+
+def fill_volume(folder: Path, leave_bytes: int = 0) -> Path:
+    """Fill the file system holding folder until writes fail with ENOSPC (or only leave_bytes stay free)."""
+    import errno
+    import shutil
+
+    filler = folder / f"filler-{time.monotonic_ns()}.bin"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    try:
+        while (want := shutil.disk_usage(folder).free - leave_bytes) > 0:
+            os.write(fd, b"\0" * min(65536, want))
+    except OSError as exc:
+        if exc.errno != errno.ENOSPC:
+            raise
+    finally:
+        os.close(fd)
+    return filler

@@ -56,6 +56,8 @@ def test_disk_full_while_storing_is_reported_and_leaves_no_file(tmp_path: Path,
     monkeypatch.setattr(os, "fsync", full)
     outcome = cap.capture(SLOT, SensorReadings(), ClockState(offset_s=0.0, synced=False))
     monkeypatch.undo()
-    assert outcome.result == "failed" and outcome.reason == "spool_write: No space left on device"
+    assert outcome.result == "failed" and (outcome.reason or "").startswith("spool_write: No space left on device")
     assert list((tmp_path / "queue").iterdir()) == []
-    assert cap.capture(SLOT, SensorReadings(), ClockState(offset_s=0.0, synced=False)).result == "stored"
+    # throttled until room comes back (the simulated failure left the disk as roomy as before)
+    assert cap.capture(SLOT, SensorReadings(), ClockState(offset_s=0.0, synced=False)).reason == \
+        "spool_write_throttled"

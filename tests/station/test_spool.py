@@ -116,3 +116,20 @@ def test_state_is_durable_and_cleared(tmp_path: Path) -> None:
     assert Spool(tmp_path, SpoolSection()).state(capture.capture_id)["attempts"] == 3
     spool.clear_state(capture.capture_id)
     assert spool.state(capture.capture_id)["quarantined"] is False
+
+
+def test_damaged_sidecar_keeps_the_picture_and_logs_once(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    spool = Spool(tmp_path, SpoolSection())
+    good = store_fake_capture(spool, index=0)
+    hurt = store_fake_capture(spool, index=1)
+    hurt.sidecar_path.write_text('{"format_version": 1, "station_id": ')  # torn by a bad card
+    reader = Spool(tmp_path, SpoolSection())  # an operator command: reports, moves nothing
+    for _ in range(5):
+        assert [q.capture_id for q in reader.captures()] == [good.capture_id]
+    assert [r.getMessage() for r in caplog.records].count("bad_sidecar") == 1
+    assert hurt.image_path.exists()
+    daemon = Spool(tmp_path, SpoolSection(), repair=True)
+    assert [q.capture_id for q in daemon.captures()] == [good.capture_id]
+    kept = spool.orphan_dir / hurt.file_name
+    assert kept.read_bytes() and (spool.orphan_dir / f"{hurt.sidecar_path.name}.damaged").exists()
+    assert not hurt.image_path.exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import multiprocessing
 import os
 import signal
@@ -17,7 +18,8 @@ from typing import Any, Literal
 from shared.wire import Exposure
 
 FaultKind = Literal["busy", "io", "usb", "timeout", "not_found", "unsupported", "camera_error", "file_not_found",
-                    "unknown"]
+                    "disk_full", "unknown"]
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 
 # libgphoto2 result codes (PLATFORM-NOTES) -> fault kind.
 GPHOTO2_CODES: dict[int, FaultKind] = {
@@ -105,6 +107,9 @@ def _child_main(conn: Any, target: Callable[..., dict[str, Any]], args: tuple[An
         conn.send(("ok", target(*args)))
     except CameraFault as exc:
         conn.send(("fault", exc.kind, exc.message, exc.code))
+    except OSError as exc:  # the picture could not be written: the spool volume, not the camera
+        kind = "disk_full" if exc.errno in DISK_FULL_ERRNOS else "unknown"
+        conn.send(("fault", kind, f"{type(exc).__name__}: {exc}", None))
     except BaseException as exc:
         conn.send(("fault", "unknown", f"{type(exc).__name__}: {exc}", None))
     finally:

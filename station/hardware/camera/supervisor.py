@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,8 @@ log = get_logger("station.camera")
 # Kinds that go straight to a USB reset instead of plain retries; kinds not worth retrying at all.
 _RESET_FIRST: frozenset[FaultKind] = frozenset({"usb", "io", "not_found"})
 _HOPELESS: frozenset[FaultKind] = frozenset({"unsupported"})
+# A full spool volume is no camera fault: no retry, reset or power cycle, and the camera is not "lost".
+DISK_FULL: FaultKind = "disk_full"
 
 
 @dataclass
@@ -32,7 +35,10 @@ class ShotReport:
 
 
 def plan_next(kind: FaultKind, retries_left: int, reset_done: bool, cycle_done: bool) -> str:
-    """Pure escalation rule: the next step after a fault ('retry', 'usb_reset', 'power_cycle', 'give_up')."""
+    """Pure escalation rule: the next step after a fault ('retry', 'usb_reset', 'power_cycle', 'give_up',
+    or 'spool_write' when the picture could not be written to the spool)."""
+    if kind == DISK_FULL:
+        return "spool_write"
     if kind in _HOPELESS:
         return "give_up"
     if retries_left > 0 and kind not in _RESET_FIRST:
@@ -55,8 +61,12 @@ class CaptureSupervisor:
         self.stop = stop or threading.Event()
         self.lost = False
 
-    def shoot(self, out_path: Path) -> ShotReport:
-        """Try to capture, escalating on faults; never raises CameraFault."""
+    def shoot(self, out_path: Path, disk_full: Callable[[], bool] | None = None) -> ShotReport:
+        """Try to capture, escalating on faults; never raises CameraFault.
+
+        `disk_full` is asked after any other fault (a camera library that reports a failed file write as a
+        generic error): when it says the spool volume is full the fault is taken as `disk_full`.
+        """
         report = ShotReport(ok=False)
         retries_left, reset_done, cycle_done = self.retries, False, False
         step = "shot"
@@ -70,10 +80,14 @@ class CaptureSupervisor:
                     self.lost = False
                 return report
             except CameraFault as fault:
-                report.faults.append(fault.kind)
-                nxt = "give_up" if self.stop.is_set() else plan_next(fault.kind, retries_left, reset_done,
-                                                                      cycle_done)
-                log.warning("shot_failed", kind=fault.kind, code=fault.code, next=nxt, message=fault.message)
+                kind: FaultKind = fault.kind
+                if kind != DISK_FULL and disk_full is not None and disk_full():
+                    kind = DISK_FULL
+                report.faults.append(kind)
+                nxt = "give_up" if self.stop.is_set() else plan_next(kind, retries_left, reset_done, cycle_done)
+                log.warning("shot_failed", kind=kind, code=fault.code, next=nxt, message=fault.message)
+            if nxt == "spool_write":
+                return report
             if nxt == "retry":
                 retries_left -= 1
                 if self.stop.wait(self.retry_delay_s):
