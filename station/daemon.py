@@ -42,8 +42,8 @@ from station import sdnotify
 from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
 from station.control import Paths, pending_requests, read_status, write_result, write_status
-from station.estimate import configured_shot_bytes
 from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
+from station.estimate import configured_shot_bytes
 from station.hardware.camera.supervisor import CaptureSupervisor
 from station.hardware.modem.serial import LinkManager
 from station.hardware.sensors.base import SensorStatus

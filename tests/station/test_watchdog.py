@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import subprocess
@@ -9,16 +10,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
+
 from tests.station.helpers import cli, wait_for, write_config
 
 WATCHDOG_S = 60.0  # deploy/station/slopewatch-station.service WatchdogSec
 
 
 def test_setting_change_during_a_hung_shot_never_stalls_the_loop(
-        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]]) -> None:
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]], request: pytest.FixtureRequest) -> None:
     config = write_config(tmp_path, camera={"type": "fake", "faults": ["hang"], "hang_s": 3600,
                                             "capture_timeout_s": 40, "retries": 0})
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    request.addfinalizer(notify.close)
     notify.bind(str(tmp_path / "notify.sock"))
     start_daemon(config, env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock"), "WATCHDOG_USEC": "2000000"})
     cli(config, "capture-now")
@@ -32,10 +36,9 @@ def test_setting_change_during_a_hung_shot_never_stalls_the_loop(
     while time.monotonic() < end:
         if "WATCHDOG=1" in notify.recv(4096).decode():
             pings.append(time.monotonic())
-    gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
+    gaps = [b - a for a, b in itertools.pairwise(pings)]
     assert len(pings) >= 4 and max(gaps) < WATCHDOG_S / 20, gaps
     status = json.loads((tmp_path / "state" / "status.json").read_text())
     wait_for(lambda: json.loads((tmp_path / "state" / "status.json").read_text())["updated_at_utc"]
              != status["updated_at_utc"], timeout_s=30)
     assert json.loads((tmp_path / "state" / "status.json").read_text())["main_loop_longest_pause_s"] < 3.0
-    notify.close()
