@@ -28,7 +28,10 @@ def run_commands(package: str, description: str, argv: Sequence[str], prog: str)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     handlers = {}
     for module in discover_commands(package):
-        cmd = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        described = getattr(module, "DESCRIPTION", None)  # a longer text with examples, laid out as written
+        cmd = sub.add_parser(module.NAME, help=module.HELP, description=described or module.HELP,
+                             formatter_class=argparse.RawDescriptionHelpFormatter if described else
+                             argparse.HelpFormatter)
         module.add_arguments(cmd)
         handlers[module.NAME] = module.run
     args = parser.parse_args(list(argv))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from typing import Any
 
 _SAFE = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-:/+@")
@@ -19,6 +20,8 @@ def _quote(value: Any) -> str:
 class KeyValueFormatter(logging.Formatter):
     """Render a record as `level=info component=station.spool event=stored key=value ...`."""
 
+    converter = time.gmtime  # with_time writes UTC, marked with Z
+
     def __init__(self, with_time: bool = False) -> None:
         super().__init__()
         self.with_time = with_time
@@ -27,7 +30,7 @@ class KeyValueFormatter(logging.Formatter):
         """Format one record as a single line."""
         parts = []
         if self.with_time:
-            parts.append(f"time={self.formatTime(record, '%Y-%m-%dT%H:%M:%S')}")
+            parts.append(f"time={self.formatTime(record, '%Y-%m-%dT%H:%M:%SZ')}")
         parts += [f"level={record.levelname.lower()}", f"component={record.name}",
                   f"event={_quote(record.getMessage())}"]
         fields: dict[str, Any] = getattr(record, "fields", {})

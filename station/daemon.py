@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import hashlib
 import json
 import logging
 import logging.handlers
@@ -90,6 +91,7 @@ class Daemon:
     def __init__(self, config_path: str | Path) -> None:
         self.config_path = Path(config_path)
         self.cfg = load_config(self.config_path, StationConfig)
+        self.loaded = self._loaded_info(self.cfg)
         cfg = self.cfg
         self.paths = Paths(cfg.state_dir)
         self.stop = threading.Event()
@@ -125,6 +127,15 @@ class Daemon:
         self._reloads: queue.Queue[str | None] = queue.Queue()
         self._reload_thread: threading.Thread | None = None
         self._log_handler: logging.Handler | None = None
+
+    def _loaded_info(self, cfg: StationConfig) -> dict[str, Any]:
+        """What status.json says about the configuration in force (read-only commands show it)."""
+        try:
+            digest: str | None = hashlib.sha256(self.config_path.read_bytes()).hexdigest()
+        except OSError:
+            digest = None
+        return {"path": str(self.config_path), "loaded_at_utc": format_utc(datetime.now(UTC)),
+                "file_sha256": digest, "running": cfg.model_dump(mode="json")}
 
     def _make_link(self, cfg: StationConfig) -> LinkManager | None:
         m = cfg.modem
@@ -262,6 +273,7 @@ class Daemon:
                 log.warning("reload_needs_restart", key=key)
                 setattr(new, key, getattr(old, key))
         self.cfg = new
+        self.loaded = self._loaded_info(new)
         self.spool.cfg = new.spool
         self.capturer.rules = new.rules
         self.capturer.configured_bytes = configured_shot_bytes(new.camera)
@@ -420,13 +432,15 @@ class Daemon:
                         "error": self.last_sensors.error},
             "modem": self.last_modem,
             "link": self.link.state if self.link else None,
-            "clock": {"offset_s": clock.offset_s, "synced": clock.synced, "source": clock.source,
-                      "error": self.clock.last_error},
+            # offset null = never checked (a 0.0 would read as a perfect clock)
+            "clock": {"offset_s": clock.offset_s if self.clock.last is not None else None, "synced": clock.synced,
+                      "source": clock.source, "error": self.clock.last_error},
             "next_capture_utc": nxt,
             "upload": self.uploader.status() if self.uploader else None,
             "camera_lost": self.supervisor.lost,
             "spool_write": self.capturer.spool_write_fault,
             "main_loop_longest_pause_s": round(self.longest_pause_s, 3),
+            "config": self.loaded,
         }
 
     def write_status(self, running: bool = True) -> None:
@@ -448,5 +462,8 @@ TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", 
 def telemetry_document(status: dict[str, Any]) -> TelemetryDocument:
     """The status as the telemetry document the server reads (the untyped rest under `details`)."""
     typed = {key: status[key] for key in TELEMETRY_TYPED if key in status}
-    details = json.loads(json.dumps({k: v for k, v in status.items() if k not in TELEMETRY_TYPED}, default=str))
+    rest = {k: v for k, v in status.items() if k not in TELEMETRY_TYPED}
+    if isinstance(rest.get("config"), dict):  # the whole configuration stays on the box (GSM bytes)
+        rest["config"] = {k: v for k, v in rest["config"].items() if k != "running"}
+    details = json.loads(json.dumps(rest, default=str))
     return TelemetryDocument.model_validate({**typed, "details": details})

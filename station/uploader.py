@@ -13,7 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -87,8 +87,12 @@ def matching_prefix(transport: Transport, part: str, local: Path, part_size: int
 
 
 def send_file(transport: Transport, local: Path, remote: str, limiter: RateLimiter,
-              stop: threading.Event, chunk_bytes: int = 32768) -> int:
-    """Upload one file resumably; return the payload bytes sent over the link this time."""
+              stop: threading.Event, chunk_bytes: int = 32768,
+              progress: Callable[[int, int], None] | None = None) -> int:
+    """Upload one file resumably; return the payload bytes sent over the link this time.
+
+    `progress(done_bytes, total_bytes)` is called after each chunk (done counts the resumed prefix too).
+    """
     local_size = local.stat().st_size
     if transport.size(remote) == local_size and matching_prefix(transport, remote, local, local_size,
                                                                   local_size) == local_size:
@@ -114,6 +118,8 @@ def send_file(transport: Transport, local: Path, remote: str, limiter: RateLimit
                 limiter.consume(len(chunk))
                 writer.write(chunk)
                 sent += len(chunk)
+                if progress is not None:
+                    progress(offset + sent, local_size)
         writer.fsync()
     finally:
         with contextlib.suppress(TransportError):
@@ -151,6 +157,7 @@ class Uploader:
         self.last_success_utc: str | None = None
         self.failures = 0
         self.next_try_monotonic = 0.0
+        self.current: dict[str, Any] | None = None  # the file on the link right now (status: progress, rate)
 
     def backoff_s(self) -> float:
         """Delay before the next try after consecutive failures (exponential, capped)."""
@@ -246,10 +253,24 @@ class Uploader:
                     transport.remove(name)
                 transport.remove(receipt_name(capture.capture_id))
             for local in (capture.image_path, capture.sidecar_path):
-                send_file(transport, local, local.name, limiter, self.stop, self.cfg.chunk_bytes)
+                started, first = time.monotonic(), [-1]
+
+                def progress(done: int, total: int, name: str = local.name, t0: float = started,
+                             first: list[int] = first) -> None:
+                    if first[0] < 0:
+                        first[0] = done  # the resumed prefix does not count towards the rate
+                    elapsed = max(time.monotonic() - t0, 1e-3)
+                    self.current = {"capture_id": capture.capture_id, "file": name, "done_bytes": done,
+                                    "total_bytes": total, "rate_bytes_s": round((done - first[0]) / elapsed, 1),
+                                    "started_utc": datetime.fromtimestamp(time.time() - elapsed, UTC)
+                                    .strftime("%Y-%m-%dT%H:%M:%SZ")}
+
+                send_file(transport, local, local.name, limiter, self.stop, self.cfg.chunk_bytes, progress)
         except (TransportError, OSError) as exc:
             self.spool.set_state(capture.capture_id, last_error=str(exc))
             raise
+        finally:
+            self.current = None
         self.spool.set_state(capture.capture_id, sent_at_utc=now_utc.strftime("%Y-%m-%dT%H:%M:%SZ"),
                              last_error=None, resend_clean=False)
         result.uploaded.append(capture.capture_id)
@@ -268,6 +289,10 @@ class Uploader:
             result.telemetry_sent += 1
 
     def status(self) -> dict[str, Any]:
-        """Counters for `station status`."""
+        """Counters for `station status` (next_retry_utc: when a failed link is tried again)."""
+        wait = self.next_try_monotonic - time.monotonic()
+        next_retry = (datetime.now(UTC) + timedelta(seconds=wait)).strftime("%Y-%m-%dT%H:%M:%SZ") \
+            if self.failures and wait > 0 else None
         return {"last_error": self.last_error, "last_success_utc": self.last_success_utc,
-                "consecutive_failures": self.failures, "bytes_sent_total": self.bytes_sent_total}
+                "consecutive_failures": self.failures, "bytes_sent_total": self.bytes_sent_total,
+                "next_retry_utc": next_retry, "current": self.current}

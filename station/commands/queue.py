@@ -7,12 +7,23 @@ import argparse
 from shared.clitools import print_json
 from shared.errors import SlopewatchError
 from shared.wire import format_utc
-from station.commands._common import add_config, load
+from station.commands._common import add_config, load, load_read_only, warn
 from station.control import submit_request
 from station.spool import Spool
 
 NAME = "queue"
 HELP = "list the captures waiting for upload or receipt, or retry them now"
+DESCRIPTION = """\
+List the pictures waiting on the box (not yet uploaded, or uploaded and waiting for the server's
+receipt) as JSON, or forget their failed attempts and quarantine and upload them again now.
+`list` also works while station.toml is invalid (it reads the spool the daemon uses).
+
+examples:
+  slopewatch station queue list
+  slopewatch station queue list | head -20
+  sudo slopewatch station queue retry                      # every capture
+  sudo slopewatch station queue retry 20260501T080000000Z-left-cam-0001
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,10 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """List or retry."""
-    cfg, paths = load(args)
-    spool = Spool(cfg.spool_dir, cfg.spool)
-    captures = spool.captures()
     if args.action == "list":
+        view = load_read_only(args)
+        warn(view)
+        spool = Spool(view.spool_dir, view.spool)
+        captures = spool.captures()
         rows = []
         for q in captures:
             state = spool.state(q.capture_id)
@@ -40,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
                          "quarantined": state["quarantined"], "reason": state["reason"]})
         print_json({"count": len(rows), "bytes": sum(q.byte_size for q in captures), "captures": rows})
         return 0
+    cfg, paths = load(args)
+    spool = Spool(cfg.spool_dir, cfg.spool)
+    captures = spool.captures()
     known = {q.capture_id for q in captures}
     wanted = args.capture_ids or sorted(known)
     unknown = [c for c in wanted if c not in known]

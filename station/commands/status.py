@@ -1,43 +1,64 @@
-"""`slopewatch station status`: last capture, queue, sensors, signal, clock offset, next capture."""
+"""`slopewatch station status`: a short summary (or the full JSON document) of the station's state."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from typing import Any
 
 from shared.clitools import print_json
-from station.commands._common import add_config, load
-from station.control import daemon_pid, read_status
+from station.commands._common import add_config, load_read_only, warn
 from station.spool import Spool
+from station.summary import summary
 
 NAME = "status"
-HELP = "show the station's state (JSON): last capture, queue, battery, temperatures, signal, clock, next capture"
+HELP = "show the station's state: last shot, queue, upload progress, clock, sensors, modem"
+DESCRIPTION = """\
+Show the station's state from the daemon's status file (also when the daemon is down, and when
+station.toml is invalid: the file on disk is then named as invalid and the daemon's own configuration
+is used). By default a short summary for a slow link: sizes in MB, times in UTC. --json prints the
+full status document.
+
+examples:
+  slopewatch station status
+  slopewatch station status --json
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options."""
     add_config(parser)
+    parser.add_argument("--json", action="store_true", help="print the full status document as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     """Print the daemon's last status with a live queue count; works when the daemon is down too."""
     from station.daemon import next_capture_utc
 
-    cfg, paths = load(args)
-    pid = daemon_pid(paths)
-    status: dict[str, Any] = read_status(paths) or {}
-    spool = Spool(cfg.spool_dir, cfg.spool)
+    view = load_read_only(args)
+    status: dict[str, Any] = dict(view.status or {})
+    spool = Spool(view.spool_dir, view.spool)
     usage = spool.usage()
+    captures = spool.captures()
     status.update({
-        "station_id": cfg.station_id,
-        "daemon_running": pid is not None,
-        "pid": pid,
+        "station_id": view.cfg.station_id if view.cfg else status.get("station_id"),
+        "daemon_running": view.pid is not None,
+        "pid": view.pid,
         "queue": {"count": usage.count, "bytes": usage.queued_bytes, "free_bytes": usage.free_bytes,
                   "quota_bytes": usage.quota_bytes, "fraction": round(usage.fraction, 4),
-                  "quarantined": sum(1 for q in spool.captures() if spool.state(q.capture_id)["quarantined"]),
-                  "orphans": sum(1 for _ in spool.orphan_dir.iterdir())},
+                  "quarantined": sum(1 for q in captures if spool.state(q.capture_id)["quarantined"]),
+                  "orphans": sum(1 for p in spool.orphan_dir.iterdir() if not p.name.endswith(".damaged"))},
+        "config_file": {"path": str(args.config), "valid": view.config_error is None, "error": view.config_error},
     })
-    if pid is None or not status.get("next_capture_utc"):
-        status["next_capture_utc"] = next_capture_utc(cfg.schedule.capture_cron)
-    print_json(status)
+    if view.pid is None:
+        status["last_status_said_running"] = bool(status.get("running"))
+        status["running"] = False  # a crash leaves running: true in the file
+    if (view.pid is None or not status.get("next_capture_utc")) and view.cron:
+        status["next_capture_utc"] = next_capture_utc(view.cron) if view.pid is None or view.cfg else \
+            status.get("next_capture_utc")
+    if args.json:
+        warn(view)
+        print_json(status)
+    else:
+        sys.stdout.write(summary(status, view.warning()))
     return 0

@@ -37,7 +37,7 @@ def test_capture_now_upload_receipt_and_clean_stop(tmp_path: Path, start_daemon:
     assert sha256_file(tmp_path / "inbox" / sidecar.image.file_name) == sidecar.image.sha256
     process_inbox(tmp_path / "inbox", tmp_path / "archive")
     wait_for(lambda: json.loads(cli(config, "queue", "list").stdout)["count"] == 0)
-    status = json.loads(cli(config, "status").stdout)
+    status = json.loads(cli(config, "status", "--json").stdout)
     assert status["daemon_running"] and status["last_capture"]["capture_id"] == out["capture_id"]
     assert status["next_capture_utc"].startswith(f"{time.gmtime().tm_year + 1}-01-01T00:00")
     proc.send_signal(signal.SIGTERM)
@@ -67,7 +67,7 @@ def test_battery_rule_skips_and_force_overrides(tmp_path: Path,
     skipped = cli(config, "capture-now", "--wait-s", "30", check=False)
     assert skipped.returncode == 1 and json.loads(skipped.stdout)["reason"] == "battery_low"
     assert json.loads(cli(config, "capture-now", "--force", "--wait-s", "30").stdout)["result"] == "stored"
-    assert json.loads(cli(config, "status").stdout)["skipped"] == {"battery_low": 1}
+    assert json.loads(cli(config, "status", "--json").stdout)["skipped"] == {"battery_low": 1}
 
 
 def test_kill_9_mid_upload_resumes_from_the_servers_prefix(
@@ -102,7 +102,7 @@ def test_commands_refuse_bad_input_clearly(tmp_path: Path) -> None:
     unknown = cli(config, "config", "set", "camera.colour", "red", check=False)
     assert unknown.returncode == 1 and "camera.colour" in unknown.stderr
     assert cli(config, "queue", "retry", "nothere", check=False).returncode == 1
-    status = json.loads(cli(config, "status").stdout)
+    status = json.loads(cli(config, "status", "--json").stdout)
     assert status["daemon_running"] is False and status["queue"]["count"] == 0
 
 
@@ -121,7 +121,7 @@ def test_pty_sensor_board_and_modem_reach_status_and_sidecar(
         wait_for(lambda: (json.loads((tmp_path / "state" / "status.json").read_text()).get("modem") or {})
                  .get("csq") == 14)
         out = json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)
-        status = json.loads(cli(config, "status").stdout)
+        status = json.loads(cli(config, "status", "--json").stdout)
         assert status["modem"]["operator"] == "AlpNet" and status["modem"]["rssi_dbm"] == -85
         assert status["sensors"]["box_temperature_c"] == pytest.approx(-3.0)
         # no receipts in this test, so the capture stays in the spool
@@ -183,7 +183,7 @@ def test_kill_9_during_a_hung_shot_leaves_no_process_and_a_clean_spool(
     wait_for(shot_gone, timeout_s=10)
     start_daemon(config)  # the request survived the kill and runs again; the fault script restarts: hangs
     wait_for(lambda: not marker.exists())  # crash leftovers are dropped on start
-    status = json.loads(cli(config, "status").stdout)
+    status = json.loads(cli(config, "status", "--json").stdout)
     assert status["queue"]["count"] == 0 and status["queue"]["orphans"] == 0
 
 
@@ -217,5 +217,5 @@ def test_status_keeps_the_last_capture_across_a_kill_9_and_restart(
     proc.wait()
     restarted = start_daemon(config)
     wait_for(lambda: json.loads((tmp_path / "state" / "status.json").read_text())["pid"] == restarted.pid)
-    last = json.loads(cli(config, "status").stdout)["last_capture"]
+    last = json.loads(cli(config, "status", "--json").stdout)["last_capture"]
     assert last["capture_id"] == shot["capture_id"] and last["result"] == "stored"
