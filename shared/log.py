@@ -20,7 +20,7 @@ def _quote(value: Any) -> str:
 class KeyValueFormatter(logging.Formatter):
     """Render a record as `level=info component=station.spool event=stored key=value ...`."""
 
-    converter = time.gmtime  # with_time writes UTC, marked with Z
+    converter = time.gmtime  # type: ignore[assignment]  # with_time writes UTC, marked with Z
 
     def __init__(self, with_time: bool = False) -> None:
         super().__init__()
