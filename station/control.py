@@ -3,16 +3,32 @@
 from __future__ import annotations
 
 import contextlib
+import grp
 import json
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
+from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_text
 
 STATUS_FORMAT_VERSION = 1
+_STATUS_LOCK = threading.Lock()  # capture, telemetry, upload and main-loop threads all refresh status.json
+
+
+def access_needed(path: Path, command: str) -> str:
+    """What a non-root operator needs to write into path: sudo, or the group that owns it."""
+    folder = path if path.is_dir() else path.parent
+    try:
+        group = grp.getgrgid(folder.stat().st_gid).gr_name
+    except (KeyError, OSError):
+        group = None
+    joined = f" or join the group '{group}' that owns {folder} (sudo usermod -aG {group} $USER, then log in again)" \
+        if group and group != "root" else ""
+    return f"run it as root (sudo slopewatch station {command}){joined}"
 
 
 class Paths:
@@ -60,7 +76,7 @@ def signal_daemon(paths: Paths, signum: int) -> bool:
     pid = daemon_pid(paths)
     if pid is None:
         return False
-    with contextlib.suppress(ProcessLookupError):
+    with contextlib.suppress(ProcessLookupError, PermissionError):  # another user's daemon: use a request
         os.kill(pid, signum)
         return True
     return False
@@ -69,7 +85,9 @@ def signal_daemon(paths: Paths, signum: int) -> bool:
 def write_status(paths: Paths, status: dict[str, Any]) -> None:
     """Atomically replace status.json."""
     doc = {"format_version": STATUS_FORMAT_VERSION, **status}
-    atomic_write_text(paths.status, json.dumps(doc, indent=2, sort_keys=True, default=str) + "\n")
+    text = json.dumps(doc, indent=2, sort_keys=True, default=str) + "\n"
+    with _STATUS_LOCK:  # one temp name per process: two threads at once would tear it
+        atomic_write_text(paths.status, text)
 
 
 def read_status(paths: Paths) -> dict[str, Any] | None:
@@ -83,12 +101,21 @@ def read_status(paths: Paths) -> dict[str, Any] | None:
     return doc
 
 
-def submit_request(paths: Paths, kind: str, **fields: Any) -> str:
-    """Drop a request file for the daemon and wake it (SIGUSR1); return the request id."""
-    paths.ensure()
+def submit_request(paths: Paths, kind: str, command: str | None = None, **fields: Any) -> str:
+    """Drop a request file for the daemon and wake it (SIGUSR1); return the request id.
+
+    The daemon also reads requests on its own every second, so a waking signal it may not receive (another
+    user's process) only costs that second. A folder the caller may not write raises SlopewatchError saying
+    what is needed.
+    """
     request_id = f"{time.time_ns()}-{kind}"
-    atomic_write_text(paths.requests / f"{request_id}.json",
-                      json.dumps({"format_version": 1, "kind": kind, **fields}) + "\n")
+    try:
+        paths.ensure()
+        atomic_write_text(paths.requests / f"{request_id}.json",
+                          json.dumps({"format_version": 1, "kind": kind, **fields}) + "\n")
+    except PermissionError:
+        raise SlopewatchError(f"no permission to write a request into {paths.requests}; "
+                              f"{access_needed(paths.requests, command or kind)}") from None
     signal_daemon(paths, signal.SIGUSR1)
     return request_id
 
@@ -123,7 +150,8 @@ def wait_result(paths: Paths, request_id: str, timeout_s: float) -> dict[str, An
     while time.monotonic() < deadline:
         if path.exists():
             doc: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-            path.unlink()
+            with contextlib.suppress(PermissionError):  # the daemon drops stale answers itself
+                path.unlink()
             return doc
         time.sleep(0.1)
     return None

@@ -140,7 +140,8 @@ class Spool:
         self.unreadable: dict[str, str] = {}  # sidecar name -> why it could not be read (logged once)
         self._unsaved: dict[str, dict[str, Any]] = {}  # bookkeeping kept in memory while it cannot be written
         for folder in (self.queue_dir, self.state_dir, self.orphan_dir, self.outbox_dir):
-            folder.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(PermissionError):  # an operator's read-only view of the daemon's spool
+                folder.mkdir(parents=True, exist_ok=True)
 
     # ---- room for bookkeeping on a full volume -------------------------------------------------------
 

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     if daemon_pid(paths) is None:
         raise SlopewatchError(f"no station daemon is running (no live pid in {paths.pid}); "
                               "start it with `slopewatch station run`")
-    request_id = submit_request(paths, "capture-now", force=args.force)
+    request_id = submit_request(paths, "capture-now", command="capture-now", force=args.force)
     if args.wait_s == 0:
         print_json({"queued": True, "request_id": request_id})
         return 0

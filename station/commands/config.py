@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
+import grp
 import os
 import re
 import signal
@@ -20,7 +20,7 @@ from shared.config.station import StationConfig
 from shared.errors import SlopewatchError
 from shared.fsutil import atomic_writer
 from station.commands._common import add_config
-from station.control import Paths, signal_daemon
+from station.control import Paths, access_needed, daemon_pid, signal_daemon, submit_request
 
 NAME = "config"
 HELP = "show, validate or change station.toml (set validates, writes atomically, reloads the daemon)"
@@ -85,13 +85,29 @@ def run(args: argparse.Namespace) -> int:
     set_key(data, args.key, parse_value(args.value))
     new = parse_config(data, StationConfig, f"{path} (after setting {args.key})")
     check_cron(new, f"{path} (after setting {args.key})")
+    running = Paths(cfg.state_dir)  # the running daemon lives where the file pointed before this change
+    pid = daemon_pid(running)
+    for key in RESTART_KEYS:
+        if pid is not None and getattr(new, key) != getattr(cfg, key):
+            raise SlopewatchError(
+                f"{path}: key '{key}': the running daemon (pid {pid}) uses {getattr(cfg, key)!r} and would be "
+                f"lost to `station status` and `capture-now`; stop it first (sudo systemctl stop "
+                f"slopewatch-station), set the key, move the folder's contents if needed, then start it")
     text = path.read_text(encoding="utf-8")
     edited = edit_in_place(text, args.key, data_value(data, args.key))
     write_keeping_owner(path, edited if _parses_to(edited, data) else tomli_w.dumps(data))
-    reloaded = signal_daemon(Paths(new.state_dir), signal.SIGHUP)
-    print_json({"set": args.key, "value": data_value(data, args.key), "path": str(path),
-                "daemon_reloaded": reloaded})
+    reloaded = pid is not None and signal_daemon(running, signal.SIGHUP)
+    if pid is not None and not reloaded:  # another user's daemon: it reads requests on its own
+        submit_request(running, "reload", command="config set")
+        reloaded = True
+    out = {"set": args.key, "value": data_value(data, args.key), "path": str(path), "daemon_reloaded": reloaded}
+    if args.key.split(".")[0] == "station_id" and pid is not None:
+        out["note"] = "station_id takes effect when the daemon restarts (sudo systemctl restart slopewatch-station)"
+    print_json(out)
     return 0
+
+
+RESTART_KEYS = ("state_dir", "spool_dir")
 
 
 def check_cron(cfg: StationConfig, source: str) -> None:
@@ -158,10 +174,38 @@ def _parses_to(text: str, data: dict[str, Any]) -> bool:
 
 
 def write_keeping_owner(path: Path, text: str) -> None:
-    """Atomic replace that keeps the file's mode, owner and group (station.toml is 0640 root:slopewatch)."""
+    """Atomic replace that keeps the file's mode, owner and group (station.toml is 0640 root:slopewatch).
+
+    A caller who may not write the folder, or could not give the new file the old owner, gets a
+    SlopewatchError saying what is needed, and the file stays as it was.
+    """
     before = path.stat()
-    with atomic_writer(path) as handle:
-        handle.write(text.encode("utf-8"))
-        with contextlib.suppress(PermissionError):  # a non-root operator cannot give the file away
-            os.fchown(handle.fileno(), before.st_uid, before.st_gid)
-        os.fchmod(handle.fileno(), stat.S_IMODE(before.st_mode))
+    try:
+        with atomic_writer(path) as handle:
+            handle.write(text.encode("utf-8"))
+            try:
+                os.fchown(handle.fileno(), before.st_uid, before.st_gid)
+            except PermissionError:  # the new file would belong to the caller: refuse, the temp is removed
+                raise SlopewatchError(
+                    f"{path} belongs to {_owner(before)}; writing it as {_owner(None)} would change its owner; "
+                    f"{access_needed(path, 'config set ...')}") from None
+            os.fchmod(handle.fileno(), stat.S_IMODE(before.st_mode))
+    except PermissionError:
+        raise SlopewatchError(f"no permission to write {path} (or a temp file beside it in {path.parent}); "
+                              f"{access_needed(path, 'config set ...')}") from None
+
+
+def _owner(st: os.stat_result | None) -> str:
+    """'user:group' of a stat result, or of this process when None."""
+    import pwd
+
+    uid, gid = (st.st_uid, st.st_gid) if st is not None else (os.geteuid(), os.getegid())
+    try:
+        user = pwd.getpwuid(uid).pw_name
+    except KeyError:
+        user = str(uid)
+    try:
+        group = grp.getgrgid(gid).gr_name
+    except KeyError:
+        group = str(gid)
+    return f"{user}:{group}"

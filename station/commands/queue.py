@@ -8,7 +8,7 @@ from shared.clitools import print_json
 from shared.errors import SlopewatchError
 from shared.wire import format_utc
 from station.commands._common import add_config, load, load_read_only, warn
-from station.control import submit_request
+from station.control import access_needed, submit_request
 from station.spool import Spool
 
 NAME = "queue"
@@ -60,8 +60,12 @@ def run(args: argparse.Namespace) -> int:
     unknown = [c for c in wanted if c not in known]
     if unknown:
         raise SlopewatchError(f"not in the queue: {', '.join(unknown)}")
-    for capture_id in wanted:
-        spool.clear_state(capture_id)
-    request_id = submit_request(paths, "retry")
+    try:
+        for capture_id in wanted:
+            spool.clear_state(capture_id)
+    except PermissionError:
+        raise SlopewatchError(f"no permission to change the upload bookkeeping in {spool.state_dir}; "
+                              f"{access_needed(spool.state_dir, 'queue retry')}") from None
+    request_id = submit_request(paths, "retry", command="queue retry")
     print_json({"retried": wanted, "request_id": request_id})
     return 0

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
         "queue": {"count": usage.count, "bytes": usage.queued_bytes, "free_bytes": usage.free_bytes,
                   "quota_bytes": usage.quota_bytes, "fraction": round(usage.fraction, 4),
                   "quarantined": sum(1 for q in captures if spool.state(q.capture_id)["quarantined"]),
-                  "orphans": sum(1 for p in spool.orphan_dir.iterdir() if not p.name.endswith(".damaged"))},
+                  "orphans": sum(1 for p in spool.orphan_dir.glob("*") if not p.name.endswith(".damaged"))},
         "config_file": {"path": str(args.config), "valid": view.config_error is None, "error": view.config_error},
     })
     if view.pid is None:
