@@ -20,6 +20,7 @@ from shared.config.station import StationConfig
 from shared.errors import SlopewatchError
 from shared.fsutil import atomic_writer
 from station.commands._common import add_config
+from station.config_files import missing_files
 from station.control import Paths, access_needed, daemon_pid, signal_daemon, submit_request
 
 NAME = "config"
@@ -30,9 +31,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options."""
     add_config(parser)
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    for name, text in (("show", "print the validated configuration with defaults (JSON)"),
-                       ("validate", "check the file; exit 1 naming the bad key")):
-        add_config(actions.add_parser(name, help=text, description=text), nested=True)
+    show = "print the validated configuration with defaults (JSON)"
+    add_config(actions.add_parser("show", help=show, description=show), nested=True)
+    text = ("check the file, and that the key files and serial ports it names exist; exit 1 naming the "
+            "bad key")
+    validate = actions.add_parser("validate", help=text, description=text)
+    add_config(validate, nested=True)
+    validate.add_argument("--syntax-only", action="store_true",
+                          help="check the file only, not the files it names (the unit's start check: a sensor "
+                               "board still enumerating must not keep the daemon from capturing)")
     setter = actions.add_parser("set", help="change one key (validated, atomic, daemon reloads)")
     add_config(setter, nested=True)
     setter.add_argument("key", help="dotted key, e.g. schedule.capture_cron")
@@ -80,7 +87,11 @@ def run(args: argparse.Namespace) -> int:
         print_json(cfg.model_dump(mode="json"))
         return 0
     if args.action == "validate":
-        print_json({"valid": True, "path": str(path), "station_id": cfg.station_id})
+        problems = [] if args.syntax_only else missing_files(cfg)
+        if problems:
+            raise ConfigError(str(path), problems)
+        print_json({"valid": True, "path": str(path), "station_id": cfg.station_id,
+                    "files_checked": not args.syntax_only})
         return 0
     set_key(data, args.key, parse_value(args.value))
     new = parse_config(data, StationConfig, f"{path} (after setting {args.key})")

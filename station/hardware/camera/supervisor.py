@@ -54,7 +54,9 @@ class CaptureSupervisor:
     """Wraps a Camera; logs once when the camera is lost and once when it is back."""
 
     def __init__(self, camera: Camera, retries: int, retry_delay_s: float,
-                 stop: threading.Event | None = None) -> None:
+                 stop: threading.Event | None = None, escalate: bool = True) -> None:
+        """`escalate=False` (station check): report the first fault as it is, no retry, reset or power cycle."""
+        self.escalate = escalate
         self.camera = camera
         self.retries = retries
         self.retry_delay_s = retry_delay_s
@@ -84,7 +86,9 @@ class CaptureSupervisor:
                 if kind != DISK_FULL and disk_full is not None and disk_full():
                     kind = DISK_FULL
                 report.faults.append(kind)
-                nxt = "give_up" if self.stop.is_set() else plan_next(kind, retries_left, reset_done, cycle_done)
+                nxt = plan_next(kind, retries_left, reset_done, cycle_done)
+                if nxt != "spool_write" and (self.stop.is_set() or not self.escalate):
+                    nxt = "give_up"
                 log.warning("shot_failed", kind=kind, code=fault.code, next=nxt, message=fault.message)
             if nxt == "spool_write":
                 return report
@@ -100,7 +104,7 @@ class CaptureSupervisor:
                 cycle_done = True
                 self.camera.power_cycle()
             else:
-                if not self.lost:
+                if not self.lost and self.escalate:
                     log.error("camera_lost", camera_id=self.camera.camera_id, faults=",".join(report.faults))
                     self.lost = True
                 return report
