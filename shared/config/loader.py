@@ -29,11 +29,23 @@ class ConfigError(SlopewatchError):
         super().__init__(f"{path}: invalid configuration:\n{lines}")
 
 
-def describe_errors(exc: ValidationError) -> list[str]:
-    """One line per problem: key, bad value and what was expected."""
+def _file_key(loc: tuple[Any, ...], data: Any) -> str:
+    """The dotted key as written in the file: a tagged union's tag (camera.gphoto2.iso) is not part of it."""
+    parts, node = [], data
+    for part in loc:
+        if isinstance(node, dict) and part not in node and node.get("type") == part:
+            continue  # pydantic's discriminator step, e.g. 'gphoto2' under [camera] type = "gphoto2"
+        parts.append(str(part))
+        node = node.get(part) if isinstance(node, dict) else node[part] if isinstance(node, list) and \
+            isinstance(part, int) and 0 <= part < len(node) else None
+    return ".".join(parts)
+
+
+def describe_errors(exc: ValidationError, data: Any = None) -> list[str]:
+    """One line per problem: key (as written in the file), bad value and what was expected."""
     lines = []
     for err in exc.errors():
-        key = ".".join(str(part) for part in err["loc"]) or "<file>"
+        key = _file_key(tuple(err["loc"]), data) or "<file>"
         kind = err["type"]
         if kind == "extra_forbidden":
             lines.append(f"key '{key}': unknown key (value {err.get('input')!r}); check the spelling")
@@ -49,7 +61,7 @@ def parse_config(data: dict[str, Any], model: type[ModelT], source: str) -> Mode
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(source, describe_errors(exc)) from None
+        raise ConfigError(source, describe_errors(exc, data)) from None
 
 
 def load_config(path: str | Path, model: type[ModelT]) -> ModelT:

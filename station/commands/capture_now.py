@@ -11,6 +11,16 @@ from station.control import daemon_pid, submit_request, wait_result
 
 NAME = "capture-now"
 HELP = "take one picture now through the running daemon (queued like a scheduled one)"
+DESCRIPTION = """\
+Ask the running daemon for one picture now, outside the schedule. It goes through the same checks
+(battery, temperature window, spool space) unless --force, and is queued and uploaded like a
+scheduled one. Needs root or the group owning the state folder's requests/.
+
+examples:
+  sudo slopewatch station capture-now                 # queue it and return
+  sudo slopewatch station capture-now --wait-s 90     # wait for the result (exit 1 if not stored)
+  sudo slopewatch station capture-now --force --wait-s 90   # ignore the battery/temperature rules
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

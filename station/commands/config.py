@@ -25,6 +25,19 @@ from station.control import Paths, access_needed, daemon_pid, signal_daemon, sub
 
 NAME = "config"
 HELP = "show, validate or change station.toml (set validates, writes atomically, reloads the daemon)"
+DESCRIPTION = """\
+show: the configuration with every default filled in (JSON). validate: check the file and that the
+key files and serial ports it names exist; exit 1 naming each bad key. set: change one key; the
+whole file is validated first, written atomically keeping its owner and comments, and the running
+daemon reloads it (state_dir and spool_dir only with the daemon stopped).
+
+examples:
+  slopewatch station config show
+  slopewatch station config validate
+  sudo slopewatch station config set schedule.capture_cron "0 7-17 * * *"
+  sudo slopewatch station config set rules.min_battery_v 11.8
+  sudo slopewatch station config set upload.windows_utc '["06:00-07:00", "18:00-19:00"]'
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

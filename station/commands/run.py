@@ -11,6 +11,15 @@ from station.commands._common import add_config
 
 NAME = "run"
 HELP = "run the station daemon in the foreground (captures, uploads, telemetry, clock checks)"
+DESCRIPTION = """\
+Run the station daemon in the foreground until SIGTERM/SIGINT: captures on the schedule, uploads,
+telemetry, clock checks. Normally systemd runs it (slopewatch-station.service); SIGHUP reloads
+station.toml (an invalid file is refused and the running configuration kept).
+
+examples:
+  sudo systemctl start slopewatch-station                   # the normal way on a box
+  slopewatch station run --config deploy/station/station.demo.toml   # by hand, e.g. the demo
+"""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

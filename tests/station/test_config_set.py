@@ -50,3 +50,19 @@ def test_a_line_edit_that_would_not_parse_falls_back_to_a_full_rewrite(tmp_path:
     cli(config, "config", "set", "camera.usb_reset_command", '["/usr/local/sbin/reset-cam"]')
     assert tomllib.loads(config.read_text())["camera"]["usb_reset_command"] == ["/usr/local/sbin/reset-cam"]
     assert stat.S_IMODE(config.stat().st_mode) == 0o640
+
+
+def test_errors_name_the_key_as_written_in_the_file(tmp_path: Path) -> None:
+    config = tmp_path / "station.toml"
+    config.write_text('station_id = "left"\n[camera]\ntype = "gphoto2"\niso = -5\n[upload.transport]\n'
+                      'type = "sftp"\nhost = "x"\nusername = "u"\nkey_file = "k"\nknown_hosts_file = "k"\nport = 0\n')
+    bad = cli(config, "config", "validate", check=False)
+    assert bad.returncode == 1
+    assert "key 'camera.iso'" in bad.stderr and "key 'upload.transport.port'" in bad.stderr
+    assert "gphoto2.iso" not in bad.stderr and "sftp.port" not in bad.stderr
+
+
+def test_help_texts_show_examples() -> None:
+    for command in ("status", "check", "logs", "capture-now", "config", "queue", "run"):
+        done = cli(Path("/nonexistent.toml"), command, "--help", check=False)
+        assert done.returncode == 0 and "examples:" in done.stdout and "slopewatch station" in done.stdout, command
