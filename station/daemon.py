@@ -54,6 +54,7 @@ from station.uploader import Uploader, in_window
 log = get_logger("station.daemon")
 
 STATUS_EVERY_S = 15.0
+STATUS_UPLOADING_EVERY_S = 5.0  # fresher progress, rate and time left for `station status` while sending
 OUTBOX_MAX_FILES = 1000
 
 
@@ -187,7 +188,8 @@ class Daemon:
                     self._request_reload(None)
                 try:
                     self._handle_requests()
-                    if time.monotonic() - last_status >= STATUS_EVERY_S:
+                    uploading = self.uploader is not None and self.uploader.current is not None
+                    if time.monotonic() - last_status >= (STATUS_UPLOADING_EVERY_S if uploading else STATUS_EVERY_S):
                         self.write_status()
                         last_status = time.monotonic()
                 except Exception:  # keep the main loop (and the watchdog pings) alive

@@ -90,3 +90,56 @@ def test_queue_list_into_head_ends_without_a_traceback(tmp_path: Path) -> None:
                           shell=True, cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0 and len(done.stdout.splitlines()) == 2
     assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
+
+
+def test_summary_shows_the_upload_on_a_slow_link_in_mb_and_utc() -> None:
+    from station.summary import summary
+
+    text = summary({
+        "station_id": "left", "daemon_running": True, "pid": 42, "updated_at_utc": "2026-05-01T08:00:05Z",
+        "last_capture": {"result": "stored", "at_utc": "2026-05-01T08:00:00.123Z", "capture_id": "c1"},
+        "next_capture_utc": "2026-05-01T10:00:00Z",
+        "queue": {"count": 3, "bytes": 36_000_000, "free_bytes": 4_500_000_000, "quota_bytes": 8_000_000_000},
+        "upload": {"current": {"file": "c0.jpg", "done_bytes": 3_000_000, "total_bytes": 12_000_000,
+                               "rate_bytes_s": 3000.0}, "consecutive_failures": 2,
+                   "next_retry_utc": "2026-05-01T08:05:00Z", "last_error": "sftp: timeout"},
+        "clock": {"offset_s": -0.02, "synced": True},
+    })
+    assert "station left: running (pid 42); status of 2026-05-01 08:00:05 UTC" in text
+    assert "last shot: stored at 2026-05-01 08:00:00 UTC c1" in text
+    assert "queue: 3 picture(s), 36.0 MB of 8000.0 MB quota; 4500.0 MB free" in text
+    assert "sending c0.jpg: 3.0 MB of 12.0 MB (25 %) at 3.0 kB/s, 50 min 00 s left" in text
+    assert "next retry 2026-05-01 08:05:00 UTC" in text and "last error: sftp: timeout" in text
+    assert "clock: offset -0.020 s, synced" in text
+
+
+def test_upload_progress_reaches_the_uploader_status(tmp_path: Path) -> None:
+    from shared.config.station import UploadSection
+    from station.transport import RemoteWriter
+    from station.transport_folder import FolderTransport
+    from station.uploader import Uploader
+
+    spool = Spool(tmp_path / "spool", SpoolSection())
+    stored = store_fake_capture(spool, size=300_000)
+    (tmp_path / "inbox").mkdir()
+    seen: list[dict[str, object]] = []
+
+    class Watched(FolderTransport):
+        def open_write(self, path: str, offset: int) -> RemoteWriter:
+            writer = super().open_write(path, offset)
+            real = writer.write
+
+            def write(data: bytes) -> None:
+                if up.current is not None:
+                    seen.append(dict(up.current))
+                real(data)
+
+            writer.write = write  # type: ignore[method-assign]
+            return writer
+
+    up = Uploader(spool, lambda: Watched(tmp_path / "inbox"), UploadSection(chunk_bytes=65536))
+    assert up.run_round().uploaded == [stored.capture_id]
+    pictures = [s for s in seen if s["file"] == stored.file_name]
+    assert len(pictures) >= 4 and pictures[-1]["total_bytes"] == 300_000
+    assert [s["done_bytes"] for s in pictures] == sorted(s["done_bytes"] for s in pictures)  # type: ignore[type-var]
+    assert up.current is None and up.status()["current"] is None
