@@ -91,11 +91,14 @@ def write_status(paths: Paths, status: dict[str, Any]) -> None:
 
 
 def read_status(paths: Paths) -> dict[str, Any] | None:
-    """The daemon's last status, or None."""
+    """The daemon's last status, or None; SlopewatchError saying what is needed when it may not be read."""
     try:
         doc = json.loads(paths.status.read_text(encoding="utf-8"))
     except (FileNotFoundError, json.JSONDecodeError):
         return None
+    except PermissionError:
+        raise SlopewatchError(f"no permission to read {paths.status}; {access_needed(paths.root, 'status')}") \
+            from None
     if not isinstance(doc, dict) or doc.get("format_version", 0) > STATUS_FORMAT_VERSION:
         return None
     return doc

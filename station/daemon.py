@@ -30,6 +30,7 @@ from pydantic import ValidationError
 
 from shared.config import ConfigError, load_config
 from shared.config.station import StationConfig
+from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_text
 from shared.log import KeyValueFormatter, get_logger
 from shared.wire import (
@@ -152,7 +153,8 @@ class Daemon:
         self.paths.ensure()
         self.paths.drop_temp_files()
         self._add_file_log()
-        self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
+        with contextlib.suppress(SlopewatchError):  # an unreadable old status only costs the last capture shown
+            self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
         atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
         self.spool.recover()
         self.spool.ensure_reserve()

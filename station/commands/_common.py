@@ -11,6 +11,7 @@ from typing import Any
 
 from shared.config import ConfigError, load_config, parse_config
 from shared.config.station import DEFAULT_STATION_CONFIG, SpoolSection, StationConfig
+from shared.errors import SlopewatchError
 from station.control import Paths, daemon_pid, read_status
 
 DEFAULT_STATE_DIR = str(StationConfig.model_fields["state_dir"].default)
@@ -66,7 +67,17 @@ class ReadOnlyView:
                 f"shown from {self.paths.root}; fix with `slopewatch station config validate`")
 
 
-def load_read_only(args: argparse.Namespace) -> ReadOnlyView:
+def _status(paths: Paths, needed: bool) -> dict[str, Any] | None:
+    """status.json; when not needed (logs, queue list) an unreadable one counts as missing."""
+    if needed:
+        return read_status(paths)
+    try:
+        return read_status(paths)
+    except SlopewatchError:
+        return None
+
+
+def load_read_only(args: argparse.Namespace, need_status: bool = True) -> ReadOnlyView:
     """Find the state and spool folders for status/queue/logs, falling back when station.toml is invalid.
 
     Order: the valid file; else its raw `state_dir`/`spool_dir` when those still read as text; else the
@@ -78,7 +89,7 @@ def load_read_only(args: argparse.Namespace) -> ReadOnlyView:
         raw = _raw_toml(Path(args.config))
         state_dir = raw.get("state_dir") if isinstance(raw.get("state_dir"), str) else DEFAULT_STATE_DIR
         paths = Paths(str(state_dir))
-        status = read_status(paths)
+        status = _status(paths, need_status)
         pid = daemon_pid(paths)
         if status is None and pid is None:
             raise  # nothing to show from the state folder either: the file's own error is the answer
@@ -96,8 +107,8 @@ def load_read_only(args: argparse.Namespace) -> ReadOnlyView:
                 spool_dir, spool, cron = daemon_cfg.spool_dir, daemon_cfg.spool, daemon_cfg.schedule.capture_cron
         return ReadOnlyView(None, str(exc), paths, str(spool_dir), spool, status, pid, cron)
     paths = Paths(cfg.state_dir)
-    return ReadOnlyView(cfg, None, paths, cfg.spool_dir, cfg.spool, read_status(paths), daemon_pid(paths),
-                        cfg.schedule.capture_cron)
+    return ReadOnlyView(cfg, None, paths, cfg.spool_dir, cfg.spool, _status(paths, need_status),
+                        daemon_pid(paths), cfg.schedule.capture_cron)
 
 
 def _raw_toml(path: Path) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from shared.errors import SlopewatchError
 from station.commands._common import add_config, load_read_only, warn
+from station.control import access_needed
 
 NAME = "logs"
 HELP = "print the daemon's log lines (key=value, one event per line, times in UTC)"
@@ -81,7 +82,7 @@ def _lines(paths: Iterable[Path]) -> Iterator[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Print the selected lines; with --follow keep reading the file as the daemon writes it."""
-    view = load_read_only(args)
+    view = load_read_only(args, need_status=False)
     warn(view)
     log = view.paths.log
     if args.lines <= 0:
@@ -99,10 +100,14 @@ def run(args: argparse.Namespace) -> int:
         return True
 
     picked = (line for line in _lines(_files(log) if since else [log]) if wanted(line))
-    if since is not None:
-        sys.stdout.writelines(picked)
-    else:
-        sys.stdout.writelines(collections.deque(picked, maxlen=args.lines))
+    try:
+        if since is not None:
+            sys.stdout.writelines(picked)
+        else:
+            sys.stdout.writelines(collections.deque(picked, maxlen=args.lines))
+    except PermissionError:
+        raise SlopewatchError(f"no permission to read {log}; {access_needed(log, 'logs')} "
+                              "(or `journalctl -u slopewatch-station`)") from None
     sys.stdout.flush()
     if args.follow:
         _follow(log, wanted)

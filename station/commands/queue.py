@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """List or retry."""
     if args.action == "list":
-        view = load_read_only(args)
+        view = load_read_only(args, need_status=False)
         warn(view)
         spool = Spool(view.spool_dir, view.spool)
         captures = spool.captures()

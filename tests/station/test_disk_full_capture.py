@@ -5,11 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from shared.config.station import FakeCamera as FakeCameraConfig
 from shared.config.station import RulesSection, SpoolSection
 from shared.wire import ClockState, SensorReadings, TelemetryDocument
 from station.capture import Capturer
+from station.hardware.camera.base import CameraFault
 from station.hardware.camera.fake import FakeCamera
 from station.hardware.camera.supervisor import CaptureSupervisor, plan_next
 from station.spool import Spool
@@ -47,3 +49,20 @@ def test_full_disk_during_the_shot_is_spool_write_and_throttles(small_volume: Ca
     filler.unlink()
     again = cap.capture(SLOT, SensorReadings(), CLOCK)
     assert again.result == "stored" and cap.spool_write_fault is None and camera.resets == []
+
+
+class _GenericWriteError(FakeCamera):
+    """A camera library that reports a failed file write as a generic error (libgphoto2's GP_ERROR -1)."""
+
+    def capture(self, out_path: Path) -> Any:
+        self.shots += 1
+        raise CameraFault("unknown", "Unspecified error", -1)
+
+
+def test_a_generic_fault_on_a_full_spool_is_taken_as_disk_full() -> None:
+    camera = _GenericWriteError(FakeCameraConfig(type="fake"), in_process=True)
+    supervisor = CaptureSupervisor(camera, 2, 0.0)
+    report = supervisor.shoot(Path("/nonexistent/x.img"), disk_full=lambda: True)
+    assert report.faults == ["disk_full"] and camera.shots == 1 and camera.resets == [] and not supervisor.lost
+    healthy_disk = supervisor.shoot(Path("/nonexistent/x.img"), disk_full=lambda: False)
+    assert "usb_reset" in healthy_disk.steps and supervisor.lost  # a real camera fault still escalates

@@ -92,6 +92,13 @@ def test_non_root_operator_is_told_what_is_needed(shared_base: Path, request: py
     status = as_nobody(config, "status", "--json")
     assert status.returncode == 0, status.stderr
     assert json.loads(status.stdout)["daemon_running"] is True
+    paths.status.chmod(0o640)
+    (paths.root / "daemon.log").write_text("time=2026-05-01T08:00:00Z level=info event=x\n")
+    (paths.root / "daemon.log").chmod(0o640)
+    for args in (("status",), ("logs",)):
+        closed = as_nobody(config, *args)
+        assert closed.returncode == 1 and "Traceback" not in closed.stderr, closed.stderr
+        assert f"sudo slopewatch station {args[0]}" in closed.stderr and "no permission to read" in closed.stderr
 
 
 def test_config_set_state_dir_keeps_the_running_daemon(
