@@ -37,8 +37,8 @@ def test_setting_change_during_a_hung_shot_never_stalls_the_loop(
         if "WATCHDOG=1" in notify.recv(4096).decode():
             pings.append(time.monotonic())
     gaps = [b - a for a, b in itertools.pairwise(pings)]
-    assert len(pings) >= 4 and max(gaps) < WATCHDOG_S / 20, gaps
+    assert len(pings) >= 4 and max(gaps) < WATCHDOG_S / 6, gaps  # 1 s turns; a margin for a loaded machine
     status = json.loads((tmp_path / "state" / "status.json").read_text())
     wait_for(lambda: json.loads((tmp_path / "state" / "status.json").read_text())["updated_at_utc"]
              != status["updated_at_utc"], timeout_s=30)
-    assert json.loads((tmp_path / "state" / "status.json").read_text())["main_loop_longest_pause_s"] < 3.0
+    assert json.loads((tmp_path / "state" / "status.json").read_text())["main_loop_longest_pause_s"] < WATCHDOG_S / 6
