@@ -123,9 +123,9 @@ class Daemon:
             "coalesce": True, "max_instances": 1, "misfire_grace_time": cfg.schedule.misfire_grace_s})
         self._upload_thread: threading.Thread | None = None
         self._taken: set[str] = set()  # requests handed to a job in this process
+        self.longest_pause_s = 0.0  # longest gap between two main-loop turns (watchdog pings) so far
         # reloads run on their own thread: swapping the camera waits for a running (maybe hung) shot, and
         # the main loop must keep pinging the watchdog meanwhile
-        self.longest_pause_s = 0.0  # longest gap between two main-loop turns (watchdog pings) so far
         self._reloads: queue.Queue[str | None] = queue.Queue()
         self._reload_thread: threading.Thread | None = None
         self._log_handler: logging.Handler | None = None
@@ -281,11 +281,6 @@ class Daemon:
         self.spool.cfg = new.spool
         self.capturer.rules = new.rules
         self.capturer.configured_bytes = configured_shot_bytes(new.camera)
-        if new.camera != old.camera:
-            with self.capture_lock:
-                self.supervisor.camera.close()
-                self.supervisor.camera = make_camera(new)
-                self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
         if new.sensors != old.sensors:
             with self.device_lock:
                 self.sensors.close()
@@ -307,6 +302,11 @@ class Daemon:
         if new.schedule.capture_cron != old.schedule.capture_cron:
             self.scheduler.reschedule_job("capture", trigger=cron_trigger(new.schedule.capture_cron))
         self.scheduler.modify_job("capture", misfire_grace_time=new.schedule.misfire_grace_s)
+        if new.camera != old.camera:  # last: it waits for a running shot (up to its hard timeout)
+            with self.capture_lock:
+                self.supervisor.camera.close()
+                self.supervisor.camera = make_camera(new)
+                self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
         log.info("reloaded", cron=new.schedule.capture_cron)
         self.write_status()
         self.wake_upload.set()
