@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import subprocess
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -100,3 +101,16 @@ def test_check_over_sftp_pins_the_host_key_and_gets_the_receipt(
     config = write_config(tmp_path, upload={"transport": {**transport, "known_hosts_file": str(wrong)}})
     items = lines_by_item(cli(config, "check", "--receipt-wait-s", "3", check=False).stdout)
     assert items["host"].startswith("FAIL") and "not the pinned one" in items["host"]
+
+
+def test_check_on_a_live_box_shoots_and_uploads_through_the_daemon(
+        tmp_path: Path, start_daemon: Callable[..., subprocess.Popen[bytes]],
+        server_ingest: Callable[[Path, Path], None]) -> None:
+    config = write_config(tmp_path, modem__type="fake")
+    start_daemon(config)
+    server_ingest(tmp_path / "inbox", tmp_path / "archive")
+    items = lines_by_item(cli(config, "check", "--receipt-wait-s", "60").stdout)
+    assert items["camera"].startswith("OK") and "stored as" in items["camera"], items
+    assert items["upload"].startswith("OK") and items["sensors"].startswith("OK"), items
+    log = (tmp_path / "state" / "daemon.log").read_text()
+    assert "event=stored" in log and "event=confirmed" in log  # the daemon did the shot and the upload
