@@ -56,12 +56,13 @@ def test_unit_runs_the_daemon_in_the_foreground_with_notify() -> None:
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
-def test_unit_passes_systemd_analyze(tmp_path: Path) -> None:
-    unit = tmp_path / "slopewatch-station.service"
-    unit.write_text((DEPLOY / "slopewatch-station.service").read_text()
-                    .replace("/usr/local/bin/slopewatch", shutil.which("true") or "/bin/true"))
+@pytest.mark.parametrize("name", ["slopewatch-station.service", "slopewatch-modem-link.service"])
+def test_unit_passes_systemd_analyze(tmp_path: Path, name: str) -> None:
+    unit = tmp_path / name
+    unit.write_text((DEPLOY / name).read_text().replace("/usr/local/bin/slopewatch", shutil.which("true") or
+                                                        "/bin/true").replace("/usr/sbin/pppd", "/bin/true"))
     done = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
-    problems = [line for line in done.stderr.splitlines() if "slopewatch-station.service" in line
+    problems = [line for line in done.stderr.splitlines() if name in line
                 and "User" not in line and "Group" not in line]
     assert problems == [], done.stderr
 
