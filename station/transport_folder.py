@@ -12,17 +12,24 @@ from station.transport import RemoteWriter, Transport, TransportError
 
 class _FolderWriter(RemoteWriter):
     def __init__(self, path: Path, offset: int) -> None:
+        self._path = path
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
         os.lseek(self._fd, offset, os.SEEK_SET)
 
     def write(self, data: bytes) -> None:
         view = memoryview(data)
-        while view:
-            done = os.write(self._fd, view)
-            view = view[done:]
+        try:
+            while view:
+                done = os.write(self._fd, view)
+                view = view[done:]
+        except OSError as exc:  # name the inbox: a full inbox is not a full spool
+            raise TransportError(f"inbox file {self._path}: {exc.strerror or exc}") from exc
 
     def fsync(self) -> None:
-        os.fsync(self._fd)
+        try:
+            os.fsync(self._fd)
+        except OSError as exc:
+            raise TransportError(f"inbox file {self._path}: {exc.strerror or exc}") from exc
 
     def close(self) -> None:
         if self._fd >= 0:

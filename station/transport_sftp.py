@@ -29,7 +29,9 @@ def _wrap(func: F) -> F:
         except TransportError:
             raise
         except (EOFError, paramiko.SSHException, OSError) as exc:
-            raise TransportError(f"sftp: {type(exc).__name__}: {exc}") from exc
+            cfg = getattr(args[0], "cfg", None) if args else None
+            where = f"sftp to {cfg.host}" if cfg is not None else "sftp (server side)"
+            raise TransportError(f"{where}: {type(exc).__name__}: {exc}") from exc
 
     return cast(F, inner)
 

@@ -62,3 +62,12 @@ def test_full_spool_without_reserve_keeps_bookkeeping_in_memory_and_names_the_fi
     assert spool.state(stored.capture_id)["sent_at_utc"] is not None  # remembered in memory
     process_inbox(tmp_path / "inbox", tmp_path / "archive")
     assert up.run_round().confirmed == [stored.capture_id]
+
+
+def test_a_full_inbox_is_named_as_the_servers_side(tmp_path: Path, small_volume: Callable[[int], Path]) -> None:
+    inbox = small_volume(500_000)
+    spool = Spool(tmp_path / "spool", SpoolSection(min_free_bytes=0))
+    stored = store_fake_capture(spool, size=800_000)
+    result = uploader_for(spool, inbox).run_round()
+    assert result.error is not None and f"inbox file {inbox}" in result.error and "No space" in result.error
+    assert [q.capture_id for q in spool.captures()] == [stored.capture_id]  # kept for the next round
