@@ -156,6 +156,9 @@ class Spool:
         """Set RESERVE_BYTES aside (a real allocation) when it is missing and the volume has room for it."""
         if self.reserve_path.exists():
             return True
+        for stale in self.root.glob(f".{RESERVE_NAME}{TEMP_MARK}*"):  # a crash while it was being made
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
         free = self.free_bytes()
         if free is None or free < RESERVE_BYTES + self.cfg.min_free_bytes + RESERVE_BYTES:
             return False
