@@ -317,6 +317,7 @@ class Daemon:
     def capture_job(self, request_id: str | None = None, honour_rules: bool = True) -> CaptureOutcome:
         """Scheduled (or requested) capture."""
         with self.capture_lock:
+            faulted_before = self.capturer.spool_write_fault is not None
             with self.device_lock:
                 self.last_sensors = self.sensors.read()
             slot = datetime.now(UTC).replace(second=0, microsecond=0)
@@ -331,6 +332,9 @@ class Daemon:
             self.skips[outcome.reason] += 1
         if outcome.result == "stored":
             self.captures_stored += 1
+        if self.capturer.spool_write_fault is not None and not faulted_before:
+            # a full spool is news for the server now, not at the next telemetry interval
+            self.scheduler.add_job(self.telemetry_job, id="telemetry-now", replace_existing=True)
         if request_id:
             write_result(self.paths, request_id, outcome.as_dict())
         self.wake_upload.set()

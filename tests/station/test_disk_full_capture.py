@@ -66,3 +66,27 @@ def test_a_generic_fault_on_a_full_spool_is_taken_as_disk_full() -> None:
     assert report.faults == ["disk_full"] and camera.shots == 1 and camera.resets == [] and not supervisor.lost
     healthy_disk = supervisor.shoot(Path("/nonexistent/x.img"), disk_full=lambda: False)
     assert "usb_reset" in healthy_disk.steps and supervisor.lost  # a real camera fault still escalates
+
+
+def test_the_first_spool_write_failure_sends_telemetry_at_once(tmp_path: Path) -> None:
+    from station.capture import CaptureOutcome
+    from station.daemon import Daemon, telemetry_document
+    from tests.station.helpers import write_config
+
+    daemon = Daemon(write_config(tmp_path))
+    calls = []
+
+    def full(*args: object, **kwargs: object) -> CaptureOutcome:
+        daemon.capturer.spool_write_fault = {"at_utc": "2026-05-01T12:00:00Z", "error": "spool_write: full",
+                                             "free_bytes": 0}
+        calls.append(1)
+        return CaptureOutcome("failed", "spool_write: full")
+
+    daemon.capturer.capture = full  # type: ignore[method-assign]
+    daemon.capture_job()
+    assert daemon.scheduler.get_job("telemetry-now") is not None
+    doc = telemetry_document(daemon.status())
+    assert doc.spool_write is not None and doc.spool_write.error == "spool_write: full"
+    daemon.scheduler.remove_job("telemetry-now")
+    daemon.capture_job()  # still failing: no second immediate document
+    assert daemon.scheduler.get_job("telemetry-now") is None and len(calls) == 2
