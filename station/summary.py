@@ -62,7 +62,9 @@ def summary(status: dict[str, Any], warning: str | None = None) -> str:
     state = f"running (pid {status.get('pid')})" if running else "NOT RUNNING"
     if not running and status.get("last_status_said_running"):
         state += " - the last status says it was running: it crashed or was killed (see `station logs`)"
-    lines.append(f"station {status.get('station_id')}: {state}; status of {utc_text(status.get('updated_at_utc'))}")
+    written = status.get("updated_at_utc")
+    lines.append(f"station {status.get('station_id')}: {state}; "
+                 + (f"status of {utc_text(written)}" if written else "no status written by the daemon yet"))
     if warning:
         lines.append(f"CONFIG: {warning.removeprefix('warning: ')}")
     last = status.get("last_capture")
@@ -81,7 +83,10 @@ def summary(status: dict[str, Any], warning: str | None = None) -> str:
     lines.append(f"queue: {queue.get('count', 0)} picture(s), {mb(queue.get('bytes'))} of "
                  f"{mb(queue.get('quota_bytes'))} quota; {mb(queue.get('free_bytes'))} free on the spool volume"
                  + (f"; {', '.join(extra)}" if extra else ""))
-    lines += upload_lines(status.get("upload"))
+    if "upload" in status:
+        lines += upload_lines(status["upload"])
+    else:
+        lines.append("upload: unknown (the daemon has written no status yet)")
     clock = status.get("clock") or {}
     if clock.get("offset_s") is None:
         clock_text = "never checked" + (f" ({clock['error']})" if clock.get("error") else "")
