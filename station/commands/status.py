@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
+from pathlib import Path
 from typing import Any
 
 from shared.clitools import print_json
-from station.commands._common import add_config, load_read_only, warn
+from station.commands._common import ReadOnlyView, add_config, load_read_only
 from station.spool import Spool
 from station.summary import summary
 
@@ -48,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
                   "quota_bytes": usage.quota_bytes, "fraction": round(usage.fraction, 4),
                   "quarantined": sum(1 for q in captures if spool.state(q.capture_id)["quarantined"]),
                   "orphans": sum(1 for p in spool.orphan_dir.glob("*") if not p.name.endswith(".damaged"))},
-        "config_file": {"path": str(args.config), "valid": view.config_error is None, "error": view.config_error},
+        "config_file": {"path": str(args.config), "valid": view.config_error is None, "error": view.config_error,
+                        "same_as_daemon": _same_as_daemon(args.config, view)},
     })
     if view.pid is None:
         status["last_status_said_running"] = bool(status.get("running"))
@@ -56,9 +59,26 @@ def run(args: argparse.Namespace) -> int:
     if (view.pid is None or not status.get("next_capture_utc")) and view.cron:
         status["next_capture_utc"] = next_capture_utc(view.cron) if view.pid is None or view.cfg else \
             status.get("next_capture_utc")
+    warning = view.warning()
+    if warning is None and status["config_file"]["same_as_daemon"] is False:
+        loaded = (view.running_config or {}).get("loaded_at_utc")
+        warning = (f"{args.config} changed since the daemon loaded it at {loaded}; it runs the old one until "
+                   "a reload (sudo systemctl reload slopewatch-station)")
     if args.json:
-        warn(view)
+        if warning:
+            print(f"warning: {warning.removeprefix('warning: ')}", file=sys.stderr)
         print_json(status)
     else:
-        sys.stdout.write(summary(status, view.warning()))
+        sys.stdout.write(summary(status, warning))
     return 0
+
+
+def _same_as_daemon(config: str, view: ReadOnlyView) -> bool | None:
+    """Whether the file on disk is the one the running daemon loaded (None when unknown)."""
+    loaded = view.running_config
+    if view.pid is None or not loaded or not loaded.get("file_sha256"):
+        return None
+    try:
+        return bool(hashlib.sha256(Path(config).read_bytes()).hexdigest() == loaded["file_sha256"])
+    except OSError:
+        return None

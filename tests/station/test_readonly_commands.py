@@ -22,6 +22,10 @@ def test_broken_config_still_shows_status_queue_and_logs(
     start_daemon(config)
     assert json.loads(cli(config, "capture-now", "--wait-s", "30").stdout)["result"] == "stored"
     good = config.read_text()
+    assert json.loads(cli(config, "status", "--json").stdout)["config_file"]["same_as_daemon"] is True
+    config.write_text(good.replace("0 0 1 1 *", "0 0 2 1 *"))  # edited by hand, no reload
+    edited = cli(config, "status")
+    assert "changed since the daemon loaded it" in edited.stdout and "systemctl reload" in edited.stdout
     config.write_text(good.replace('station_id = "left"', 'station_id = "Left Box!"'))
     for args in (("status",), ("status", "--json"), ("queue", "list"), ("logs", "-n", "3")):
         done = cli(config, *args)
