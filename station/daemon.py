@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import hashlib
 import json
 import logging
 import logging.handlers
 import os
+import queue
 import signal
 import threading
 import time
@@ -28,6 +30,7 @@ from pydantic import ValidationError
 
 from shared.config import ConfigError, load_config
 from shared.config.station import StationConfig
+from shared.errors import SlopewatchError
 from shared.fsutil import atomic_write_text
 from shared.log import KeyValueFormatter, get_logger
 from shared.wire import (
@@ -42,6 +45,7 @@ from station.capture import CaptureOutcome, Capturer
 from station.clock import ClockWatch
 from station.control import Paths, pending_requests, read_status, write_result, write_status
 from station.devices import camera_retries, make_camera, make_modem, make_sensors, make_transport
+from station.estimate import configured_shot_bytes
 from station.hardware.camera.supervisor import CaptureSupervisor
 from station.hardware.modem.serial import LinkManager
 from station.hardware.sensors.base import SensorStatus
@@ -51,6 +55,7 @@ from station.uploader import Uploader, in_window
 log = get_logger("station.daemon")
 
 STATUS_EVERY_S = 15.0
+STATUS_UPLOADING_EVERY_S = 5.0  # fresher progress, rate and time left for `station status` while sending
 OUTBOX_MAX_FILES = 1000
 
 
@@ -88,13 +93,14 @@ class Daemon:
     def __init__(self, config_path: str | Path) -> None:
         self.config_path = Path(config_path)
         self.cfg = load_config(self.config_path, StationConfig)
+        self.loaded = self._loaded_info(self.cfg)
         cfg = self.cfg
         self.paths = Paths(cfg.state_dir)
         self.stop = threading.Event()
         self.tick = threading.Event()
         self.wake_upload = threading.Event()
         self.reload_requested = False
-        self.spool = Spool(cfg.spool_dir, cfg.spool)
+        self.spool = Spool(cfg.spool_dir, cfg.spool, repair=True)
         self.clock = ClockWatch(cfg.clock.sntp_server if cfg.clock.enabled else None, cfg.clock.sntp_port,
                                 cfg.clock.timeout_s, cfg.clock.tolerance_s)
         self.sensors = make_sensors(cfg.sensors)
@@ -102,7 +108,8 @@ class Daemon:
         self.link = self._make_link(cfg)
         retries, delay = camera_retries(cfg)
         self.supervisor = CaptureSupervisor(make_camera(cfg), retries, delay, stop=self.stop)
-        self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules)
+        self.capturer = Capturer(cfg.station_id, self.supervisor, self.spool, cfg.rules,
+                                 configured_shot_bytes(cfg.camera))
         self.uploader = Uploader(self.spool, lambda: make_transport(self.cfg), cfg.upload, stop=self.stop) \
             if cfg.upload.transport is not None else None
         self.device_lock = threading.Lock()
@@ -116,7 +123,21 @@ class Daemon:
             "coalesce": True, "max_instances": 1, "misfire_grace_time": cfg.schedule.misfire_grace_s})
         self._upload_thread: threading.Thread | None = None
         self._taken: set[str] = set()  # requests handed to a job in this process
+        self.longest_pause_s = 0.0  # longest gap between two main-loop turns (watchdog pings) so far
+        # reloads run on their own thread: swapping the camera waits for a running (maybe hung) shot, and
+        # the main loop must keep pinging the watchdog meanwhile
+        self._reloads: queue.Queue[str | None] = queue.Queue()
+        self._reload_thread: threading.Thread | None = None
         self._log_handler: logging.Handler | None = None
+
+    def _loaded_info(self, cfg: StationConfig) -> dict[str, Any]:
+        """What status.json says about the configuration in force (read-only commands show it)."""
+        try:
+            digest: str | None = hashlib.sha256(self.config_path.read_bytes()).hexdigest()
+        except OSError:
+            digest = None
+        return {"path": str(self.config_path), "loaded_at_utc": format_utc(datetime.now(UTC)),
+                "file_sha256": digest, "running": cfg.model_dump(mode="json")}
 
     def _make_link(self, cfg: StationConfig) -> LinkManager | None:
         m = cfg.modem
@@ -132,9 +153,11 @@ class Daemon:
         self.paths.ensure()
         self.paths.drop_temp_files()
         self._add_file_log()
-        self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
+        with contextlib.suppress(SlopewatchError):  # an unreadable old status only costs the last capture shown
+            self.last_capture = self.last_capture or previous_capture(read_status(self.paths))
         atomic_write_text(self.paths.pid, f"{os.getpid()}\n")
         self.spool.recover()
+        self.spool.ensure_reserve()
         signal.signal(signal.SIGTERM, self._on_stop)
         signal.signal(signal.SIGINT, self._on_stop)
         signal.signal(signal.SIGHUP, self._on_reload)
@@ -152,18 +175,23 @@ class Daemon:
         sdnotify.notify("READY=1\nSTATUS=capturing on schedule")
         watchdog = sdnotify.watchdog_interval_s()
         last_status = 0.0
+        last_ping = time.monotonic()
         try:
             while not self.stop.is_set():
                 self.tick.wait(min(1.0, watchdog or 1.0))
                 self.tick.clear()
+                now = time.monotonic()
+                self.longest_pause_s = max(self.longest_pause_s, now - last_ping)
+                last_ping = now
                 if watchdog:
                     sdnotify.notify("WATCHDOG=1")
                 if self.reload_requested:
                     self.reload_requested = False
-                    self.reload()
+                    self._request_reload(None)
                 try:
                     self._handle_requests()
-                    if time.monotonic() - last_status >= STATUS_EVERY_S:
+                    uploading = self.uploader is not None and self.uploader.current is not None
+                    if time.monotonic() - last_status >= (STATUS_UPLOADING_EVERY_S if uploading else STATUS_EVERY_S):
                         self.write_status()
                         last_status = time.monotonic()
                 except Exception:  # keep the main loop (and the watchdog pings) alive
@@ -204,6 +232,27 @@ class Daemon:
         self._log_handler = handler
         logging.getLogger("apscheduler").setLevel(logging.WARNING)
 
+    def _request_reload(self, request_id: str | None) -> None:
+        """Hand a reload to the reload thread (started on first use); never blocks the caller."""
+        self._reloads.put(request_id)
+        if self._reload_thread is None or not self._reload_thread.is_alive():
+            self._reload_thread = threading.Thread(target=self._reload_loop, name="reloader", daemon=True)
+            self._reload_thread.start()
+
+    def _reload_loop(self) -> None:
+        while not self.stop.is_set():
+            try:
+                request_id = self._reloads.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            try:
+                ok = self.reload()
+            except Exception:  # a failed reload keeps the running configuration
+                log.error("reload_error", exc_info=True)
+                ok = False
+            if request_id is not None:
+                write_result(self.paths, request_id, {"result": "ok" if ok else "refused"})
+
     def _on_stop(self, signum: int, frame: FrameType | None) -> None:
         self.stop.set()
         self.tick.set()
@@ -228,13 +277,10 @@ class Daemon:
                 log.warning("reload_needs_restart", key=key)
                 setattr(new, key, getattr(old, key))
         self.cfg = new
+        self.loaded = self._loaded_info(new)
         self.spool.cfg = new.spool
         self.capturer.rules = new.rules
-        if new.camera != old.camera:
-            with self.capture_lock:
-                self.supervisor.camera.close()
-                self.supervisor.camera = make_camera(new)
-                self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
+        self.capturer.configured_bytes = configured_shot_bytes(new.camera)
         if new.sensors != old.sensors:
             with self.device_lock:
                 self.sensors.close()
@@ -256,6 +302,11 @@ class Daemon:
         if new.schedule.capture_cron != old.schedule.capture_cron:
             self.scheduler.reschedule_job("capture", trigger=cron_trigger(new.schedule.capture_cron))
         self.scheduler.modify_job("capture", misfire_grace_time=new.schedule.misfire_grace_s)
+        if new.camera != old.camera:  # last: it waits for a running shot (up to its hard timeout)
+            with self.capture_lock:
+                self.supervisor.camera.close()
+                self.supervisor.camera = make_camera(new)
+                self.supervisor.retries, self.supervisor.retry_delay_s = camera_retries(new)
         log.info("reloaded", cron=new.schedule.capture_cron)
         self.write_status()
         self.wake_upload.set()
@@ -266,6 +317,7 @@ class Daemon:
     def capture_job(self, request_id: str | None = None, honour_rules: bool = True) -> CaptureOutcome:
         """Scheduled (or requested) capture."""
         with self.capture_lock:
+            faulted_before = self.capturer.spool_write_fault is not None
             with self.device_lock:
                 self.last_sensors = self.sensors.read()
             slot = datetime.now(UTC).replace(second=0, microsecond=0)
@@ -280,6 +332,9 @@ class Daemon:
             self.skips[outcome.reason] += 1
         if outcome.result == "stored":
             self.captures_stored += 1
+        if self.capturer.spool_write_fault is not None and not faulted_before:
+            # a full spool is news for the server now, not at the next telemetry interval
+            self.scheduler.add_job(self.telemetry_job, id="telemetry-now", replace_existing=True)
         if request_id:
             write_result(self.paths, request_id, outcome.as_dict())
         self.wake_upload.set()
@@ -299,7 +354,10 @@ class Daemon:
             return
         stamp = doc.updated_at_utc.strftime("%Y%m%dT%H%M%SZ")
         outbox = self.spool.outbox_dir
-        atomic_write_text(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json", dump_telemetry(doc))
+        try:
+            self.spool.write_small(outbox / f"telemetry-{self.cfg.station_id}-{stamp}.json", dump_telemetry(doc))
+        except OSError as exc:  # names the file and the free space; the next document tries again
+            log.error("telemetry_not_written", error=str(exc))
         old = sorted(p for p in outbox.glob("telemetry-*.json"))
         for path in old[:-OUTBOX_MAX_FILES]:
             path.unlink()
@@ -357,7 +415,7 @@ class Daemon:
                     self.uploader.failures = 0
                 write_result(self.paths, request_id, {"result": "ok"})
             elif kind == "reload":
-                write_result(self.paths, request_id, {"result": "ok" if self.reload() else "refused"})
+                self._request_reload(request_id)
             else:
                 write_result(self.paths, request_id, {"result": "error", "reason": f"unknown request {kind!r}"})
 
@@ -382,11 +440,15 @@ class Daemon:
                         "error": self.last_sensors.error},
             "modem": self.last_modem,
             "link": self.link.state if self.link else None,
-            "clock": {"offset_s": clock.offset_s, "synced": clock.synced, "source": clock.source,
-                      "error": self.clock.last_error},
+            # offset null = never checked (a 0.0 would read as a perfect clock)
+            "clock": {"offset_s": clock.offset_s if self.clock.last is not None else None, "synced": clock.synced,
+                      "source": clock.source, "error": self.clock.last_error},
             "next_capture_utc": nxt,
             "upload": self.uploader.status() if self.uploader else None,
             "camera_lost": self.supervisor.lost,
+            "spool_write": self.capturer.spool_write_fault,
+            "main_loop_longest_pause_s": round(self.longest_pause_s, 3),
+            "config": self.loaded,
         }
 
     def write_status(self, running: bool = True) -> None:
@@ -402,11 +464,14 @@ class Daemon:
             log.error("status_not_written", error=str(exc))
 
 
-TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", "queue")
+TELEMETRY_TYPED = ("station_id", "updated_at_utc", "sensors", "modem", "clock", "queue", "spool_write")
 
 
 def telemetry_document(status: dict[str, Any]) -> TelemetryDocument:
     """The status as the telemetry document the server reads (the untyped rest under `details`)."""
     typed = {key: status[key] for key in TELEMETRY_TYPED if key in status}
-    details = json.loads(json.dumps({k: v for k, v in status.items() if k not in TELEMETRY_TYPED}, default=str))
+    rest = {k: v for k, v in status.items() if k not in TELEMETRY_TYPED}
+    if isinstance(rest.get("config"), dict):  # the whole configuration stays on the box (GSM bytes)
+        rest["config"] = {k: v for k, v in rest["config"].items() if k != "running"}
+    details = json.loads(json.dumps(rest, default=str))
     return TelemetryDocument.model_validate({**typed, "details": details})
