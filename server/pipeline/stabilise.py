@@ -11,8 +11,11 @@ Models (seed 002 eq. 4, x_ref = K_ref R K_img^-1 x_img):
 - "homography" (8 DoF): cv2.findHomography with USAC_MAGSAC; the rotation reported is the nearest
   rotation to K^-1 H K (seed 002 found this over-parameterised model numerically unstable).
 
-Pipeline: SIFT on a reduced level (longest side <= max_detect_px), ratio + mutual matching, coarse
-robust fit; then each inlier is re-measured at full resolution by LK tracking from its predicted position
+Pipeline: SIFT on a reduced level (longest side <= max_detect_px), reference keypoints inside the stable mask
+and image keypoints inside that mask grown by the largest expected rotation (`max_rotation_deg`), ratio + mutual
+matching, coarse robust fit; when too few coarse inliers survive, the same at finer levels (scale doubled, only
+the grown mask's bounding box searched) before refusing; the scales tried and their inlier counts are reported
+(`detect_scales_tried`, `coarse_inliers_tried`; `detect_scale` is the one used). Then each inlier is re-measured at full resolution by LK tracking from its predicted position
 (forward-backward checked), and the model is re-fitted robustly and refined on the full-resolution points.
 """
 
@@ -29,9 +32,12 @@ from numpy.typing import NDArray
 from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
 from server.pipeline.stabilise_features import (
     Matches,
+    detect_scale_for,
+    grow_mask,
     lk_refine,
     lk_refine_patches,
-    sift_matches,
+    mask_box,
+    sift_matches_at,
     stable_corners,
     to_gray,
 )
@@ -51,7 +57,14 @@ class StabiliseInputError(ValueError):
 
 @dataclass(frozen=True)
 class StabiliseParams:
-    """Tuning and acceptance thresholds (pixels are full-resolution pixels)."""
+    """Tuning and acceptance thresholds (pixels are full-resolution pixels).
+
+    max_rotation_deg: the largest box rotation expected between an image and its reference; the image's
+    features are sought inside the stable area grown by how far such a rotation moves it (None: over the whole
+    frame, as before issue #29). finer_levels: how many times the detection scale may double when too few
+    coarse inliers survive, each finer level searching only the grown stable area's bounding box, and only
+    while that box holds at most max_finer_px pixels at the level (a cap on the time a refusal costs).
+    """
 
     max_detect_px: int = 1600
     max_features: int = 2500
@@ -67,6 +80,9 @@ class StabiliseParams:
     min_coverage: float = 0.25
     max_residual_px: float = 0.8
     coverage_grid: tuple[int, int] = (8, 6)
+    max_rotation_deg: float | None = 1.0
+    finer_levels: int = 2
+    max_finer_px: int = 8_000_000
 
 
 @dataclass(frozen=True)
@@ -89,6 +105,8 @@ class Stabilisation:
     frame: Literal["distorted_px", "undistorted_px"]
     contrast_ratio: float = float("nan")
     brightness_ratio: float = float("nan")
+    detect_scales_tried: tuple[float, ...] = ()
+    coarse_inliers_tried: tuple[int, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (the `stabilise --json` output and what the server stores)."""
@@ -321,10 +339,78 @@ def _reject_reason(p: StabiliseParams, inliers: int, coverage: float, residual: 
 
 
 def _rejected(model: ModelName, reason: str, matches: int, scale: float, frame: Any,
-              condition: tuple[float, float], inliers: int = 0) -> Stabilisation:
+              condition: tuple[float, float], inliers: int = 0, tried: tuple[_Level, ...] = ()) -> Stabilisation:
     nan3 = (float("nan"),) * 3
     return Stabilisation("rejected", reason, model, np.eye(3), np.eye(3), nan3, nan3, 0.0, inliers, matches,
-                         float("nan"), 0.0, scale, frame, condition[0], condition[1])
+                         float("nan"), 0.0, scale, frame, condition[0], condition[1],
+                         tuple(t.scale for t in tried), tuple(t.inliers for t in tried))
+
+
+def rotation_reach_px(camera: CameraModel, angle_deg: float) -> float:
+    """The farthest any point of the frame moves (px) when the camera turns by angle_deg about any axis.
+
+    A bearing at angle a from the optical axis images at f tan(a); turning it by t outwards takes it to
+    f tan(a + t), and no other direction of turn moves it farther, so the bound is reached at the corner
+    farthest from the principal point: f (tan(a_max + t) - tan(a_max)). Ten per cent and 2 px are added for
+    lens distortion and the mask's rasterisation.
+    """
+    f = 0.5 * (camera.fx_px + camera.fy_px)
+    corners = np.array([[0.0, 0.0], [camera.width_px - 1.0, 0.0], [0.0, camera.height_px - 1.0],
+                        [camera.width_px - 1.0, camera.height_px - 1.0]])
+    r_max = float(np.max(np.hypot(corners[:, 0] - camera.cx_px, corners[:, 1] - camera.cy_px)))
+    a_max = math.atan2(r_max, f)
+    t = math.radians(abs(angle_deg))
+    if a_max + t >= 0.5 * math.pi - 1e-3:
+        return float(max(camera.width_px, camera.height_px))
+    return 1.1 * f * (math.tan(a_max + t) - math.tan(a_max)) + 2.0
+
+
+@dataclass(frozen=True)
+class _Level:
+    scale: float
+    matches: Matches
+    fit: _Fit | None
+    inliers: int
+
+
+def _detection_scales(shape: tuple[int, int], search: NDArray[np.uint8] | None, p: StabiliseParams) -> list[float]:
+    """The coarse detection scale, then finer ones (doubling) whose searched box fits max_finer_px."""
+    scales = [detect_scale_for(shape, p.max_detect_px)]
+    x0, y0, x1, y1 = mask_box(search, shape)
+    area = max(0, x1 - x0) * max(0, y1 - y0)
+    while len(scales) <= p.finer_levels and scales[-1] < 1.0:
+        nxt = min(1.0, 2.0 * scales[-1])
+        if area * nxt * nxt > p.max_finer_px:
+            break
+        scales.append(nxt)
+    return scales
+
+
+def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraModel,
+            mask: NDArray[np.uint8] | None, model: ModelName, p: StabiliseParams, gen: np.random.Generator,
+            condition: tuple[float, float]) -> list[_Level]:
+    """SIFT and a robust fit at the coarse scale, then at finer scales while too few inliers survive.
+
+    The image's features are sought inside the stable area grown by the largest expected rotation, so they
+    lie where the reference's can be found. A finer level is skipped when the image is dark or flat (night,
+    fog): then the refusal is the image's, and finer detail would only cost time.
+    """
+    img_mask = None
+    if mask is not None and p.max_rotation_deg is not None:
+        img_mask = grow_mask(mask, rotation_reach_px(camera, p.max_rotation_deg))
+    contrast, brightness = condition
+    scales = _detection_scales(ref_g.shape[:2], img_mask if img_mask is not None else mask, p)
+    if p.max_rotation_deg is None or contrast < 0.5 or brightness < 0.35:
+        scales = scales[:1]
+    levels: list[_Level] = []
+    for scale in scales:
+        m = sift_matches_at(ref_g, img_g, mask, img_mask, scale, p.max_features, p.ratio)
+        fit = _fit(camera, m.uv_ref, m.uv_img, model, p.coarse_threshold_px / scale, gen)
+        got = 0 if fit is None else int(fit.inliers.sum())
+        levels.append(_Level(scale, m, fit, got))
+        if got >= p.min_inliers:
+            break
+    return levels
 
 
 def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_model: CameraModel,
@@ -338,14 +424,19 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
     frame: Literal["distorted_px", "undistorted_px"] = "undistorted_px" if distorted else "distorted_px"
     ref_g, img_g = to_gray(reference), to_gray(image)
     condition = scene_condition(ref_g, img_g, mask)
-    m: Matches = sift_matches(ref_g, img_g, mask, p.max_detect_px, p.max_features, p.ratio)
+    levels = _coarse(ref_g, img_g, camera_model, mask, model, p, gen, condition)
+    tried = tuple(levels)
+    last = levels[-1]
+    m, coarse, coarse_thr = last.matches, last.fit, p.coarse_threshold_px / last.scale
     n_matches = len(m.uv_ref)
-    coarse_thr = p.coarse_threshold_px / m.detect_scale
-    coarse = _fit(camera_model, m.uv_ref, m.uv_img, model, coarse_thr, gen)
-    if coarse is None or int(coarse.inliers.sum()) < p.min_inliers:
-        got = 0 if coarse is None else int(coarse.inliers.sum())
-        return _rejected(model, _reject_reason(p, got, 0.0, 0.0, condition), n_matches, m.detect_scale, frame,
-                         condition, got)
+    if coarse is None or last.inliers < p.min_inliers:
+        reason = _reject_reason(p, last.inliers, 0.0, 0.0, condition)
+        if len(tried) > 1:
+            head, _, why = reason.partition("; ")
+            scales = ", ".join(f"{t.scale:.2f}" for t in tried)
+            counts = ", ".join(str(t.inliers) for t in tried)
+            reason = f"{head} at detection scales {scales} (coarse inliers {counts}); {why}"
+        return _rejected(model, reason, n_matches, last.scale, frame, condition, last.inliers, tried)
     uv_ref, uv_img = m.uv_ref[coarse.inliers], m.uv_img[coarse.inliers]
     thr = coarse_thr
     if p.refine_full_resolution:
@@ -375,8 +466,8 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
             thr = p.fine_threshold_px
     fine = _fit(camera_model, uv_ref, uv_img, model, thr, gen)
     if fine is None:
-        return _rejected(model, _reject_reason(p, 0, 0.0, 0.0, condition), n_matches, m.detect_scale, frame,
-                         condition)
+        return _rejected(model, _reject_reason(p, 0, 0.0, 0.0, condition), n_matches, last.scale, frame,
+                         condition, 0, tried)
     n_in = int(fine.inliers.sum())
     rms = float(np.sqrt(np.mean(fine.residuals_px**2))) if n_in else float("nan")
     cov = coverage_fraction(uv_ref[fine.inliers], reference.shape[:2], mask, p.coverage_grid)
@@ -387,7 +478,8 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
         verdict="rejected" if reason else "ok", reason=reason, model=model, homography=fine.homography,
         rotation=fine.rotation, rotation_deg=rotation_to_opk_deg(fine.rotation), rotation_sigma_deg=sigma_deg,
         focal_scale=fine.focal_scale, inliers=n_in, matches=n_matches, residual_px=rms, coverage=cov,
-        detect_scale=m.detect_scale, frame=frame, contrast_ratio=condition[0], brightness_ratio=condition[1],
+        detect_scale=last.scale, frame=frame, contrast_ratio=condition[0], brightness_ratio=condition[1],
+        detect_scales_tried=tuple(t.scale for t in tried), coarse_inliers_tried=tuple(t.inliers for t in tried),
     )
 
 

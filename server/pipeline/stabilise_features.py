@@ -44,19 +44,73 @@ def _reduce(image: Gray, scale: float) -> Gray:
     return out
 
 
-def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1600,
-                 max_features: int = 2500, ratio: float = 0.8) -> Matches:
-    """SIFT keypoints (reference ones inside the stable mask), Lowe ratio test and mutual best match."""
-    scale = detect_scale_for(ref.shape, max_detect_px)
-    ref_s, img_s = _reduce(ref, scale), _reduce(img, scale)
-    mask_s = None
-    if mask is not None:
-        mask_s = _reduce(np.where(mask > 0, 255, 0).astype(np.uint8), scale)
-        mask_s = np.where(mask_s >= 128, 255, 0).astype(np.uint8)
-    sift = cv2.SIFT.create(nfeatures=max_features)
-    kr, dr = sift.detectAndCompute(ref_s, mask_s)
-    ki, di = sift.detectAndCompute(img_s, None)
+def _binary(mask: Gray) -> Gray:
+    out: Gray = np.where(mask > 0, 255, 0).astype(np.uint8)
+    return out
+
+
+def grow_mask(mask: Gray, radius_px: float) -> Gray:
+    """The mask grown by radius_px in every direction (a Euclidean distance test, so any radius costs the same)."""
+    inside = mask > 0
+    if radius_px <= 0 or not inside.any():
+        return _binary(mask)
+    dist = cv2.distanceTransform(np.where(inside, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+    out: Gray = np.where(dist <= radius_px, 255, 0).astype(np.uint8)
+    return out
+
+
+def mask_box(mask: Gray | None, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """Bounding box (x0, y0, x1, y1) of a mask's set pixels; the whole frame when there is no mask."""
+    if mask is None:
+        return 0, 0, shape[1], shape[0]
+    ys = np.flatnonzero((mask > 0).any(axis=1))
+    xs = np.flatnonzero((mask > 0).any(axis=0))
+    if len(xs) == 0:
+        return 0, 0, 0, 0
+    return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1
+
+
+def _reduce_box(image: Gray, box: tuple[int, int, int, int], scale: float) -> tuple[Gray, float, float]:
+    """The box of an image resampled by scale, and the exact x and y factors the resampling used."""
+    x0, y0, x1, y1 = box
+    crop = image[y0:y1, x0:x1]
+    if scale >= 1.0:
+        return crop, 1.0, 1.0
+    w, h = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+    out: Gray = np.asarray(cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    return out, w / (x1 - x0), h / (y1 - y0)
+
+
+def _level_mask(mask: Gray | None, box: tuple[int, int, int, int], size: tuple[int, int]) -> Gray | None:
+    if mask is None:
+        return None
+    x0, y0, x1, y1 = box
+    crop = _binary(mask[y0:y1, x0:x1])
+    if crop.shape[::-1] != size:
+        crop = np.asarray(cv2.resize(crop, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+    return np.where(crop >= 128, 255, 0).astype(np.uint8)
+
+
+def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray | None, scale: float,
+                    max_features: int = 2500, ratio: float = 0.8) -> Matches:
+    """SIFT at one detection scale, reference keypoints inside ref_mask and image keypoints inside img_mask.
+
+    Only the bounding box of the masks is resampled and searched, so a finer scale over a small stable area
+    costs what that area costs, not the whole frame. Then Lowe's ratio test and mutual best match.
+    """
+    box = mask_box(img_mask, ref.shape)  # the whole frame when the image has no mask
+    if ref_mask is not None and img_mask is not None:
+        rb = mask_box(ref_mask, ref.shape)
+        box = (min(box[0], rb[0]), min(box[1], rb[1]), max(box[2], rb[2]), max(box[3], rb[3]))
     empty = np.empty((0, 2))
+    if box[2] <= box[0] or box[3] <= box[1]:
+        return Matches(empty, empty, scale, 0, 0)
+    ref_s, sx, sy = _reduce_box(ref, box, scale)
+    img_s, _, _ = _reduce_box(img, box, scale)
+    size = (ref_s.shape[1], ref_s.shape[0])
+    sift = cv2.SIFT.create(nfeatures=max_features)
+    kr, dr = sift.detectAndCompute(ref_s, _level_mask(ref_mask, box, size))
+    ki, di = sift.detectAndCompute(img_s, _level_mask(img_mask, box, size))
     if dr is None or di is None or len(kr) < 2 or len(ki) < 2:
         return Matches(empty, empty, scale, len(kr), len(ki))
     matcher = cv2.BFMatcher(cv2.NORM_L2)
@@ -74,10 +128,17 @@ def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1
         return Matches(empty, empty, scale, len(kr), len(ki))
     pr = np.array([kr[a].pt for a, _ in pairs], float)
     pi = np.array([ki[b].pt for _, b in pairs], float)
-    # reduced-level pixel centres -> full-resolution pixel coordinates
-    full_r = (pr + 0.5) / scale - 0.5
-    full_i = (pi + 0.5) / scale - 0.5
-    return Matches(full_r, full_i, scale, len(kr), len(ki))
+    # level pixel centres -> full-resolution pixel coordinates of the frame
+    f = np.array([sx, sy])
+    off = np.array([box[0], box[1]], float)
+    return Matches((pr + 0.5) / f - 0.5 + off, (pi + 0.5) / f - 0.5 + off, scale, len(kr), len(ki))
+
+
+def sift_matches(ref: Gray, img: Gray, mask: Gray | None, max_detect_px: int = 1600,
+                 max_features: int = 2500, ratio: float = 0.8, image_mask: Gray | None = None) -> Matches:
+    """SIFT matches on the reduced level (longest side <= max_detect_px); image keypoints in image_mask, if any."""
+    return sift_matches_at(ref, img, mask, image_mask, detect_scale_for(ref.shape, max_detect_px), max_features,
+                           ratio)
 
 
 def local_contrast(image: Gray | NDArray[np.float32], sigma_px: float = 3.0) -> Gray:
