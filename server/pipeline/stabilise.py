@@ -15,8 +15,9 @@ Pipeline: SIFT on a reduced level (longest side <= max_detect_px), reference key
 and image keypoints inside that mask grown by the largest expected rotation (`max_rotation_deg`), ratio + mutual
 matching, coarse robust fit; when too few coarse inliers survive, the same at finer levels (scale doubled, only
 the grown mask's bounding box searched) before refusing; the scales tried and their inlier counts are reported
-(`detect_scales_tried`, `coarse_inliers_tried`; `detect_scale` is the one used). Then each inlier is re-measured at full resolution by LK tracking from its predicted position
-(forward-backward checked), and the model is re-fitted robustly and refined on the full-resolution points.
+(`detect_scales_tried`, `coarse_inliers_tried`; `detect_scale` is the one used). Then each inlier is
+re-measured at full resolution by LK tracking from its predicted position (forward-backward checked), and the
+model is re-fitted robustly and refined on the full-resolution points.
 """
 
 from __future__ import annotations
