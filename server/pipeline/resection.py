@@ -124,16 +124,28 @@ def _whitened(p: _Problem, r_cw: Array, centre: Array, sel: NDArray[np.bool_]) -
 
 
 def _jacobian(p: _Problem, r_cw: Array, centre: Array, sel: NDArray[np.bool_]) -> Array:
+    """Central differences of the whitened residuals, every perturbed pose projected in one vectorised call."""
     k = p.n_params()
     steps = np.array([1e-7] * 3 + [1e-4] * 3)[:k]
-    cols = []
+    rots, cents = [], []
     for i in range(k):
-        dx = np.zeros(k)
-        dx[i] = steps[i]
-        plus = _whitened(p, *_state(r_cw, centre, dx, p.mode), sel)
-        minus = _whitened(p, *_state(r_cw, centre, -dx, p.mode), sel)
-        cols.append((plus - minus) / (2 * steps[i]))
-    return np.column_stack(cols)
+        for sign in (1.0, -1.0):
+            dx = np.zeros(k)
+            dx[i] = sign * steps[i]
+            r, c = _state(r_cw, centre, dx, p.mode)
+            rots.append(r)
+            cents.append(c)
+    rr, cc = np.stack(rots), np.stack(cents)  # (2k, 3, 3), (2k, 3)
+    pc = np.einsum("nj,sjk->snk", p.xyz[sel], rr) - np.einsum("sj,sjk->sk", cc, rr)[:, None, :]
+    z = pc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = pc[..., :2] / np.where(z > 1e-9, z, np.nan)[..., None]
+    res = ((p.model.normalised_to_pixels(xy) - p.uv[sel]) / p.sigma_px).reshape(2 * k, -1)
+    if p.mode == "weighted":
+        assert p.centre0 is not None
+        res = np.hstack([res, (cc - p.centre0) / p.centre_sigma_m])
+    out: Array = ((res[0::2] - res[1::2]) / (2.0 * steps[:, None])).T
+    return out
 
 
 def _refine(p: _Problem, r_cw: Array, centre: Array, sel: NDArray[np.bool_]) -> _Fit | None:
@@ -199,27 +211,49 @@ def _attitude(p: _Problem, centre: Array, sel: NDArray[np.bool_]) -> Array:
 
 
 def _start(p: _Problem, sel: NDArray[np.bool_]) -> list[tuple[Array, Array]]:
-    """Starting poses for a subset: SQPnP (free centre) or the attitude from the surveyed centre."""
+    """Starting poses for a subset: SQPnP, EPnP and P3P (free centre) or the attitude from the surveyed centre."""
     if p.mode != "free":
         assert p.centre0 is not None
         return [(_attitude(p, p.centre0, sel), p.centre0.copy())]
-    try:
-        ok, rvecs, tvecs, _ = cv2.solvePnPGeneric(p.xyz[sel], p.uv[sel], p.model.k_matrix, p.model.dist_coeffs,
-                                                  flags=cv2.SOLVEPNP_SQPNP)
-    except cv2.error:  # degenerate points (coincident, collinear): no pose, the caller refuses
-        return []
+    obj, img = p.xyz[sel], p.uv[sel]
+    k, d = p.model.k_matrix, p.model.dist_coeffs
+    attempts: list[tuple[Array, Array, int]] = [(obj, img, cv2.SOLVEPNP_SQPNP)]
+    if len(obj) >= 4:
+        attempts += [(obj, img, cv2.SOLVEPNP_EPNP), (obj, img, cv2.SOLVEPNP_ITERATIVE)]
+    # AP3P on a few 4-point sets, every solution it returns: SQPnP alone can land on a mirrored pose 160 deg off
+    for quad in list(itertools.combinations(range(len(obj)), 4))[:4] if len(obj) <= SMALL_N else []:
+        attempts.append((obj[list(quad)], img[list(quad)], cv2.SOLVEPNP_AP3P))
     out = []
-    for rv, tv in zip(rvecs if ok else [], tvecs if ok else [], strict=True):
-        r_wc = _rot(np.asarray(rv, float).ravel())
-        centre = -r_wc.T @ np.asarray(tv, float).ravel()
-        if np.all(np.isfinite(centre)):
-            out.append((r_wc.T, centre))
+    for o, u, flag in attempts:
+        try:
+            ok, rvecs, tvecs, _ = cv2.solvePnPGeneric(o, u, k, d, flags=flag)
+        except cv2.error:  # degenerate points (coincident, collinear): no start from this solver
+            continue
+        for rv, tv in zip(rvecs if ok else [], tvecs if ok else [], strict=True):
+            r_wc = _rot(np.asarray(rv, float).ravel())
+            centre = -r_wc.T @ np.asarray(tv, float).ravel()
+            if np.all(np.isfinite(centre)) and np.all(np.isfinite(r_wc)):
+                out.append((r_wc.T, centre))
+    return out
+
+
+def _distinct(starts: list[tuple[Array, Array]], scale_m: float) -> list[tuple[Array, Array]]:
+    """Starts that differ from every earlier one by > 0.5 deg or > 1 % of the points' distance (LM joins them)."""
+    out: list[tuple[Array, Array]] = []
+    for r, c in starts:
+        if all(np.degrees(np.arccos(np.clip((np.trace(r.T @ r2) - 1) / 2, -1, 1))) > 0.5
+               or np.linalg.norm(c - c2) > 0.01 * scale_m for r2, c2 in out):
+            out.append((r, c))
     return out
 
 
 def _fit_subset(p: _Problem, sel: NDArray[np.bool_]) -> _Fit | None:
     best: _Fit | None = None
-    for r0, c0 in _start(p, sel):
+    starts = _start(p, sel)
+    if len(starts) > 1:
+        scale = float(np.median(np.linalg.norm(p.xyz[sel] - starts[0][1], axis=1)))
+        starts = _distinct(starts, scale)
+    for r0, c0 in starts:
         f = _refine(p, r0, c0, sel)
         if f is not None and (best is None or _cost(f, sel) < _cost(best, sel)):
             best = f
@@ -246,6 +280,18 @@ def _describe(res: Array, labels: list[str]) -> str:
                      for lab, v in zip(labels, _norms(res), strict=True))
 
 
+def _score(f: _Fit, threshold_px: float) -> tuple[int, float]:
+    """More points within the threshold first, then the lower RMS over them."""
+    inl = _within(f.residuals, threshold_px)
+    return int(inl.sum()), -float(np.sqrt(np.mean(_norms(f.residuals[inl]) ** 2)))
+
+
+def _disagree(a: _Fit, b: _Fit, threshold_px: float) -> bool:
+    """Whether two poses put some control point more than the threshold apart in the image."""
+    d = _norms(a.residuals - b.residuals)
+    return bool(not np.all(np.isfinite(d)) or d.max() > threshold_px)
+
+
 def _search_small(p: _Problem, threshold_px: float, labels: list[str]) -> tuple[_Fit, NDArray[np.bool_], str]:
     """Drop 0, 1, 2... points until a checkable subset fits within the threshold; refuse ambiguity."""
     n = len(p.xyz)
@@ -257,26 +303,33 @@ def _search_small(p: _Problem, threshold_px: float, labels: list[str]) -> tuple[
         size = n - drop
         if size < 2 or p.redundancy(size) < MIN_CHECK_REDUNDANCY:
             break
-        found: dict[tuple[int, ...], _Fit] = {}
+        found: list[tuple[NDArray[np.bool_], _Fit]] = []
         for keep in itertools.combinations(range(n), size):
             sel = np.zeros(n, bool)
             sel[list(keep)] = True
             f = _fit_subset(p, sel)
-            if f is None or not _within(f.residuals[sel], threshold_px).all():
-                continue
-            inl = _within(f.residuals, threshold_px)
-            found.setdefault(tuple(np.flatnonzero(inl)), f)
-        if len(found) == 1:
-            (idx, f), = found.items()
-            sel = np.zeros(n, bool)
-            sel[list(idx)] = True
-            return f, sel, f"leave-{drop}-out"
-        if len(found) > 1:
-            sets = "; ".join("without " + ", ".join(lab for i, lab in enumerate(labels) if i not in idx)
-                             for idx in found)
+            if f is not None and _within(f.residuals[sel], threshold_px).all():
+                found.append((sel, f))
+        if not found:
+            continue
+        found.sort(key=lambda item: _score(item[1], threshold_px), reverse=True)
+        best_sel, best = found[0]
+        # consistent subsets whose poses agree (every point within the threshold) tell the same story; one that
+        # puts some point elsewhere is a rival explanation, and then the data cannot say which point is wrong
+        rivals = [s_ for s_, f in found[1:] if _disagree(f, best, threshold_px)]
+        if rivals:
+            sets = "; ".join("without " + ", ".join(lab for i, lab in enumerate(labels) if not s_[i])
+                             for s_ in [best_sel, *rivals[:3]])
             raise ResectionError(
-                f"control points are ambiguous at --threshold-px {threshold_px:g}: different subsets are each "
-                f"consistent ({sets}), so the wrong point cannot be told; check those points or add control")
+                f"control points are ambiguous at --threshold-px {threshold_px:g}: subsets with different poses "
+                f"are each consistent ({sets}), so the wrong point cannot be told; check those points or add "
+                "control")
+        inl = _within(best.residuals, threshold_px)
+        if not np.array_equal(inl, best_sel):  # points the subset's pose also explains join it
+            refit = _fit_subset(p, inl)
+            if refit is not None and _within(refit.residuals[inl], threshold_px).all():
+                return refit, inl, f"leave-{drop}-out"
+        return best, best_sel, f"leave-{drop}-out"
     shown = _describe(whole.residuals, labels) if whole is not None else "no finite pose through all points"
     why = ""
     if p.redundancy(n - 1) < MIN_CHECK_REDUNDANCY:

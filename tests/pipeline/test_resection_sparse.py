@@ -207,3 +207,15 @@ def test_resect_command_text_output_and_bad_options(tmp_path: Path, capsys: pyte
     d = _strict_json(capsys.readouterr().out)
     assert code == 0 and d["centre_mode"] == "weighted"
     assert np.linalg.norm(np.array(d["centre_m"]) - CAM1_CENTRE) < 1.5
+
+
+@pytest.mark.parametrize(("seed", "noise_px"), [(4015, 0.5), (4058, 1.5)])
+def test_four_clean_points_where_sqpnp_alone_lands_on_a_wrong_pose(seed: int, noise_px: float) -> None:
+    """Before #29 these poses came out 55 and 162 deg off (SQPnP's answer, refined, no check)."""
+    rng = np.random.default_rng(seed)
+    cam, xyz = _scene(rng, 4)
+    uv = cam.project(xyz) + rng.normal(0.0, noise_px, (4, 2))
+    res = resect(xyz, uv, MODEL, sigma_px=noise_px)
+    assert res.method == "all points" and res.inliers.all()
+    assert _angle_deg(res.pose.r_cw, cam.pose.r_cw) < 1.0  # 4 points at 1.5 px: weak, but not mirrored
+    assert np.linalg.norm(res.pose.centre_m - cam.pose.centre_m) < 10.0
