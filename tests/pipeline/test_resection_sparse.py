@@ -219,3 +219,35 @@ def test_four_clean_points_where_sqpnp_alone_lands_on_a_wrong_pose(seed: int, no
     assert res.method == "all points" and res.inliers.all()
     assert _angle_deg(res.pose.r_cw, cam.pose.r_cw) < 1.0  # 4 points at 1.5 px: weak, but not mirrored
     assert np.linalg.norm(res.pose.centre_m - cam.pose.centre_m) < 10.0
+
+
+def test_many_points_with_a_surveyed_centre_use_ransac_and_flag_the_gross_ones() -> None:
+    rng = np.random.default_rng(7)
+    cam, xyz = _scene(rng, 12)
+    uv = cam.project(xyz) + rng.normal(0.0, 0.7, (12, 2))
+    uv[[2, 9]] += [[35.0, -20.0], [-25.0, 50.0]]
+    res = resect(xyz, uv, MODEL, fix_centre_m=cam.pose.centre_m + 0.02, sigma_px=0.7)
+    assert res.method == "ransac" and res.centre_mode == "fixed"
+    assert np.flatnonzero(~res.inliers).tolist() == [2, 9]
+    assert _angle_deg(res.pose.r_cw, cam.pose.r_cw) < 0.01
+    noise = rng.uniform([0, 0], [5616, 3744], size=(12, 2))  # image points that belong to no pose
+    with pytest.raises(ResectionError, match=r"--threshold-px 4: residuals of the fit through all points \(px\): 0 "):
+        resect(xyz, noise, MODEL)
+
+
+def test_a_point_behind_the_camera_is_an_outlier_with_null_residual_in_json() -> None:
+    from server.commands.pipeline.resect import resection_report
+    from shared.config.site import CameraSection
+
+    rng = np.random.default_rng(11)
+    cam, xyz = _scene(rng, 6)
+    uv = cam.project(xyz) + rng.normal(0.0, 0.5, (6, 2))
+    xyz[4] = cam.pose.centre_m - 300.0 * cam.pose.r_cw[:, 2]  # 300 m behind the camera, seen "in" the frame
+    res = resect(xyz, uv, MODEL, sigma_px=0.5)
+    assert not res.inliers[4] and res.inliers.sum() == 5
+    assert np.isnan(res.residuals_px[4]).all() and np.isfinite(res.rms_all_px)
+    section = CameraSection(station_id="p1", width_px=5616, height_px=3744, fx_px=7800.0, fy_px=7800.0,
+                            cx_px=2810.0, cy_px=1870.0)
+    text = json.dumps(resection_report(res, list("ABCDEF"), MODEL, section), allow_nan=False)
+    point = json.loads(text)["points"][4]
+    assert point["residual_px"] is None and point["inlier"] is False
