@@ -63,8 +63,9 @@ class StabiliseParams:
     max_rotation_deg: the largest box rotation expected between an image and its reference; the image's
     features are sought inside the stable area grown by how far such a rotation moves it (None: over the whole
     frame, as before issue #29). finer_levels: how many times the detection scale may double when too few
-    coarse inliers survive, each finer level searching only the grown stable area's bounding box, and only
-    while that box holds at most max_finer_px pixels at the level (a cap on the time a refusal costs).
+    coarse inliers survive, each finer level searching only the grown stable area's bounding box, in tiles when
+    it is larger than the coarse level (OpenCV's SIFT needs ~250 bytes per pixel), and only while that box holds
+    at most max_finer_px pixels at the level (a cap on the time a refusal costs).
     """
 
     max_detect_px: int = 1600
@@ -405,7 +406,7 @@ def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraMo
         scales = scales[:1]
     levels: list[_Level] = []
     for scale in scales:
-        m = sift_matches_at(ref_g, img_g, mask, img_mask, scale, p.max_features, p.ratio)
+        m = sift_matches_at(ref_g, img_g, mask, img_mask, scale, p.max_features, p.ratio, p.max_detect_px**2)
         fit = _fit(camera, m.uv_ref, m.uv_img, model, p.coarse_threshold_px / scale, gen)
         got = 0 if fit is None else int(fit.inliers.sum())
         levels.append(_Level(scale, m, fit, got))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -91,12 +92,52 @@ def _level_mask(mask: Gray | None, box: tuple[int, int, int, int], size: tuple[i
     return np.where(crop >= 128, 255, 0).astype(np.uint8)
 
 
+def _sift(image: Gray, mask: Gray | None, max_features: int, tile_px: int) -> tuple[Array, NDArray[np.float32]]:
+    """SIFT keypoints (N, 2) and descriptors (N, 128); images larger than tile_px are cut into tiles.
+
+    OpenCV's SIFT doubles its input first, so its memory grows ~250 bytes per pixel (440 MB at 1.7 MP): tiles of
+    at most 2/3 tile_px bound it at any level. Each tile searches its core plus a 24 px margin of context and
+    keeps keypoints in its core only; the feature budget is shared by the tiles' part of the mask.
+    """
+    h, w = image.shape
+    tiles = [(0, 0, w, h)]
+    if h * w > tile_px:
+        side = max(64, int(math.sqrt(tile_px * 2 / 3)))
+        nx, ny = -(-w // side), -(-h // side)
+        xs, ys = np.linspace(0, w, nx + 1).astype(int), np.linspace(0, h, ny + 1).astype(int)
+        tiles = [(int(xs[i]), int(ys[j]), int(xs[i + 1]), int(ys[j + 1])) for j in range(ny) for i in range(nx)]
+    sel = np.ones((h, w), bool) if mask is None else mask > 0
+    total = max(1, int(sel.sum()))
+    pts: list[Array] = []
+    descs: list[NDArray[np.float32]] = []
+    pad = 24
+    for x0, y0, x1, y1 in tiles:
+        share = int(sel[y0:y1, x0:x1].sum())
+        if share == 0:
+            continue
+        ex0, ey0, ex1, ey1 = max(0, x0 - pad), max(0, y0 - pad), min(w, x1 + pad), min(h, y1 + pad)
+        core = np.zeros((ey1 - ey0, ex1 - ex0), np.uint8)
+        core[y0 - ey0:y1 - ey0, x0 - ex0:x1 - ex0] = 255
+        if mask is not None:
+            core &= np.where(sel[ey0:ey1, ex0:ex1], 255, 0).astype(np.uint8)
+        n = max_features if len(tiles) == 1 else max(100, round(max_features * share / total))
+        k, d = cv2.SIFT.create(nfeatures=n).detectAndCompute(image[ey0:ey1, ex0:ex1], core)
+        if d is None or not k:
+            continue
+        pts.append(np.array([kp.pt for kp in k], float) + np.array([ex0, ey0], float))
+        descs.append(np.asarray(d, np.float32))
+    if not pts:
+        return np.empty((0, 2)), np.empty((0, 128), np.float32)
+    return np.vstack(pts), np.vstack(descs)
+
+
 def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray | None, scale: float,
-                    max_features: int = 2500, ratio: float = 0.8) -> Matches:
+                    max_features: int = 2500, ratio: float = 0.8, tile_px: int = 1600 * 1600) -> Matches:
     """SIFT at one detection scale, reference keypoints inside ref_mask and image keypoints inside img_mask.
 
     Only the bounding box of the masks is resampled and searched, so a finer scale over a small stable area
-    costs what that area costs, not the whole frame. Then Lowe's ratio test and mutual best match.
+    costs what that area costs, not the whole frame; a box larger than tile_px is searched in tiles (see
+    `_sift`). Then Lowe's ratio test and mutual best match over all the box's features.
     """
     box = mask_box(img_mask, ref.shape)  # the whole frame when the image has no mask
     if ref_mask is not None and img_mask is not None:
@@ -108,10 +149,9 @@ def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray 
     ref_s, sx, sy = _reduce_box(ref, box, scale)
     img_s, _, _ = _reduce_box(img, box, scale)
     size = (ref_s.shape[1], ref_s.shape[0])
-    sift = cv2.SIFT.create(nfeatures=max_features)
-    kr, dr = sift.detectAndCompute(ref_s, _level_mask(ref_mask, box, size))
-    ki, di = sift.detectAndCompute(img_s, _level_mask(img_mask, box, size))
-    if dr is None or di is None or len(kr) < 2 or len(ki) < 2:
+    kr, dr = _sift(ref_s, _level_mask(ref_mask, box, size), max_features, tile_px)
+    ki, di = _sift(img_s, _level_mask(img_mask, box, size), max_features, tile_px)
+    if len(kr) < 2 or len(ki) < 2:
         return Matches(empty, empty, scale, len(kr), len(ki))
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     fwd = matcher.knnMatch(dr, di, k=2)
@@ -126,8 +166,8 @@ def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray 
             pairs.append((m.queryIdx, m.trainIdx))
     if not pairs:
         return Matches(empty, empty, scale, len(kr), len(ki))
-    pr = np.array([kr[a].pt for a, _ in pairs], float)
-    pi = np.array([ki[b].pt for _, b in pairs], float)
+    pr = kr[[a for a, _ in pairs]]
+    pi = ki[[b for _, b in pairs]]
     # level pixel centres -> full-resolution pixel coordinates of the frame
     f = np.array([sx, sy])
     off = np.array([box[0], box[1]], float)

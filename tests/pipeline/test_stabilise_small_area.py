@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from server.pipeline.stabilise import Stabilisation, StabiliseParams, rotation_reach_px, stabilise
-from server.pipeline.stabilise_features import grow_mask, mask_box
+from server.pipeline.stabilise_features import grow_mask, mask_box, sift_matches_at
 from shared.geometry.camera import CameraModel
 from shared.geometry.rotation import small_rotation_cam
 
@@ -160,3 +160,25 @@ def test_grow_mask_and_box() -> None:
     assert g[22, 26] and not g[22, 24] and g[16, 35] and not g[14, 35]
     assert mask_box(None, m.shape) == (0, 0, 80, 50)
     assert mask_box(np.zeros_like(m), m.shape) == (0, 0, 0, 0)
+
+
+def _turned_points(uv: np.ndarray) -> np.ndarray:
+    xy = CAM.pixels_to_normalised(uv)
+    b = np.column_stack([xy, np.ones(len(xy))]) @ _turn()
+    out: np.ndarray = CAM.normalised_to_pixels(b[:, :2] / b[:, 2:3])
+    return out
+
+
+def test_tiled_detection_finds_the_same_correspondences() -> None:
+    """A finer level larger than the coarse one is searched in tiles (SIFT's memory); the matches stay right."""
+    ref, img, mask = _image(0), _turned(_image(1)), _mask()
+    grown = grow_mask(mask, rotation_reach_px(CAM, 1.0))
+    whole = sift_matches_at(ref, img, mask, grown, 1.0, 2500, 0.8, tile_px=10**9)
+    tiled = sift_matches_at(ref, img, mask, grown, 1.0, 2500, 0.8, tile_px=20_000)  # tiles of ~115 x 115 px
+    assert len(tiled.uv_ref) > 0.5 * len(whole.uv_ref) > 20
+    for m in (whole, tiled):
+        r = np.round(m.uv_ref).astype(int)
+        q = np.round(m.uv_img).astype(int)
+        assert mask[r[:, 1], r[:, 0]].all() and grown[q[:, 1], q[:, 0]].all()
+        err = np.linalg.norm(_turned_points(m.uv_ref) - m.uv_img, axis=1)
+        assert np.median(err) < 0.5, np.median(err)
