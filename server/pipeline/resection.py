@@ -2,8 +2,9 @@
 
 Model: the collinearity equations with the calibrated lens, x_cam = R_cw^T (X - C), uv = K dist(x/z, y/z).
 Unknowns: the attitude (a small rotation delta about the camera axes, R_cw <- R_cw exp([delta]x)) and the centre C;
-with a surveyed centre either C is held fixed (3 unknowns) or it enters as 3 extra observations C = C0 with sigma
-(seed 002 surveys each box's prism and its eccentricity, eq. 1). Least squares by Levenberg-Marquardt on image
+with a surveyed centre either C is held fixed (3 unknowns) or it enters as 3 extra observations C = C0 with sigma:
+seed 002's pseudo-observation X_p = X_0 + R e (eq. 1) with the prism's eccentricity e already applied (C0 from
+`eccentricity.centre_from_prism`). Least squares by Levenberg-Marquardt on image
 residuals weighted by 1 / sigma_px; covariance sigma0^2 (J^T W J)^-1, sigma0 a posteriori when there is
 redundancy, else the a-priori 1.
 
