@@ -46,9 +46,9 @@ def run(args: argparse.Namespace) -> int:
             raise SlopewatchError(f"--pose {csv_path}: prism coordinates {xyz_text} are not numbers") from None
         if not np.all(np.isfinite(prism)):
             raise SlopewatchError(f"--pose {csv_path}: prism coordinates must be finite")
-        _, xyz, uv = matched_points(gcps, read_points_csv(csv_path, ("x", "y")))
+        labels, xyz, uv = matched_points(gcps, read_points_csv(csv_path, ("x", "y")))
         try:
-            res = resect(xyz, uv, model, args.seed)
+            res = resect(xyz, uv, model, args.seed, labels=labels)
         except ValueError as exc:
             raise SlopewatchError(f"{csv_path}: {exc}") from None
         poses.append(res.pose)
