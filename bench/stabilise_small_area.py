@@ -20,6 +20,8 @@ import json
 import math
 import os
 import platform
+import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -31,7 +33,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from server.pipeline.stabilise import Stabilisation, StabiliseParams, stabilise  # noqa: E402
+from server.pipeline.stabilise import Stabilisation, StabiliseParams, focal_camera, stabilise  # noqa: E402
 from shared.fsutil import atomic_write_text  # noqa: E402
 from shared.geometry.camera import CameraModel  # noqa: E402
 from shared.geometry.rotation import small_rotation_cam  # noqa: E402
@@ -197,17 +199,60 @@ def report(rows: list[dict[str, Any]], command: str, now: str) -> list[str]:
     return lines
 
 
+def _texture(h: int, w: int, seed: int) -> np.ndarray:
+    r = np.random.default_rng(seed)
+    img = np.zeros((h, w), np.float32)
+    for s in (4, 16, 64):
+        n = r.standard_normal((h // s + 2, w // s + 2)).astype(np.float32)
+        img += cv2.resize(n, (w, h), interpolation=cv2.INTER_CUBIC) * s**0.5
+    out: np.ndarray = np.clip(128 + 40 * (img - img.mean()) / img.std(), 0, 255).astype(np.uint8)
+    return out
+
+
+def refusal_child() -> None:
+    """In a fresh process: a 12 MP pair that does not match, stable area the upper third; prints JSON."""
+    h, w = 3000, 4000
+    a, b = _texture(h, w, 1), _texture(h, w, 2)
+    mask = np.zeros((h, w), np.uint8)
+    mask[: h // 3] = 255
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t = time.perf_counter()
+    res = stabilise(a, b, focal_camera(w, h, 6000.0), mask)
+    print(json.dumps({"verdict": res.verdict, "reason": res.reason, "scales": list(res.detect_scales_tried),
+                      "seconds": time.perf_counter() - t, "baseline_mb": base,
+                      "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def refusal_cost() -> dict[str, Any]:
+    out = subprocess.run([sys.executable, __file__, "--refusal-child"], capture_output=True, text=True, check=True)
+    result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
+
+
 def main() -> int:
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--refusal-child", action="store_true", help=argparse.SUPPRESS)
+    if ap.parse_args().refusal_child:
+        refusal_child()
+        return 0
     now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     command = "python " + " ".join(sys.argv)
     rows = run_all()
+    cost = refusal_cost()
     out = ROOT / "bench" / "reports"
     out.mkdir(parents=True, exist_ok=True)
-    rep = {"date_utc": now, "command": command, "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                                           "opencv": cv2.__version__}, "rows": rows}
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "opencv": cv2.__version__}
+    rep = {"date_utc": now, "command": command, "machine": machine, "rows": rows, "refusal_12mp": cost}
     atomic_write_text(out / "stabilise_small_area.json", json.dumps(rep, indent=1))
     lines = report(rows, command, now)
+    lines[lines.index("## All rows"):lines.index("## All rows")] = [
+        "## Cost of a refusal at 12 MP", "",
+        "A 4000 x 3000 px pair that does not match (two different random textures), stable area the upper third: "
+        f"every level is tried ({', '.join(f'{v:.2f}' for v in cost['scales'])}), then refused in "
+        f"{cost['seconds']:.1f} s on this loaded machine; peak memory {cost['peak_mb']:.0f} MB for the process "
+        f"({cost['baseline_mb']:.0f} MB before, the images included). Finer levels larger than the coarse one are "
+        "searched in tiles: OpenCV's SIFT needs ~250 bytes per pixel (440 MB for a 1.7 MP level, 960 MB for 4 MP "
+        "in one piece).", ""]
     atomic_write_text(out / "stabilise_small_area.md", "\n".join(lines) + "\n")
     print("\n".join(lines[:30]))
     return 0
