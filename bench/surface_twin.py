@@ -21,7 +21,8 @@ right camera (behind ridges, boulders) or outside its image, found by tracing th
 outside the timed part), do not count. The surface model itself (the slope grid users open) is compared with
 the truth at the cell centres (dem_errors).
 
-Writes bench/reports/surface_twin_<tag>.json and .md.
+--layout flank renders the twin's second layout (shared/twin/README.md "Layouts"); the default tag is then
+x<scale>_flank. Writes bench/reports/surface_twin_<tag>.json and .md.
 """
 
 from __future__ import annotations
@@ -323,6 +324,7 @@ def main() -> int:
     ap.add_argument("--twin", type=Path, default=None, help="an existing twin folder")
     ap.add_argument("--scale", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--layout", default="saxe", help="twin layout when rendering here: saxe (default) or flank")
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
     ap.add_argument("--variants",
                     default="ours-c2f,ours-sgbm-levels,ours-reference,ours-median-cells,ours-own-cells,"
@@ -332,12 +334,13 @@ def main() -> int:
     args = ap.parse_args()
     twin = args.twin
     if twin is None:
-        twin = Path(f"/tmp/slopewatch-bench-twin-s{args.seed}-x{args.scale}")
+        suffix = "" if args.layout == "saxe" else f"-{args.layout}"
+        twin = Path(f"/tmp/slopewatch-bench-twin-s{args.seed}-x{args.scale}{suffix}")
         if not twin.exists():
             from shared.twin.api import render_scene
             from shared.twin.config import scenario_config
 
-            cfg = scenario_config("stable", seed=args.seed, epochs=1, scale=args.scale)
+            cfg = scenario_config("stable", seed=args.seed, epochs=1, scale=args.scale, layout=args.layout)
             cfg.truth_cell_m = 0.5  # the twin's own height cells: bilinear truth is exact
             render_scene(cfg, twin)
     site = load_config(twin / "site.toml", SiteConfig)
@@ -354,18 +357,21 @@ def main() -> int:
               f"(visible {best['visible_coverage']:.3f}, occluded {100 * best['occluded_fraction']:.2f}%), "
               f"depth RMS {best['depth_error']['rms_m']:.3f} m (inliers {best['depth_error']['rms_inliers_m']:.3f}),"
               f" peak {best['peak_rss_mb']:.0f} MB", flush=True)
-    tag = args.tag or f"x{args.scale:g}"
+    layout = json.loads((twin / "twin.json").read_text()).get("layout", "saxe")
+    tag = args.tag or (f"x{args.scale:g}" if layout == "saxe" else f"x{args.scale:g}_{layout}")
     report = {
         "benchmark": "surface_twin", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "opencv": cv2.__version__, "numpy": np.__version__},
-        "inputs": {"twin": str(twin), "scale": args.scale, "seed": args.seed, "image_px": [cam.width_px, cam.height_px],
+        "inputs": {"twin": str(twin), "scale": args.scale, "seed": args.seed, "layout": layout,
+                   "image_px": [cam.width_px, cam.height_px],
                    "focal_px": cam.fx_px, "depth_range_m": list(site.depth_range_m), "runs": args.runs},
         "results": results,
     }
     out_json = ROOT / "bench" / "reports" / f"surface_twin_{tag}.json"
     out_json.write_text(json.dumps(report, indent=2, default=float) + "\n")
-    lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
+    lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed}, layout "
+             f"{layout})", "",
              f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
              "depth error along the left ray vs the twin's exact surface, area of interest 'slope'; visible cov.: "
              "points / pixels whose true ground both cameras see (occluded: the area of interest's other pixels); "

@@ -16,9 +16,12 @@ from shared.config.loader import ConfigModel
 TWIN_FORMAT_VERSION = 1
 
 SCENARIOS = ("saxe", "stable", "fog", "snow", "jump")
+LAYOUTS = ("saxe", "flank")
 Weather = Literal["clear", "fog", "snow"]
 History = Literal["linear", "accelerating", "creep-surge"]
 Light = Literal["noon", "morning", "afternoon", "alternating"]
+Palette = Literal["alpine", "moraine"]
+Layout = Literal["saxe", "flank"]
 
 
 class CameraSpec(ConfigModel):
@@ -55,6 +58,7 @@ class TwinConfig(ConfigModel):
 
     format_version: int = Field(default=TWIN_FORMAT_VERSION, ge=1, le=TWIN_FORMAT_VERSION)
     scenario: str = "saxe"
+    layout: Layout = Field(default="saxe", description="the named layout the geometry came from (LAYOUTS)")
     seed: int = Field(default=0, ge=0, lt=2**63)
     epochs: int = Field(default=4, ge=1, le=9999)
     scale: float = Field(default=0.25, gt=0.0, le=1.0, description="image size relative to 5616 x 3744")
@@ -71,6 +75,9 @@ class TwinConfig(ConfigModel):
     # stations
     camera: CameraSpec = Field(default_factory=CameraSpec)
     distance_m: float = Field(default=570.0, gt=100.0, description="horizontal distance cameras-slope centre")
+    view_azimuth_deg: float = Field(default=0.0, ge=-70.0, le=70.0,
+                                    description="azimuth of the stations seen from the slope centre, relative to "
+                                                "the direction the slope faces (clockwise from above), degrees")
     baseline_m: float = Field(default=150.0, gt=0.0)
     camera_height_m: float = Field(default=-30.0, description="left box height above the slope centre, metres")
     right_height_offset_m: float = Field(default=-15.0, description="right box height minus left box height")
@@ -92,6 +99,14 @@ class TwinConfig(ConfigModel):
     weather_from_epoch: int = Field(default=1, ge=0, description="epochs before this one are clear")
     fog_visibility_m: float = Field(default=350.0, gt=0.0)
     light: Light = "noon"
+    sun_azimuth_deg: float | None = Field(default=None, description="overrides the light's sun azimuth, degrees")
+    sun_elevation_deg: float | None = Field(default=None, ge=2.0, le=85.0,
+                                            description="overrides the light's sun elevation, degrees")
+    cast_shadows: bool = Field(default=False, description="relief casts shadows (horizon test on the height grid)")
+    palette: Palette = "alpine"
+    tone_contrast: float = Field(default=0.18, ge=0.0, le=0.6, description="albedo tone variation (1-30 m), std")
+    detail_contrast: tuple[float, float] = Field(default=(0.22, 0.16),
+                                                 description="luminance detail amplitude: medium, fine tile")
     exposure_sigma: float = Field(default=0.04, ge=0.0, le=0.5)
     noise_dn: float = Field(default=1.2, ge=0.0, le=50.0, description="sensor noise sigma, 8-bit levels")
     jpeg_quality: int = Field(default=92, ge=30, le=100)
@@ -100,11 +115,46 @@ class TwinConfig(ConfigModel):
     truth_cell_m: float = Field(default=2.0, gt=0.1, le=50.0, description="truth grid spacing, metres")
 
 
-def scenario_config(name: str, seed: int = 0, epochs: int = 4, scale: float = 0.25) -> TwinConfig:
-    """The config of a named scenario (saxe, stable, fog, snow, jump)."""
+def apply_layout(cfg: TwinConfig, layout: str) -> TwinConfig:
+    """Set the geometry, light and ground of a named layout on a config (README: "Layouts").
+
+    saxe: the defaults (seed 002's stations, head-on below a 40 deg slope, noon sun). flank: the stations on
+    the slope's other flank and above it, the 45 deg slope seen 40 deg from the side (disparity changing along
+    the image rows), the right box higher, a low sun casting shadows, and moraine ground of other texture
+    statistics, with its lobe elsewhere on the slope moving another way.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout '{layout}': expected one of {', '.join(LAYOUTS)}")
+    if layout == "flank":
+        cfg.layout = "flank"
+        cfg.inclination_deg = 45.0
+        cfg.facing_azimuth_deg = 250.0
+        cfg.view_azimuth_deg = -40.0
+        cfg.distance_m = 480.0
+        cfg.baseline_m = 120.0
+        cfg.camera_height_m = 50.0
+        cfg.right_height_offset_m = 10.0
+        cfg.origin_m = (612_400.0, 5_102_900.0, 2_340.0)
+        cfg.relief_scale = 1.2
+        cfg.roughness_m = 0.55
+        cfg.boulders_per_100m2 = 1.4
+        cfg.sun_azimuth_deg = 175.0
+        cfg.sun_elevation_deg = 14.0
+        cfg.cast_shadows = True
+        cfg.palette = "moraine"
+        cfg.tone_contrast = 0.3
+        cfg.detail_contrast = (0.3, 0.09)
+        cfg.lobes = [Lobe(centre_u_m=-35.0, centre_v_m=-5.0, half_length_u_m=55.0, half_length_v_m=75.0,
+                          margin_m=20.0, direction_deg=-18.0, plunge_deg=10.0, total_m=1.2, history="linear")]
+    return cfg
+
+
+def scenario_config(name: str, seed: int = 0, epochs: int = 4, scale: float = 0.25,
+                    layout: str = "saxe") -> TwinConfig:
+    """The config of a named scenario (saxe, stable, fog, snow, jump) in a named layout (saxe, flank)."""
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario '{name}': expected one of {', '.join(SCENARIOS)}")
-    cfg = TwinConfig(scenario=name, seed=seed, epochs=epochs, scale=scale)
+    cfg = apply_layout(TwinConfig(scenario=name, seed=seed, epochs=epochs, scale=scale), layout)
     if name == "stable":
         cfg.lobes = []
         cfg.jump_probability = 0.0

@@ -86,8 +86,9 @@ class GridField:
         fy = (v - np.float32(self.v0_m)) * np.float32(1.0 / self.cell_m)
         fx = np.clip(fx, 0.0, nx - 1.0001, out=fx)
         fy = np.clip(fy, 0.0, ny - 1.0001, out=fy)
-        jx = fx.astype(np.intp)
-        iy = fy.astype(np.intp)
+        # float32 cannot hold n - 1.0001 beyond ~1000 cells: the last cell's index is clamped as an integer too
+        jx = np.minimum(fx.astype(np.intp), max(nx - 2, 0))
+        iy = np.minimum(fy.astype(np.intp), max(ny - 2, 0))
         ax = (fx - jx).astype(np.float32)
         ay = (fy - iy).astype(np.float32)
         return iy * nx + jx, ax, ay

@@ -18,11 +18,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.twin.fields import F32, GridField
+from shared.twin.fields import F32, F64, GridField
 from shared.twin.raytrace import MIN_STRIDE, Hits, coarse_depth, intersect_pixels, nearest_depth
 from shared.twin.scene import CAMERA_KEYS, Scene, _rng
 
 BAND_PIXELS = 1 << 19
+SUN_DISC_DEG = 0.53  # the sun's apparent diameter: the penumbra of a cast shadow
 HAZE_LINEAR = np.array([0.78, 0.80, 0.83], np.float32)
 
 
@@ -89,8 +90,47 @@ def _tiles(scene: Scene) -> tuple[F32, F32]:
     return cached
 
 
+def sun_lit_fraction(height: GridField, sun_slope: F64, disc_deg: float = SUN_DISC_DEG) -> F32:
+    """Share of the sun's disc above the local horizon towards the sun, per height-grid sample (0 = shadow).
+
+    sun_slope is the unit direction to the sun in slope-frame components. The horizon angle towards the sun
+    is the largest elevation (above the slope plane's sun direction) of the relief seen along the sun's
+    azimuth in the plane, marched in steps growing from one cell (4 % of the distance beyond 25 cells) to the
+    reach of the relief's range, each step on the heights max-filtered over its length (so no ridge thinner
+    than a step is skipped; the horizon is at most half a step high laterally); the result ramps linearly
+    across the disc (a penumbra that widens with the distance of the occluder).
+    """
+    h = np.ascontiguousarray(height.values, dtype=np.float32)
+    horiz = float(math.hypot(sun_slope[0], sun_slope[1]))
+    ny, nx = h.shape
+    if horiz < 1e-6:  # the sun on the slope normal: nothing casts a shadow
+        return np.ones((ny, nx), np.float32)
+    beta = math.atan2(float(sun_slope[2]), horiz)  # the sun's elevation above the slope plane
+    eu, ev = float(sun_slope[0]) / horiz, float(sun_slope[1]) / horiz
+    span = float(h.max() - h.min())
+    tan_max = np.full((ny, nx), -np.inf, np.float32)
+    reach_m = span / max(math.tan(beta), 0.02) if beta > 0 else span / 0.02
+    dilated: dict[int, F32] = {0: h}  # heights max-filtered over +-r cells: steps > 1 cell skip no thin ridge
+    dist = height.cell_m
+    while dist <= reach_m:
+        step_m = max(dist + height.cell_m, dist * 1.04) - dist
+        r = 0  # consecutive samples one cell apart miss nothing; s cells apart, a +-(s - 1) / 2 filter
+        while r < 0.5 * (step_m / height.cell_m - 1.0) - 1e-6:
+            r = max(1, 2 * r)
+        if r not in dilated:
+            dilated[r] = np.asarray(cv2.dilate(h, np.ones((2 * r + 1, 2 * r + 1), np.uint8)), np.float32)
+        shift = np.array([[1.0, 0.0, eu * dist / height.cell_m], [0.0, 1.0, ev * dist / height.cell_m]], np.float32)
+        ahead = cv2.warpAffine(dilated[r], shift, (nx, ny), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=-1e6)
+        np.maximum(tan_max, (ahead - h) / np.float32(dist), out=tan_max)
+        dist += step_m
+    horizon = np.arctan(tan_max)
+    disc = math.radians(disc_deg)
+    return np.asarray(np.clip((beta - horizon) / disc + 0.5, 0.0, 1.0), dtype=np.float32)
+
+
 def _irradiance(scene: Scene, sun_az_deg: float, sun_el_deg: float) -> F32:
-    """Sun + sky irradiance on the reference surface grid (relative units)."""
+    """Sun + sky irradiance on the reference surface grid (relative units); relief shadows if configured."""
     h = scene.height.values
     gv, gu = np.gradient(h, scene.height.cell_m)
     n_slope = np.stack([-gu, -gv, np.ones_like(h)], axis=-1)
@@ -99,6 +139,8 @@ def _irradiance(scene: Scene, sun_az_deg: float, sun_el_deg: float) -> F32:
     az, el = math.radians(sun_az_deg), math.radians(sun_el_deg)
     sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)], np.float32)
     direct = np.clip(n_world @ sun, 0.0, None)
+    if scene.config.cast_shadows:
+        direct *= sun_lit_fraction(scene.height, scene.frame.axes @ sun.astype(np.float64))
     sky = 0.5 + 0.5 * n_world[..., 2]
     return np.asarray(0.95 * direct + 0.35 * sky, dtype=np.float32)
 
@@ -211,7 +253,7 @@ def render_image(scene: Scene, key: str, index: int, options: RenderOptions | No
         my = ((mv - np.float32(radiance.v0_m)) * np.float32(1.0 / radiance.cell_m)).astype(np.float32)
         rgb = _remap(radiance.values, mx.reshape(shape2), my.reshape(shape2), False).reshape(-1, 3)
         if opts.texture:
-            amp_m, amp_f = (0.01, 0.005) if snow else (0.22, 0.16)
+            amp_m, amp_f = (0.01, 0.005) if snow else cfg.detail_contrast
             tx, ty = _tile_coords(mu, mv, 0.08, medium.shape[0], 17.0)
             lum = 1.0 + np.float32(amp_m) * _remap(medium, tx.reshape(shape2), ty.reshape(shape2), True).ravel()
             tx, ty = _tile_coords(mu, mv, 0.02, fine.shape[0], -29.0)

@@ -28,6 +28,12 @@ CAMERA_KEYS = ("left", "right")
 HEIGHT_CELL_M = 0.5
 DISP_CELL_M = 1.0
 RELIEF_BOUND_M = 30.0  # |h| never exceeds this times relief_scale
+# linear RGB albedos of rock, scree, soil and grass: an alpine meadow slope, and grey-brown moraine debris
+# (darker rock, lighter and warmer debris, pale sparse grass)
+PALETTES = {
+    "alpine": ((0.27, 0.265, 0.25), (0.42, 0.41, 0.39), (0.36, 0.30, 0.24), (0.14, 0.20, 0.09)),
+    "moraine": ((0.19, 0.18, 0.175), (0.50, 0.46, 0.40), (0.30, 0.27, 0.22), (0.25, 0.26, 0.15)),
+}
 
 
 def _rng(cfg: TwinConfig, *stream: int) -> np.random.Generator:
@@ -155,10 +161,10 @@ def lobe_direction(lobe: Lobe) -> F64:
 def _cameras(cfg: TwinConfig, frame: SlopeFrame) -> dict[str, Camera]:
     spec = cfg.camera
     f_px = spec.focal_mm / (spec.pixel_size_um * 1e-3)
-    az = math.radians(cfg.facing_azimuth_deg)
-    facing = np.array([math.sin(az), math.cos(az), 0.0])
-    right = np.cross(-facing, [0.0, 0.0, 1.0])
-    centre = frame.origin_m + facing * cfg.distance_m
+    az = math.radians(cfg.facing_azimuth_deg + cfg.view_azimuth_deg)
+    towards = np.array([math.sin(az), math.cos(az), 0.0])  # from the slope centre to the stations
+    right = np.cross(-towards, [0.0, 0.0, 1.0])
+    centre = frame.origin_m + towards * cfg.distance_m
     out: dict[str, Camera] = {}
     for key, sign, dz, var in (("left", -1.0, 0.0, 0), ("right", 1.0, cfg.right_height_offset_m, 1)):
         pos = centre + sign * right * cfg.baseline_m / 2.0 + np.array([0.0, 0.0, cfg.camera_height_m + dz])
@@ -277,11 +283,8 @@ def _materials(cfg: TwinConfig, u: F64, v: F64, h: F32, rock: F32) -> tuple[F32,
     w_grass = smoothstep(0.25, 0.75, meadow + 0.35 * speckle - 1.3 * steep - 2.0 * moving) * (1.0 - w_rock)
     disturbed = band_noise(rng, shape, HEIGHT_CELL_M, 2.0, 40.0, 0.9)
     w_soil = 0.9 * smoothstep(0.15, 0.7, moving) * smoothstep(-1.0, 0.8, disturbed) * (1.0 - w_grass)
-    tone = 1.0 + 0.18 * band_noise(rng, shape, HEIGHT_CELL_M, 1.0, 30.0, 0.8)
-    rock_c = np.array([0.27, 0.265, 0.25], np.float32)
-    scree_c = np.array([0.42, 0.41, 0.39], np.float32)
-    soil_c = np.array([0.36, 0.30, 0.24], np.float32)
-    grass_c = np.array([0.14, 0.20, 0.09], np.float32)
+    tone = 1.0 + np.float32(cfg.tone_contrast) * band_noise(rng, shape, HEIGHT_CELL_M, 1.0, 30.0, 0.8)
+    rock_c, scree_c, soil_c, grass_c = (np.array(c, np.float32) for c in PALETTES[cfg.palette])
     base = scree_c + (rock_c - scree_c) * w_rock[..., None]
     base = base + (soil_c - base) * w_soil[..., None]
     base = base + (grass_c - base) * w_grass[..., None]
@@ -403,5 +406,9 @@ def epoch_state(cfg: TwinConfig, index: int) -> EpochState:
     if light == "alternating":
         light = "morning" if index % 2 == 0 else "afternoon"
     base_az, base_el = {"noon": (200.0, 45.0), "morning": (110.0, 25.0), "afternoon": (250.0, 30.0)}[light]
+    if cfg.sun_azimuth_deg is not None:
+        base_az = cfg.sun_azimuth_deg
+    if cfg.sun_elevation_deg is not None:
+        base_el = cfg.sun_elevation_deg
     return EpochState(index, t, capture, rotation, amps, weather, base_az + float(rng.uniform(-6.0, 6.0)),
                       base_el + float(rng.uniform(-4.0, 4.0)), gain)

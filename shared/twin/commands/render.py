@@ -19,6 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--scale", type=float, default=0.25, help="image scale, 1.0 = 5616 x 3744 (default 0.25)")
     parser.add_argument("--scenario", default="saxe", help="saxe (default), stable, fog, snow or jump")
+    parser.add_argument("--layout", default="saxe",
+                        help="scene layout: saxe (default, seed 002's stations) or flank (README: Layouts)")
     parser.add_argument("--inclination-deg", type=float, default=None, help="slope inclination, 30-60 deg")
     parser.add_argument("--time-jitter-s", type=float, default=None, help="max camera time offset, seconds")
     parser.add_argument("--light", choices=["noon", "morning", "afternoon", "alternating"], default=None,
@@ -31,10 +33,12 @@ def run(args: argparse.Namespace) -> int:
     """Render the scenario and print a JSON summary."""
     from pydantic import ValidationError
 
-    from shared.twin.config import SCENARIOS, scenario_config
+    from shared.twin.config import LAYOUTS, SCENARIOS, scenario_config
 
     if args.scenario not in SCENARIOS:
         raise SlopewatchError(f"--scenario '{args.scenario}': expected one of {', '.join(SCENARIOS)}")
+    if args.layout not in LAYOUTS:
+        raise SlopewatchError(f"--layout '{args.layout}': expected one of {', '.join(LAYOUTS)}")
     if not 1 <= args.epochs <= 9999:
         raise SlopewatchError(f"--epochs {args.epochs}: expected 1..9999")
     if not 0.01 <= args.scale <= 1.0:
@@ -44,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise SlopewatchError(f"--seed {args.seed}: expected a non-negative integer")
     try:
-        cfg = scenario_config(args.scenario, seed=args.seed, epochs=args.epochs, scale=args.scale)
+        cfg = scenario_config(args.scenario, seed=args.seed, epochs=args.epochs, scale=args.scale,
+                              layout=args.layout)
         if args.inclination_deg is not None:
             cfg.inclination_deg = args.inclination_deg
         if args.time_jitter_s is not None:
@@ -67,5 +72,6 @@ def run(args: argparse.Namespace) -> int:
         summary = render_scene(cfg, args.out, progress=progress, workers=max(1, args.workers))
     except ValueError as exc:
         raise SlopewatchError(f"cannot render the scene: {exc}") from None
-    print_json({**summary.as_json(), "scenario": cfg.scenario, "seed": cfg.seed, "scale": cfg.scale})
+    print_json({**summary.as_json(), "scenario": cfg.scenario, "layout": cfg.layout, "seed": cfg.seed,
+                "scale": cfg.scale})
     return 0
