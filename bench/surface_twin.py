@@ -11,6 +11,8 @@ memory is per variant):
   ours-own-cells     ours-c2f with each cell's plane fitted to its own points only (--cell-neighbour-weight 0)
   ours-keep-islands  ours-c2f without the matcher's island filter (MatchParams.segment_min_px None)
   ours-lsm9          ours-c2f with a 9 px sub-pixel window (`pipeline surface --lsm-window-px 9`; default 7)
+  ours-c2f-3it, ours-reference-3it  the same with the refinement before issue #29.1 (3 fixed iterations);
+                  ours-reference also reports its surface minus the pyramid band's (same pair, per cell)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -247,7 +249,16 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _band_agreement(diff_m: np.ndarray) -> dict[str, float]:
+    """Reference-band minus pyramid-band surface of the same pair, per slope-grid cell (m)."""
+    d = diff_m[np.isfinite(diff_m)]
+    med = float(np.median(d))
+    return {"cells": int(d.size), "mean_m": float(np.mean(d)), "median_m": med,
+            "nmad_m": float(1.4826 * np.median(np.abs(d - med))), "p90_abs_m": float(np.quantile(np.abs(d), 0.9))}
+
+
 def _variant(name: str, twin: str, q: Any) -> None:
+    label = name
     twin_p = Path(twin)
     site, left, right, il, ir, aoi = _load(twin_p, 0)
     t0 = time.perf_counter()
@@ -268,7 +279,12 @@ def _variant(name: str, twin: str, q: Any) -> None:
         overlap = int(keep.sum())
         grid = None  # plain SGBM is not gridded here
     else:
+        fixed3 = name.endswith("-3it")  # the refinement before issue #29.1: 3 iterations, no convergence test
+        name = name.removesuffix("-3it")
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
+        if fixed3:
+            params = replace(params, match=replace(params.match, subpixel=replace(
+                params.match.subpixel, max_iterations=3, step_tol_px=1e-12, restless_step_px=None)))
         if name == "ours-own-cells":
             params = replace(params, cell_neighbour_weight=0.0)
         if name == "ours-sgbm-levels":
@@ -282,6 +298,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
             ref = ReferenceSurface(res.frame, res.slope_grid)
+            first_h = res.slope_grid.height_m.copy()
             del res
             gc.collect()
             _reset_peak_rss()  # the peak of the guided pass alone, not of the first one
@@ -289,10 +306,15 @@ def _variant(name: str, twin: str, q: Any) -> None:
             res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, reference=ref,
                                     aoi_polygons_px=aoi)
         seconds = time.perf_counter() - t0
+        if name == "ours-reference":
+            # issue #29.1: the same pair through the two bands must give the same surface
+            extra_bands = _band_agreement(res.slope_grid.height_m - first_h)
         cloud = res.cloud
         rect = res.rect
         grid = res.slope_grid
         extra = {**res.timings_s, "qc": res.qc}
+        if name == "ours-reference":
+            extra["reference_minus_pyramid_band"] = extra_bands
         overlap = int(res.qc["overlap_pixels"])
         keep = _keep_mask(rect, aoi, params.grid_step_px)
     rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
@@ -300,7 +322,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
     err = errs["depth_m"]
     dem = None if grid is None else dem_errors(twin_p, grid)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
-    q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
+    q.put({"variant": label, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
            **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
            "depth_error_by_incidence": incidence_classes(errs), "height_error_ze": _stats(errs["height_m"]),
            "dem_error": dem,
@@ -415,6 +437,20 @@ def main() -> int:
         graze = f"{100 * g['points_fraction']:.1f}%, {g['rms_m']:.3f}" if g else "n/a"
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | {graze} | {z['rms_m']:.3f}, {z['nmad_m']:.3f}, "
                      f"{100 * z['gross_gt_50cm_fraction']:.3f}% |")
+    lines += ["", "Sub-pixel refinement (issue #29.1): iterations (largest over the chunks), final step (the 90th "
+              "percentile of a chunk's steps, largest chunk), and for the reference band its surface minus the "
+              "pyramid band's on the same pair, per slope-grid cell:", "",
+              "| variant | median sigma px | LSM iterations | final step px | ref - pyramid: mean m | median m "
+              "| NMAD m | abs p90 m |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        qc = r.get("qc")
+        if not qc:
+            continue
+        band = r.get("reference_minus_pyramid_band")
+        diffs = ("n/a",) * 4 if not band else (f"{band['mean_m']:+.4f}", f"{band['median_m']:+.4f}",
+                                               f"{band['nmad_m']:.4f}", f"{band['p90_abs_m']:.4f}")
+        lines.append(f"| {name} | {qc['median_sigma_px']:.3f} | {qc.get('lsm_iterations', 3)} | "
+                     f"{qc.get('lsm_final_step_px', float('nan')):.4f} | {' | '.join(diffs)} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out_json} and .md")
     return 0

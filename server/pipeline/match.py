@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from server.pipeline.subpixel import SubpixelParams, refine_disparity
+from server.pipeline.subpixel import SubpixelParams, refine_disparity_qc
 
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
@@ -91,6 +91,9 @@ class MatchQC:
     tiles: int
     disparity_evaluations: int
     occlusion_rejected_fraction: float = 0.0
+    lsm_iterations: int = 0  # the sub-pixel refinement's largest iteration count over its chunks
+    lsm_final_step_px: float = 0.0  # its largest last step (subpixel.STEP_QUANTILE of a chunk's pixels)
+    lsm_converged_fraction: float = 1.0  # chunks that converged before max_iterations
 
     def as_dict(self) -> dict[str, float | int]:
         """JSON-ready numbers."""
@@ -487,7 +490,7 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
     d[~keep] = np.nan
 
     if params.refine:
-        d, sigma = refine_disparity(_gray(left), _gray(right), d, params.subpixel, col0)
+        d, sigma, refine_qc = refine_disparity_qc(_gray(left), _gray(right), d, params.subpixel, col0)
         too_loose = np.isfinite(d) & ~(sigma <= params.max_sigma_px)
         sigma[too_loose] = np.nan
         d[too_loose] = np.nan
@@ -504,6 +507,7 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
             disc_rejected |= small
     else:
         sigma = np.where(np.isfinite(d), 1.0 / 16.0 / math.sqrt(12.0), np.nan).astype(np.float32)
+        refine_qc = None
     matched = d.copy()  # what the matcher found, before the occlusion test
     if params.occlusion_tolerance_px is not None:
         occlusion_rejected = occluded(d, params.occlusion_tolerance_px)
@@ -538,6 +542,9 @@ def _match_window(left: U8, right: U8, d_min: float, d_max: float, params: Match
         tiles=n_tiles,
         disparity_evaluations=evals,
         occlusion_rejected_fraction=float(occlusion_rejected[sel].sum() / n),
+        lsm_iterations=0 if refine_qc is None else refine_qc.iterations_max,
+        lsm_final_step_px=0.0 if refine_qc is None else refine_qc.final_step_px,
+        lsm_converged_fraction=1.0 if refine_qc is None else refine_qc.converged_fraction,
     )
     return Disparity(d, sigma.astype(np.float32), conf, measured, qc)
 

@@ -24,6 +24,13 @@ that DIC practice removes this way; Pan, Xie and Wang 2013). The filter correlat
 noise, so the filtered residuals understate it (full-res twin: median sigma 0.079 against 0.102 px for
 about the same error, NMAD of error / sigma 1.82 against 1.45); the precision is therefore evaluated once
 more on the original images at the final disparities, which keeps its calibration (1.43 against 1.45).
+Iterations (issue #29.1): each one is a Gauss-Newton step clipped to 0.5 px; they run until the step of the
+chunk's pixels (its 90th percentile) falls below step_tol_px, at most max_iterations, and pixels still moving
+more than restless_step_px then are no measurement. A fixed 3 left part of the start's offset in the result:
+the reference band (start at the reference's disparity) and the pyramid band gave surfaces 2-4 cm apart, and
+the bias that the pre-filter seemed to remove was mostly that (0.2 px fraction from the integer start:
+0.068 px left after 3 iterations, -0.009 px converged, with or without the filter; the filter now converges
+in fewer iterations and keeps the unfiltered dense form's noise from feeding back through its own warp).
 The image is processed in chunks, with window moments taken about each pixel and disparities relative to
 the chunk's median, so that float32 window sums stay precise and memory stays bounded.
 """
@@ -39,6 +46,9 @@ from numpy.typing import NDArray
 
 F32 = NDArray[np.float32]
 F64 = NDArray[np.float64]
+STEP_QUANTILE = 0.9  # the step that decides convergence: ~1 % of the pixels (depth edges, occlusions, blank
+# patches) keep oscillating whatever the count, while the other 99 % have long converged
+HALO_ITERATIONS = 8  # chunks overlap by this many iterations' reach (a window's influence decays beyond)
 SHIFT_GAIN = np.float32(0.5)  # a side window must halve sigma to replace the centred one (0.7: NMAD worse)
 
 
@@ -47,7 +57,13 @@ class SubpixelParams:
     """Window and iteration settings of the least-squares refinement."""
 
     window_px: int = 7
-    iterations: int = 3
+    # iterations run until the step falls below step_tol_px (its STEP_QUANTILE over the chunk's pixels),
+    # at most max_iterations: a fixed 3 left part of a biased start in the result (issue #29.1: the
+    # reference band's surface 6-7 cm up-dip of the pyramid band's on an oblique slope)
+    max_iterations: int = 15
+    step_tol_px: float = 0.01
+    # a pixel still moving this much at the last iteration has not converged: no measurement (None: keep it)
+    restless_step_px: float | None = 0.1
     max_step_px: float = 1.0
     chunk_rows: int = 256
     chunk_cols: int = 512
@@ -59,6 +75,21 @@ class SubpixelParams:
     # RMS 2.23 -> 2.13 cm, DEM 5.93 -> 5.72 cm RMS, depth NMAD 3.84 -> 3.76 cm; 0.7 px lost 4 % of the
     # differenced cells, 1.0 px was worse everywhere. 0 = off.
     prefilter_sigma_px: float = 0.5
+
+
+@dataclass(frozen=True)
+class RefineQC:
+    """How the iterations ended: counts over the chunks, the last step (px), chunks that converged."""
+
+    chunks: int
+    iterations_max: int
+    iterations_median: float
+    final_step_px: float  # the largest chunk's STEP_QUANTILE step at its last iteration
+    converged_fraction: float  # chunks whose step fell below the tolerance before max_iterations
+
+    def as_dict(self) -> dict[str, float | int]:
+        """JSON-ready numbers."""
+        return dict(self.__dict__)
 
 
 def _x_gradient(img: F32) -> F32:
@@ -221,16 +252,19 @@ def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
 
 
 def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams,
-                  raw: tuple[F32, F32, F32] | None = None) -> tuple[F32, F32]:
+                  raw: tuple[F32, F32, F32] | None = None) -> tuple[F32, F32, int, float, bool]:
     """Refine one chunk: left/d_in are the chunk, right/grad the same rows at full width, x0 its first column.
 
     Disparities are taken relative to the chunk's median, so that float32 sums keep their precision.
     raw (left, right, grad before the pre-filter): the precision is evaluated on them at the final disparities.
+    Iterates until the STEP_QUANTILE of the pixels' steps is below p.step_tol_px (or p.max_iterations); pixels
+    still moving more than p.restless_step_px at the last iteration keep their start and no sigma. Returns
+    (disparity, sigma, iterations, that last step in px, converged).
     """
     h, w = left.shape
     valid = np.isfinite(d_in)
     if not valid.any():
-        return d_in.copy(), np.full((h, w), np.nan, np.float32)
+        return d_in.copy(), np.full((h, w), np.nan, np.float32), 0, 0.0, True
     d_ref = float(np.round(np.median(d_in[valid])))
     d0 = np.where(valid, d_in - d_ref, 0.0).astype(np.float32)
     d = d0.copy()
@@ -243,14 +277,25 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
     ok = valid.copy()
     sigma = np.full((h, w), np.nan, np.float32)
     choice = np.full((h, w), -1, np.int8)
-    for _ in range(p.iterations):
+    iterations, step, converged = 0, float("inf"), False
+    last = np.zeros((h, w), np.float32)
+    while iterations < p.max_iterations:
+        iterations += 1
         warped, g = _warp(right, grad, x_abs - d, yv)
         d_new, t1, t2, sigma, good = _solve_windows(left, warped, g, d, win)
         if adaptive:
             d_new, sigma, good, choice = _shifted_windows(d_new, t1, t2, sigma, good, shift)
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
+        last = np.abs(d_new - d)
         d = np.where(ok, d_new, d0).astype(np.float32)
+        moved = last[ok]
+        step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
+        if step < p.step_tol_px:
+            converged = True
+            break
+    if p.restless_step_px is not None:
+        ok &= ~(last > np.float32(p.restless_step_px))
     if raw is not None:
         # the pre-filter correlates the noise, so the filtered residuals understate it: the precision is
         # the least-squares one of the original images at the final disparities, from the same window
@@ -259,7 +304,7 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
         sigma = _chosen_sigma(s_raw, g_raw, choice, shift) if adaptive else np.where(g_raw, s_raw, np.nan)
     out = np.where(valid, np.where(ok, d, d0) + np.float32(d_ref), np.nan).astype(np.float32)
     sig = np.where(valid & ok, sigma, np.nan).astype(np.float32)
-    return out, sig
+    return out, sig, iterations, step, converged
 
 
 def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelParams = SubpixelParams(),
@@ -270,11 +315,21 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
     get sigma = NaN. Works in chunks (with a halo covering the iterations' reach) to bound memory. left (and
     the disparity) may be a window of columns starting at right's column col0, with the same rows.
     """
+    d, sigma, _ = refine_disparity_qc(left, right, disparity_px, params, col0)
+    return d, sigma
+
+
+def refine_disparity_qc(left: F32, right: F32, disparity_px: F32, params: SubpixelParams = SubpixelParams(),
+                        col0: int = 0) -> tuple[F32, F32, RefineQC]:
+    """refine_disparity with how its iterations ended (RefineQC: iteration counts, final step, convergence)."""
     left = np.asarray(left, np.float32)
     right = np.asarray(right, np.float32)
     h, w = left.shape
     if right.shape[0] != h or right.shape[1] < col0 + w:
         raise ValueError(f"left {left.shape} and right {right.shape} do not share rows (col0 {col0})")
+    if params.max_iterations < 1 or not params.step_tol_px > 0:
+        raise ValueError(f"max_iterations {params.max_iterations} must be >= 1 and step_tol_px "
+                         f"{params.step_tol_px} > 0")
     grad = _x_gradient(right)
     raw: tuple[F32, F32, F32] | None = None
     if params.prefilter_sigma_px > 0:
@@ -283,7 +338,7 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
         grad = _x_gradient(right)
     out = np.full((h, w), np.nan, np.float32)
     sigma = np.full((h, w), np.nan, np.float32)
-    halo = (params.window_px // 2 + 1) * params.iterations
+    halo = (params.window_px // 2 + 1) * min(params.max_iterations, HALO_ITERATIONS)
     jobs = []
     for r0 in range(0, h, params.chunk_rows):
         r1 = min(h, r0 + params.chunk_rows)
@@ -295,18 +350,23 @@ def refine_disparity(left: F32, right: F32, disparity_px: F32, params: SubpixelP
             b0, b1 = max(0, c0 - halo), min(w, c1 + halo)
             jobs.append((r0, r1, a0, a1, c0, c1, b0, b1))
 
-    def work(job: tuple[int, ...]) -> None:
+    def work(job: tuple[int, ...]) -> tuple[int, float, bool]:
         r0, r1, a0, a1, c0, c1, b0, b1 = job
         chunk_raw = None if raw is None else (raw[0][a0:a1, b0:b1], raw[1][a0:a1], raw[2][a0:a1])
-        d, s = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1], disparity_px[a0:a1, b0:b1],
-                             b0 + col0, params, chunk_raw)
+        d, s, its, step, conv = _refine_chunk(left[a0:a1, b0:b1], right[a0:a1], grad[a0:a1],
+                                              disparity_px[a0:a1, b0:b1], b0 + col0, params, chunk_raw)
         out[r0:r1, c0:c1] = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
         sigma[r0:r1, c0:c1] = s[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+        return its, step, conv
 
     # chunks write disjoint parts of the outputs; numpy and OpenCV release the GIL on large arrays
     with ThreadPoolExecutor(max_workers=max(1, params.threads)) as pool:
-        list(pool.map(work, jobs))
-    return out, sigma
+        ends = list(pool.map(work, jobs))
+    qc = RefineQC(chunks=len(ends), iterations_max=max((e[0] for e in ends), default=0),
+                  iterations_median=float(np.median([e[0] for e in ends])) if ends else 0.0,
+                  final_step_px=max((e[1] for e in ends), default=0.0),
+                  converged_fraction=float(np.mean([e[2] for e in ends])) if ends else 1.0)
+    return out, sigma, qc
 
 
 def refine_disparity_reference(left: F32, right: F32, disparity_px: F32,
@@ -341,7 +401,7 @@ def refine_disparity_reference(left: F32, right: F32, disparity_px: F32,
                 continue
             d = d0
             good = True
-            for _ in range(params.iterations):
+            for _ in range(params.max_iterations):
                 gs, rs = [], []
                 for yy in range(y - half, y + half + 1):
                     for xx in range(x - half, x + half + 1):
@@ -354,8 +414,11 @@ def refine_disparity_reference(left: F32, right: F32, disparity_px: F32,
                 if sgg <= 1e-6:
                     good = False
                     break
-                d += float(np.clip(-(g * r).mean() / sgg, -0.5, 0.5))
+                step = float(np.clip(-(g * r).mean() / sgg, -0.5, 0.5))
+                d += step
                 if abs(d - d0) > params.max_step_px:
                     good = False
+                if abs(step) < params.step_tol_px:
+                    break
             out[y, x] = d if good else d0
     return out

@@ -61,7 +61,7 @@ def test_fast_refinement_agrees_with_reference_on_constant_shift():
     true_d = np.full((h, w), 4.35, np.float32)
     left, right = _pair(true_d, seed=3)
     start = np.full((h, w), 4.0, np.float32)
-    p = SubpixelParams(window_px=7, iterations=3)
+    p = SubpixelParams(window_px=7)
     fast, _ = refine_disparity(left.astype(np.float32), right.astype(np.float32), start, p)
     ref = refine_disparity_reference(left.astype(np.float32), right.astype(np.float32), start, p)
     inner = (slice(6, -6), slice(6, -6))
@@ -211,9 +211,10 @@ def test_roi_skips_tiles_outside_and_keeps_the_answer_inside(mode, cols):
     both = np.isfinite(a) & np.isfinite(b)
     # within 0.02 px: the roi's window starts the SGBM tiles and refinement chunks at other pixels, and the
     # refinement is coupled through each window's neighbours (with the pre-filter one pixel in 4500 moves
-    # 0.0145 px, nearer the truth)
+    # 0.0145 px, nearer the truth); each chunk iterates until its own step falls below the tolerance, so
+    # chunks holding other pixels stop at other counts, within about the tolerance of each other
     assert both.mean() > 0.9 and np.abs(a[both] - b[both]).max() < 2e-2
-    assert np.mean(np.abs(a[both] - b[both]) < 1e-3) > 0.99
+    assert np.mean(np.abs(a[both] - b[both]) < SubpixelParams().step_tol_px) > 0.99
     assert np.nanmean(np.abs(b - true_d[inner])) < 0.15
     with pytest.raises(ValueError, match="roi"):
         match_pair(left, right, 0, 64, params, roi=roi[:10])

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
-from server.pipeline.subpixel import SubpixelParams, refine_disparity
+from server.pipeline.subpixel import SubpixelParams, refine_disparity_qc
 
 INNER = (slice(12, -12), slice(12, -12))
 
@@ -31,29 +33,37 @@ def _waves(h: int, w: int, d: float, seed: int, noise: float = 0.0) -> tuple[np.
     return left.astype(np.float32), right.astype(np.float32)
 
 
-def _refine(left: np.ndarray, right: np.ndarray, d: float, prefilter: float) -> tuple[np.ndarray, np.ndarray]:
+def _refine(left: np.ndarray, right: np.ndarray, d: float, prefilter: float,
+            params: SubpixelParams = SubpixelParams()) -> tuple[np.ndarray, np.ndarray, int]:
     start = np.full(left.shape, round(d), np.float32)
-    out, sigma = refine_disparity(left, right, start, SubpixelParams(prefilter_sigma_px=prefilter))
-    return out[INNER] - np.float32(d), sigma[INNER]
+    out, sigma, qc = refine_disparity_qc(left, right, start, replace(params, prefilter_sigma_px=prefilter))
+    return out[INNER] - np.float32(d), sigma[INNER], qc.iterations_max
 
 
-def test_prefilter_reduces_the_bias_of_fractional_shifts():
-    """Bicubic resampling renders fine texture wrongly between pixels: a 0.2 / 0.35 px fraction is biased."""
+def test_fractional_shifts_are_unbiased_once_converged_and_the_prefilter_converges_sooner():
+    """A 0.2 / 0.35 px fraction started at the integer: 3 fixed iterations left 0.04-0.07 px of it (what was taken
+    for bicubic interpolation bias); iterated to convergence both are within 0.015 px, the filtered sooner."""
+    fixed3 = SubpixelParams(max_iterations=3, step_tol_px=1e-12, restless_step_px=None)
     for frac in (0.2, 0.35):
         left, right = _waves(80, 120, 5.0 + frac, seed=3)
-        plain, _ = _refine(left, right, 5.0 + frac, 0.0)
-        filtered, _ = _refine(left, right, 5.0 + frac, 0.5)
-        assert np.isfinite(filtered).all()
-        assert abs(float(np.mean(plain))) > 0.05  # the bias the filter is for
-        assert abs(float(np.mean(filtered))) < 0.7 * abs(float(np.mean(plain)))
+        plain, _, n_plain = _refine(left, right, 5.0 + frac, 0.0)
+        filtered, _, n_filtered = _refine(left, right, 5.0 + frac, 0.5)
+        early, _, _ = _refine(left, right, 5.0 + frac, 0.5, fixed3)
+        assert np.isfinite(filtered).all() and np.isfinite(plain).all()
+        assert abs(float(np.mean(early))) > 0.03  # the bias of stopping early
+        assert abs(float(np.mean(filtered))) < 0.015 and abs(float(np.mean(plain))) < 0.015
+        assert float(np.std(filtered)) <= 1.05 * float(np.std(plain))
+        assert n_filtered < n_plain
 
 
 def test_precision_is_that_of_the_original_images_with_the_prefilter():
     """The filter smooths the noise too; sigma must still describe the error, as it does without the filter."""
     left, right = _waves(120, 160, 6.5, seed=5, noise=2.0)  # half a pixel: no interpolation bias
-    plain_err, plain_sigma = _refine(left, right, 6.5, 0.0)
-    err, sigma = _refine(left, right, 6.5, 0.5)
-    spread = float(np.std(err))
-    assert 0.8 * spread < float(np.median(sigma)) < 1.6 * spread
-    assert abs(float(np.median(sigma)) / float(np.median(plain_sigma)) - 1.0) < 0.1
-    assert spread < 1.2 * float(np.std(plain_err))
+    plain_err, plain_sigma, _ = _refine(left, right, 6.5, 0.0)
+    err, sigma, _ = _refine(left, right, 6.5, 0.5)
+    assert np.isfinite(sigma).mean() > 0.99  # the others did not converge: no measurement (NaN sigma)
+    spread = float(np.std(err[np.isfinite(sigma)]))
+    assert 0.8 * spread < float(np.nanmedian(sigma)) < 1.6 * spread
+    assert abs(float(np.nanmedian(sigma)) / float(np.nanmedian(plain_sigma)) - 1.0) < 0.1
+    # iterated on, the unfiltered dense form lets some pixels wander (noise feeds back through its warp)
+    assert spread < 1.2 * float(np.std(plain_err[np.isfinite(plain_sigma)]))
