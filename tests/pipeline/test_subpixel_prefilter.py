@@ -34,7 +34,8 @@ def _waves(h: int, w: int, d: float, seed: int, noise: float = 0.0) -> tuple[np.
 
 
 def _refine(left: np.ndarray, right: np.ndarray, d: float, prefilter: float,
-            params: SubpixelParams = SubpixelParams()) -> tuple[np.ndarray, np.ndarray, int]:
+            params: SubpixelParams | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    params = params or SubpixelParams()
     start = np.full(left.shape, round(d), np.float32)
     out, sigma, qc = refine_disparity_qc(left, right, start, replace(params, prefilter_sigma_px=prefilter))
     return out[INNER] - np.float32(d), sigma[INNER], qc.iterations_max
