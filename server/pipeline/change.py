@@ -224,7 +224,8 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
         "change_mask": {"regions": result.mask.regions, "changed_area_m2": result.mask.changed_area_m2,
                         "sigma_m": result.mask.sigma_m,
                         "threshold_m": float(np.nanmin(result.mask.threshold_m)),
-                        "quarter_test_window_cells": result.mask.quarter_window_cells},
+                        "quarter_test_window_cells": result.mask.quarter_window_cells,
+                        "region_test": None if result.mask.region_test is None else result.mask.region_test.as_dict()},
         "notes": result.notes, "grid_source": result.grid_source,
     }
     if result.area_after is not None:

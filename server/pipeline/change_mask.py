@@ -22,6 +22,24 @@ recall instead of about half the time for a change just above 5 cm:
   window (full-res twin, saxe epoch 1, with a quarter: recall > 5 cm 89.6 -> 95.9 %, false area on still ground
   0.02 -> 0.04 %; stable pair 0.04 % flagged both ways).
 Connected regions (8-neighbourhood) smaller than ``min_area_m2`` are dropped.
+
+Issue #29.3 (foreign pictures, quarter scale: 5.6 % of stable ground flagged in 362 small regions at 20 %
+recall; the twin's own quarter scale: 5.9 % at 44 %) adds two steps that follow the measured precision:
+- the coherent test: the difference (winsorised at max(4 sigma, 2 threshold_m), so that a blunder cannot
+  pass for motion) averaged over about coherent_window_m, against max(threshold_m - recall_z sigma_c,
+  k_sigma_smoothed sigma_c), sigma_c the NMAD of that average on stable ground (which carries the noise's
+  spatial correlation): a slope moving 5 cm over metres is found where single cells are too noisy to show it;
+- the region test: each candidate region, grown by half the coherent window so that its statistic includes
+  the cells around it that did not pass (the cells picked for being large are a biased sample; grown, a
+  cluster of noise averages back towards zero and a moved area does not), is changed only when its mean
+  difference is significant: |mean| > z sigma_local sqrt(a / n), n the grown region's cells, a the
+  correlation area in cells (the coherent window's cells times (sigma_c / sigma)^2, at least 1), sigma_local
+  the NMAD of the unflagged cells in blocks of about local_window_m around it; or when its mean squared
+  difference over sigma_local^2 exceeds 1 by z sqrt(2 a / n) (ground moving along its own rough surface
+  changes by + and - several cm with a zero mean: the quarter test's case). z is region_z, raised (up to
+  region_z_max) until the regions lying on the stable ground cover at most max_false_fraction of it: the
+  stable ground is the null sample that calibrates the test where the noise is kinder or harsher than
+  Gaussian.
 """
 
 from __future__ import annotations
@@ -65,6 +83,33 @@ class ChangeMaskParams:
     # the quarter-size twin's no-motion pair (1.13 m cells, 3 x 3) the test took the false area from 2017 to
     # 2718 m^2, and on the full-res stable pair at 1 m cells from 0.43 to 0.83 %
     quarter_min_cells: int = 5
+    # issue #29.3 (module docstring). The coherent test's window, the odd number of cells nearest (0 = off;
+    # off under 3 cells)
+    coherent_window_m: float = 5.0
+    region_test: bool = True
+    region_z: float = 4.0  # the region's mean must exceed this many of its standard errors
+    region_z_max: float = 12.0
+    max_false_fraction: float = 0.005  # of the stable cells, left to regions there by the calibrated z
+    local_window_m: float = 25.0  # blocks of the local sigma
+    coherent_max_m: float = 40.0  # the coherent test's largest window (doubling from coherent_window_m)
+
+
+@dataclass(frozen=True)
+class RegionTest:
+    """What the region test did: candidate regions, those kept, the z used, the correlation area (cells)."""
+
+    candidates: int
+    kept: int
+    z: float
+    correlation_cells: float
+    sigma_coherent_m: float
+    coherent_threshold_m: float  # the coherent test's threshold on the window mean (NaN: test off)
+    coherent_window_cells: int
+    stable_false_fraction: float  # of the stable cells, in kept regions
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        """JSON-ready numbers (NaN as None)."""
+        return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -77,6 +122,7 @@ class ChangeMask:
     regions: int
     changed_area_m2: float
     quarter_window_cells: int = 0  # the quarter test's window width (0 = off: quarter_window_m 0, cells too large)
+    region_test: RegionTest | None = None
 
 
 def smoothing_cells(cell_m: float, smooth_m: float) -> int:
@@ -130,6 +176,10 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
             measured = ndimage.uniform_filter(finite.astype(np.float64), size=width_q, mode="constant")
             raw |= finite & (measured >= 0.5) & (upper > 1.0)
         thr = np.minimum(thr, thr_cell)
+    region: RegionTest | None = None
+    if p.region_test or p.coherent_window_m > 0:
+        raw, thr, region = _coherent_and_region_tests(difference, filled, finite, raw, thr, stable, sigma,
+                                                      sigma_cell_m, cell_m, p)
     labels, n = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
     min_cells = max(1, int(np.ceil(p.min_area_m2 / cell_area_m2 - 1e-9)))
     if n:
@@ -142,4 +192,109 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         mask = raw
         regions = 0
     return ChangeMask(mask=np.asarray(mask, dtype=bool), threshold_m=thr, sigma_m=sigma, regions=regions,
-                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2), quarter_window_cells=width_q)
+                      changed_area_m2=float(np.count_nonzero(mask) * cell_area_m2), quarter_window_cells=width_q,
+                      region_test=region)
+
+
+def _local_sigma(filled: FloatArray, usable: BoolArray, block: int, fallback: float) -> FloatArray:
+    """NMAD of the usable cells in blocks of block x block cells (fallback where a block has under 30)."""
+    rows, cols = filled.shape
+    out = np.full((rows, cols), fallback)
+    for r0 in range(0, rows, block):
+        for c0 in range(0, cols, block):
+            sel = usable[r0:r0 + block, c0:c0 + block]
+            if np.count_nonzero(sel) >= 30:
+                out[r0:r0 + block, c0:c0 + block] = nmad(filled[r0:r0 + block, c0:c0 + block][sel])
+    return out
+
+
+def _window_mean(wins: FloatArray, finite: BoolArray, usable_stable: BoolArray | None, sigma: float,
+                 sigma_cell_m: FloatArray | None, width: int, source: str) -> tuple[FloatArray, float]:
+    """Mean of the measured cells in width x width windows (at least half measured) and its noise (m)."""
+    num = ndimage.uniform_filter(np.where(finite, wins, 0.0), size=width, mode="constant")
+    den = ndimage.uniform_filter(finite.astype(np.float64), size=width, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(den >= 0.5, num / den, np.nan)
+    if source == "stable" and usable_stable is not None and np.isfinite(mean[usable_stable]).any():
+        return mean, nmad(mean[usable_stable & np.isfinite(mean)])
+    if source == "cell" and sigma_cell_m is not None:
+        return mean, float(np.nanmedian(sigma_cell_m)) / width  # independent cells: the mean's standard error
+    return mean, sigma / width
+
+
+def _coherent_and_region_tests(difference: FloatArray, filled: FloatArray, finite: BoolArray, raw: BoolArray,
+                               thr: FloatArray, stable: BoolArray | None, sigma: float,
+                               sigma_cell_m: FloatArray | None, cell_m: float,
+                               p: ChangeMaskParams) -> tuple[BoolArray, FloatArray, RegionTest | None]:
+    """The coherent test (adds cells) and the region test (drops regions), module docstring: (raw, thr, report)."""
+    usable_stable = None if stable is None else stable & finite
+    if not np.isfinite(sigma):
+        sigma = nmad(difference[finite]) if finite.any() else float("nan")
+    if not np.isfinite(sigma) or sigma <= 0:
+        return raw, thr, None
+    clip = max(4.0 * sigma, 2.0 * p.threshold_m)
+    wins = np.clip(filled, -clip, clip)
+    wc = smoothing_cells(cell_m, p.coherent_window_m) if p.coherent_window_m > 0 else 1
+    wa = max(wc, 3)  # the window of the correlation estimate
+    mean_c, sigma_c = _window_mean(wins, finite, usable_stable, sigma, sigma_cell_m, wa, p.sigma_source)
+    corr = float(np.clip(wa * wa * (sigma_c / sigma) ** 2, 1.0, wa * wa))
+    thr_c = float("nan")
+    if wc >= 3:
+        # the window and its doubles up to a quarter of the grid: a larger mean is known better and finds a
+        # smaller change over a larger area
+        width, scale_mean, scale_sigma = wc, mean_c, sigma_c
+        while True:
+            t = max(p.threshold_m - p.recall_z * scale_sigma, p.k_sigma_smoothed * scale_sigma)
+            thr_c = t if not np.isfinite(thr_c) else min(thr_c, t)
+            hit = finite & np.isfinite(scale_mean) & (np.abs(np.nan_to_num(scale_mean)) > t)
+            if width > wc:  # a larger window blurs the edges: the cell's own window must agree, at 1 sigma
+                hit &= np.nan_to_num(mean_c * np.sign(scale_mean)) > sigma_c
+            raw = raw | hit
+            width = 2 * width + 1
+            if width > min(difference.shape) // 4 or width * cell_m > p.coherent_max_m:
+                break
+            scale_mean, scale_sigma = _window_mean(wins, finite, usable_stable, sigma, sigma_cell_m, width,
+                                                   p.sigma_source)
+    if not p.region_test or not raw.any():
+        return raw, thr, RegionTest(0, 0, p.region_z, corr, sigma_c, thr_c, wc if wc >= 3 else 0, 0.0)
+    grow = max(1, wa // 2)
+    regions, n = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
+    # each region grown by `grow` cells: a cell near candidates belongs to the nearest one's region
+    dist, (ir, ic) = ndimage.distance_transform_edt(~raw, return_indices=True)
+    labels = np.where(dist <= grow, regions[ir, ic], 0)
+    block = max(8, round(p.local_window_m / cell_m))
+    local = np.maximum(_local_sigma(filled, finite & ~raw, block, sigma), 0.5 * sigma)
+    idx = labels.ravel()
+    on = finite.ravel() & (idx > 0)
+    count = np.bincount(idx[on], minlength=n + 1).astype(np.float64)
+    total = np.bincount(idx[on], weights=wins.ravel()[on], minlength=n + 1)
+    sig_sum = np.bincount(idx[on], weights=local.ravel()[on], minlength=n + 1)
+    energy = np.bincount(idx[on], weights=(wins / local).ravel()[on] ** 2, minlength=n + 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_r = total / count
+        sig_r = (sig_sum / count) * np.sqrt(corr / count)
+        # the mean (a surface that rose or sank) or the energy (ground moving along its own rough surface:
+        # + and - several cm, mean zero), each against its standard error under noise alone
+        z = np.fmax(np.abs(mean_r) / sig_r, (energy / count - 1.0) / np.sqrt(2.0 * corr / count))
+    z[0] = 0.0
+    z = np.nan_to_num(z, nan=0.0)
+    z_used = p.region_z
+    stable_frac = 0.0
+    if usable_stable is not None and usable_stable.any():
+        n_stable = float(np.count_nonzero(usable_stable))
+        raw_stable = np.bincount(idx[(raw & usable_stable).ravel()], minlength=n + 1).astype(np.float64)
+        raw_stable[0] = 0.0
+        # raise z until the flagged cells on stable ground are at most max_false_fraction of it
+        order = np.argsort(-z)
+        flagged = np.cumsum(raw_stable[order])
+        over = flagged > p.max_false_fraction * n_stable
+        if over.any():
+            first = int(np.argmax(over))  # the region whose admission would exceed the budget
+            z_used = float(min(max(p.region_z, np.nextafter(z[order[first]], np.inf)), p.region_z_max))
+        keep_l = z >= z_used
+        stable_frac = float(raw_stable[keep_l].sum() / n_stable)
+    keep_l = z >= z_used
+    keep_l[0] = False
+    candidates, kept = n, int(np.count_nonzero(keep_l))
+    raw = ndimage.binary_fill_holes(raw & keep_l[regions]) & finite  # enclosed by a changed region: changed
+    return raw, thr, RegionTest(candidates, kept, z_used, corr, sigma_c, thr_c, wc if wc >= 3 else 0, stable_frac)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -42,11 +43,14 @@ def test_per_cell_sigma() -> None:
     diff = np.full((10, 10), 0.07)
     sig = np.full((10, 10), 0.01)
     sig[:, 5:] = 0.05  # imprecise half: 2 sigma = 10 cm > 7 cm
-    cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell", min_area_m2=2))
+    seed_test = ChangeMaskParams(sigma_source="cell", min_area_m2=2, coherent_window_m=0.0, region_test=False)
+    cm = change_mask(diff, 1.0, sigma_cell_m=sig, params=seed_test)
     assert cm.mask[:, :5].all() and not cm.mask[:, 5:].any()
+    # over 5 x 5 cells the imprecise half's mean is known to 1 cm: 7 cm there is a coherent change
+    assert change_mask(diff, 1.0, sigma_cell_m=sig, params=ChangeMaskParams(sigma_source="cell")).mask[2:-2].all()
     assert cm.quarter_window_cells == 0  # 1 m cells: a 2 m window is too few cells for the quarter test
     near = change_mask(diff, 1.0, sigma_cell_m=sig,
-                       params=ChangeMaskParams(sigma_source="cell", min_area_m2=2, quarter_window_m=5.0))
+                       params=replace(seed_test, quarter_window_m=5.0))
     assert near.quarter_window_cells == 5  # column 5 then has the precise half in its window, column 7 does not
     assert near.mask[2:-2, :6].all() and not near.mask[:, 7:].any()
     with pytest.raises(ValueError, match="precision"):
@@ -94,7 +98,9 @@ def test_changes_just_above_5_cm_are_found_19_times_in_20() -> None:
     assert cm.mask[80:160, 80:160].mean() >= 0.95
     assert cm.mask[stable].mean() <= 0.02
     per_cell = change_mask(diff, 0.0625, stable, params=ChangeMaskParams(smooth_m=0.0, recall_z=0.0,
-                                                                           quarter_window_m=0.0))
+                                                                           quarter_window_m=0.0,
+                                                                           coherent_window_m=0.0,
+                                                                           region_test=False))
     assert per_cell.mask[80:160, 80:160].mean() < 0.8  # the seed's plain 5 cm / 2 sigma test misses many
 
 
@@ -157,3 +163,52 @@ def test_without_a_median_the_seed_threshold_holds() -> None:
     moved = diff.copy()
     moved[40:80, 40:80] += 0.01  # 5.4 cm: found
     assert change_mask(moved, 1.0, stable).mask[40:80, 40:80].mean() > 0.9
+
+
+def _foreign(seed: int, nmad_m: float, peak_m: float, n: int = 240) -> tuple[np.ndarray, ...]:
+    """Correlated noise with heavy tails (3 % Student-t blunders) and a lobe with a ramped margin, 1.13 m cells.
+
+    Returns (difference, true change, still ground, the site's stable areas: strips well away from the lobe).
+    """
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    noise = ndimage.gaussian_filter(rng.standard_normal((n, n)), 1.0)
+    noise *= nmad_m / nmad(noise)
+    gross = rng.random((n, n)) < 0.03
+    noise[gross] += rng.standard_t(2, int(gross.sum())) * 3 * nmad_m
+    rr, cc = np.mgrid[0:n, 0:n]
+    r = np.hypot((rr - 140) / 50.0, (cc - 130) / 70.0)
+    true = peak_m * np.clip((1.0 - r) / 0.3, 0, 1)
+    stable = (r > 1.25) & ((cc < 50) | (rr < 40) | (cc > 200))
+    return true + noise, true, r > 1.0, stable
+
+
+@pytest.mark.parametrize(("seed", "nmad_m", "peak_m"), [(2, 0.064, 0.3), (4, 0.064, 0.12), (1, 0.038, 0.3)])
+def test_noisy_grids_flag_no_false_regions_and_find_the_lobe(seed: int, nmad_m: float, peak_m: float) -> None:
+    """Issue #29.3 at 6.4 cm NMAD (foreign quarter scale): before, ~2.7 % of still ground in ~200 small regions
+    and 32-83 % recall; with the coherent and region tests <= 2 % false area and >= 95 % recall of > 5 cm."""
+    diff, true, still, stable = _foreign(seed, nmad_m, peak_m)
+    cell_area = 1.13 ** 2
+    big = np.abs(true) > 0.05
+    before = change_mask(diff, cell_area, stable, params=ChangeMaskParams(coherent_window_m=0.0, region_test=False))
+    after = change_mask(diff, cell_area, stable)
+    assert before.mask[still].mean() > 0.02 and before.regions > 100
+    assert after.mask[still].mean() <= 0.02
+    assert after.mask[big].mean() >= 0.95
+    assert after.regions < 0.2 * before.regions
+    rt = after.region_test
+    assert rt is not None and rt.kept >= 1
+    assert rt.candidates > 10 * rt.kept  # most candidate regions were noise, and were dropped
+    assert rt.z >= ChangeMaskParams().region_z and rt.stable_false_fraction <= ChangeMaskParams().max_false_fraction
+    assert 1.0 <= rt.correlation_cells <= rt.coherent_window_cells ** 2  # correlated noise: > 1 cell
+
+
+def test_region_test_calibrates_on_the_stable_ground_and_keeps_a_mean_zero_change() -> None:
+    """Noise regions on the stable ground raise z until at most max_false_fraction of it stays flagged."""
+    diff, _, _, stable = _foreign(9, 0.05, 0.0)
+    cm = change_mask(diff, 1.13 ** 2, stable, params=ChangeMaskParams(max_false_fraction=0.001))
+    assert cm.region_test is not None and cm.region_test.stable_false_fraction <= 0.001
+    assert cm.mask[stable].mean() <= 0.001
+    loose = change_mask(diff, 1.13 ** 2, stable, params=ChangeMaskParams(max_false_fraction=0.5, region_z=0.0))
+    assert loose.mask[stable].mean() > 0.01  # without the test, noise is flagged
