@@ -11,6 +11,9 @@ memory is per variant):
   ours-own-cells     ours-c2f with each cell's plane fitted to its own points only (--cell-neighbour-weight 0)
   ours-keep-islands  ours-c2f without the matcher's island filter (MatchParams.segment_min_px None)
   ours-lsm9          ours-c2f with a 9 px sub-pixel window (`pipeline surface --lsm-window-px 9`; default 7)
+  ours-c2f-3it, ours-reference-3it  the same with the refinement before issue #29.1 (3 fixed iterations);
+                  ours-reference also reports its surface minus the pyramid band's (same pair, per cell);
+                  suffix -keep-restless: converged, keeping the pixels still moving at the last iteration
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -21,7 +24,8 @@ right camera (behind ridges, boulders) or outside its image, found by tracing th
 outside the timed part), do not count. The surface model itself (the slope grid users open) is compared with
 the truth at the cell centres (dem_errors).
 
-Writes bench/reports/surface_twin_<tag>.json and .md.
+--layout flank renders the twin's second layout (shared/twin/README.md "Layouts"); the default tag is then
+x<scale>_flank. Writes bench/reports/surface_twin_<tag>.json and .md.
 """
 
 from __future__ import annotations
@@ -246,7 +250,16 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _band_agreement(diff_m: np.ndarray) -> dict[str, float]:
+    """Reference-band minus pyramid-band surface of the same pair, per slope-grid cell (m)."""
+    d = diff_m[np.isfinite(diff_m)]
+    med = float(np.median(d))
+    return {"cells": int(d.size), "mean_m": float(np.mean(d)), "median_m": med,
+            "nmad_m": float(1.4826 * np.median(np.abs(d - med))), "p90_abs_m": float(np.quantile(np.abs(d), 0.9))}
+
+
 def _variant(name: str, twin: str, q: Any) -> None:
+    label = name
     twin_p = Path(twin)
     site, left, right, il, ir, aoi = _load(twin_p, 0)
     t0 = time.perf_counter()
@@ -267,7 +280,16 @@ def _variant(name: str, twin: str, q: Any) -> None:
         overlap = int(keep.sum())
         grid = None  # plain SGBM is not gridded here
     else:
+        fixed3 = name.endswith("-3it")  # the refinement before issue #29.1: 3 iterations, no convergence test
+        keep_restless = name.endswith("-keep-restless")  # converged, but pixels still moving are kept
+        name = name.removesuffix("-3it").removesuffix("-keep-restless")
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
+        if fixed3:
+            params = replace(params, match=replace(params.match, subpixel=replace(
+                params.match.subpixel, max_iterations=3, step_tol_px=1e-12, restless_step_px=None)))
+        if keep_restless:
+            params = replace(params, match=replace(params.match, subpixel=replace(params.match.subpixel,
+                                                                                  restless_step_px=None)))
         if name == "ours-own-cells":
             params = replace(params, cell_neighbour_weight=0.0)
         if name == "ours-sgbm-levels":
@@ -281,6 +303,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
         if name == "ours-reference":
             # epoch 0 again, now guided by its own first surface (the band a reference gives)
             ref = ReferenceSurface(res.frame, res.slope_grid)
+            first_h = res.slope_grid.height_m.copy()
             del res
             gc.collect()
             _reset_peak_rss()  # the peak of the guided pass alone, not of the first one
@@ -288,10 +311,15 @@ def _variant(name: str, twin: str, q: Any) -> None:
             res = surface_from_pair(il, ir, left, right, site.depth_range_m, params, reference=ref,
                                     aoi_polygons_px=aoi)
         seconds = time.perf_counter() - t0
+        if name == "ours-reference":
+            # issue #29.1: the same pair through the two bands must give the same surface
+            extra_bands = _band_agreement(res.slope_grid.height_m - first_h)
         cloud = res.cloud
         rect = res.rect
         grid = res.slope_grid
         extra = {**res.timings_s, "qc": res.qc}
+        if name == "ours-reference":
+            extra["reference_minus_pyramid_band"] = extra_bands
         overlap = int(res.qc["overlap_pixels"])
         keep = _keep_mask(rect, aoi, params.grid_step_px)
     rss_mb = _peak_rss_mb()  # the stage's peak (before the checks)
@@ -299,7 +327,7 @@ def _variant(name: str, twin: str, q: Any) -> None:
     err = errs["depth_m"]
     dem = None if grid is None else dem_errors(twin_p, grid)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
-    q.put({"variant": name, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
+    q.put({"variant": label, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
            **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
            "depth_error_by_incidence": incidence_classes(errs), "height_error_ze": _stats(errs["height_m"]),
            "dem_error": dem,
@@ -323,6 +351,7 @@ def main() -> int:
     ap.add_argument("--twin", type=Path, default=None, help="an existing twin folder")
     ap.add_argument("--scale", type=float, default=0.25)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--layout", default="saxe", help="twin layout when rendering here: saxe (default) or flank")
     ap.add_argument("--runs", type=int, default=3, help="runs per variant (median reported)")
     ap.add_argument("--variants",
                     default="ours-c2f,ours-sgbm-levels,ours-reference,ours-median-cells,ours-own-cells,"
@@ -332,12 +361,13 @@ def main() -> int:
     args = ap.parse_args()
     twin = args.twin
     if twin is None:
-        twin = Path(f"/tmp/slopewatch-bench-twin-s{args.seed}-x{args.scale}")
+        suffix = "" if args.layout == "saxe" else f"-{args.layout}"
+        twin = Path(f"/tmp/slopewatch-bench-twin-s{args.seed}-x{args.scale}{suffix}")
         if not twin.exists():
             from shared.twin.api import render_scene
             from shared.twin.config import scenario_config
 
-            cfg = scenario_config("stable", seed=args.seed, epochs=1, scale=args.scale)
+            cfg = scenario_config("stable", seed=args.seed, epochs=1, scale=args.scale, layout=args.layout)
             cfg.truth_cell_m = 0.5  # the twin's own height cells: bilinear truth is exact
             render_scene(cfg, twin)
     site = load_config(twin / "site.toml", SiteConfig)
@@ -354,18 +384,21 @@ def main() -> int:
               f"(visible {best['visible_coverage']:.3f}, occluded {100 * best['occluded_fraction']:.2f}%), "
               f"depth RMS {best['depth_error']['rms_m']:.3f} m (inliers {best['depth_error']['rms_inliers_m']:.3f}),"
               f" peak {best['peak_rss_mb']:.0f} MB", flush=True)
-    tag = args.tag or f"x{args.scale:g}"
+    layout = json.loads((twin / "twin.json").read_text()).get("layout", "saxe")
+    tag = args.tag or (f"x{args.scale:g}" if layout == "saxe" else f"x{args.scale:g}_{layout}")
     report = {
         "benchmark": "surface_twin", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "opencv": cv2.__version__, "numpy": np.__version__},
-        "inputs": {"twin": str(twin), "scale": args.scale, "seed": args.seed, "image_px": [cam.width_px, cam.height_px],
+        "inputs": {"twin": str(twin), "scale": args.scale, "seed": args.seed, "layout": layout,
+                   "image_px": [cam.width_px, cam.height_px],
                    "focal_px": cam.fx_px, "depth_range_m": list(site.depth_range_m), "runs": args.runs},
         "results": results,
     }
     out_json = ROOT / "bench" / "reports" / f"surface_twin_{tag}.json"
     out_json.write_text(json.dumps(report, indent=2, default=float) + "\n")
-    lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed})", "",
+    lines = [f"# Epoch surface on the digital twin ({cam.width_px} x {cam.height_px} px, seed {args.seed}, layout "
+             f"{layout})", "",
              f"{report['date_utc']}, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}; median of {args.runs} runs; "
              "depth error along the left ray vs the twin's exact surface, area of interest 'slope'; visible cov.: "
              "points / pixels whose true ground both cameras see (occluded: the area of interest's other pixels); "
@@ -409,6 +442,20 @@ def main() -> int:
         graze = f"{100 * g['points_fraction']:.1f}%, {g['rms_m']:.3f}" if g else "n/a"
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | {graze} | {z['rms_m']:.3f}, {z['nmad_m']:.3f}, "
                      f"{100 * z['gross_gt_50cm_fraction']:.3f}% |")
+    lines += ["", "Sub-pixel refinement (issue #29.1): iterations (largest over the chunks), final step (the 90th "
+              "percentile of a chunk's steps, largest chunk), and for the reference band its surface minus the "
+              "pyramid band's on the same pair, per slope-grid cell:", "",
+              "| variant | median sigma px | LSM iterations | final step px | ref - pyramid: mean m | median m "
+              "| NMAD m | abs p90 m |", "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        qc = r.get("qc")
+        if not qc:
+            continue
+        band = r.get("reference_minus_pyramid_band")
+        diffs = ("n/a",) * 4 if not band else (f"{band['mean_m']:+.4f}", f"{band['median_m']:+.4f}",
+                                               f"{band['nmad_m']:.4f}", f"{band['p90_abs_m']:.4f}")
+        lines.append(f"| {name} | {qc['median_sigma_px']:.3f} | {qc.get('lsm_iterations', 3)} | "
+                     f"{qc.get('lsm_final_step_px', float('nan')):.4f} | {' | '.join(diffs)} |")
     out_json.with_name(f"surface_twin_{tag}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out_json} and .md")
     return 0
