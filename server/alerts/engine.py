@@ -9,9 +9,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.alerts.decision import AlertState, Notice, Observation, Policy, decide
+from server.alerts.events import Transition, transitions
 from server.alerts.rules import MOVEMENT_GROUP, health_observations, threshold_observations
 from server.context import ServerContext, now_utc
-from server.db.models import Alert, Epoch, Notification, Product
+from server.db.models import Alert, AlertEvent, Epoch, Notification, Product
 from server.db.session import transaction
 from shared.log import get_logger
 
@@ -101,11 +102,16 @@ def evaluate(ctx: ServerContext, now: datetime | None = None, *, health: bool = 
         if not rounds:
             rounds.append([])  # nothing new observed: still a round, so that repeats go out
         notices: list[Notice] = []
+        changes: list[tuple[Transition, int]] = []
         for observations in rounds:
+            before = states
             states, round_notices = decide(observations, states, policy, now)
+            changes += [(t, len(notices) + t.notice if t.notice is not None else -1)
+                        for t in transitions(before, states, round_notices)]
             notices += round_notices
         _save_states(session, states, rows)
         attachment = _attachment(ctx, session)
+        notification_ids: list[int] = []
         for notice in notices:
             subject, body = compose(ctx, notice, now)
             row = Notification(
@@ -119,5 +125,17 @@ def evaluate(ctx: ServerContext, now: datetime | None = None, *, health: bool = 
             session.add(row)
             session.flush()
             queued.append(row.id)
+            notification_ids.append(row.id)
             log.info("notification_queued", id=row.id, group=notice.group, kind=notice.kind)
+        _record_events(session, changes, notification_ids, now)
     return queued
+
+
+def _record_events(session: Session, changes: list[tuple[Transition, int]], notification_ids: list[int],
+                   now: datetime) -> None:
+    """One alert_events row per transition, linked to the e-mail that told of it."""
+    for t, notice in changes:
+        s = t.state
+        session.add(AlertEvent(alert_key=t.key, rule=s.rule, subject=s.subject, group=s.group, kind=t.kind,
+                               level=s.level, value=s.value, message=s.message, at_utc=now,
+                               notification_id=notification_ids[notice] if notice >= 0 else None))

@@ -18,6 +18,9 @@ from server.api.routes import alerts, epochs, stations
 from server.api.schemas import ErrorResponse, HealthOut
 from server.context import ServerContext, now_utc
 from server.db.models import Alert, Capture, Epoch, Job, Notification, Quarantined, StageRun, Station
+from server.status import STATUS_MAX_AGE_S, status_cache
+from server.web.app import mount_web
+from server.web.fastpath import WebFastPath
 from shared import __version__
 from shared.log import get_logger
 
@@ -29,8 +32,7 @@ def _error(status: int, reason: str, detail: Any = None, headers: dict[str, str]
                         headers=headers)
 
 
-HEALTH_TTL_S = 1.0
-HEALTH_MAX_AGE_S = 3.0  # a dead database shows as 503 within this
+HEALTH_MAX_AGE_S = STATUS_MAX_AGE_S  # a dead database shows as 503 within this
 
 
 def health_body(ctx: ServerContext) -> bytes:
@@ -43,8 +45,9 @@ def health_body(ctx: ServerContext) -> bytes:
                      last_capture_at=last).model_dump_json().encode()
 
 
-def create_app(ctx: ServerContext) -> LatestFastPath:
-    """The API bound to a server context (FastAPI, behind the fast path for displacement/latest)."""
+def create_app(ctx: ServerContext) -> WebFastPath:
+    """The API and the web pages bound to a server context (FastAPI, behind the fast paths for
+    displacement/latest, /health and the page fragments)."""
     app = FastAPI(title="slopewatch", version=__version__,
                   description="Landslide monitoring by fixed-base stereo photogrammetry: displacement, epochs, "
                               "stations, series and alerts. Send `Authorization: Bearer <token>`.",
@@ -52,7 +55,7 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
     app.state.ctx = ctx
     app.state.tokens = TokenCache()
     app.state.latest = LatestCache(lambda: epochs.latest_body(ctx), epochs.LATEST_TTL_S, 10 * epochs.LATEST_TTL_S)
-    app.state.health = LatestCache(lambda: health_body(ctx), HEALTH_TTL_S, HEALTH_MAX_AGE_S)
+    app.state.status = status_cache(ctx, lambda c: health_body(c))  # /health and the web pages' status strip
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -88,14 +91,14 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
     async def health(request: Request) -> Response:
         """Liveness: database reachable, queue depth, newest picture (public unless configured otherwise).
 
-        Read from the database at most once per second (a snapshot at most HEALTH_MAX_AGE_S old), so a
-        flood of probes costs the database nothing more.
+        Read from the status snapshot (server/status.py: rebuilt at most once per second, at most a few
+        seconds old), so a flood of probes costs the database nothing more.
         """
         try:
-            entry = await request.app.state.health.get()
+            snapshot = await request.app.state.status.get()
         except SQLAlchemyError:
             raise HTTPException(503, "database unreachable") from None
-        return Response(entry.body, media_type="application/json")
+        return Response(snapshot.health, media_type="application/json")
 
     @app.get("/metrics", response_class=PlainTextResponse, tags=["operations"],
              responses={200: {"content": {"text/plain": {}}}, 401: {"model": ErrorResponse}})
@@ -103,7 +106,8 @@ def create_app(ctx: ServerContext) -> LatestFastPath:
         """Prometheus text exposition: counts of captures, epochs, jobs, quarantined inputs, alerts, mail."""
         return PlainTextResponse(render_metrics(session), media_type="text/plain; version=0.0.4")
 
-    return LatestFastPath(app)
+    mount_web(app, ctx)
+    return WebFastPath(LatestFastPath(app))
 
 
 def _line(name: str, value: float, labels: dict[str, str] | None = None) -> str:

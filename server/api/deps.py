@@ -67,7 +67,10 @@ class TokenCache:
 
     async def role(self, ctx: ServerContext, token: str) -> str | None:
         """The token's role, from the cache or (in a worker thread) the database."""
-        key = hash_token(token)
+        return await self.role_by_hash(ctx, hash_token(token))
+
+    async def role_by_hash(self, ctx: ServerContext, key: str) -> str | None:
+        """The role of a token hash (web sessions carry the hash, not the secret)."""
         hit = self._entries.get(key)
         if hit is not None and time.monotonic() - hit[0] < TOKEN_CACHE_S:
             return hit[1]

@@ -291,3 +291,24 @@ class ApiToken(Base):
     token_sha256: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime]
     revoked_at: Mapped[datetime | None]
+
+
+class AlertEvent(Base):
+    """One transition of an alert key (new, escalated, lowered, repeated, resolved) or an acknowledgement."""
+
+    __tablename__ = "alert_events"
+    __table_args__ = (Index("ix_alert_events_key_at", "alert_key", "at_utc"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    alert_key: Mapped[str] = mapped_column(String(200), doc="rule/subject, as alerts.key")
+    rule: Mapped[str] = mapped_column(String(64))
+    subject: Mapped[str] = mapped_column(String(128))
+    group: Mapped[str] = mapped_column(String(128))
+    kind: Mapped[str] = mapped_column(String(16), doc="new|escalated|lowered|repeated|resolved|acknowledged")
+    level: Mapped[str | None] = mapped_column(String(16), doc="level after the transition")
+    value: Mapped[float | None] = mapped_column(Float)
+    message: Mapped[str] = mapped_column(Text, default="")
+    at_utc: Mapped[datetime] = mapped_column(index=True)
+    notification_id: Mapped[int | None] = mapped_column(ForeignKey("notifications.id"),
+                                                        doc="the e-mail that told of it, if any")
+    operator: Mapped[str | None] = mapped_column(String(64), doc="token name of who acknowledged")
+    comment: Mapped[str | None] = mapped_column(Text)

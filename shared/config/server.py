@@ -159,6 +159,26 @@ class ApiSection(ConfigModel):
     public_health: bool = Field(default=True, description="/health without a token")
 
 
+class WebSection(ConfigModel):
+    """The web pages for hazard managers and operators (sign-in with an API token, session cookie)."""
+
+    session_max_age_s: float = Field(default=43_200.0, gt=0.0, description="a sign-in lasts this long, s")
+    secure_cookie: bool = Field(
+        default=False, description="mark the session cookie Secure (set it when the pages are served over HTTPS)"
+    )
+    session_key_file: str | None = Field(
+        default=None, description="file holding the cookie signing key (default DATA_DIR/secrets/web_session.key, "
+        "created on first use)"
+    )
+    stale_epoch_h: float = Field(default=12.0, gt=0.0, description="newest measured epoch older than this: stale, h")
+    stale_upload_h: float = Field(default=6.0, gt=0.0, description="a station's newest picture older than this, h")
+    stale_telemetry_h: float = Field(
+        default=2.0, gt=0.0, description="a station's newest telemetry older than this: stale, h"
+    )
+    queue_backlog_max: int = Field(default=10, ge=0, description="more queued epochs than this: backlog warning")
+    refresh_s: float = Field(default=15.0, ge=1.0, description="the pages refresh their status and tables every, s")
+
+
 class ServerConfig(ConfigModel):
     """The whole server.toml."""
 
@@ -174,3 +194,4 @@ class ServerConfig(ConfigModel):
     processing: ProcessingSection = Field(default_factory=ProcessingSection)
     alerts: AlertsSection = Field(default_factory=AlertsSection)
     api: ApiSection = Field(default_factory=ApiSection)
+    web: WebSection = Field(default_factory=WebSection)

@@ -1,0 +1,45 @@
+"""Mount the web pages on the FastAPI app: routes, static files, session codec, caches, sign-in redirect."""
+
+from __future__ import annotations
+
+from urllib.parse import quote
+
+from fastapi import FastAPI, Request
+from fastapi.responses import RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+
+from server.context import ServerContext
+from server.web import actions, pages
+from server.web.auth import SignInRequired
+from server.web.fragments import fragment_cache
+from server.web.mapview import OverlayCache
+from server.web.render import HERE
+from server.web.session import SessionCodec, load_key
+
+
+class CachedStatic(StaticFiles):
+    """The vendored and own static files, cacheable for a day (they change only with a release)."""
+
+    def file_response(self, *args: object, **kwargs: object) -> Response:
+        """A file response with a Cache-Control header."""
+        response = super().file_response(*args, **kwargs)  # type: ignore[arg-type]
+        response.headers["Cache-Control"] = "public, max-age=86400"
+        return response
+
+
+def mount_web(app: FastAPI, ctx: ServerContext) -> None:
+    """Add the pages to the app (the JSON API under /api/v1 stays Bearer-only)."""
+    app.state.web_codec = SessionCodec(load_key(ctx), ctx.config.web.session_max_age_s)
+    app.state.web_fragments = fragment_cache(ctx)
+    app.state.web_overlays = OverlayCache()
+
+    @app.exception_handler(SignInRequired)
+    async def _sign_in(request: Request, exc: SignInRequired) -> Response:
+        target = f"/signin?next={quote(exc.next_url, safe='/')}"
+        if request.headers.get("hx-request") == "true":
+            return Response(status_code=401, headers={"HX-Redirect": target})
+        return RedirectResponse(target, status_code=303)
+
+    app.include_router(actions.router)
+    app.include_router(pages.router)
+    app.mount("/static", CachedStatic(directory=HERE / "static"), name="static")
