@@ -23,7 +23,9 @@ def main(argv: Sequence[str], prog: str = "slopewatch demo") -> int:
                         help="seconds between capture instants (default: long enough to process an epoch)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed of the digital twin")
     parser.add_argument("--timeout-s", type=float, default=900.0, help="give up after this long, seconds")
+    parser.add_argument("--serve", action="store_true",
+                        help="after the run, keep serving the web pages and the API on the demo's data until Ctrl-C")
     args = parser.parse_args(list(argv))
     options = DemoOptions(out=args.out, epochs=args.epochs, scale=args.scale, period_s=args.period_s,
-                          seed=args.seed, timeout_s=args.timeout_s)
+                          seed=args.seed, timeout_s=args.timeout_s, serve=args.serve)
     return run_demo(options)

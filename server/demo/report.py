@@ -93,7 +93,7 @@ def _fmt(v: float | None, unit: str = "m", digits: int = 3) -> str:
 
 
 def print_summary(out: Path, ctx: ServerContext, rows: list[EpochRow], url: str, token: str,
-                  config_path: Path, outcome: str) -> None:
+                  config_path: Path, outcome: str, *, serving: bool = False) -> None:
     """Print where everything is, what was measured against truth, and the alert that was mailed."""
     print("\n== slopewatch demo: what happened")
     for r in rows:
@@ -111,9 +111,14 @@ def print_summary(out: Path, ctx: ServerContext, rows: list[EpochRow], url: str,
             print(f"    stable points: largest measured {_fmt(max(stable))}")
     print(f"\nproducts:  {ctx.paths.data_dir / 'products'}  (GeoTIFF, PNG maps, GeoJSON/CSV vectors, PLY/LAS)")
     print(f"database:  {ctx.config.database_url}")
-    print(f"REST API:  {url}/api/v1/displacement/latest  (the demo's server has stopped; serve it again with")
-    print(f"           slopewatch server serve --config {config_path})")
-    print(f"token:     {token}   e.g. curl -H 'Authorization: Bearer {token}' {url}/api/v1/epochs")
+    print(f"web page:  {url}/  (sign in with the viewer token below)")
+    print(f"REST API:  {url}/api/v1/displacement/latest")
+    if serving:
+        print("serving:   the demo's server keeps running until Ctrl-C")
+    else:
+        print("serving:   the demo's server has stopped; serve its data again with")
+    print(f"           slopewatch server serve --config {config_path}")
+    print(f"token:     {token}   (viewer) e.g. curl -H 'Authorization: Bearer {token}' {url}/api/v1/epochs")
     mails = sorted((out / "mail").glob("*.eml"))
     with ctx.sessions() as session:
         sent = session.scalars(select(Notification).where(Notification.sent_at.is_not(None))).all()

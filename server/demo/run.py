@@ -44,6 +44,7 @@ class DemoOptions:
     period_s: float | None = None
     seed: int = 0
     timeout_s: float = 900.0
+    serve: bool = False  # keep serving the pages and API after the run, until Ctrl-C
 
 
 def say(text: str) -> None:
@@ -192,8 +193,13 @@ def run_demo(o: DemoOptions) -> int:
                 for proc in children[1:]:
                     _stop(proc)
             rows = epoch_rows(ctx, twin_dir, zero, period_s)
-            print_summary(out, ctx, rows, server_url, token, config_path, outcome)
+            print_summary(out, ctx, rows, server_url, token, config_path, outcome, serving=o.serve)
             ctx.close()
+            if o.serve:
+                from server.service import serve
+
+                say(f"serving the web pages at {server_url}/ and the API until Ctrl-C")
+                serve(config_path)
             return 0 if outcome == "ok" else 1
     finally:
         for proc in children:

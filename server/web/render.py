@@ -40,12 +40,17 @@ def num(v: float | None, fmt: str = ".3f", unit: str = "") -> str:
     return f"{v:{fmt}}" + (f" {unit}" if unit else "")
 
 
+def slug(text: str) -> str:
+    """An HTML id made of a text's letters and digits (other characters become '-')."""
+    return "".join(c if c.isalnum() else "-" for c in text)
+
+
 @cache
 def environment() -> Environment:
     """The templates under server/web/templates, autoescaped."""
     env = Environment(loader=FileSystemLoader(HERE / "templates"), autoescape=select_autoescape(["html"]),
                       trim_blocks=True, lstrip_blocks=True)
-    env.filters.update(age=age, utc=utc, num=num)
+    env.filters.update(age=age, utc=utc, num=num, slug=slug)
     env.globals["csrf_slot"] = CSRF_SLOT
     return env
 
