@@ -95,7 +95,22 @@ class OverlayCache:
     def __init__(self, size: int = 48) -> None:
         self.size = size
         self._items: OrderedDict[tuple[str, str], Overlay] = OrderedDict()
+        self._docs: OrderedDict[Any, MapDoc] = OrderedDict()
         self._lock = threading.Lock()
+
+    def doc(self, key: Any, make: Any) -> MapDoc:
+        """A map document by (epoch, products, values), made when missing (the newest 16 are kept)."""
+        with self._lock:
+            hit = self._docs.get(key)
+            if hit is not None:
+                self._docs.move_to_end(key)
+                return hit
+        value: MapDoc = make()
+        with self._lock:
+            self._docs[key] = value
+            while len(self._docs) > 16:
+                self._docs.popitem(last=False)
+        return value
 
     def get(self, key: tuple[str, str], make: Any) -> Overlay:
         """The cached overlay, made (outside the lock) when missing."""
@@ -210,9 +225,26 @@ def layer_product(prods: dict[str, Product], layer: str, frame: str) -> Product 
     return prods.get(names[layer])
 
 
+def change_report(ctx: ServerContext, prods: dict[str, Product]) -> dict[str, Any]:
+    """The change stage's report.json: a product, or the file beside the difference raster."""
+    if REPORT in prods:
+        return _read_json(ctx, prods[REPORT])
+    diff = prods.get(DIFFERENCE)
+    if diff is None:
+        return {}
+    path = ctx.paths.resolve(diff.path).parent / "report.json"
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SlopewatchError(f"{path}: cannot be read as JSON ({exc})") from None
+    return doc if isinstance(doc, dict) else {}
+
+
 def frame_of(ctx: ServerContext, prods: dict[str, Product]) -> str:
     """'slope' or 'map': the grid the change stage compared (from its report)."""
-    frame = str(_read_json(ctx, prods.get(REPORT)).get("frame", "slope"))
+    frame = str(change_report(ctx, prods).get("frame", "slope"))
     return frame if frame in ("slope", "map") else "slope"
 
 
@@ -260,8 +292,17 @@ def displacement_thresholds(ctx: ServerContext, point_id: str | None = None,
 
 
 def map_doc(ctx: ServerContext, session: Session, epoch: Epoch, cache: OverlayCache) -> MapDoc:
-    """The map of an epoch: layers (made or taken from the cache), arrows, virtual points, figures."""
+    """The map of an epoch, from the cache while its products and series are unchanged."""
     prods = _products(session, epoch.id)
+    values = session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == epoch.id)).all()
+    key = (epoch.id, tuple(sorted((p.name, p.sha256) for p in prods.values())),
+           tuple(sorted((v.point_id, v.displacement_m, v.velocity_m_per_day) for v in values)))
+    return cache.doc(key, lambda: _map_doc(ctx, epoch, prods, {v.point_id: v for v in values}, cache))
+
+
+def _map_doc(ctx: ServerContext, epoch: Epoch, prods: dict[str, Product], values: dict[str, SeriesValue],
+             cache: OverlayCache) -> MapDoc:
+    """The map of an epoch: layers (made or taken from the cache), arrows, virtual points, figures."""
     frame = frame_of(ctx, prods)
     labels = ("u along strike (m)", "v down the dip (m)") if frame == "slope" else ("Easting (m)", "Northing (m)")
     doc = MapDoc(epoch.id, epoch.t_utc.strftime("%Y-%m-%d %H:%M:%S UTC"), frame, labels)
@@ -299,7 +340,6 @@ def map_doc(ctx: ServerContext, session: Session, epoch: Epoch, cache: OverlayCa
                 doc.vectors.append([round(float(s[i, 0]), 3), round(float(s[i, 1]), 3), round(float(e[i, 0]), 4),
                                     round(float(e[i, 1]), 4), round(float(mag[i]), 4),
                                     level_of(float(mag[i]), thresholds)])
-    values = {v.point_id: v for v in session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == epoch.id))}
     vps = ctx.site.virtual_points
     if vps:
         xy = _to_frame(ctx, prods, frame, np.array([[q.x_m, q.y_m, q.z_m] for q in vps], float)) \
@@ -313,7 +353,7 @@ def map_doc(ctx: ServerContext, session: Session, epoch: Epoch, cache: OverlayCa
                                "displacement_m": disp,
                                "velocity_m_per_day": None if v is None else v.velocity_m_per_day,
                                "level": level_of(disp, displacement_thresholds(ctx, vp.id, vp.zone))})
-    report = _read_json(ctx, prods.get(REPORT))
+    report = change_report(ctx, prods)
     stable = report.get("stable_after") or {}
     coreg = report.get("coregistration") or {}
     doc.figures = {"stable_rms_m": stable.get("rms"), "stable_nmad_m": stable.get("nmad"),

@@ -46,3 +46,23 @@ def test_demo_measures_the_lobe_and_mails_the_alert(tmp_path: Path) -> None:
     attachments = [part.get_filename() for part in msg.iter_attachments()]
     assert "displacement.png" in attachments
     assert any((out / "server" / "products").glob("epoch-*/change/*.tif"))
+
+    # the web page: its URL, the viewer token and the command that serves the data again are printed, and
+    # the map of the newest epoch is drawn from the real products (layers in the slope frame, arrows, points)
+    assert re.search(r"^web page:  http://127\.0\.0\.1:\d+/", proc.stdout, re.M)
+    assert re.search(r"^token:     swr_\S+   \(viewer\)", proc.stdout, re.M)
+    assert f"slopewatch server serve --config {out / 'server' / 'server.toml'}" in proc.stdout
+    from sqlalchemy import select
+
+    from server.context import ServerContext
+    from server.db.models import Epoch
+    from server.web.mapview import OverlayCache, map_doc
+
+    ctx = ServerContext.open(out / "server" / "server.toml", read_only_engine=True)
+    with ctx.sessions() as session:
+        newest = session.scalars(select(Epoch).where(Epoch.state == "done").order_by(Epoch.t_utc.desc())).first()
+        assert newest is not None
+        doc = map_doc(ctx, session, newest, OverlayCache())
+    ctx.close()
+    assert {"background", "difference", "displacement", "mask"} <= {layer["name"] for layer in doc.layers}
+    assert doc.vectors and doc.points and doc.figures["stable_rms_m"] is not None

@@ -101,7 +101,7 @@ def write_products(ctx: ServerContext, epoch_id: int, shift_m: float, shape: tup
     files = [("change/difference.tif", "geotiff", "image/tiff"), ("change/change_mask.tif", "geotiff", "image/tiff"),
              ("change/displacement.tif", "geotiff", "image/tiff"),
              ("change/vectors_relaxation.geojson", "geojson", "application/geo+json"),
-             ("change/report.json", "json", "application/json"), ("surface/surface.json", "json", "application/json"),
+             ("surface/surface.json", "json", "application/json"),  # change/report.json: a file, as the stage leaves it
              ("surface/ortho_slope.tif", "geotiff", "image/tiff"),
              ("surface/surface_slope.tif", "geotiff", "image/tiff")]
     return [_product(ctx, epoch_id, name, folder / name, kind, media, now) for name, kind, media in files]

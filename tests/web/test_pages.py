@@ -130,8 +130,8 @@ def test_epochs_browse_and_detail(site: Site, viewer: Client) -> None:
     e = site.epoch_ids[-1]
     detail = viewer.get(f"/epochs/{e}").text
     assert "change/difference.tif" in detail and "Promote to reference" not in detail
-    r = viewer.get(f"/web/products/{e}/change/report.json")
-    assert r.status_code == 200 and r.json()["frame"] == "slope"
+    r = viewer.get(f"/web/products/{e}/change/vectors_relaxation.geojson")
+    assert r.status_code == 200 and len(r.json()["features"]) == 81
     assert viewer.get("/epochs?day=2001-01-01").text.count("No epoch on 2001-01-01") == 1
 
 
