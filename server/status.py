@@ -1,4 +1,4 @@
-"""The status snapshot that /health and the web pages' status strip both read, rebuilt at most once a second.
+"""The status that /health and the web pages' status strip show, and the cache that rebuilds it once a second.
 
 One background build (single flight, stale-while-revalidate) reads the database; every request in between
 gets the snapshot in memory, so a flood of probes or of open browser tabs costs the database nothing more.
@@ -107,10 +107,9 @@ def read_status(ctx: ServerContext, now: datetime | None = None) -> Status:
 
 @dataclass(frozen=True)
 class StatusSnapshot:
-    """The /health document (bytes, as served) and the status, built together."""
+    """The /health document (bytes, as served)."""
 
     health: bytes
-    status: Status
 
 
 class SnapshotCache(Generic[T]):
@@ -158,5 +157,5 @@ class SnapshotCache(Generic[T]):
 
 
 def status_cache(ctx: ServerContext, health_body: Callable[[ServerContext], bytes]) -> SnapshotCache[StatusSnapshot]:
-    """The shared cache of /health and the status, for one app."""
-    return SnapshotCache(lambda: StatusSnapshot(health=health_body(ctx), status=read_status(ctx)))
+    """The shared cache of /health, for one app (the pages' status strip is built with their fragments)."""
+    return SnapshotCache(lambda: StatusSnapshot(health=health_body(ctx)))

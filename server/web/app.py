@@ -11,7 +11,7 @@ from fastapi.staticfiles import StaticFiles
 from server.context import ServerContext
 from server.web import actions, pages
 from server.web.auth import SignInRequired
-from server.web.fragments import fragment_cache
+from server.web.fragments import MapWarmer, fragment_cache
 from server.web.mapview import OverlayCache
 from server.web.render import HERE
 from server.web.session import SessionCodec, load_key
@@ -30,8 +30,8 @@ class CachedStatic(StaticFiles):
 def mount_web(app: FastAPI, ctx: ServerContext) -> None:
     """Add the pages to the app (the JSON API under /api/v1 stays Bearer-only)."""
     app.state.web_codec = SessionCodec(load_key(ctx), ctx.config.web.session_max_age_s)
-    app.state.web_fragments = fragment_cache(ctx)
     app.state.web_overlays = OverlayCache()
+    app.state.web_fragments = fragment_cache(ctx, MapWarmer(ctx, app.state.web_overlays))
 
     @app.exception_handler(SignInRequired)
     async def _sign_in(request: Request, exc: SignInRequired) -> Response:

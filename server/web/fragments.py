@@ -8,6 +8,7 @@ ASGI fast path (server/web/fastpath.py) when the session cookie's token is in th
 from __future__ import annotations
 
 import json
+import threading
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -18,6 +19,9 @@ from server.context import ServerContext, now_utc
 from server.db.models import Alert, AlertEvent, Notification, Stabilisation, Station, Telemetry
 from server.status import SnapshotCache, Status, read_status
 from server.web.render import render
+from shared.log import get_logger
+
+log = get_logger("server.web")
 
 FRAGMENTS = ("status", "alerts", "stations")
 ROLES = ("viewer", "operator")
@@ -149,6 +153,44 @@ def build_fragments(ctx: ServerContext, now: datetime | None = None) -> Fragment
     return Fragments(status, html)
 
 
-def fragment_cache(ctx: ServerContext) -> SnapshotCache[Fragments]:
-    """The shared cache of the fragments, for one app."""
-    return SnapshotCache(lambda: build_fragments(ctx))
+class MapWarmer:
+    """Makes the newest epoch's map (overlays from the full-resolution GeoTIFFs) once, in a background thread,
+    so that the first person to open the map does not wait for it."""
+
+    def __init__(self, ctx: ServerContext, overlays: Any) -> None:
+        self.ctx = ctx
+        self.overlays = overlays
+        self.done: int | None = None
+        self._lock = threading.Lock()
+
+    def see(self, epoch_id: int | None) -> None:
+        """Note the newest measured epoch; start making its map if that was not done yet."""
+        with self._lock:
+            if epoch_id is None or epoch_id == self.done:
+                return
+            self.done = epoch_id
+        threading.Thread(target=self._warm, args=(epoch_id,), name="slopewatch-map-warm", daemon=True).start()
+
+    def _warm(self, epoch_id: int) -> None:
+        from server.db.models import Epoch
+        from server.web.mapview import map_doc
+
+        try:
+            with self.ctx.sessions() as session:
+                e = session.get(Epoch, epoch_id)
+                if e is not None and not e.is_reference:
+                    map_doc(self.ctx, session, e, self.overlays)
+        except Exception as exc:  # the page makes it again on demand and reports there
+            log.warning("map_warm_failed", epoch_id=epoch_id, error=repr(exc))
+
+
+def fragment_cache(ctx: ServerContext, warmer: MapWarmer | None = None) -> SnapshotCache[Fragments]:
+    """The shared cache of the fragments, for one app (noting each newest epoch to the map warmer)."""
+
+    def build() -> Fragments:
+        frags = build_fragments(ctx)
+        if warmer is not None:
+            warmer.see(frags.status.newest_epoch_id)
+        return frags
+
+    return SnapshotCache(build)

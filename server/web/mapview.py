@@ -173,7 +173,8 @@ def make_overlay(path: Path, layer: str) -> Overlay:
     """The PNG overlay of a product file for one layer."""
     from server.products.geotiff import read_geotiff
 
-    raster = read_geotiff(path, band=None)
+    band = {"background": None, "displacement": 4, "precision": 4}.get(layer, 1)
+    raster = read_geotiff(path, band=band)  # one band: the 4-band surface grid is 4x the bytes
     arr = raster.array if raster.array.ndim == 3 else raster.array[None]
     full = (int(arr.shape[-2]), int(arr.shape[-1]))
     bounds = _bounds(raster.transform, full)
@@ -194,8 +195,7 @@ def make_overlay(path: Path, layer: str) -> Overlay:
         rgba[edge] = (0, 0, 0, 255)
     else:
         title, cmap = LAYERS[layer]
-        index = {"displacement": arr.shape[0] - 1, "precision": min(3, arr.shape[0] - 1)}.get(layer, 0)
-        small = _downsample(arr[index])
+        small = _downsample(arr[0])
         vmin, vmax = robust_range(small, symmetric=layer == "difference")
         rgba = colourise(small, cmap, vmin, vmax)
         legend = Legend(title, cmap, vmin, vmax, "m")
