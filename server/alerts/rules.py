@@ -30,12 +30,13 @@ def quantity_of(row: SeriesValue, quantity: str) -> tuple[float | None, float | 
     return (None if value is None else float(value)), (None if sigma is None else float(sigma))
 
 
-def threshold_level(rule: ThresholdRule, value: float) -> str | None:
-    """The highest level whose threshold |value| reaches, or None."""
+def threshold_level(rule: ThresholdRule, value: float, sigma: float | None = None) -> str | None:
+    """The highest level whose threshold |value| reaches (less rule.min_sigmas errors when sigma is known)."""
+    reach = abs(value) - (rule.min_sigmas * sigma if sigma is not None else 0.0)
     level = None
     for name in ("attention", "alert", "alarm"):
         limit = getattr(rule, name)
-        if limit is not None and abs(value) >= limit:
+        if limit is not None and reach >= limit:
             level = name
     return level
 
@@ -59,8 +60,8 @@ def threshold_observations(session: Session, alerts: AlertsSection, site: SiteCo
         values = [(pid, v, sig) for pid, v, sig in found if v is not None]
         if not values:
             continue
-        pid, value, sigma = max(values, key=lambda item: abs(item[1]))
-        level = threshold_level(rule, value)
+        pid, value, sigma = max(values, key=lambda item: abs(item[1]) - rule.min_sigmas * (item[2] or 0.0))
+        level = threshold_level(rule, value, sigma)
         unit = UNITS[rule.quantity]
         where = f"point {pid}" if rule.point else f"zone {rule.zone} (largest at {pid})"
         spread = "" if sigma is None else f" ± {sigma:.4f}"

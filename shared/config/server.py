@@ -84,6 +84,9 @@ class ThresholdRule(ConfigModel):
     alert: float | None = Field(default=None, gt=0.0, description="m, m/day or m/day^2 by quantity")
     alarm: float | None = Field(default=None, gt=0.0, description="m, m/day or m/day^2 by quantity")
     confirm_epochs: int = Field(default=2, ge=1, description="consecutive epochs over a level before it counts")
+    min_sigmas: float = Field(default=0.0, ge=0.0, le=10.0,
+                              description="velocity/acceleration: a level counts only when |value| minus this many "
+                                          "1-sigma errors reaches it (0: the estimate itself)")
 
     @model_validator(mode="after")
     def _where_and_levels(self) -> ThresholdRule:

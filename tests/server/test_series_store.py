@@ -66,4 +66,11 @@ def test_stored_velocity_is_the_robust_estimate_with_sigma(db_url: str) -> None:
         (obs_v,) = threshold_observations(session, AlertsSection(rules=[rule]), site, newest.epoch_id)
     assert obs_v.value == pytest.approx(newest.velocity_m_per_day) and obs_v.level == "attention"
     assert f"± {newest.velocity_sigma_m_per_day:.4f} m/day" in obs_v.message
+    v, s = abs(newest.velocity_m_per_day or 0.0), newest.velocity_sigma_m_per_day or 0.0
+    plain = ThresholdRule(name="p1_just", quantity="velocity", point="p1", attention=v - 0.5 * s)
+    sure = plain.model_copy(update={"min_sigmas": 1.0})  # 0.5 sigma over the limit is not 1 sigma over it
+    with sessions() as session:
+        (o_plain,) = threshold_observations(session, AlertsSection(rules=[plain]), site, newest.epoch_id)
+        (o_sure,) = threshold_observations(session, AlertsSection(rules=[sure]), site, newest.epoch_id)
+    assert o_plain.level == "attention" and o_sure.level is None
     engine.dispose()
