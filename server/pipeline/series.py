@@ -114,8 +114,8 @@ class KinematicsEstimate:
     """Velocity (m/day) and acceleration (m/day^2) at one time with 1-sigma errors; None where not estimable.
 
     ``note`` says why a quantity is missing (None when both are there); ``used`` counts the points of the window
-    that entered the fit and ``outliers`` those rejected as gross errors; ``window_days`` is the window used
-    (days on the series' time axis).
+    that entered the fit and ``outliers`` those rejected as gross errors; ``window`` is the window used (start
+    and end, days on the series' time axis).
     """
 
     velocity_m_per_day: float | None
@@ -124,7 +124,7 @@ class KinematicsEstimate:
     acceleration_sigma_m_per_day2: float | None
     used: int
     outliers: int
-    window_days: tuple[float, float]
+    window: tuple[float, float]
     note: str | None = None
 
 
@@ -173,6 +173,7 @@ _NO_INDEX: IndexArray = np.zeros(0, dtype=np.int64)
 
 
 def _none(used: int, outliers: int, window: tuple[float, float], note: str) -> KinematicsEstimate:
+    """No estimate, with the reason."""
     return KinematicsEstimate(None, None, None, None, used, outliers, window, note)
 
 
