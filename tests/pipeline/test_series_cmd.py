@@ -103,3 +103,23 @@ def test_bad_csv_is_refused_naming_row_and_column(tmp_path: Path, text: str, mes
     assert proc.returncode != 0
     assert message in proc.stderr and "bad.csv" in proc.stderr, proc.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_change_series_uses_the_same_estimator(tmp_path: Path) -> None:
+    """`pipeline change --previous` series: kinematics of the raw |dF|, not of the weekly averages."""
+    from server.commands.pipeline.change import _write_series
+    from server.pipeline.series import estimate_kinematics
+
+    rng = np.random.default_rng(8)
+    days = np.array([d for d in range(0, 60, 2) if d not in (20, 22, 24)], dtype=np.float64)
+    mags = 0.01 * days + rng.normal(0, 0.02, days.size)
+    rows = [{"time_utc": (T0 + timedelta(days=float(d))).isoformat().replace("+00:00", "Z"), "point": "p1",
+             "magnitude_m": float(m)} for d, m in zip(days, mags, strict=True)]
+    summary = _write_series(tmp_path, rows, "twin")
+    doc = json.loads((tmp_path / "virtual_points_series.json").read_text())
+    kin = estimate_kinematics(days, mags)
+    got = np.array([r["velocity_m_per_day"] for r in doc["rows"]], dtype=np.float64)
+    np.testing.assert_allclose(got, kin.velocity, rtol=1e-6)
+    np.testing.assert_allclose([r["velocity_sigma_m_per_day"] for r in doc["rows"]], kin.velocity_sigma, rtol=1e-6)
+    assert summary["per_point"]["p1"]["latest_velocity_sigma_m_per_day"] == pytest.approx(kin.velocity_sigma[-1])
+    assert doc["meta"]["kinematics_window_days"] == 30.0
