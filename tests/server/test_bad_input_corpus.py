@@ -449,6 +449,9 @@ def test_rest_corpus(rest: tuple[ServerContext, httpx.Client, Any, dict[str, str
 # -- the pipeline CLI ------------------------------------------------------------------------------------------------
 
 def _pipeline(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    from shared.log import setup_logging
+
+    setup_logging("warning")  # onto this test's stderr (an earlier test's capture may be closed)
     try:
         code = main(["pipeline", *args])
     except SystemExit as exc:  # argparse refusals
