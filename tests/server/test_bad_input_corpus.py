@@ -592,3 +592,25 @@ def test_soak_two_stations_one_bad_file_in_ten(tmp_path: Path) -> None:
                  if n not in ("receipts", "telemetry")]
     assert leftovers == []
     ctx.close()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "flipped"])
+def test_a_picture_damaged_on_the_way_is_sent_again_and_stored(tmp_path: Path, damage: str) -> None:
+    """The receipt hashes the bytes that arrived, so the box sees the mismatch and resends from byte 0
+    (deploy/station/PROTOCOL.md) instead of marking a good picture quarantined forever."""
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
+    box = _Box(tmp_path / "boxes", LEFT, ctx.paths.station_inbox(LEFT))
+    cid = box.capture(T0, 1, make_jpeg(seed=1))
+    assert box.uploader.run_round().uploaded == [cid]
+    arrived = ctx.paths.station_inbox(LEFT) / f"{cid}.jpg"
+    data = arrived.read_bytes()
+    arrived.write_bytes(data[:-500] if damage == "truncated" else data[:900] + bytes([data[900] ^ 1]) + data[901:])
+    first = InboxWatcher(ctx).run_once()
+    assert [q["code"] for q in first.quarantined] == [{"truncated": "size_mismatch", "flipped": "hash_mismatch"}[
+        damage]]
+    box.uploader.run_round()  # reads the receipt: other bytes arrived -> sends again, from zero
+    assert not box.spool.state(cid)["quarantined"]
+    second = InboxWatcher(ctx).run_once()
+    assert second.stored == [cid]
+    assert box.uploader.run_round().confirmed == [cid] and box.spool.captures() == []
+    ctx.close()
