@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import errno
+import hashlib
 import json
 import os
 import re
-import shutil
 import stat
 from datetime import datetime
 from pathlib import Path
@@ -24,16 +24,34 @@ def archive_path(archive_dir: Path, sha256: str, media_type: str) -> Path:
     return archive_dir / sha256[:2] / sha256[2:4] / f"{sha256}.{ext}"
 
 
-def archive_file(source: Path, target: Path) -> None:
-    """Copy a picture into the archive (temp, fsync, rename); a present target is left as it is."""
+class ArchiveMismatch(ValueError):
+    """The bytes copied into the archive are not the bytes that were checked (the file changed meanwhile)."""
+
+
+def archive_file(source: Path, target: Path, sha256: str | None = None) -> None:
+    """Copy a picture into the archive (temp, fsync, rename); a present target is left as it is.
+
+    With sha256, the copy is hashed as it is written and refused (ArchiveMismatch, nothing archived) when it
+    differs: a station may still write to a picture after its sidecar arrived.
+    """
     if target.exists():
         return
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-    with open(source, "rb") as src, open(tmp, "wb") as dst:
-        shutil.copyfileobj(src, dst, 1 << 20)
-        dst.flush()
-        os.fsync(dst.fileno())
+    digest = hashlib.sha256()
+    try:
+        with open(source, "rb") as src, open(tmp, "wb") as dst:
+            while chunk := src.read(1 << 20):
+                digest.update(chunk)
+                dst.write(chunk)
+            dst.flush()
+            os.fsync(dst.fileno())
+        if sha256 is not None and digest.hexdigest() != sha256:
+            raise ArchiveMismatch(f"the picture changed while it was archived: sha256 {digest.hexdigest()} now, "
+                                  f"{sha256} when checked")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, target)
     fsync_dir(target.parent)
 

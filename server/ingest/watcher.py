@@ -25,7 +25,7 @@ from server.db.models import Capture, Quarantined, Station, Telemetry
 from server.db.session import transaction
 from server.ingest.imagecheck import ImageRefused, decode_check, read_header
 from server.ingest.status import ProblemLog
-from server.ingest.store import archive_file, archive_path, quarantine_files, write_receipt
+from server.ingest.store import ArchiveMismatch, archive_file, archive_path, quarantine_files, write_receipt
 from server.ingest.telemetry import (
     MAX_BYTES,
     TelemetryRefused,
@@ -383,7 +383,10 @@ class InboxWatcher:
         if existing is not None:
             return self._duplicate_or_refuse(existing, sidecar, sha)
         target = archive_path(self.ctx.paths.archive, sha, sidecar.image.media_type)
-        archive_file(image_path, target)
+        try:
+            archive_file(image_path, target, sha)
+        except ArchiveMismatch as exc:
+            raise Refused("changed_during_ingest", str(exc), sidecar.capture_id) from None
         camera_key = self.ctx.stations[station][0]
         try:
             with transaction(self.ctx.sessions) as session:

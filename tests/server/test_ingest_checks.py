@@ -236,3 +236,25 @@ def test_verify_rejects_an_archived_picture_with_corrupt_scan_data(tmp_path: Pat
         epoch = s.scalars(select(Epoch)).one()
         assert cap.capture_id in (epoch.reason or "") and "does not decode cleanly" in (epoch.reason or "")
     ctx.close()
+
+
+def test_a_picture_rewritten_after_its_check_is_not_archived(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The station owns its inbox files and may write to one after its sidecar arrived: the archive copy is
+    hashed as it is written, so other bytes never sit in the archive under the checked hash."""
+    ctx = _sqlite(tmp_path)
+    up = upload(ctx, LEFT, T0, 1)
+    real = InboxWatcher._check
+
+    def check_then_rewrite(self: InboxWatcher, *args: Any) -> Any:
+        out = real(self, *args)
+        up.image.write_bytes(make_jpeg(seed=77))
+        return out
+
+    monkeypatch.setattr(InboxWatcher, "_check", check_then_rewrite)
+    report = InboxWatcher(ctx).run_once()
+    assert report.stored == [] and _codes(report) == ["changed_during_ingest"]
+    assert list((ctx.paths.archive).rglob("*.jpg")) == []
+    receipt = _receipt(ctx, LEFT, up.capture_id)
+    assert receipt["status"] == "quarantined"
+    assert receipt["sha256"] == hashlib.sha256(make_jpeg(seed=77)).hexdigest()  # what is there now
+    ctx.close()
