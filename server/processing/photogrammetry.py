@@ -23,14 +23,18 @@ from server.epoch.folder import (
     EpochPictures,
     ReferenceEpoch,
     cameras_site,
+    cameras_site_file,
     write_manifest,
 )
-from server.epoch.refusals import EpochRefused
+from server.epoch.refusals import EpochRefused, classify
 from server.epoch.results import ProductFile
 from server.epoch.stabilise import corrected_orientation, stabilise_epoch
 from server.epoch.surface import SurfaceOptions, build_surface
 from server.processing.stage_types import EpochContext, ProductOut, SeriesOut, StabilisationOut, StageResult
 from shared.config.site import SiteConfig
+
+# surface refusals that a box rotation left uncorrected produces as well as fog does
+UNSTABILISED_LOOKALIKES = frozenset({"low_contrast", "too_few_matches", "low_texture", "no_overlap"})
 
 __all__ = ["change_stage", "corrected_orientation", "stabilise_stage", "surface_stage"]
 
@@ -94,8 +98,18 @@ def surface_stage(ctx: EpochContext) -> StageResult:
     left, right = pictures_of(ctx).pair(options.left_camera, options.right_camera)
     ctx.product_dir.mkdir(parents=True, exist_ok=True)
     ref_surface = None if is_reference(ctx) else reference_of(ctx).surface_dir
-    result = build_surface(epoch_site(ctx), left, right, ctx.product_dir / SURFACE_DIR, options,
-                           reference_surface=ref_surface, replace_out=True)
+    try:
+        result = build_surface(epoch_site(ctx), left, right, ctx.product_dir / SURFACE_DIR, options,
+                               reference_surface=ref_surface, replace_out=True)
+    except Exception as exc:
+        outcome = classify(exc)
+        if ref_surface is None or cameras_site_file(ctx.product_dir) is not None or outcome.verdict != "rejected" \
+                or outcome.cause not in UNSTABILISED_LOOKALIKES:
+            raise
+        # matching against the reference's band with the installation's attitude: a turned box looks like fog
+        raise EpochRefused(f"{outcome.reason}; but the epoch was not stabilised against the reference (no "
+                           "'stabilise' stage before 'surface' in processing.stages), and an uncorrected box "
+                           "rotation gives the same symptom", "not_stabilised") from exc
     _manifest(ctx)
     qc = {"points": result.points, "coverage": result.coverage, "timings_s": result.timings_s}
     return StageResult(qc=qc, products=_products(result.products))

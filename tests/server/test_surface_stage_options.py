@@ -36,3 +36,33 @@ def test_point_spacing_reaches_build_surface(tmp_path: Path, monkeypatch: pytest
     assert ProcessingSection().point_spacing_px == 1
     with pytest.raises(ValueError, match="point_spacing_px"):
         ProcessingSection(point_spacing_px=0)
+
+
+def test_a_refusal_of_an_unstabilised_epoch_names_the_missing_stabilisation(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 23: the later epoch failed its surface as 'low contrast (fog...)' while its box rotation was
+    simply not corrected; without stabilised/site.toml the reason says so."""
+    from server.epoch.refusals import classify
+    from server.pipeline.stereo_surface import SurfaceInputError
+
+    def foggy(*a: Any, **k: Any) -> SurfaceResult:
+        raise SurfaceInputError("median matching precision 0.25 px exceeds 0.2 px: low contrast (fog, snow, haze, "
+                                "blur)")
+
+    monkeypatch.setattr(photogrammetry, "build_surface", foggy)
+    pics = {k: SimpleNamespace(path=tmp_path / f"{k}.jpg", captured_at_utc=datetime(2026, 1, 1, tzinfo=UTC))
+            for k in ("left", "right")}
+    ref = SimpleNamespace(epoch_id=1, captures=pics, product_dir=tmp_path / "ref")
+    ctx = SimpleNamespace(captures=pics, product_dir=tmp_path / "p", reference=ref, epoch_id=2,
+                          t_utc=datetime(2026, 1, 2, tzinfo=UTC), site=SimpleNamespace(site_id="s"),
+                          config=SimpleNamespace(processing=ProcessingSection(), pairing=PairingSection()))
+    with pytest.raises(Exception) as info:
+        photogrammetry.surface_stage(ctx)  # type: ignore[arg-type]
+    outcome = classify(info.value)
+    assert (outcome.verdict, outcome.cause) == ("rejected", "not_stabilised")
+    assert "not stabilised against the reference" in outcome.reason and "box rotation" in outcome.reason
+    (tmp_path / "p" / "stabilised").mkdir(parents=True)
+    (tmp_path / "p" / "stabilised" / "site.toml").write_text("")
+    monkeypatch.setattr(photogrammetry, "epoch_site", lambda ctx: ctx.site)
+    with pytest.raises(SurfaceInputError):  # stabilised: the data's own verdict stands (fog)
+        photogrammetry.surface_stage(ctx)  # type: ignore[arg-type]
