@@ -111,6 +111,7 @@ def fog_upload(ctx: ServerContext, station: str, picture: Path, t: datetime, seq
     (inbox / f"{cid}.jpg.json").write_text(dump_sidecar(doc))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_a_fresh_install_measures_and_refuses_fog(tmp_path: Path) -> None:
     twin_dir, data = tmp_path / "twin", tmp_path / "srv"
@@ -200,6 +201,19 @@ def test_a_fresh_install_measures_and_refuses_fog(tmp_path: Path) -> None:
                     assert abs(p.measured_m - p.true_m) < 0.03 + 0.05 * p.true_m, p
                 else:  # stable ground at 0.15 scale (1/6 of the demo's pixels): a few centimetres
                     assert abs(p.measured_m - p.true_m) < 0.08, p
+            # by hand, against the server's reference folder: `pipeline epoch` measures what the queue measured
+            hand = tmp_path / "hand"
+            later_pics = json.loads((product_dir(ctx, later.id) / "epoch.json").read_text())["pictures"]
+            left, right = ((product_dir(ctx, later.id) / later_pics[k]).resolve() for k in ("left", "right"))
+            code, out, err = slopewatch("pipeline", "epoch", "--site", str(twin_dir / "site.toml"), "--reference-dir",
+                                        str(product_dir(ctx, first.id)), "--left", str(left), "--right", str(right),
+                                        "--out", str(hand), "--seed", str(later.id), "--json")
+            assert code == 0, err
+            by_hand = {r["point"]: r["magnitude_m"] for r in json.loads(out)["change"]["virtual_points"]}
+            queued = {r["point"]: r["magnitude_m"]
+                      for r in json.loads((change / "report.json").read_text())["virtual_points"]}
+            assert by_hand.keys() == queued.keys()
+            assert all(abs(by_hand[k] - queued[k]) < 1e-6 for k in queued), (by_hand, queued)
             mails = sorted((tmp_path / "mail").glob("*.eml"))
             assert mails, "no alert mail reached the sink"
             msg = email.message_from_bytes(mails[0].read_bytes(), policy=policy.default)
