@@ -110,8 +110,9 @@ def synthetic(trials: int) -> list[dict[str, Any]]:
                     surveyed = cam.pose.centre_m + rng.normal(0.0, 0.03, 3)
                     for method in METHODS:
                         pose, inl, err = solve(method, xyz, uv, MODEL, surveyed, noise)
+                        why = err.split(" at --threshold-px")[0] if err else ""  # the kind; real rows keep it all
                         row: dict[str, Any] = {"n": n, "noise_px": noise, "gross": gross, "trial": t, "method": method,
-                                               "refused": pose is None, "reason": err}
+                                               "refused": pose is None, "reason": why}
                         if pose is not None:
                             row["attitude_error_deg"] = angle_deg(pose.r_cw, cam.pose.r_cw)
                             row["centre_error_m"] = float(np.linalg.norm(pose.centre_m - cam.pose.centre_m))
@@ -204,7 +205,17 @@ def main() -> int:
     syn, rl = synthetic(args.trials), real()
     out = ROOT / "bench" / "reports"
     out.mkdir(parents=True, exist_ok=True)
-    clean = json.loads(json.dumps({"synthetic": syn, "real": rl}), parse_constant=lambda c: None)
+    groups: dict[tuple[int, float, bool, str], list[dict[str, Any]]] = {}
+    for r in syn:
+        groups.setdefault((r["n"], r["noise_px"], r["gross"], r["method"]), []).append(r)
+    compact = [{"n": n, "noise_px": noise, "gross": gross, "method": method, "trials": len(rs),
+                "refused": {why: sum(1 for r in rs if r["refused"] and r["reason"] == why)
+                            for why in sorted({r["reason"] for r in rs if r["refused"]})},
+                "wrong_flags": sum(1 for r in rs if r.get("flags_right") is False),
+                "attitude_error_deg": [round(r["attitude_error_deg"], 6) for r in rs if not r["refused"]],
+                "centre_error_m": [round(r["centre_error_m"], 4) for r in rs if not r["refused"]]}
+               for (n, noise, gross, method), rs in groups.items()]
+    clean = json.loads(json.dumps({"synthetic": compact, "real": rl}), parse_constant=lambda c: None)
     rep = {"date_utc": now, "command": command, "seconds": time.perf_counter() - t0,
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, **clean}
     atomic_write_text(out / "resection_sparse.json", json.dumps(rep, indent=1, allow_nan=False))
