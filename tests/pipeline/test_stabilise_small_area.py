@@ -99,7 +99,11 @@ def _target_offsets(res: Stabilisation | None, epoch: int) -> np.ndarray:
 
 def test_small_stable_area_real_camera_is_stabilised() -> None:
     """Before #29: the image's 2500 features came from the whole frame, 10 matches, 'too few inliers: 10 < 30'."""
-    res = stabilise(_image(0), _turned(_image(3)), CAM, _mask(), "rotation", rng=0)
+    ref, img, mask = _image(0), _turned(_image(3)), _mask()
+    whole_frame = StabiliseParams(max_rotation_deg=None, finer_levels=0)  # the image searched as before #29
+    old = stabilise(ref, img, CAM, mask, "rotation", rng=0, params=whole_frame)
+    assert old.verdict == "rejected" and old.reason.startswith("too few inliers")
+    res = stabilise(ref, img, CAM, mask, "rotation", rng=0)
     assert res.verdict == "ok", res.reason
     assert res.detect_scale == 1.0 and res.detect_scales_tried == (1.0,)
     assert res.coarse_inliers_tried[0] >= 30
