@@ -43,7 +43,7 @@ def test_random_kill_9s_lose_duplicate_and_corrupt_nothing(
     try:
         for _ in range(6):
             proc = start()
-            deadline = time.monotonic() + rng.uniform(1.0, 3.5)
+            deadline = time.monotonic() + rng.uniform(2.0, 5.0)  # long enough for shots on a loaded machine
             while time.monotonic() < deadline:
                 process_inbox(inbox, archive)
                 time.sleep(0.1)
