@@ -16,6 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.geometry.intersection import intersect_rays
 from shared.geometry.rotation import look_at_r_cw, opk_deg_to_r_cw, r_cw_to_opk_deg, small_rotation_cam
 
 Array = NDArray[np.float64]
@@ -33,17 +34,6 @@ SEED_002_TABLE_1: dict[str, dict[int, tuple[float, float, float, float]]] = {
                643: (0.03, 0.07, -0.09, 100), 695: (0.03, 0.09, -0.12, 100)},
 }
 SEED_002_SIGMA_DEG = (0.004, 0.0022, 0.007)
-
-
-def forward_intersection(centres: Array, directions: Array) -> Array:
-    """Least-squares point closest to all rays; centres (C, 3), directions (C, N, 3) -> points (N, 3)."""
-    d = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
-    eye = np.eye(3)
-    proj = eye[None, None] - d[..., :, None] * d[..., None, :]  # (C, N, 3, 3)
-    a = proj.sum(axis=0)
-    b = np.einsum("cnij,cj->ni", proj, centres)
-    out: Array = np.linalg.solve(a, b[..., None])[..., 0]
-    return out
 
 
 @dataclass(frozen=True)
@@ -114,7 +104,7 @@ def monte_carlo(geometry: StudyGeometry, sigma_deg: tuple[float, float, float], 
                     w0, p0, k0 = r_cw_to_opk_deg(r)
                     r = opk_deg_to_r_cw(w0 + math.degrees(o), p0 + math.degrees(p), k0 + math.degrees(q))
             dirs[k] = b_cam[k] @ r.T
-        out[i] = forward_intersection(c, dirs) - x
+        out[i] = intersect_rays(c, dirs) - x
     return out
 
 

@@ -36,6 +36,7 @@ from server.pipeline.nuth_kaab import NuthKaabParams, apply_shift
 from server.pipeline.series import MEDIAN_SE, PointDisplacement, displacement_at
 from server.pipeline.similarity import refine_translation, subpixel_peak
 from shared.geometry.camera import Camera
+from shared.geometry.intersection import intersect_rays
 
 
 @dataclass(frozen=True)
@@ -281,21 +282,10 @@ def _track_one(earlier: NDArray[np.float32], later: NDArray[np.float32], at_earl
     return np.array([c2, r2])
 
 
-def _triangulate(cams: Sequence[Camera], uv: Sequence[FloatArray]) -> FloatArray:
-    """Least-squares intersection of the rays through uv (N, 2) of each camera: (N, 3) world points."""
-    n = len(uv[0])
-    a = np.zeros((n, 3, 3))
-    b = np.zeros((n, 3))
-    for cam, pix in zip(cams, uv, strict=True):
-        d = cam.rays(pix)
-        proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-        a += proj
-        b += proj @ cam.pose.centre_m
-    out = np.full((n, 3), np.nan)
-    ok = np.all(np.isfinite(a.reshape(n, -1)), axis=1) & np.all(np.isfinite(b), axis=1)
-    if ok.any():
-        out[ok] = np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0]
-    return out
+def _intersect(cams: Sequence[Camera], uv: Sequence[FloatArray]) -> FloatArray:
+    """World points (N, 3) where the rays through uv (N, 2) of each camera meet (least squares)."""
+    return intersect_rays(np.stack([cam.pose.centre_m for cam in cams]),
+                          np.stack([cam.rays(pix) for cam, pix in zip(cams, uv, strict=True)]))
 
 
 def track_points(earlier: Mapping[str, NDArray[np.float32]], later: Mapping[str, NDArray[np.float32]],
@@ -333,8 +323,8 @@ def track_points(earlier: Mapping[str, NDArray[np.float32]], later: Mapping[str,
             # intersecting those skew rays before and after a move does not return the move)
             before.append(np.repeat(at[None], len(offsets), axis=0))
             after.append(found - (u0_later - at_later))
-        x0 = _triangulate([cams_earlier[k] for k in keys], before)
-        x1 = _triangulate([cams_later[k] for k in keys], after)
+        x0 = _intersect([cams_earlier[k] for k in keys], before)
+        x1 = _intersect([cams_later[k] for k in keys], after)
         d = x1 - x0
         d = d[np.all(np.isfinite(d), axis=1)]
         if len(d) < 3:

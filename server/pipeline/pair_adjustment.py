@@ -20,8 +20,8 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from server.pipeline.attitude import forward_intersection
 from shared.geometry.camera import Camera, Pose
+from shared.geometry.intersection import intersect_rays
 
 Array = NDArray[np.float64]
 
@@ -42,7 +42,7 @@ class PairAdjustment:
 def midpoint(left: Camera, right: Camera, uv_left: Array, uv_right: Array) -> Array:
     """World points (N, 3) closest to both pixels' rays (halfway between the rays' closest points)."""
     centres = np.stack([left.pose.centre_m, right.pose.centre_m])
-    return forward_intersection(centres, np.stack([left.rays(np.asarray(uv_left, float)),
+    return intersect_rays(centres, np.stack([left.rays(np.asarray(uv_left, float)),
                                                    right.rays(np.asarray(uv_right, float))]))
 
 

@@ -11,20 +11,11 @@ import pytest
 from server.pipeline.attitude import (
     SEED_002_SIGMA_DEG,
     compare_with_seed,
-    forward_intersection,
     monte_carlo,
     saxe_geometry,
     table_statistics,
 )
 from shared.cli import main
-
-
-def test_forward_intersection_of_exact_rays_is_the_point() -> None:
-    rng = np.random.default_rng(0)
-    centres = np.array([[0.0, 0.0, 0.0], [150.0, 0.0, -10.0]])
-    pts = rng.uniform([-100, 400, 50], [100, 700, 200], size=(20, 3))
-    dirs = pts[None] - centres[:, None]
-    np.testing.assert_allclose(forward_intersection(centres, dirs), pts, atol=1e-8)
 
 
 def test_no_attitude_error_no_coordinate_error() -> None:
