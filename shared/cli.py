@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,8 +45,21 @@ def _usage() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script."""
-    args = list(sys.argv[1:] if argv is None else argv)
+    """Entry point of the console script; a reader that stops early (`| head`) ends it quietly."""
+    try:
+        code = _dispatch(list(sys.argv[1:] if argv is None else argv))
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader is gone: point stdout at /dev/null so the interpreter's final flush stays quiet
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        return 0
+    return code
+
+
+def _dispatch(args: list[str]) -> int:
+    """Run one group's command."""
     if not args or args[0] in {"-h", "--help", "help"}:
         print(_usage())
         return 0
