@@ -102,6 +102,16 @@ def health_observations(session: Session, alerts: AlertsSection, site: SiteConfi
             add("temperature", station.id, group, not h.temperature_min_c <= t <= h.temperature_max_c, t,
                 f"box temperature {t:.1f} °C at {station.id} "
                 f"(range {h.temperature_min_c:g} to {h.temperature_max_c:g} °C)")
+        doc = session.scalar(select(Telemetry).where(Telemetry.station_id == station.id,
+                                                     Telemetry.source == "telemetry")
+                             .order_by(Telemetry.t_utc.desc()).limit(1))  # the station's own status document
+        if doc is not None:
+            free = None if doc.spool_free_bytes is None else doc.spool_free_bytes / 1e6
+            free_text = "unknown" if free is None else f"{free:.1f} MB"
+            add("spool_full", station.id, group, doc.spool_write_error is not None, free,
+                f"{station.id} cannot store its pictures: spool write failed ({doc.spool_write_error}; "
+                f"{free_text} free); the camera is fine, free the box's spool disk"
+                if doc.spool_write_error is not None else f"{station.id} stores its pictures")
     for camera_key in sorted(site.cameras):
         group = f"station:{station_of_camera[camera_key]}"
         stabs = session.execute(

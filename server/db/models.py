@@ -7,6 +7,7 @@ from typing import Any, ClassVar
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -241,6 +242,8 @@ class Telemetry(Base):
     humidity_pct: Mapped[float | None] = mapped_column(Float)
     signal_csq: Mapped[int | None] = mapped_column(Integer)
     clock_offset_s: Mapped[float | None] = mapped_column(Float)
+    spool_write_error: Mapped[str | None] = mapped_column(Text, doc="the box could not store a picture: why")
+    spool_free_bytes: Mapped[int | None] = mapped_column(BigInteger, doc="free bytes on the spool at that failure")
 
 
 class Alert(Base):

@@ -44,7 +44,9 @@ def parse_telemetry(raw: bytes, station: str, name: str) -> dict[str, Any]:
     return {"t_utc": doc.updated_at_utc, "battery_v": doc.sensors.battery_v,
             "box_temperature_c": doc.sensors.box_temperature_c,
             "camera_temperature_c": doc.sensors.camera_temperature_c, "humidity_pct": doc.sensors.humidity_pct,
-            "signal_csq": doc.modem.csq if doc.modem is not None else None, "clock_offset_s": doc.clock.offset_s}
+            "signal_csq": doc.modem.csq if doc.modem is not None else None, "clock_offset_s": doc.clock.offset_s,
+            "spool_write_error": doc.spool_write.error if doc.spool_write is not None else None,
+            "spool_free_bytes": doc.spool_write.free_bytes if doc.spool_write is not None else None}
 
 
 def record_telemetry(sessions: Any, station: str, fields: dict[str, Any]) -> bool:

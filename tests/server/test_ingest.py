@@ -445,3 +445,30 @@ def test_two_ingesters_at_once_store_each_capture_once(tmp_path: Path) -> None:
     assert _count(ctx, Quarantined) == 0
     other.close()
     ctx.close()
+
+
+def test_a_full_spool_on_the_box_raises_spool_full_and_clears_when_pictures_fit_again(tmp_path: Path) -> None:
+    from server.alerts.engine import evaluate
+    from server.db.models import Alert
+
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}")
+    folder = ctx.paths.station_inbox(LEFT) / "telemetry"
+    folder.mkdir()
+    full = _telemetry_doc(LEFT, "2026-05-01T12:15:00.000Z", 12.4)
+    full["spool_write"] = {"at_utc": "2026-05-01T12:14:02Z", "free_bytes": 310_000,
+                           "error": "[Errno 28] No space left on device: '/var/spool/slopewatch/x.jpg.part'"}
+    (folder / f"telemetry-{LEFT}-20260501T121500Z.json").write_text(json.dumps(full))
+    assert InboxWatcher(ctx).run_once().telemetry == 1
+    evaluate(ctx, T0 + timedelta(minutes=20))
+    with ctx.sessions() as s:
+        alert = s.scalar(select(Alert).where(Alert.key == f"spool_full/{LEFT}"))
+        assert alert is not None and alert.active
+        assert "No space left" in alert.message and "0.3 MB free" in alert.message
+    (folder / f"telemetry-{LEFT}-20260501T123000Z.json").write_text(
+        json.dumps(_telemetry_doc(LEFT, "2026-05-01T12:30:00.000Z", 12.4)))
+    assert InboxWatcher(ctx).run_once().telemetry == 1
+    evaluate(ctx, T0 + timedelta(minutes=35))
+    with ctx.sessions() as s:
+        alert = s.scalar(select(Alert).where(Alert.key == f"spool_full/{LEFT}"))
+        assert alert is not None and not alert.active
+    ctx.close()
