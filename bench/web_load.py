@@ -82,17 +82,20 @@ def sign_in(base: str, token: str) -> str:
         return str(c.cookies["sw_session"])
 
 
-def map_load_s(base: str, cookie: str, views: int) -> list[float]:
-    """Seconds from navigation to the map drawn with every overlay decoded, for each view."""
+def map_load_s(base: str, cookie: str, views: int) -> tuple[list[float], list[str]]:
+    """Seconds from navigation to the map drawn with every overlay decoded, for each view; the URLs it loaded."""
     from playwright.sync_api import sync_playwright
 
     times = []
+    urls: list[str] = []  # the last view's requests
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
         for _ in range(views):
             context = browser.new_context(viewport={"width": 1400, "height": 900})  # a fresh cache each view
             context.add_cookies([{"name": "sw_session", "value": cookie, "url": base}])
             page = context.new_page()
+            urls.clear()
+            page.on("request", lambda r: urls.append(r.url))
             t0 = time.perf_counter()
             page.goto(f"{base}/map")
             page.wait_for_selector('#map[data-ready="yes"]', timeout=60_000)
@@ -101,7 +104,18 @@ def map_load_s(base: str, cookie: str, views: int) -> list[float]:
             times.append(time.perf_counter() - t0)
             context.close()
         browser.close()
-    return times
+    return times, urls
+
+
+def fetch_all_s(urls: list[str], cookie: str) -> float:
+    """Seconds for one client to fetch every resource of the page in turn (the server's share of a view)."""
+    import httpx
+
+    t0 = time.perf_counter()
+    with httpx.Client(cookies={"sw_session": cookie}, timeout=60.0) as c:
+        for url in urls:
+            c.get(url).raise_for_status()
+    return time.perf_counter() - t0
 
 
 def main() -> int:
@@ -138,9 +152,11 @@ def main() -> int:
             except httpx.HTTPError:
                 time.sleep(0.1)
         cookie = sign_in(base, token)
-        views = map_load_s(base, cookie, args.views)
+        views, urls = map_load_s(base, cookie, args.views)
+        fetches = [fetch_all_s(urls, cookie) for _ in range(5)]
         results["map_page_load"] = {"first_view_s": views[0], "later_views_median_s": statistics.median(views[1:]),
-                                    "views_s": views}
+                                    "views_s": views, "resources": len(urls),
+                                    "server_fetch_all_median_s": statistics.median(fetches)}
         print("map page", {k: v for k, v in results["map_page_load"].items()}, flush=True)
         headers = [f"Cookie: sw_session={cookie}"]
         targets = {"health": (f"{base}/health", []), "status_strip": (f"{base}/web/fragments/status", headers),
@@ -196,7 +212,9 @@ def main() -> int:
               f"{m['first_view_s']:.2f} s (overlays made from the GeoTIFFs), later views (fresh browser cache each) "
               f"median {m['later_views_median_s']:.2f} s "
               f"({', '.join(f'{v:.2f}' for v in m['views_s'])} s). Target < {TARGET_MAP_S:g} s: "
-              f"{'met' if meets_map else 'NOT met'}."]
+              f"{'met' if meets_map else 'NOT met'}. The server's share: one client fetching all "
+              f"{m['resources']} resources of a view in turn takes {m['server_fetch_all_median_s']:.2f} s (median "
+              "of 5); the rest is the browser (parsing, decoding, drawing) on the shared CPUs."]
     (out / "web_load.md").write_text("\n".join(lines) + "\n")
     return 0
 

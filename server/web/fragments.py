@@ -193,4 +193,5 @@ def fragment_cache(ctx: ServerContext, warmer: MapWarmer | None = None) -> Snaps
             warmer.see(frags.status.newest_epoch_id)
         return frags
 
-    return SnapshotCache(build)
+    ttl_s = max(1.0, ctx.config.web.refresh_s / 3.0)  # pages poll every refresh_s; actions invalidate at once
+    return SnapshotCache(build, ttl_s=ttl_s, max_age_s=3.0 * ttl_s)

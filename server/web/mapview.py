@@ -90,40 +90,45 @@ class MapDoc:
 
 
 class OverlayCache:
-    """Overlays by (product SHA-256, layer), least recently used dropped beyond `size`."""
+    """Overlays by (product SHA-256, layer) and map documents, least recently used dropped beyond a size;
+    each made once however many requests (and the warmer) ask for it at the same time."""
 
     def __init__(self, size: int = 48) -> None:
         self.size = size
         self._items: OrderedDict[tuple[str, str], Overlay] = OrderedDict()
         self._docs: OrderedDict[Any, MapDoc] = OrderedDict()
+        self._making: dict[Any, threading.Lock] = {}
         self._lock = threading.Lock()
+
+    def _once(self, store: OrderedDict[Any, Any], limit: int, key: Any, make: Any) -> Any:
+        """The value under key, made by one caller at a time (others wait for it) when missing."""
+        with self._lock:
+            hit = store.get(key)
+            if hit is not None:
+                store.move_to_end(key)
+                return hit
+            making = self._making.setdefault((id(store), key), threading.Lock())
+        with making:
+            with self._lock:
+                hit = store.get(key)
+            if hit is not None:
+                return hit
+            value = make()
+            with self._lock:
+                store[key] = value
+                while len(store) > limit:
+                    store.popitem(last=False)
+                self._making.pop((id(store), key), None)
+            return value
 
     def doc(self, key: Any, make: Any) -> MapDoc:
         """A map document by (epoch, products, values), made when missing (the newest 16 are kept)."""
-        with self._lock:
-            hit = self._docs.get(key)
-            if hit is not None:
-                self._docs.move_to_end(key)
-                return hit
-        value: MapDoc = make()
-        with self._lock:
-            self._docs[key] = value
-            while len(self._docs) > 16:
-                self._docs.popitem(last=False)
+        value: MapDoc = self._once(self._docs, 16, key, make)
         return value
 
     def get(self, key: tuple[str, str], make: Any) -> Overlay:
-        """The cached overlay, made (outside the lock) when missing."""
-        with self._lock:
-            hit = self._items.get(key)
-            if hit is not None:
-                self._items.move_to_end(key)
-                return hit
-        value: Overlay = make()
-        with self._lock:
-            self._items[key] = value
-            while len(self._items) > self.size:
-                self._items.popitem(last=False)
+        """The overlay of (product SHA-256, layer), made when missing."""
+        value: Overlay = self._once(self._items, self.size, key, make)
         return value
 
 

@@ -12,6 +12,7 @@ import pytest
 
 from server.api.app import create_app
 from server.context import ServerContext
+from tests.server.conftest import db_url, pg_url  # noqa: F401  (each backend: SQLite and PostgreSQL)
 from tests.server.factory import LiveServer
 from tests.web.sitedata import Site, make_site
 

@@ -170,3 +170,15 @@ def test_sign_in_twice_in_one_browser(site: Site, client: Client) -> None:
     client.cookies.clear()
     sign_in(client, site.operator)
     assert "(operator)" in client.get("/").text
+
+
+def test_fragments_from_memory_still_check_the_session(site: Site, app: Any, viewer: Client) -> None:
+    """The fast path serves a fragment only to a verified cookie whose token is still valid."""
+    first = viewer.get("/web/fragments/status")
+    assert first.status_code == 200 and 'aria-label="System status"' in first.text
+    again = viewer.get("/web/fragments/status")  # now from memory (token and fragments cached)
+    assert again.status_code == 200 and again.headers["content-security-policy"].startswith("default-src 'self'")
+    revoke_token(site.ctx, "hazard-manager")
+    app.state.tokens._entries.clear()  # skip the cache's few seconds
+    r = viewer.get("/web/fragments/status", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"].startswith("/signin")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from pathlib import Path
 
 import pytest
 
@@ -36,3 +37,47 @@ def test_transition_kinds(before: AlertState | None, after: AlertState, changes:
         assert out == []
     else:
         assert [(t.key, t.kind, t.notice) for t in out] == [("r/s", kind, notice)]
+
+
+def test_engine_events_and_an_acknowledgement_on_each_backend(tmp_path: Path, db_url: str) -> None:
+    """The engine's transitions and an operator's acknowledgement land in alert_events (SQLite, PostgreSQL)."""
+    from server.alerts.acknowledge import acknowledge
+    from server.web.fragments import alert_history, read_active_alerts
+    from shared.errors import SlopewatchError
+    from tests.web.sitedata import make_site
+
+    site = make_site(tmp_path, db_url, epochs=4, shape=(40, 60))
+    try:
+        acknowledge(site.ctx, "lobe-displacement/zone:lobe", "operator-anna", "  on it  ")
+        (active,) = read_active_alerts(site.ctx)
+        assert (active.level, active.ack_by, active.ack_comment) == ("alert", "operator-anna", "on it")
+        kinds = [e["kind"] for e in alert_history(site.ctx)]
+        assert kinds == ["acknowledged", "escalated", "new"]
+        with pytest.raises(SlopewatchError, match="nope/x"):
+            acknowledge(site.ctx, "nope/x", "operator-anna", "")
+    finally:
+        site.ctx.close()
+
+
+def test_overlay_cache_makes_each_value_once_for_concurrent_callers() -> None:
+    """Eight threads asking for the same overlay at once: one make, one value."""
+    import threading
+    import time
+
+    from server.web.mapview import OverlayCache
+
+    cache = OverlayCache()
+    calls: list[int] = []
+
+    def make() -> object:
+        calls.append(1)
+        time.sleep(0.05)
+        return object()
+
+    got: list[object] = []
+    threads = [threading.Thread(target=lambda: got.append(cache.get(("sha", "difference"), make))) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len({id(g) for g in got}) == 1
