@@ -81,3 +81,15 @@ def test_overlay_cache_makes_each_value_once_for_concurrent_callers() -> None:
     for t in threads:
         t.join()
     assert len(calls) == 1 and len({id(g) for g in got}) == 1
+
+
+def test_session_cookie_expires_and_refuses_a_foreign_key() -> None:
+    """A cookie is good until its expiry and only under the key that signed it."""
+    from server.web.session import SessionCodec
+
+    codec = SessionCodec(b"k" * 32, max_age_s=3600.0)
+    value, session = codec.issue("ab" * 32, "anna", now=1000.0)
+    assert codec.verify(value, now=4599.0) == session
+    assert codec.verify(value, now=4601.0) is None
+    assert SessionCodec(b"j" * 32, 3600.0).verify(value, now=1001.0) is None
+    assert codec.verify("garbage", now=1001.0) is None and codec.verify(None) is None
