@@ -10,7 +10,7 @@ import secrets
 from typing import Annotated
 from urllib.parse import quote
 
-from fastapi import APIRouter, Form, HTTPException, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from starlette.concurrency import run_in_threadpool
 
@@ -19,7 +19,7 @@ from server.api.routes import epochs as api_epochs
 from server.context import ServerContext
 from server.reference import promote_reference
 from server.tokens import hash_token
-from server.web.auth import OperatorPostDep, PostDep, codec, lookup_token, optional_user
+from server.web.auth import OperatorPostDep, PageError, PostDep, codec, lookup_token, optional_user
 from server.web.render import CSRF_SLOT, render
 from server.web.session import COOKIE, SIGNIN_COOKIE, cookie_header, csrf_ok, read_cookie, web_role
 from shared.errors import SlopewatchError
@@ -103,7 +103,7 @@ async def acknowledge_alert(request: Request, user: OperatorPostDep, key: Annota
     try:
         await run_in_threadpool(acknowledge, ctx, key, user.name, comment)
     except SlopewatchError as exc:
-        raise HTTPException(409 if "not active" in str(exc) else 404, str(exc)) from None
+        raise PageError(409 if "not active" in str(exc) else 404, str(exc)) from None
     request.app.state.web_fragments.invalidate()
     return _back(request, "/alerts", f"acknowledged {key}")
 
@@ -116,7 +116,7 @@ async def promote(epoch_id: int, request: Request, _: OperatorPostDep,
         requeued = await run_in_threadpool(promote_reference, request.app.state.ctx, epoch_id,
                                            reprocess_later=reprocess_later)
     except SlopewatchError as exc:
-        raise HTTPException(404 if "does not exist" in str(exc) else 409, str(exc)) from None
+        raise PageError(404 if "does not exist" in str(exc) else 409, str(exc)) from None
     request.app.state.web_fragments.invalidate()
     return _back(request, f"/epochs/{epoch_id}",
                  f"epoch {epoch_id} is the reference" + (f"; requeued {len(requeued)}" if requeued else ""))

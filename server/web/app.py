@@ -2,18 +2,19 @@
 
 from __future__ import annotations
 
+import html
 from urllib.parse import quote
 
 from fastapi import FastAPI, Request
-from fastapi.responses import RedirectResponse, Response
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from server.context import ServerContext
 from server.web import actions, pages
-from server.web.auth import SignInRequired
+from server.web.auth import PageError, SignInRequired
 from server.web.fragments import MapWarmer, fragment_cache
 from server.web.mapview import OverlayCache
-from server.web.render import HERE
+from server.web.render import HERE, render
 from server.web.session import SessionCodec, load_key
 
 
@@ -39,6 +40,15 @@ def mount_web(app: FastAPI, ctx: ServerContext) -> None:
         if request.headers.get("hx-request") == "true":
             return Response(status_code=401, headers={"HX-Redirect": target})
         return RedirectResponse(target, status_code=303)
+
+    @app.exception_handler(PageError)
+    async def _page_error(request: Request, exc: PageError) -> Response:
+        message = html.escape(str(exc.detail))
+        if request.headers.get("hx-request") == "true":
+            return HTMLResponse(f'<p class="error" role="alert">{message}</p>', status_code=exc.status_code)
+        body = render("error.html", title=f"Error {exc.status_code}", message=str(exc.detail), user=None,
+                      path=request.url.path, site_id=ctx.site.site_id)
+        return HTMLResponse(body, status_code=exc.status_code)
 
     app.include_router(actions.router)
     app.include_router(pages.router)

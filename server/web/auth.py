@@ -14,6 +14,10 @@ from server.db.models import ApiToken
 from server.web.session import COOKIE, SessionCodec, WebSession, csrf_ok, read_cookie, web_role
 
 
+class PageError(HTTPException):
+    """An error of a web page, answered with an HTML page (the JSON API keeps its JSON errors)."""
+
+
 class SignInRequired(Exception):
     """The page needs a signed-in user; the handler sends the browser to the sign-in page."""
 
@@ -80,7 +84,7 @@ async def require_viewer(request: Request) -> WebUser:
 async def require_operator(user: Annotated[WebUser, Depends(require_viewer)]) -> WebUser:
     """A signed-in operator (an admin token)."""
     if not user.is_operator:
-        raise HTTPException(403, "this needs an operator sign-in (an admin token)")
+        raise PageError(403, "this needs an operator sign-in (an admin token)")
     return user
 
 
@@ -89,14 +93,14 @@ async def check_csrf(request: Request, user: Annotated[WebUser, Depends(require_
     """Refuse a POST whose CSRF value (form field `csrf` or header X-CSRF-Token) is not the session's."""
     given = csrf or request.headers.get("x-csrf-token")
     if not csrf_ok(user.csrf, given):
-        raise HTTPException(403, "missing or wrong CSRF token: reload the page and try again")
+        raise PageError(403, "missing or wrong CSRF token: reload the page and try again")
     return user
 
 
 async def operator_post(user: Annotated[WebUser, Depends(check_csrf)]) -> WebUser:
     """A POST by a signed-in operator with a valid CSRF value."""
     if not user.is_operator:
-        raise HTTPException(403, "this needs an operator sign-in (an admin token)")
+        raise PageError(403, "this needs an operator sign-in (an admin token)")
     return user
 
 

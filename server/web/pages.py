@@ -6,7 +6,7 @@ from datetime import UTC, date, datetime, timedelta
 from typing import Annotated, Any
 
 import anyio.from_thread
-from fastapi import APIRouter, HTTPException, Path, Query, Request
+from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import HTMLResponse, JSONResponse, Response
 from sqlalchemy import desc, func, select
 from starlette.concurrency import run_in_threadpool
@@ -16,7 +16,7 @@ from server.api.routes import epochs as api_epochs
 from server.api.routes import stations as api_stations
 from server.context import ServerContext
 from server.db.models import Epoch, Job, Product, SeriesValue, StageRun, Station, Telemetry
-from server.web.auth import ViewerDep, WebUser
+from server.web.auth import PageError, ViewerDep, WebUser
 from server.web.fragments import FRAGMENTS, Fragments, alert_history
 from server.web.mapview import LAYERS, OverlayCache, displacement_thresholds, layer_product, map_doc, overlay
 from server.web.render import CSRF_SLOT, render
@@ -71,7 +71,7 @@ def _epoch_or_404(session: SessionDep, epoch_id: int | None) -> Epoch | None:
             session.scalar(select(Epoch).where(Epoch.state == "done").order_by(desc(Epoch.t_utc)).limit(1))
     e = session.get(Epoch, epoch_id)
     if e is None:
-        raise HTTPException(404, f"epoch {epoch_id} does not exist")
+        raise PageError(404, f"epoch {epoch_id} does not exist")
     return e
 
 
@@ -105,7 +105,7 @@ def overlay_png(epoch_id: EpochId, layer: LayerName, request: Request, _: Viewer
 
     p = layer_product(prods, layer, frame_of(ctx, prods))
     if p is None:
-        raise HTTPException(404, f"epoch {epoch_id} has no {layer} layer")
+        raise PageError(404, f"epoch {epoch_id} has no {layer} layer")
     etag = f'"{p.sha256[:32]}-{layer}"'
     headers = {"ETag": etag, "Cache-Control": "private, max-age=3600"}
     if request.headers.get("if-none-match") == etag:
@@ -130,7 +130,7 @@ async def series_index(request: Request, user: ViewerDep) -> HTMLResponse:
 def _point_ids(ctx: ServerContext, kind: str, ident: str) -> list[str]:
     ids = [p.id for p in ctx.site.virtual_points if (p.id == ident if kind == "point" else p.zone == ident)]
     if not ids:
-        raise HTTPException(404, f"site {ctx.site.site_id} has no virtual {kind} {ident!r}")
+        raise PageError(404, f"site {ctx.site.site_id} has no virtual {kind} {ident!r}")
     return ids
 
 
@@ -211,7 +211,7 @@ def station_data(station_id: IdPath, _: ViewerDep, session: SessionDep,
     """A station's telemetry of the last days, oldest first, for the small series."""
     st = session.get(Station, station_id)
     if st is None:
-        raise HTTPException(404, f"station {station_id!r} does not exist")
+        raise PageError(404, f"station {station_id!r} does not exist")
     newest = session.scalar(select(func.max(Telemetry.t_utc)).where(Telemetry.station_id == station_id))
     rows = [] if newest is None else session.scalars(
         select(Telemetry).where(Telemetry.station_id == station_id, Telemetry.t_utc >= newest - timedelta(days=days))

@@ -126,7 +126,8 @@ def test_acknowledging_an_unknown_alert_names_it(site: Site, operator: Client) -
     """A clear error naming the key."""
     csrf = csrf_of(operator.get("/alerts").text)
     r = operator.post("/alerts/acknowledge", data={"csrf": csrf, "key": "nope/x", "comment": ""})
-    assert r.status_code == 404 and "nope/x" in r.json()["error"]["reason"]
+    assert r.status_code == 404 and "alert &#39;nope/x&#39; does not exist" in r.text
+    assert r.headers["content-type"].startswith("text/html")
 
 
 def test_the_json_api_stays_bearer_only(site: Site, viewer: Client) -> None:

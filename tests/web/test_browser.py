@@ -95,7 +95,9 @@ def test_an_operator_acknowledges_an_alert(site: Site, live: LiveServer, page: A
     sign_in(page, live.url, site.operator, "/alerts")
     row = page.locator('tr[data-key="lobe-displacement/zone:lobe"]')
     row.get_by_label("Comment").fill("field team checking the lobe")
-    row.get_by_role("button", name="Acknowledge").click()
+    page.keyboard.press("Tab")  # by keyboard alone: the next stop is the Acknowledge button
+    assert page.evaluate("document.activeElement.textContent") == "Acknowledge"
+    page.keyboard.press("Enter")
     page.wait_for_url(re.compile(r".*/alerts\?done=.*"))
     assert "by operator-anna" in page.locator("#active-alerts").inner_text()
     assert "field team checking the lobe" in page.locator("table.history").inner_text()
