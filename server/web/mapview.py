@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import threading
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -132,23 +134,6 @@ class OverlayCache:
         return value
 
 
-def _downsample(values: NDArray[np.float64], max_px: int = OVERLAY_MAX_PX) -> NDArray[np.float64]:
-    """NaN-aware area mean to at most max_px on the longer side."""
-    import cv2
-
-    rows, cols = values.shape[-2:]
-    scale = max(rows, cols) / max_px
-    if scale <= 1.0:
-        return values
-    size = (max(1, round(cols / scale)), max(1, round(rows / scale)))
-    finite = np.isfinite(values)
-    weight = cv2.resize(finite.astype(np.float32), size, interpolation=cv2.INTER_AREA)
-    total = cv2.resize(np.where(finite, values, 0.0).astype(np.float32), size, interpolation=cv2.INTER_AREA)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(weight > 0.25, total / np.maximum(weight, 1e-6), np.nan)
-    return np.asarray(out, np.float64)
-
-
 def _bounds(transform: Any, shape: tuple[int, int]) -> tuple[tuple[float, float], tuple[float, float]]:
     rows, cols = shape
     x0, x1 = transform.c, transform.c + transform.a * cols
@@ -174,18 +159,53 @@ def _png(rgba: NDArray[np.uint8]) -> bytes:
     return buf.getvalue()
 
 
+@dataclass(frozen=True)
+class _Small:
+    """Bands of a GeoTIFF read at overlay size (NaN for nodata), with the full grid's transform and shape."""
+
+    array: NDArray[np.float64]
+    transform: Any
+    full_shape: tuple[int, int]
+
+
+def read_small(path: Path, bands: list[int], max_px: int = OVERLAY_MAX_PX) -> _Small:
+    """Read bands straight at overlay size (GDAL's nodata-aware average), never the full-resolution grid."""
+    import rasterio
+    from rasterio.enums import Resampling
+    from rasterio.errors import RasterioIOError
+
+    from server.products.geotiff import FORMAT_VERSION, TAG_VERSION
+    from shared.versions import check_version
+
+    try:
+        with rasterio.open(path) as src:
+            version = src.tags().get(TAG_VERSION)
+            if version is not None:
+                check_version(int(version) if version.isdigit() else version, str(path), FORMAT_VERSION,
+                              field=TAG_VERSION)
+            rows, cols = src.height, src.width
+            scale = max(1.0, max(rows, cols) / max_px)
+            shape = (max(1, round(rows / scale)), max(1, round(cols / scale)))
+            bands = [b for b in bands if b <= src.count] or [src.count]
+            raw = src.read(bands, out_shape=(len(bands), *shape), masked=True,
+                           resampling=Resampling.average if scale > 1.0 else Resampling.nearest)
+            data = np.ma.filled(raw.astype(np.float64), np.nan)
+            data[~np.isfinite(data)] = np.nan
+            return _Small(np.asarray(data, np.float64), src.transform, (rows, cols))
+    except RasterioIOError as exc:
+        raise SlopewatchError(f"{path}: cannot be read as a GeoTIFF ({exc})") from exc
+
+
 def make_overlay(path: Path, layer: str) -> Overlay:
     """The PNG overlay of a product file for one layer."""
-    from server.products.geotiff import read_geotiff
-
-    band = {"background": None, "displacement": 4, "precision": 4}.get(layer, 1)
-    raster = read_geotiff(path, band=band)  # one band: the 4-band surface grid is 4x the bytes
-    arr = raster.array if raster.array.ndim == 3 else raster.array[None]
-    full = (int(arr.shape[-2]), int(arr.shape[-1]))
+    bands = {"background": [1, 2, 3], "displacement": [4], "precision": [4]}.get(layer, [1])
+    raster = read_small(path, bands)
+    arr = raster.array
+    full = raster.full_shape
     bounds = _bounds(raster.transform, full)
     legend: Legend | None = None
     if layer == "background":
-        rgb = np.stack([_downsample(arr[i]) for i in range(min(3, arr.shape[0]))], axis=-1)
+        rgb = np.stack([arr[i] for i in range(min(3, arr.shape[0]))], axis=-1)
         empty = ~np.isfinite(rgb).all(axis=-1) | (np.nan_to_num(rgb).sum(axis=-1) == 0)
         rgba = np.zeros((*rgb.shape[:2], 4), np.uint8)
         rgba[..., :3] = np.clip(np.nan_to_num(rgb), 0, 255).astype(np.uint8)
@@ -193,14 +213,13 @@ def make_overlay(path: Path, layer: str) -> Overlay:
     elif layer == "mask":
         import cv2
 
-        small = _downsample(arr[0])
-        m = (np.nan_to_num(small) >= 0.5).astype(np.uint8)
+        m = (np.nan_to_num(arr[0]) >= 0.5).astype(np.uint8)
         edge = cv2.morphologyEx(m, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
         rgba = np.zeros((*m.shape, 4), np.uint8)
         rgba[edge] = (0, 0, 0, 255)
     else:
         title, cmap = LAYERS[layer]
-        small = _downsample(arr[0])
+        small = arr[0]
         vmin, vmax = robust_range(small, symmetric=layer == "difference")
         rgba = colourise(small, cmap, vmin, vmax)
         legend = Legend(title, cmap, vmin, vmax, "m")
@@ -311,11 +330,11 @@ def _map_doc(ctx: ServerContext, epoch: Epoch, prods: dict[str, Product], values
     frame = frame_of(ctx, prods)
     labels = ("u along strike (m)", "v down the dip (m)") if frame == "slope" else ("Easting (m)", "Northing (m)")
     doc = MapDoc(epoch.id, epoch.t_utc.strftime("%Y-%m-%d %H:%M:%S UTC"), frame, labels)
-    for layer, (title, _) in LAYERS.items():
-        p = layer_product(prods, layer, frame)
-        if p is None or not ctx.paths.resolve(p.path).is_file():
-            continue
-        ov = overlay(ctx, p, layer, cache)
+    todo = [(layer, title, p) for layer, (title, _) in LAYERS.items()
+            if (p := layer_product(prods, layer, frame)) is not None and ctx.paths.resolve(p.path).is_file()]
+    with ThreadPoolExecutor(max_workers=max(1, min(len(todo), os.cpu_count() or 1))) as pool:  # GDAL frees the GIL
+        made = list(pool.map(lambda item: overlay(ctx, item[2], item[0], cache), todo))
+    for (layer, title, _), ov in zip(todo, made, strict=True):
         doc.layers.append({"name": layer, "title": title, "url": f"/web/overlays/{epoch.id}/{layer}.png",
                            "bounds": [list(ov.bounds[0]), list(ov.bounds[1])], "full_px": list(ov.full_shape),
                            "served_px": list(ov.shape), "legend_obj": ov.legend,
