@@ -8,10 +8,11 @@ security headers: a Content-Security-Policy that lets a page load nothing from a
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from server.web.fragments import FRAGMENTS, Fragments
-from server.web.session import COOKIE, SessionCodec, read_cookie, web_role
+from server.web.session import COOKIE, SessionCodec, WebSession, read_cookie, web_role
 
 FRAGMENT_PREFIX = "/web/fragments/"
 CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
@@ -26,6 +27,7 @@ class WebFastPath:
 
     def __init__(self, inner: Any) -> None:
         self.inner = inner
+        self._verified: dict[str, WebSession] = {}  # cookie value -> its verified session (HMAC checked once)
 
     @property
     def state(self) -> Any:
@@ -79,11 +81,18 @@ class WebFastPath:
             if key == b"cookie":
                 cookie = read_cookie(value.decode("latin-1"), COOKIE)
                 break
-        state = self.state
-        codec: SessionCodec = state.web_codec
-        session = codec.verify(cookie)
-        if session is None:
+        if not cookie:
             return None
+        state = self.state
+        session = self._verified.get(cookie)
+        if session is None or session.expires_at < time.time():
+            codec: SessionCodec = state.web_codec
+            session = codec.verify(cookie)
+            if session is None:
+                return None
+            if len(self._verified) > 10_000:
+                self._verified.clear()
+            self._verified[cookie] = session
         role = web_role(state.tokens.cached_role(session.token_sha256, state.ctx))
         if role is None:
             return None
