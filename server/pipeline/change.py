@@ -18,7 +18,7 @@ from scipy import ndimage
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
 from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation, fill_gaps
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
-from server.pipeline.coregister import CoregistrationResult, coregister_dem
+from server.pipeline.coregister import CoregistrationResult, coregister_dem, ortho_agreement
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
 from server.pipeline.dem_difference import NMAD_SCALE, DiffStats, diff_stats, normal_difference
 from server.pipeline.grid import BoolArray, FloatArray, shift_bilinear
@@ -79,10 +79,12 @@ class ChangeResult:
     notes: list[str]
     points: list[PointDisplacement] | None = None  # per virtual point, in the order given (plane frame)
     grid_source: str = "relaxation"  # matcher whose vectors went into the grid and the cubic field
+    ortho_check: dict[str, Any] | None = None  # coregister.ortho_agreement (issue #29.2)
 
 
-def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArray | None = None) -> EpochGrid:
-    ortho = shift_bilinear(epoch.ortho, coreg.fit.x_px, coreg.fit.y_px)
+def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArray | None = None,
+                 move_ortho: bool = True) -> EpochGrid:
+    ortho = shift_bilinear(epoch.ortho, coreg.fit.x_px, coreg.fit.y_px) if move_ortho else epoch.ortho
     return EpochGrid(height=coreg.aligned if height is None else height, ortho=ortho, geometry=epoch.geometry)
 
 
@@ -152,9 +154,14 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         raise ValueError("no stable area left where both surface models have data")
     coreg = None
     aligned = epoch
+    ortho_check: dict[str, Any] | None = None
+    move_ortho = True
     if p.coregister:
         coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab)
-        aligned = _shift_epoch(epoch, coreg)
+        if coreg.fit.x_px or coreg.fit.y_px:
+            ortho_check = ortho_agreement(reference.ortho, epoch.ortho, stable, coreg.fit)
+            move_ortho = bool(ortho_check["agrees"])
+        aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
     icp = None
     if p.icp_qc:
         try:
@@ -179,7 +186,7 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     if p.fill_gap_cells > 0:
         ep_m = _gap_filled(epoch, p.fill_gap_cells)
         if coreg is not None:
-            ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit))
+            ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
     vectors: dict[str, Vectors] = {"relaxation": match_correspondences(ref_m, ep_m, changed, p.match)}
     if p.area is not None:
         # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
@@ -214,7 +221,7 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     area_after = diff_stats(diff, area) if area is not None else None
     return ChangeResult(aligned=aligned, coreg=coreg, icp=icp, difference_m=diff, stable_before=st_before,
                         stable_after=st_after, area_after=area_after, mask=mask, vectors=vectors, grid=grid,
-                        cubic=cubic, notes=notes, points=points, grid_source=grid_source)
+                        cubic=cubic, notes=notes, points=points, grid_source=grid_source, ortho_check=ortho_check)
 
 
 def change_report(result: ChangeResult) -> dict[str, Any]:
@@ -231,7 +238,7 @@ def change_report(result: ChangeResult) -> dict[str, Any]:
     if result.area_after is not None:
         rep["area_of_interest_after"] = result.area_after.as_dict()
     if result.coreg is not None:
-        rep["coregistration"] = result.coreg.report()
+        rep["coregistration"] = {**result.coreg.report(), "ortho_check": result.ortho_check}
     if result.icp is not None:
         i = result.icp
         rep["icp_after_coregistration"] = {

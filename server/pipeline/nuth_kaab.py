@@ -47,6 +47,11 @@ class NuthKaabFit:
     converged: bool
     points: int
     history: tuple[tuple[float, float, float], ...] = field(default_factory=tuple)
+    # 1-sigma of the shift at the final iteration: from the scatter of the aspect bins' medians about the
+    # fitted cosine (x, y; least-squares covariance) and of the differences about their median (z)
+    sigma_x_px: float = math.nan
+    sigma_y_px: float = math.nan
+    sigma_z_m: float = math.nan
 
 
 class CoregistrationError(ValueError):
@@ -63,7 +68,14 @@ def slope_aspect_px(reference: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 def _binned_cosine_fit(y: FloatArray, bounds: NDArray[np.int64], centres: FloatArray,
                        min_count: int) -> tuple[float, float]:
-    """Least-squares fit of y = A cos(psi) + B sin(psi) + C to per-bin medians of y; returns (A, B).
+    """Least-squares fit of y = A cos(psi) + B sin(psi) + C to per-bin medians of y; returns (A, B)."""
+    a, b, _ = _binned_cosine_fit_cov(y, bounds, centres, min_count)
+    return a, b
+
+
+def _binned_cosine_fit_cov(y: FloatArray, bounds: NDArray[np.int64], centres: FloatArray,
+                           min_count: int) -> tuple[float, float, FloatArray]:
+    """_binned_cosine_fit with the 2 x 2 covariance of (A, B) from the medians' scatter about the fit.
 
     ``y`` is ordered by aspect bin; bin k holds y[bounds[k]:bounds[k + 1]] and has centre ``centres[k]``.
     """
@@ -79,8 +91,14 @@ def _binned_cosine_fit(y: FloatArray, bounds: NDArray[np.int64], centres: FloatA
         raise CoregistrationError("too few aspect directions with data to fit the Nuth & Kääb cosine")
     c = centres[np.asarray(used)]
     design = np.column_stack([np.cos(c), np.sin(c), np.ones(len(used))])
-    coef, *_ = np.linalg.lstsq(design, np.asarray(medians), rcond=None)
-    return float(coef[0]), float(coef[1])
+    med = np.asarray(medians)
+    coef, *_ = np.linalg.lstsq(design, med, rcond=None)
+    dof = len(used) - 3
+    cov = np.full((2, 2), np.nan)
+    if dof > 0:
+        s2 = float(np.sum((med - design @ coef) ** 2)) / dof
+        cov = s2 * np.linalg.inv(design.T @ design)[:2, :2]
+    return float(coef[0]), float(coef[1]), cov
 
 
 def fit_nuth_kaab(
@@ -138,8 +156,44 @@ def fit_nuth_kaab(
             break
     final = ref_u - sampler(x, y)
     z_final = float(np.nanmedian(final))
+    # the shift's precision at the solution: (dcol, drow) = (B, -A), so sigma_x from var B, sigma_y from var A
+    _, _, cov = _binned_cosine_fit_cov((final - z_final) / tan_u, bounds, centres, p.min_bin_count)
+    ok = np.isfinite(final)
+    spread = 1.4826 * float(np.median(np.abs(final[ok] - z_final))) if ok.any() else math.nan
     return NuthKaabFit(x_px=x, y_px=y, z_m=z_final, iterations=iterations, converged=converged,
-                       points=points, history=tuple(history))
+                       points=points, history=tuple(history), sigma_x_px=float(math.sqrt(cov[1, 1])),
+                       sigma_y_px=float(math.sqrt(cov[0, 0])),
+                       sigma_z_m=1.2533 * spread / math.sqrt(max(int(ok.sum()), 1)))
+
+
+def tile_spread_px(reference: FloatArray, dem: FloatArray, stable: BoolArray | None, fit: NuthKaabFit,
+                   params: NuthKaabParams | None = None, tiles: int = 3) -> tuple[float, float, int]:
+    """Standard error of the shift from its spread over tiles x tiles parts of the grid (x, y px; tiles used).
+
+    A true shift moves every part of the DEM the same way; an artefact (a warp, a tilt, a band of bias) that
+    Nuth & Kaab reads as a shift gives each part another one. The standard error of the mean of the parts'
+    shifts (each part fitted alone from the whole fit's shift) is therefore the shift's uncertainty that the
+    cosine's residuals miss. NaN with fewer than 3 parts holding enough stable cells.
+    """
+    p = params or NuthKaabParams()
+    rows, cols = reference.shape
+    ests: list[tuple[float, float]] = []
+    for i in range(tiles):
+        for j in range(tiles):
+            part = np.zeros((rows, cols), bool)
+            part[i * rows // tiles:(i + 1) * rows // tiles, j * cols // tiles:(j + 1) * cols // tiles] = True
+            if stable is not None:
+                part &= stable
+            try:
+                f = fit_nuth_kaab(reference, dem, part, p)
+            except CoregistrationError:
+                continue
+            ests.append((f.x_px, f.y_px))
+    if len(ests) < 3:
+        return math.nan, math.nan, len(ests)
+    arr = np.asarray(ests)
+    se = arr.std(axis=0, ddof=1) / math.sqrt(len(ests))
+    return float(se[0]), float(se[1]), len(ests)
 
 
 def apply_shift(dem: FloatArray, fit: NuthKaabFit) -> FloatArray:
