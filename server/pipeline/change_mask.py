@@ -39,7 +39,8 @@ recall; the twin's own quarter scale: 5.9 % at 44 %) adds two steps that follow 
   changes by + and - several cm with a zero mean: the quarter test's case). z is region_z, raised (up to
   region_z_max) until the regions lying on the stable ground cover at most max_false_fraction of it: the
   stable ground is the null sample that calibrates the test where the noise is kinder or harsher than
-  Gaussian.
+  Gaussian. Kept regions are filled (enclosed cells) and grown by region_edge_cells into the cells beside them
+  whose difference has the region's sign and is within half a local sigma of threshold_m or beyond.
 """
 
 from __future__ import annotations
@@ -88,9 +89,15 @@ class ChangeMaskParams:
     coherent_window_m: float = 5.0
     region_test: bool = True
     region_z: float = 4.0  # the region's mean must exceed this many of its standard errors
-    region_z_max: float = 12.0
+    # the calibration's ceiling: quarter-size flank layout, 12 -> 20: false area 2.12 -> 1.29 % at recall 98 %
+    region_z_max: float = 20.0
     max_false_fraction: float = 0.005  # of the stable cells, left to regions there by the calibrated z
     local_window_m: float = 25.0  # blocks of the local sigma
+    # accepted regions grow by this many cells into neighbours changing their way (module docstring): their
+    # edge cells, blurred or beside holes, moved with them (quarter-size twin, recall > 5 cm / false area: saxe
+    # 95.8 / 0.78 -> 96.7 / 0.98 %, flank 94.8 / 1.07 -> 95.6 / 0.82 % with region_z_max 20; unconditional:
+    # 98.7 / 1.78 and 98.2 / 1.29 %, but on noisy grids it grows the noise regions that passed too)
+    region_edge_cells: int = 1
     coherent_max_m: float = 40.0  # the coherent test's largest window (doubling from coherent_window_m)
 
 
@@ -297,4 +304,15 @@ def _coherent_and_region_tests(difference: FloatArray, filled: FloatArray, finit
     keep_l[0] = False
     candidates, kept = n, int(np.count_nonzero(keep_l))
     raw = ndimage.binary_fill_holes(raw & keep_l[regions]) & finite  # enclosed by a changed region: changed
+    for _ in range(p.region_edge_cells):
+        # a significant region's edge cells (blurred, beside holes) moved with it where they change its way
+        acc, m = ndimage.label(raw, structure=np.ones((3, 3), dtype=bool))
+        if not m:
+            break
+        sums = np.bincount(acc.ravel(), weights=np.where(raw, wins, 0.0).ravel(), minlength=m + 1)
+        ring = ndimage.binary_dilation(raw, structure=np.ones((3, 3), bool)) & ~raw & finite
+        _, (jr, jc) = ndimage.distance_transform_edt(~raw, return_indices=True)
+        way = np.sign(sums)[acc[jr, jc]]
+        # ... and could have changed by threshold_m: within half a local sigma of it
+        raw = raw | (ring & (filled * way > np.maximum(p.threshold_m - 0.5 * local, 0.0)))
     return raw, thr, RegionTest(candidates, kept, z_used, corr, sigma_c, thr_c, wc if wc >= 3 else 0, stable_frac)

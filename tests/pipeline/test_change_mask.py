@@ -138,7 +138,8 @@ def test_patchy_change_of_rough_ground_moving_along_itself_is_found_whole() -> N
     assert cm.mask[stable].mean() <= 0.005
     assert cm.quarter_window_cells == 9  # the odd width nearest to 2 m at 0.25 m cells
     assert cm.mask[block].mean() > 0.9  # the cells in between too: the area moved
-    without = change_mask(diff, cell * cell, stable, params=ChangeMaskParams(quarter_window_m=0.0))
+    seed_only = ChangeMaskParams(quarter_window_m=0.0, coherent_window_m=0.0, region_test=False)
+    without = change_mask(diff, cell * cell, stable, params=seed_only)
     assert without.mask[big].mean() < 0.1  # each patch above 5 cm is smaller than the minimum area
     assert without.quarter_window_cells == 0
 
