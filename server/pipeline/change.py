@@ -18,7 +18,7 @@ from scipy import ndimage
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
 from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation, fill_gaps
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
-from server.pipeline.coregister import CoregistrationResult, coregister_dem, ortho_agreement
+from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
 from server.pipeline.dem_difference import NMAD_SCALE, DiffStats, diff_stats, normal_difference
 from server.pipeline.grid import BoolArray, FloatArray, shift_bilinear
@@ -157,10 +157,11 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     ortho_check: dict[str, Any] | None = None
     move_ortho = True
     if p.coregister:
-        coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab)
-        if coreg.fit.x_px or coreg.fit.y_px:
-            ortho_check = ortho_agreement(reference.ortho, epoch.ortho, stable, coreg.fit)
-            move_ortho = bool(ortho_check["agrees"])
+        coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab,
+                               orthos=(reference.ortho, epoch.ortho))
+        if coreg.fit.x_px or coreg.fit.y_px:  # the orthoimage moves only when its own shift agrees (#29.2)
+            ortho_check = coreg.ortho_check
+            move_ortho = bool(ortho_check and ortho_check["agrees"])
         aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
     icp = None
     if p.icp_qc:

@@ -43,6 +43,8 @@ class CoregistrationResult:
     estimated: NuthKaabFit | None = None  # the fit before the significance test (None: the same as fit)
     horizontal_applied: bool = True
     vertical_applied: bool = True
+    horizontal_reason: str = "applied"
+    ortho_check: dict[str, Any] | None = None  # ortho_agreement with the shift (None: no orthoimages given)
 
     def significance(self) -> dict[str, Any]:
         """The estimated shift, its 1-sigma and what was applied."""
@@ -80,7 +82,7 @@ def _significance(self: CoregistrationResult) -> dict[str, Any]:
     return {"estimated_px": {"x": est.x_px, "y": est.y_px}, "estimated_z_m": est.z_m,
             "sigma_px": {"x": _finite(est.sigma_x_px), "y": _finite(est.sigma_y_px)},
             "sigma_z_m": _finite(est.sigma_z_m),
-            "horizontal": "applied" if self.horizontal_applied else "not significant: not applied",
+            "horizontal": self.horizontal_reason,
             "vertical": "applied" if self.vertical_applied else "not significant: not applied"}
 
 
@@ -102,10 +104,14 @@ def coregister_dem(
     stable: BoolArray | None = None,
     params: NuthKaabParams | None = None,
     significance_z: float | None = SIGNIFICANCE_Z,
+    orthos: tuple[FloatArray, FloatArray] | None = None,
 ) -> CoregistrationResult:
     """Align dem to reference (both on the dem's grid) with Nuth & Kääb on stable ground (all if None).
 
     significance_z None applies the fitted shift whatever its precision (the behaviour before issue #29.2).
+    orthos (reference, epoch orthoimages on the grid): their own stable-ground shift is checked against the DEM's
+    (ortho_check: may the orthoimage move with it?), and a shift the DEM alone cannot show is applied when they
+    agree on it and their own shift is significant (an independent measurement of the same offset).
     """
     if not np.isfinite(dem).any():
         raise CoregistrationError("the DEM has no valid cells (all nodata)")
@@ -123,6 +129,17 @@ def coregister_dem(
         estimated = replace(estimated, sigma_x_px=float(np.fmax(estimated.sigma_x_px, tx)),
                             sigma_y_px=float(np.fmax(estimated.sigma_y_px, ty)))
     horizontal, vertical = (True, True) if significance_z is None else significant_shift(estimated, significance_z)
+    reason = "applied" if significance_z is None else ("applied: significant" if horizontal else
+                                                         "not significant: not applied")
+    check = None
+    if orthos is not None and significance_z is not None and (estimated.x_px or estimated.y_px):
+        st = np.ones(reference.shape, bool) if stable is None else stable
+        check = ortho_agreement(orthos[0], orthos[1], st, estimated)
+        o = check.get("ortho_shift_px")
+        o_sig = check.get("ortho_sigma_px", math.nan)
+        ortho_significant = bool(o) and o_sig > 0 and math.hypot(o["x"], o["y"]) > significance_z * o_sig
+        if not horizontal and check["agrees"] and ortho_significant:
+            horizontal, reason = True, "applied: the orthoimages' own stable-ground shift agrees and is significant"
     fit = replace(estimated, x_px=estimated.x_px if horizontal else 0.0, y_px=estimated.y_px if horizontal else 0.0,
                   z_m=estimated.z_m if vertical else 0.0)
     east, north = geometry.pixel_offset_to_metres(fit.x_px, fit.y_px)
@@ -133,7 +150,8 @@ def coregister_dem(
     a_st = diff_stats(reference - aligned, stable) if stable is not None else None
     return CoregistrationResult(fit=fit, shift_m=(east, north, fit.z_m), aligned=aligned, before=before,
                                 after=after, before_stable=b_st, after_stable=a_st, estimated=estimated,
-                                horizontal_applied=horizontal, vertical_applied=vertical)
+                                horizontal_applied=horizontal, vertical_applied=vertical, horizontal_reason=reason,
+                                ortho_check=check if horizontal else None)
 
 
 def ortho_shift_px(reference: FloatArray, image: FloatArray, stable: BoolArray,

@@ -48,7 +48,7 @@ def test_a_real_shift_is_applied_with_its_sigma() -> None:
     res = coregister_dem(ref, dem, GEOM)
     assert res.horizontal_applied and abs(res.fit.x_px - 1.4) < 0.03 and abs(res.fit.y_px + 0.7) < 0.03
     sig = res.significance()
-    assert sig["horizontal"] == "applied"
+    assert sig["horizontal"] == "applied: significant"
     assert 0 < sig["sigma_px"]["x"] < 0.3 and 0 < sig["sigma_px"]["y"] < 0.3
     assert res.after.nmad < 0.1 < res.before.nmad
 
@@ -71,3 +71,19 @@ def test_the_orthoimage_moves_only_when_its_own_shift_agrees() -> None:
     assert abs(x - 1.4) < 0.05 and abs(y + 0.7) < 0.05 and sigma < 0.05
     agreed = ortho_agreement(ortho, moved, stable, res2.fit)
     assert agreed["agrees"] and agreed["decision"] == "orthoimage moved with the DEM"
+
+
+def test_a_shift_hidden_by_a_warp_is_applied_when_the_orthoimages_show_it() -> None:
+    """The warp inflates the DEM shift's sigma; the orthoimages measure the same 0.36 px on their own."""
+    ref, dem = _pair("warp", (0.3, 0.2), seed=17)
+    alone = coregister_dem(ref, dem, GEOM)
+    assert not alone.horizontal_applied
+    ortho = _texture(8)
+    moved = shift_bilinear(ortho, -0.3, -0.2)
+    both = coregister_dem(ref, dem, GEOM, orthos=(ortho, moved))
+    assert both.horizontal_applied and both.significance()["horizontal"].startswith("applied: the orthoimages")
+    assert both.ortho_check is not None and both.ortho_check["agrees"]
+    assert abs(both.fit.x_px - 0.3) < 0.05 and abs(both.fit.y_px - 0.2) < 0.05
+    # and aligned orthoimages keep a warp-only DEM unshifted
+    still = coregister_dem(*_pair("warp"), GEOM, orthos=(ortho, ortho.copy()))
+    assert not still.horizontal_applied and still.ortho_check is None
