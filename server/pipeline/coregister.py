@@ -137,7 +137,8 @@ def coregister_dem(
         check = ortho_agreement(orthos[0], orthos[1], st, estimated)
         o = check.get("ortho_shift_px")
         o_sig = check.get("ortho_sigma_px", math.nan)
-        ortho_significant = bool(o) and o_sig > 0 and math.hypot(o["x"], o["y"]) > significance_z * o_sig
+        ortho_significant = (isinstance(o, dict) and o_sig > 0
+                             and math.hypot(o["x"], o["y"]) > significance_z * o_sig)
         if not horizontal and check["agrees"] and ortho_significant:
             horizontal, reason = True, "applied: the orthoimages' own stable-ground shift agrees and is significant"
     fit = replace(estimated, x_px=estimated.x_px if horizontal else 0.0, y_px=estimated.y_px if horizontal else 0.0,
