@@ -2,7 +2,8 @@
 
 For each layout (shared/twin/README.md "Layouts"): the `saxe` scenario, 2 epochs, rendered at --scale
 without box rotations (the mask is measured here, not the stabilisation: bench/stabilise_twin.py), epoch 0's
-surface and epoch 1's on it (`pipeline surface`, `--reference`), and `pipeline change` (the default mask).
+surface and epoch 1's on it (`pipeline surface`, `--reference`), and `pipeline change` (the default mask;
+search radius 2 m: the lobes have moved 1.5 m / 1.2 m by epoch 1 of 2).
 On the same difference grid and the same stable cells (the site's stable areas, as the command takes them)
 the mask is computed twice in one run: "before" = the per-cell, smoothed and quarter tests alone
 (ChangeMaskParams(coherent_window_m=0, region_test=False)), "after" = the defaults. Each is scored against the
@@ -113,7 +114,7 @@ def run_layout(layout: str, scale: float, seed: int) -> dict[str, Any]:
         _, times[f"surface_{k}_s"] = sw(*args)
     change_dir = base / "change_001"
     rep, times["change_s"] = sw("pipeline", "change", "--site", str(site), "--reference", str(surf[0]), "--epoch",
-                                str(surf[1]), "--out", str(change_dir), "--max-displacement-m", "0.8")
+                                str(surf[1]), "--out", str(change_dir), "--max-displacement-m", "2.0")
     diff_r = read_geotiff(change_dir / "difference.tif")
     diff = np.asarray(diff_r.array, np.float64)
     cell_area = abs(diff_r.transform.a * diff_r.transform.e)
