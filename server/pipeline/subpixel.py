@@ -25,8 +25,8 @@ noise, so the filtered residuals understate it (full-res twin: median sigma 0.07
 about the same error, NMAD of error / sigma 1.82 against 1.45); the precision is therefore evaluated once
 more on the original images at the final disparities, which keeps its calibration (1.43 against 1.45).
 Iterations (issue #29.1): each one is a Gauss-Newton step clipped to 0.5 px; they run until the step of the
-chunk's pixels (its 90th percentile) falls below step_tol_px, at most max_iterations, and pixels still moving
-more than restless_step_px then are no measurement. A fixed 3 left part of the start's offset in the result:
+chunk's pixels (its 90th percentile) falls below step_tol_px, at most max_iterations (optionally, pixels still
+moving more than restless_step_px then are no measurement). A fixed 3 left part of the start's offset in the result:
 the reference band (start at the reference's disparity) and the pyramid band gave surfaces 2-4 cm apart, and
 the bias that the pre-filter seemed to remove was mostly that (0.2 px fraction from the integer start:
 0.068 px left after 3 iterations, -0.009 px converged, with or without the filter; the filter now converges
@@ -62,8 +62,10 @@ class SubpixelParams:
     # reference band's surface 6-7 cm up-dip of the pyramid band's on an oblique slope)
     max_iterations: int = 15
     step_tol_px: float = 0.01
-    # a pixel still moving this much at the last iteration has not converged: no measurement (None: keep it)
-    restless_step_px: float | None = 0.1
+    # a pixel still moving this much at the last iteration has not converged: no measurement (None: keep it).
+    # Off: at 0.1 px it cost Middlebury Cones 8 % of its points (coverage 0.826 -> 0.757, bad-1 3.04 -> 3.05 %)
+    # and the flank twin 2.3 % (depth RMS 1.002 -> 0.990 m) for no accuracy that counts
+    restless_step_px: float | None = None
     max_step_px: float = 1.0
     chunk_rows: int = 256
     chunk_cols: int = 512

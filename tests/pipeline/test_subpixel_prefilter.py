@@ -62,7 +62,7 @@ def test_precision_is_that_of_the_original_images_with_the_prefilter():
     left, right = _waves(120, 160, 6.5, seed=5, noise=2.0)  # half a pixel: no interpolation bias
     plain_err, plain_sigma, _ = _refine(left, right, 6.5, 0.0)
     err, sigma, _ = _refine(left, right, 6.5, 0.5)
-    assert np.isfinite(sigma).mean() > 0.99  # the others did not converge: no measurement (NaN sigma)
+    assert np.isfinite(sigma).mean() > 0.99
     spread = float(np.std(err[np.isfinite(sigma)]))
     assert 0.8 * spread < float(np.nanmedian(sigma)) < 1.6 * spread
     assert abs(float(np.nanmedian(sigma)) / float(np.nanmedian(plain_sigma)) - 1.0) < 0.1
