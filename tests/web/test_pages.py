@@ -72,7 +72,9 @@ def test_series_data_carry_thresholds_and_the_csv_is_the_apis(site: Site, viewer
     doc = viewer.get("/web/data/series/point/p1.json").json()
     (p1,) = doc["points"]
     assert [round(d, 6) for d in p1["displacement_m"]] == [round(STEP_M * i, 6) for i in range(1, 5)]
-    assert p1["velocity_m_per_day"][0] is None and abs(p1["velocity_m_per_day"][1] - STEP_M * 24) < 1e-9
+    # a steady lobe: every epoch carries the robust line's slope (server/pipeline/series.py), with its sigma
+    assert all(abs(v - STEP_M * 24) < 1e-9 for v in p1["velocity_m_per_day"])
+    assert all(s is not None and s < 1e-6 for s in p1["velocity_sigma_m_per_day"])
     assert p1["thresholds"] == {"displacement": {"attention": 0.05, "alert": 0.10, "alarm": 0.30}}
     zone = viewer.get("/web/data/series/zone/lobe.json").json()
     assert [p["id"] for p in zone["points"]] == ["p1", "p2"]
