@@ -207,6 +207,41 @@ def _aoi_mask(rect: Rectification, polygons_px: list[Array]) -> NDArray[np.bool_
     return mask.astype(bool)
 
 
+def _depth_outside_range(rect: Rectification, rl: U8, rr: U8, depth_range_m: tuple[float, float],
+                         p: SurfaceParams, roi: NDArray[np.bool_] | None) -> str | None:
+    """Why nothing matched when the scene lies outside the depth range: a wide coarse search finds it elsewhere.
+
+    One plain SGBM pass at about 480 px width over every disparity from infinity to half the image width;
+    when it matches a fair part of the overlap at a median depth outside the range searched, that range is
+    the likely cause (None otherwise, and then the calibration or the pictures are).
+    """
+    h, w = rl.shape[:2]
+    sx = min(1.0, 480.0 / w)
+    size = (max(16, round(w * sx)), max(16, round(h * sx)))
+    ls = np.asarray(cv2.resize(rl, size, interpolation=cv2.INTER_AREA), np.uint8)
+    rs = np.asarray(cv2.resize(rr, size, interpolation=cv2.INTER_AREA), np.uint8)
+    lo, hi = math.floor(rect.doffs_px * sx) - 1, math.ceil((rect.doffs_px + 0.5 * w) * sx) + 1
+    res = match_pair(ls, rs, lo, hi, replace(p.match, refine=False, fill_holes=False),
+                     roi=None if roi is None else _level_roi(roi, size))
+    seen = np.asarray(cv2.resize(valid_mask(rect, "left").astype(np.uint8), size,
+                                 interpolation=cv2.INTER_NEAREST), bool)
+    ok = res.measured & seen
+    if ok.sum() < 0.2 * max(int(seen.sum()), 1):
+        return None
+    parallax = float(np.median(res.disparity_px[ok])) / sx - rect.doffs_px
+    near, far = depth_range_m
+    if parallax <= 0.0:
+        where = "beyond any finite depth"
+    else:
+        depth = rect.focal_px * rect.baseline_m / parallax
+        if 0.9 * near <= depth <= 1.1 * far:
+            return None
+        where = f"at a median depth of {depth:.4g} m"
+    return (f"a wide search over every depth matched {100 * ok.sum() / seen.sum():.0f}% of the overlap {where}, "
+            f"outside the depth range {near:g}-{far:g} m searched: the depth range (site.toml depth_range_m) is "
+            "the likely cause, not the calibration")
+
+
 def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, depth_range_m: tuple[float, float],
                       params: SurfaceParams = SurfaceParams(), reference: ReferenceSurface | None = None,
                       aoi_polygons_px: list[Array] | None = None) -> EpochSurface:
@@ -282,11 +317,13 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         return float(sum(getattr(q, attr) * q.pixels for q in qcs) / max(n_pix, 1))
 
     if measured < params.min_measured_fraction:
-        raise SurfaceInputError(
-            f"only {100 * measured:.1f}% of the overlap matched (left-right check rejected "
-            f"{100 * frac('lr_rejected_fraction'):.1f}%, the neighbour and island tests "
-            f"{100 * frac('discontinuity_rejected_fraction'):.1f}%): the images do not overlap, the calibration "
-            "or orientation is wrong, the scene is hidden, or the two views differ too much for window matching")
+        lead = (f"only {100 * measured:.1f}% of the overlap matched (left-right check rejected "
+                f"{100 * frac('lr_rejected_fraction'):.1f}%, the neighbour and island tests "
+                f"{100 * frac('discontinuity_rejected_fraction'):.1f}%)")
+        hint = None if reference is not None else _depth_outside_range(rect, rl, rr, depth_range_m, params, roi)
+        raise SurfaceInputError(f"{lead}: {hint}" if hint else
+                                f"{lead}: the images do not overlap, the calibration or orientation is wrong, the "
+                                "scene is hidden, or the two views differ too much for window matching")
     # judged where points are kept: outside the area of interest (sky, foreground, ground the reference
     # surface does not cover) the band is a guess and its matches are discarded anyway
     sigma_kept = np.concatenate(kept_sigma) if kept_sigma else np.empty(0, np.float32)

@@ -107,6 +107,19 @@ def test_unrelated_pictures_are_refused_with_what_the_filters_dropped(pair):
     ir_other = np.clip(rng.normal(128.0, 40.0, ir.shape), 0, 255).astype(np.uint8)
     with pytest.raises(SurfaceInputError, match=r"of the overlap matched \(left-right check rejected .*island"):
         surface_from_pair(il, ir_other, left, right, (450.0, 700.0))
+    with pytest.raises(SurfaceInputError, match="calibration or orientation is wrong") as err:
+        surface_from_pair(il, ir_other, left, right, (450.0, 700.0))
+    assert "depth range" not in str(err.value)  # noise matches at no depth: the range is not blamed
+
+
+@pytest.mark.parametrize("depth_range_m", [(2000.0, 3000.0), (100.0, 200.0)])
+def test_a_depth_range_that_excludes_the_scene_is_named_as_the_cause(pair, depth_range_m):
+    """The slope is ~555 m away: a range beyond or before it is blamed, with the depth a wide search finds."""
+    _, left, right, il, ir = pair
+    with pytest.raises(SurfaceInputError, match=r"median depth of 5\d\d(\.\d)? m, outside the depth range .*"
+                                                r"depth_range_m\) is the likely cause") as err:
+        surface_from_pair(il, ir, left, right, depth_range_m)
+    assert "calibration or orientation is wrong" not in str(err.value)
 
 
 def _sloped_pair(blank: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
