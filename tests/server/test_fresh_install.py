@@ -226,8 +226,11 @@ def test_a_fresh_install_measures_and_refuses_fog(tmp_path: Path) -> None:
                 last = s.scalars(select(Epoch).order_by(Epoch.t_utc.desc())).first()
                 assert last is not None
                 last_id, t0 = last.id, utc(last.t_utc) + timedelta(seconds=4)
-            assert t0 + timedelta(seconds=4 * FOG_EPOCHS) < datetime.now(UTC)  # captures after the good ones, not
-            for i in range(FOG_EPOCHS):                                    # in the future
+            # captures after the good ones, not in the future (ingest refuses those): on a fast machine the good
+            # epochs are processed before the fog's capture times have passed, so wait for them
+            wait_s = (t0 + timedelta(seconds=4 * FOG_EPOCHS + 1) - datetime.now(UTC)).total_seconds()
+            time.sleep(max(0.0, wait_s))
+            for i in range(FOG_EPOCHS):
                 for key, cam in sorted(ctx.site.cameras.items()):
                     fog_upload(ctx, cam.station_id, (base / manifest["pictures"][key]).resolve(),
                                t0 + timedelta(seconds=4 * i + (0.2 if key == "right" else 0.0)), 100 + i)
