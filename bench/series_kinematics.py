@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -38,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_common import machine
 
 from server.pipeline.series import DEFAULT_WINDOW_DAYS, kinematics_at, window_of
 
@@ -233,20 +232,6 @@ def run(kind: str, n_series: int, seed: int, old: types.ModuleType) -> dict[str,
     return result
 
 
-def machine() -> dict[str, Any]:
-    """Where the bench ran."""
-    model = ""
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                model = ln.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu": model, "platform": platform.platform(),
-            "python": platform.python_version(), "numpy": np.__version__}
-
-
 def markdown(rep: dict[str, Any]) -> str:
     """The report as Markdown tables."""
     lines = ["# Velocity and its uncertainty on camera-like series (issue #29 part 5)", "",
@@ -283,7 +268,7 @@ def main() -> int:
     ap.add_argument("--tag", default="series_kinematics", help="report name")
     args = ap.parse_args()
     old = old_module()
-    rep: dict[str, Any] = {"bench": "series_kinematics", "seed": args.seed, "machine": machine(),
+    rep: dict[str, Any] = {"bench": "series_kinematics", "seed": args.seed, "machine": machine(numpy=np.__version__),
                            "command": " ".join(["bench/series_kinematics.py", *sys.argv[1:]]),
                            "window_days": DEFAULT_WINDOW_DAYS, "runs": {}}
     for k, kind in enumerate(("camera", "gnss_like")):

@@ -14,9 +14,7 @@ import argparse
 import json
 import os
 import platform
-import re
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -28,6 +26,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench_common import free_port, run_wrk  # noqa: E402
 
 from server.ingest.watcher import InboxWatcher  # noqa: E402
 from server.pairing import pair_pending  # noqa: E402
@@ -51,27 +51,9 @@ def _impl() -> str:
     return f"{http}, {loop}"
 
 
-def _port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _wrk_ms(text: str, label: str) -> float:
-    m = re.search(rf"^\s+{label}%?\s+([\d.]+)(us|ms|s)\s*$", text, re.M)
-    if not m:
-        raise RuntimeError(f"no {label} in wrk output:\n{text}")
-    value, unit = float(m.group(1)), m.group(2)
-    return value / 1000.0 if unit == "us" else value * 1000.0 if unit == "s" else value
-
-
-def run_wrk(url: str, token: str, clients: int, duration_s: float) -> dict[str, float]:
-    out = subprocess.run(["wrk", "-t2", f"-c{clients}", f"-d{duration_s:g}s", "--latency", "-H",
-                          f"Authorization: Bearer {token}", url], capture_output=True, text=True, check=True).stdout
-    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
-    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return {"p50_ms": _wrk_ms(out, "50"), "p90_ms": _wrk_ms(out, "90"), "p99_ms": _wrk_ms(out, "99"),
-            "requests_per_s": rps, "non_2xx": float(errors.group(1)) if errors else 0.0}
+def run_wrk_bearer(url: str, token: str, clients: int, duration_s: float) -> dict[str, float]:
+    """One wrk run with the bearer token, two threads."""
+    return run_wrk(url, [f"Authorization: Bearer {token}"], clients, duration_s, threads=2)
 
 
 def run_httpx(url: str, token: str, clients: int, duration_s: float) -> dict[str, float]:
@@ -113,11 +95,11 @@ def main() -> int:
     process_available(ctx)
     token = create_token(ctx, "bench", "read")
     ctx.close()
-    port = _port()
+    port = free_port()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     server = subprocess.Popen([sys.executable, "-c", SERVE, str(tmp / "server.toml"), str(port)], env=env)
     tool = "wrk" if shutil.which("wrk") else "httpx"
-    runner = run_wrk if tool == "wrk" else run_httpx
+    runner = run_wrk_bearer if tool == "wrk" else run_httpx
     base = f"http://127.0.0.1:{port}"
     targets = {"displacement_latest": f"{base}/api/v1/displacement/latest",
                "epoch_detail_uncached": f"{base}/api/v1/epochs/10", "health": f"{base}/health"}

@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -47,6 +45,8 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+
+from bench_common import machine  # noqa: E402
 
 from server.epoch.files import read_image  # noqa: E402
 from server.pipeline.feature_band import (  # noqa: E402
@@ -328,19 +328,6 @@ def held_out_ties(rect: Any, left: np.ndarray, right: np.ndarray, aoi_px: list[n
             "dense_signed_error_median_px": round(float(np.median(dense_err)), 3) if dense_err else None}
 
 
-def machine() -> dict[str, Any]:
-    model = ""
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                model = ln.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpus": os.cpu_count(), "cpu": model, "platform": platform.platform(),
-            "python": platform.python_version(), "opencv": cv2.__version__, "numpy": np.__version__}
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--epoch", type=int, default=0)
@@ -506,7 +493,8 @@ def main() -> int:
                   for a, b in zip(fit_tgt["left"], fit_tgt["right"], strict=True)]
 
     report = {
-        "bench": "surface_belvedere", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "machine": machine(),
+        "bench": "surface_belvedere", "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": machine(opencv=cv2.__version__, numpy=np.__version__),
         "inputs": {"data": str(DATA.relative_to(ROOT.parent)), "epoch": args.epoch, "left": images[LEFT],
                    "right": images[RIGHT], "image_px": list(size), "calibration": "assets/calib/cam1.txt, cam2.txt",
                    "scale_factor": factor, "scaling": "u' = (u + 0.5) / f - 0.5 (targets and principal point)",

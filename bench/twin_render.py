@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_common import cpu_model
 
 from shared.twin.api import render_pair
 from shared.twin.config import scenario_config
@@ -32,17 +33,6 @@ from shared.twin.scene import build_scene, scene_for
 ROOT = Path(__file__).resolve().parents[1]
 REPORTS = ROOT / "bench" / "reports"
 REPEATS = 3
-
-
-def cpu_model() -> str:
-    """The CPU model name from /proc/cpuinfo."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def time_case(scale: float, workers: int, repeats: int) -> dict[str, Any]:

@@ -18,7 +18,6 @@ import os
 import platform
 import re
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench_common import free_port, run_wrk  # noqa: E402
 
 from tests.web.browser import ARGS, CHROMIUM  # noqa: E402
 from tests.web.sitedata import make_site  # noqa: E402
@@ -42,32 +43,6 @@ uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level=
 """
 TARGET_P99_MS = 50.0
 TARGET_MAP_S = 1.0
-
-
-def _port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def _ms(text: str, label: str) -> float:
-    m = re.search(rf"^\s+{label}%?\s+([\d.]+)(us|ms|s)\s*$", text, re.M)
-    if not m:
-        raise RuntimeError(f"no {label} in wrk output:\n{text}")
-    value, unit = float(m.group(1)), m.group(2)
-    return value / 1000.0 if unit == "us" else value * 1000.0 if unit == "s" else value
-
-
-def run_wrk(url: str, headers: list[str], clients: int, duration_s: float) -> dict[str, float]:
-    """One wrk run: latency percentiles (ms), requests/s, non-2xx count."""
-    argv = ["wrk", "-t1", f"-c{clients}", f"-d{duration_s:g}s", "--latency"]
-    for h in headers:
-        argv += ["-H", h]
-    out = subprocess.run([*argv, url], capture_output=True, text=True, check=True).stdout
-    rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
-    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return {"p50_ms": _ms(out, "50"), "p90_ms": _ms(out, "90"), "p99_ms": _ms(out, "99"), "requests_per_s": rps,
-            "non_2xx": float(errors.group(1)) if errors else 0.0}
 
 
 def sign_in(base: str, token: str) -> str:
@@ -139,7 +114,7 @@ def main() -> int:
     raster_mb = diff.stat().st_size / 1e6
     token = site.viewer
     site.ctx.close()
-    port = _port()
+    port = free_port()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     server = subprocess.Popen([sys.executable, "-c", SERVE, str(tmp / "server.toml"), str(port)], env=env)
     base = f"http://127.0.0.1:{port}"

@@ -15,8 +15,8 @@ from shared.config.loader import load_config
 from shared.config.site import SiteConfig
 from shared.geometry.camera import Camera, CameraModel, Pose
 from shared.geometry.rotation import look_at_r_cw
+from tests.pipeline.belvedere_site import DATA, belvedere_site
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "icepy4d-targets"
 MODEL = CameraModel(5616, 3744, 7800.0, 7800.0, 2810.0, 1870.0, k1=-0.04, k2=0.08, p1=2e-5, p2=-1e-5)
 UTM = np.array([343_800.0, 5_076_300.0, 1_850.0])
 
@@ -75,34 +75,8 @@ def test_eccentricity_from_seven_poses() -> None:
                                poses[0].centre_m, atol=1e-9)
 
 
-SITE = """format_version = 1
-site_id = "belvedere"
-crs_epsg = 32632
-
-[cameras.cam1]
-station_id = "p1"
-width_px = 6012
-height_px = 4008
-fx_px = {f}
-fy_px = {f}
-cx_px = {cx}
-cy_px = {cy}
-k1 = {k1}
-k2 = {k2}
-p1 = {p1}
-p2 = {p2}
-"""
-
-
-def _site(tmp_path: Path) -> Path:
-    v = [float(x) for x in (DATA / "cam1.txt").read_text().split()]
-    p = tmp_path / "site.toml"
-    p.write_text(SITE.format(f=v[2], cx=v[4], cy=v[7], k1=v[11], k2=v[12], p1=v[13], p2=v[14]))
-    return p
-
-
 def test_resect_command_writes_orientation(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    site = _site(tmp_path)
+    site = belvedere_site(tmp_path)
     code = main(["pipeline", "resect", "--site", str(site), "--camera", "cam1", "--gcps",
                  str(DATA / "target_world.csv"), "--image-points", str(DATA / "IMG_2637.csv"), "--write", "--json"])
     assert code == 0
@@ -114,7 +88,7 @@ def test_resect_command_writes_orientation(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_resect_and_eccentricity_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    site = _site(tmp_path)
+    site = belvedere_site(tmp_path)
     before = site.read_text()
     few = tmp_path / "few.csv"
     few.write_text("label,x,y\nF2,4002.7,3543.0\nF12,1611.3,1420.4\nF13,4671.8,3465.3\n")
@@ -134,7 +108,7 @@ def test_resect_and_eccentricity_bad_input(tmp_path: Path, capsys: pytest.Captur
 
 
 def test_eccentricity_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    site = _site(tmp_path)
+    site = belvedere_site(tmp_path)
     code = main(["pipeline", "eccentricity", "--site", str(site), "--camera", "cam1", "--gcps",
                  str(DATA / "target_world.csv"), "--pose", str(DATA / "IMG_2637.csv"), "151.9", "99.1", "91.9",
                  "--pose", str(DATA / "IMG_2637.csv"), "151.95", "99.1", "91.85", "--write", "--json"])

@@ -12,8 +12,8 @@ from server.pipeline.resection import ResectionError, resect
 from shared.cli import main
 from shared.geometry.camera import Camera, CameraModel, Pose
 from shared.geometry.rotation import look_at_r_cw
+from tests.pipeline.belvedere_site import DATA, belvedere_site
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "icepy4d-targets"
 MODEL = CameraModel(5616, 3744, 7800.0, 7800.0, 2810.0, 1870.0, k1=-0.04, k2=0.08, p1=2e-5, p2=-1e-5)
 UTM = np.array([343_800.0, 5_076_300.0, 1_850.0])
 CAM1_CENTRE = [151.962, 99.065, 91.643]  # Metashape's, from the repository's config.yaml (see SOURCE.txt)
@@ -121,32 +121,6 @@ def test_degenerate_control_is_refused_not_answered_with_nan() -> None:
         resect(xyz, uv, MODEL, fix_centre_m=cam.pose.centre_m, centre_sigma_m=0.0)
 
 
-SITE = """format_version = 1
-site_id = "belvedere"
-crs_epsg = 32632
-
-[cameras.cam1]
-station_id = "p1"
-width_px = 6012
-height_px = 4008
-fx_px = {f}
-fy_px = {f}
-cx_px = {cx}
-cy_px = {cy}
-k1 = {k1}
-k2 = {k2}
-p1 = {p1}
-p2 = {p2}
-"""
-
-
-def _site(tmp_path: Path) -> Path:
-    v = [float(x) for x in (DATA / "cam1.txt").read_text().split()]
-    p = tmp_path / "site.toml"
-    p.write_text(SITE.format(f=v[2], cx=v[4], cy=v[7], k1=v[11], k2=v[12], p1=v[13], p2=v[14]))
-    return p
-
-
 def _strict_json(text: str) -> dict[str, object]:
     def refuse(name: str) -> object:
         raise AssertionError(f"{name} in the JSON output")
@@ -167,7 +141,7 @@ def _gross_f2(tmp_path: Path) -> Path:
 
 def test_resect_command_refuses_a_gross_point_among_four_and_fix_centre_finds_it(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    site = _site(tmp_path)
+    site = belvedere_site(tmp_path)
     before = site.read_text()
     base = ["pipeline", "resect", "--site", str(site), "--camera", "cam1", "--gcps", str(DATA / "target_world.csv"),
             "--image-points", str(_gross_f2(tmp_path)), "--json"]
@@ -191,7 +165,7 @@ def test_resect_command_refuses_a_gross_point_among_four_and_fix_centre_finds_it
 
 
 def test_resect_command_text_output_and_bad_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    site = _site(tmp_path)
+    site = belvedere_site(tmp_path)
     base = ["pipeline", "resect", "--site", str(site), "--camera", "cam1", "--gcps", str(DATA / "target_world.csv"),
             "--image-points", str(DATA / "IMG_2637.csv")]
     assert main(base) == 0
