@@ -25,12 +25,11 @@ from server.epoch.folder import EpochPictures
 from server.epoch.refusals import EpochRefused
 from server.epoch.results import ChangeResult, products_in
 from server.epoch.surface_folder import (
-    SURFACE_FORMAT,
-    SURFACE_FORMAT_VERSION,
     check_out,
     discard,
     jsonable,
     publish,
+    read_surface_meta,
     staging_dir,
 )
 from server.pipeline.area_correlation import AreaCorrelationParams
@@ -47,7 +46,6 @@ from shared.errors import FormatError, SlopewatchError
 from shared.fsutil import atomic_write_text
 from shared.geometry.camera import camera_from_site
 from shared.geometry.slope_frame import SlopeFrame
-from shared.versions import document_version
 
 REPORT_FORMAT = "slopewatch-change"
 REPORT_VERSION = 1
@@ -129,16 +127,7 @@ def drop_weak_cells(surface: Any, min_cell_fraction: float) -> int:
 
 def read_surface_folder(folder: Path, frame: str, min_cell_fraction: float = 0.0) -> tuple[dict[str, Any], Any, Any]:
     """surface.json, height raster (weak cells blanked) and grey ortho of one surface folder."""
-    meta_path = folder / "surface.json"
-    if not meta_path.is_file():
-        raise SlopewatchError(f"{folder}: no surface.json (not a surface folder)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise FormatError(str(meta_path), "json", str(exc)) from None
-    if meta.get("format") != SURFACE_FORMAT:
-        raise FormatError(str(meta_path), "format", f"expected {SURFACE_FORMAT!r}")
-    document_version(meta, str(meta_path), SURFACE_FORMAT_VERSION)
+    meta = read_surface_meta(folder)
     surface = read_geotiff(folder / f"surface_{frame}.tif", band=None)
     ortho = read_geotiff(folder / f"ortho_{frame}.tif", band=None)
     if surface.array.ndim != 3 or ortho.array.shape[-2:] != surface.array.shape[-2:]:

@@ -81,11 +81,14 @@ def cameras_site_file(folder: Path) -> Path | None:
 def cameras_site(folder: Path, site: SiteConfig) -> SiteConfig:
     """The site with this epoch's camera orientations (stabilised/site.toml, else the installation's)."""
     path = cameras_site_file(folder)
-    if path is None:
-        return site
+    return site if path is None else load_epoch_site(path, site)
+
+
+def load_epoch_site(path: Path, site: SiteConfig, label: str = "") -> SiteConfig:
+    """An epoch's own site.toml (its corrected orientations), refused when it is another site's."""
     epoch_site = load_config(path, SiteConfig)
     if epoch_site.site_id != site.site_id:
-        raise SlopewatchError(f"{path}: site {epoch_site.site_id!r}, not {site.site_id!r}")
+        raise SlopewatchError(f"{label}{path}: site {epoch_site.site_id!r}, not {site.site_id!r}")
     return epoch_site
 
 

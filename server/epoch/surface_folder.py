@@ -145,20 +145,27 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int,
     return products
 
 
-def read_reference(folder: Path, site_id: str) -> ReferenceSurface:
-    """The slope frame and grid of an earlier epoch's folder; refuses another site's or a newer format."""
-    from server.products.geotiff import read_geotiff
-
+def read_surface_meta(folder: Path, label: str = "") -> dict[str, Any]:
+    """A surface folder's surface.json, checked for its format and version; label names the option it came from."""
     meta_path = folder / "surface.json"
     if not meta_path.is_file():
-        raise SlopewatchError(f"--reference {folder}: no surface.json (not a surface folder)")
+        raise SlopewatchError(f"{label}{folder}: no surface.json (not a surface folder)")
     try:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as exc:
         raise FormatError(str(meta_path), "json", str(exc)) from None
-    if meta.get("format") != SURFACE_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != SURFACE_FORMAT:
         raise FormatError(str(meta_path), "format", f"expected {SURFACE_FORMAT!r}")
     document_version(meta, str(meta_path), SURFACE_FORMAT_VERSION)
+    return meta
+
+
+def read_reference(folder: Path, site_id: str) -> ReferenceSurface:
+    """The slope frame and grid of an earlier epoch's folder; refuses another site's or a newer format."""
+    from server.products.geotiff import read_geotiff
+
+    meta = read_surface_meta(folder, "--reference ")
+    meta_path = folder / "surface.json"
     if meta.get("site_id") != site_id:
         raise SlopewatchError(f"--reference {folder}: belongs to site {meta.get('site_id')!r}, not {site_id!r}")
     try:

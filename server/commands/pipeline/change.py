@@ -17,7 +17,7 @@ from typing import Any
 from server.commands.pipeline._exits import EXIT_OK, call_service
 from server.epoch.change import ChangeOptions, SurfaceSide, compare_with_reference, drop_weak_cells
 from server.epoch.change_products import write_series
-from server.epoch.folder import EpochPictures
+from server.epoch.folder import EpochPictures, load_epoch_site
 from shared.config import load_config
 from shared.config.site import SiteConfig
 from shared.errors import SlopewatchError
@@ -93,12 +93,7 @@ def _epoch_site(args: argparse.Namespace, side: SurfaceSide, site: SiteConfig) -
     if path is None and side.pictures is not None:
         beside = Path(side.pictures.files["left"]).parent / "site.toml"
         path = beside if beside.is_file() else None
-    if path is None:
-        return site
-    epoch_site = load_config(path, SiteConfig)
-    if epoch_site.site_id != site.site_id:
-        raise SlopewatchError(f"--epoch-site {path}: site {epoch_site.site_id!r}, not {site.site_id!r}")
-    return epoch_site
+    return site if path is None else load_epoch_site(path, site, "--epoch-site ")
 
 
 def run(args: argparse.Namespace) -> int:
