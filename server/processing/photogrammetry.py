@@ -30,7 +30,7 @@ from server.epoch.refusals import EpochRefused, classify
 from server.epoch.results import ProductFile
 from server.epoch.stabilise import corrected_orientation, stabilise_epoch
 from server.epoch.surface import SurfaceOptions, build_surface
-from server.processing.stage_types import EpochContext, ProductOut, SeriesOut, StabilisationOut, StageResult
+from server.processing.stage_types import EpochContext, ProductOut, SeriesOut, StageResult
 from shared.config.site import SiteConfig
 
 # surface refusals that a box rotation left uncorrected produces as well as fog does
@@ -81,9 +81,8 @@ def stabilise_stage(ctx: EpochContext) -> StageResult:
     ctx.product_dir.mkdir(parents=True, exist_ok=True)
     result = stabilise_epoch(ctx.site, pictures_of(ctx), reference_of(ctx), ctx.product_dir / STABILISED_DIR,
                              seed=ctx.epoch_id, replace_out=True)
-    rotations = [StabilisationOut(c.camera_key, c.omega_deg, c.phi_deg, c.kappa_deg, c.inliers, c.residual_rms_px)
-                 for c in result.cameras.values()]
-    return StageResult(qc=result.qc(), stabilisations=rotations, products=_products(result.products))
+    return StageResult(qc=result.qc(), stabilisations=list(result.cameras.values()),
+                       products=_products(result.products))
 
 
 def surface_options(ctx: EpochContext) -> SurfaceOptions:

@@ -9,8 +9,11 @@ from pathlib import Path
 from typing import Any
 
 from server.epoch.refusals import EpochRefused
+from server.epoch.results import CameraRotation
 from shared.config.server import ServerConfig
 from shared.config.site import SiteConfig
+
+StabilisationOut = CameraRotation  # the rotation found for one camera, as a stage reports it
 
 # a stage refuses the epoch for a reason in the data (fog, night, too few inliers): no retry
 EpochRejected = EpochRefused
@@ -64,18 +67,6 @@ class ProductOut:
     path: Path
     kind: str
     stats: dict[str, Any] | None = None
-
-
-@dataclass(frozen=True)
-class StabilisationOut:
-    """The rotation found for one camera."""
-
-    camera_key: str
-    omega_deg: float
-    phi_deg: float
-    kappa_deg: float
-    inliers: int
-    residual_rms_px: float
 
 
 @dataclass(frozen=True)
