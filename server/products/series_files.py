@@ -77,12 +77,19 @@ def write_series_png(path: str | Path, series: Mapping[str, tuple[Sequence[float
     for name, (t, raw, smooth) in series.items():
         line = ax.plot(t, smooth, label=name)[0]
         ax.plot(t, raw, "o", ms=3, color=line.get_color(), alpha=0.5)
-    ax.set_xlabel("days since the reference epoch")
-    ax.set_ylabel("displacement |dF| (m)")
+    return _save_plot(path, fig, ax, title, "days since the reference epoch", "displacement |dF| (m)",
+                      bool(series), 8)
+
+
+def _save_plot(path: str | Path, fig: Figure, ax: Any, title: str, xlabel: str, ylabel: str, legend: bool,
+               legend_size: int) -> Path:
+    """Label, grid and legend a series plot, and write it as PNG atomically."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    if series:
-        ax.legend(fontsize=8)
+    if legend:
+        ax.legend(fontsize=legend_size)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", metadata={"Software": f"{FORMAT_NAME}-png {FORMAT_VERSION}"})
     Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -219,14 +226,5 @@ def write_velocity_png(path: str | Path, series: Mapping[str, tuple[Sequence[flo
             v, s = np.asarray(vel, dtype=np.float64), np.asarray(sig, dtype=np.float64)
             line = ax.plot(t, v, label=f"{name} {comp}")[0]
             ax.fill_between(t, v - 1.96 * s, v + 1.96 * s, color=line.get_color(), alpha=0.2, linewidth=0)
-    ax.set_xlabel("days since the first epoch")
-    ax.set_ylabel("velocity (m/day), 95 % band")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    if series:
-        ax.legend(fontsize=7)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", metadata={"Software": f"{FORMAT_NAME}-png {FORMAT_VERSION}"})
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return _save_plot(path, fig, ax, title, "days since the first epoch", "velocity (m/day), 95 % band",
+                      bool(series), 7)
