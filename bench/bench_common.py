@@ -1,4 +1,4 @@
-"""What several benches share: the machine they ran on, a free local port, and one wrk run."""
+"""What several benches share: the machine they ran on, a served installation, and load runs against it."""
 
 from __future__ import annotations
 
@@ -6,9 +6,24 @@ import os
 import platform
 import re
 import socket
+import statistics
 import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SERVE = """
+import sys, uvicorn
+from server.api.app import create_app
+from server.context import ServerContext
+ctx = ServerContext.open(sys.argv[1], read_only_engine=True)
+uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning", access_log=False)
+"""
 
 
 def cpu_model() -> str:
@@ -56,3 +71,41 @@ def run_wrk(url: str, headers: list[str], clients: int, duration_s: float, threa
     errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
     return {"p50_ms": _wrk_ms(out, "50"), "p90_ms": _wrk_ms(out, "90"), "p99_ms": _wrk_ms(out, "99"),
             "requests_per_s": float(rps.group(1)), "non_2xx": float(errors.group(1)) if errors else 0.0}
+
+
+@contextmanager
+def served(config: Path) -> Iterator[str]:
+    """The server of a server.toml in its own uvicorn process (read-only engine); yields its base URL once healthy."""
+    import httpx
+
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    server = subprocess.Popen([sys.executable, "-c", SERVE, str(config), str(port)], env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(200):
+            try:
+                httpx.get(f"{base}/health", timeout=1).raise_for_status()
+                break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        yield base
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+
+
+def median_of(runs: list[dict[str, float]]) -> dict[str, Any]:
+    """Each figure's median over the runs, with the runs themselves."""
+    return {**{key: statistics.median(r[key] for r in runs) for key in runs[0]}, "runs": runs}
+
+
+def repeat(run: Callable[[], dict[str, float]], times: int, label: str) -> dict[str, Any]:
+    """Run a load test several times; print and return the medians."""
+    result = median_of([run() for _ in range(times)])
+    print(label, {k: round(v, 2) for k, v in result.items() if k != "runs"}, flush=True)
+    return result

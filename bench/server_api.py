@@ -16,32 +16,24 @@ import os
 import platform
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from datetime import timedelta
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_common import free_port, run_wrk  # noqa: E402
+from bench_common import repeat, run_wrk, served  # noqa: E402
 
 from server.ingest.watcher import InboxWatcher  # noqa: E402
 from server.pairing import pair_pending  # noqa: E402
 from server.processing.worker import process_available  # noqa: E402
 from server.tokens import create_token  # noqa: E402
 from tests.server.factory import T0, make_server, upload_pair  # noqa: E402
-
-SERVE = """
-import sys, uvicorn
-from server.api.app import create_app
-from server.context import ServerContext
-ctx = ServerContext.open(sys.argv[1], read_only_engine=True)
-uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning", access_log=False)
-"""
 
 
 def _impl() -> str:
@@ -95,43 +87,23 @@ def main() -> int:
     process_available(ctx)
     token = create_token(ctx, "bench", "read")
     ctx.close()
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    server = subprocess.Popen([sys.executable, "-c", SERVE, str(tmp / "server.toml"), str(port)], env=env)
     tool = "wrk" if shutil.which("wrk") else "httpx"
     runner = run_wrk_bearer if tool == "wrk" else run_httpx
-    base = f"http://127.0.0.1:{port}"
-    targets = {"displacement_latest": f"{base}/api/v1/displacement/latest",
-               "epoch_detail_uncached": f"{base}/api/v1/epochs/10", "health": f"{base}/health"}
     results: dict[str, Any] = {}
     try:
         import httpx
-        for _ in range(100):
-            try:
-                httpx.get(f"{base}/health", timeout=1).raise_for_status()
-                break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        # a dashboard polls a warm server: one request fills the document and token caches
-        httpx.get(targets["displacement_latest"], headers={"Authorization": f"Bearer {token}"},
-                  timeout=10).raise_for_status()
-        for name, url in targets.items():
-            runs = [runner(url, token, args.clients, args.duration_s) for _ in range(args.runs)]
-            results[name] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
-            results[name]["runs"] = runs
-            print(name, {k: round(v, 2) for k, v in results[name].items() if k != "runs"}, flush=True)
-        runs = [runner(targets["displacement_latest"], token, 10, args.duration_s) for _ in range(args.runs)]
-        results["displacement_latest_10_clients"] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
-        results["displacement_latest_10_clients"]["runs"] = runs
-        print("latest at 10 clients", {k: round(v, 2) for k, v in results["displacement_latest_10_clients"].items()
-                                       if k != "runs"}, flush=True)
+        with served(tmp / "server.toml") as base:
+            targets = {"displacement_latest": f"{base}/api/v1/displacement/latest",
+                       "epoch_detail_uncached": f"{base}/api/v1/epochs/10", "health": f"{base}/health"}
+            # a dashboard polls a warm server: one request fills the document and token caches
+            httpx.get(targets["displacement_latest"], headers={"Authorization": f"Bearer {token}"},
+                      timeout=10).raise_for_status()
+            for name, url in targets.items():
+                results[name] = repeat(partial(runner, url, token, args.clients, args.duration_s), args.runs, name)
+            results["displacement_latest_10_clients"] = repeat(
+                lambda: runner(targets["displacement_latest"], token, 10, args.duration_s), args.runs,
+                "latest at 10 clients")
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
         shutil.rmtree(tmp, ignore_errors=True)
     report = {"benchmark": "server_api", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                                                      "python": platform.python_version()},

@@ -19,28 +19,21 @@ import platform
 import re
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_common import free_port, run_wrk  # noqa: E402
+from bench_common import repeat, run_wrk, served  # noqa: E402
 
 from tests.web.browser import ARGS, CHROMIUM  # noqa: E402
 from tests.web.sitedata import make_site  # noqa: E402
 
-SERVE = """
-import sys, uvicorn
-from server.api.app import create_app
-from server.context import ServerContext
-ctx = ServerContext.open(sys.argv[1], read_only_engine=True)
-uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning", access_log=False)
-"""
 TARGET_P99_MS = 50.0
 TARGET_MAP_S = 1.0
 
@@ -114,46 +107,28 @@ def main() -> int:
     raster_mb = diff.stat().st_size / 1e6
     token = site.viewer
     site.ctx.close()
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    server = subprocess.Popen([sys.executable, "-c", SERVE, str(tmp / "server.toml"), str(port)], env=env)
-    base = f"http://127.0.0.1:{port}"
     results: dict[str, Any] = {}
     try:
-        for _ in range(200):
-            try:
-                httpx.get(f"{base}/health", timeout=1).raise_for_status()
-                break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        cookie = sign_in(base, token)
-        views, urls = map_load_s(base, cookie, args.views)
-        fetches = [fetch_all_s(urls, cookie) for _ in range(5)]
-        results["map_page_load"] = {"first_view_s": views[0], "later_views_median_s": statistics.median(views[1:]),
-                                    "views_s": views, "resources": len(urls),
-                                    "server_fetch_all_median_s": statistics.median(fetches)}
-        print("map page", {k: v for k, v in results["map_page_load"].items()}, flush=True)
-        headers = [f"Cookie: sw_session={cookie}"]
-        targets = {"health": (f"{base}/health", []), "status_strip": (f"{base}/web/fragments/status", headers),
-                   "alerts_fragment": (f"{base}/web/fragments/alerts", headers),
-                   "stations_fragment": (f"{base}/web/fragments/stations", headers)}
-        for name, (url, hdrs) in targets.items():
-            httpx.get(url, headers=dict(h.split(": ", 1) for h in hdrs), timeout=10).raise_for_status()
-            runs = [run_wrk(url, hdrs, args.clients, args.duration_s) for _ in range(args.runs)]
-            results[name] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
-            results[name]["runs"] = runs
-            print(name, {k: round(v, 2) for k, v in results[name].items() if k != "runs"}, flush=True)
-        url, hdrs = targets["status_strip"]
-        runs = [run_wrk(url, hdrs, 10, args.duration_s) for _ in range(args.runs)]
-        results["status_strip_10_clients"] = {key: statistics.median(r[key] for r in runs) for key in runs[0]}
-        results["status_strip_10_clients"]["runs"] = runs
+        with served(tmp / "server.toml") as base:
+            cookie = sign_in(base, token)
+            views, urls = map_load_s(base, cookie, args.views)
+            fetches = [fetch_all_s(urls, cookie) for _ in range(5)]
+            results["map_page_load"] = {"first_view_s": views[0],
+                                        "later_views_median_s": statistics.median(views[1:]),
+                                        "views_s": views, "resources": len(urls),
+                                        "server_fetch_all_median_s": statistics.median(fetches)}
+            print("map page", {k: v for k, v in results["map_page_load"].items()}, flush=True)
+            headers = [f"Cookie: sw_session={cookie}"]
+            targets = {"health": (f"{base}/health", []), "status_strip": (f"{base}/web/fragments/status", headers),
+                       "alerts_fragment": (f"{base}/web/fragments/alerts", headers),
+                       "stations_fragment": (f"{base}/web/fragments/stations", headers)}
+            for name, (url, hdrs) in targets.items():
+                httpx.get(url, headers=dict(h.split(": ", 1) for h in hdrs), timeout=10).raise_for_status()
+                results[name] = repeat(partial(run_wrk, url, hdrs, args.clients, args.duration_s), args.runs, name)
+            url, hdrs = targets["status_strip"]
+            results["status_strip_10_clients"] = repeat(lambda: run_wrk(url, hdrs, 10, args.duration_s), args.runs,
+                                                        "status strip at 10 clients")
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
         shutil.rmtree(tmp, ignore_errors=True)
     loads = [k for k in results if k != "map_page_load"]
     meets_p99 = all(results[k]["p99_ms"] <= TARGET_P99_MS and results[k]["non_2xx"] == 0 for k in loads
