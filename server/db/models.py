@@ -151,10 +151,24 @@ class Job(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     next_run_at: Mapped[datetime]
     lease_until: Mapped[datetime | None]
+    lease_token: Mapped[str | None] = mapped_column(String(32), doc="the claim's token; a commit must present it")
     worker: Mapped[str | None] = mapped_column(String(64))
     last_error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime]
     updated_at: Mapped[datetime]
+
+
+class Worker(Base):
+    """A worker process (host:pid) and its heartbeat: a running job whose worker went silent is retaken."""
+
+    __tablename__ = "workers"
+    name: Mapped[str] = mapped_column(String(64), primary_key=True, doc="host:pid")
+    host: Mapped[str] = mapped_column(String(64))
+    pid: Mapped[int] = mapped_column(Integer)
+    executor: Mapped[str] = mapped_column(String(16), doc="local|celery")
+    started_at: Mapped[datetime]
+    seen_at: Mapped[datetime] = mapped_column(doc="last heartbeat")
+    stopped_at: Mapped[datetime | None] = mapped_column(doc="set when it stopped cleanly")
 
 
 class StageRun(Base):

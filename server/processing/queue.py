@@ -1,14 +1,24 @@
-"""The durable job queue in the database: enqueue, claim with a lease, finish, retry with backoff."""
+"""The durable job queue in the database: enqueue, claim with a lease token, fence commits, retry with backoff.
+
+The database is the ledger whatever runs the jobs (local processes or Celery workers): a claim gives the job
+a fresh lease token; every commit of a result first checks, under a row lock, that the job still holds that
+token and an unexpired lease (holds_lease), so a worker that lost its lease (paused, partitioned, or its job
+retaken after a missed heartbeat) never overwrites a newer result.
+"""
 
 from __future__ import annotations
 
-import os
+import uuid
 from datetime import datetime, timedelta
 
 from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
-from server.db.models import Epoch, Job, StageRun
+from server.db.models import Epoch, Job, StageRun, Worker
+
+
+class LeaseLost(Exception):
+    """The job's lease token changed or its lease ran out: this attempt may not commit."""
 
 
 def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = False) -> Job:
@@ -22,13 +32,13 @@ def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = Fals
         session.add(job)
     else:
         job.state, job.next_run_at, job.updated_at, job.attempts, job.last_error = "queued", now, now, 0, None
-        job.lease_until = None
+        job.lease_until, job.lease_token = None, None
     epoch.state = "queued"
     return job
 
 
 def claim(session: Session, worker: str, now: datetime, lease_s: float) -> Job | None:
-    """Take the oldest due job, or a running one whose lease ran out (its worker died); None when idle."""
+    """Take the oldest due job, or a running one whose lease ran out (its worker died), with a new lease token."""
     candidates = session.scalars(
         select(Job.id).where(or_(
             (Job.state == "queued") & (Job.next_run_at <= now),
@@ -41,7 +51,7 @@ def claim(session: Session, worker: str, now: datetime, lease_s: float) -> Job |
                 (Job.state == "queued") & (Job.next_run_at <= now),
                 (Job.state == "running") & (Job.lease_until < now),
             )).values(state="running", worker=worker, lease_until=now + timedelta(seconds=lease_s),
-                      attempts=Job.attempts + 1, updated_at=now)
+                      lease_token=uuid.uuid4().hex, attempts=Job.attempts + 1, updated_at=now)
         )
         if taken.rowcount == 1:  # type: ignore[attr-defined]
             job = session.get(Job, job_id, populate_existing=True)
@@ -50,11 +60,25 @@ def claim(session: Session, worker: str, now: datetime, lease_s: float) -> Job |
     return None
 
 
-def heartbeat(session: Session, job_id: int, worker: str, now: datetime, lease_s: float) -> bool:
-    """Extend a job's lease; False when another worker took it over."""
-    result = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.state == "running")
+def heartbeat(session: Session, job_id: int, token: str, now: datetime, lease_s: float) -> bool:
+    """Extend a job's lease while its token is current; False when the lease was lost."""
+    result = session.execute(update(Job).where(Job.id == job_id, Job.lease_token == token, Job.state == "running",
+                                               Job.lease_until >= now)
                              .values(lease_until=now + timedelta(seconds=lease_s), updated_at=now))
     return bool(result.rowcount == 1)  # type: ignore[attr-defined]
+
+
+def holds_lease(session: Session, job_id: int, token: str, now: datetime) -> bool:
+    """Lock the job's row and say whether this token still holds an unexpired lease (the commit fence)."""
+    row = session.scalar(select(Job).where(Job.id == job_id).with_for_update())
+    return (row is not None and row.state == "running" and row.lease_token == token
+            and row.lease_until is not None and row.lease_until >= now)
+
+
+def fence(session: Session, job_id: int, token: str, now: datetime) -> None:
+    """Raise LeaseLost unless this token holds the job's lease (call first in every result transaction)."""
+    if not holds_lease(session, job_id, token, now):
+        raise LeaseLost(f"job {job_id}: lease token {token[:8]} no longer holds the lease")
 
 
 def retry_delay_s(attempts: int, backoff_s: float) -> float:
@@ -66,7 +90,7 @@ def fail(session: Session, job: Job, error: str, now: datetime, max_attempts: in
     """Record a failed attempt: requeue with backoff, or give up; returns the new state."""
     job.last_error = error[-4000:]
     job.updated_at = now
-    job.lease_until = None
+    job.lease_until, job.lease_token = None, None
     if job.attempts >= max_attempts:
         job.state = "failed"
     else:
@@ -75,26 +99,17 @@ def fail(session: Session, job: Job, error: str, now: datetime, max_attempts: in
     return job.state
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # a process of another user holds that pid
-    return True
+def release_dead_workers(session: Session, now: datetime, timeout_s: float) -> list[int]:
+    """End the lease of running jobs whose worker stopped, never beat, or beat last more than timeout_s ago.
 
-
-def release_dead_local(session: Session, host: str, now: datetime) -> list[int]:
-    """End the lease of running jobs whose worker (host:pid) was on this host and is dead; their ids.
-
-    After kill -9 and a restart the epoch resumes at once instead of after lease_s; a worker on another
-    host, or a live pid, keeps its lease.
+    Works across hosts (the heartbeats are in the database): after kill -9 or a pause the epoch is retaken
+    after timeout_s instead of lease_s; the old holder's later commit is refused by the fence.
     """
     released = []
+    silent_since = now - timedelta(seconds=timeout_s)
     for job in session.scalars(select(Job).where(Job.state == "running", Job.lease_until >= now)).all():
-        worker_host, _, pid = (job.worker or "").rpartition(":")
-        if worker_host == host and pid.isdigit() and not _pid_alive(int(pid)):
+        worker = session.get(Worker, job.worker) if job.worker else None
+        if worker is None or worker.stopped_at is not None or worker.seen_at < silent_since:
             job.lease_until = now - timedelta(microseconds=1)
             released.append(job.id)
     return released

@@ -69,6 +69,13 @@ class ProcessingSection(ConfigModel):
     lease_s: float = Field(
         default=1800.0, gt=0.0, description="a running job whose worker went silent this long is retaken, s"
     )
+    heartbeat_s: float = Field(
+        default=10.0, gt=0.0, description="a worker renews its job's lease and its own heartbeat this often, s"
+    )
+    worker_timeout_s: float = Field(
+        default=60.0, gt=0.0,
+        description="a worker whose heartbeat is older than this is dead: its running job is retaken at once, s",
+    )
     stage_timeout_s: float = Field(default=3600.0, gt=0.0, description="longest one stage may run, s")
     poll_interval_s: float = Field(default=1.0, gt=0.0, description="idle worker's wait between queue checks")
     process_incomplete: bool = Field(default=False, description="queue incomplete epochs too")
@@ -77,6 +84,14 @@ class ProcessingSection(ConfigModel):
         description="surface stage: a point at every N-th rectified pixel; 2 quarters the point clouds "
                     "(at 21 MP, 1 writes ~730 MB of LAS, PLY and TXT an epoch)",
     )
+
+    @model_validator(mode="after")
+    def _heartbeat_within_lease(self) -> ProcessingSection:
+        for key in ("lease_s", "worker_timeout_s"):
+            if self.heartbeat_s >= getattr(self, key):
+                raise ValueError(f"heartbeat_s ({self.heartbeat_s:g}) must be shorter than {key} "
+                                 f"({getattr(self, key):g}): a live worker would lose its job")
+        return self
 
 
 class ThresholdRule(ConfigModel):

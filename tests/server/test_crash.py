@@ -99,7 +99,7 @@ def test_kill_9_mid_processing_resumes_without_doubles(tmp_path: Path) -> None:
     stage_file = tmp_path / "slowstage.py"
     stage_file.write_text(SLOW_STAGE)
     ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
-                      processing={"stages": ["verify", f"{stage_file}:slow"], "lease_s": 1.0,
+                      processing={"stages": ["verify", f"{stage_file}:slow"], "lease_s": 1.0, "heartbeat_s": 0.2,
                                   "poll_interval_s": 0.1, "backoff_s": 0.0})
     from server.ingest.watcher import InboxWatcher
     from server.pairing import pair_pending

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -13,7 +12,7 @@ import pytest
 from sqlalchemy import select
 
 from server.context import ServerContext, now_utc
-from server.db.models import Epoch, Job, Product, SeriesValue, Stabilisation, StageRun
+from server.db.models import Epoch, Job, Product, SeriesValue, Stabilisation, StageRun, Worker
 from server.db.session import transaction
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
@@ -177,27 +176,27 @@ def test_a_lost_lease_is_taken_over(tmp_path: Path) -> None:
     ctx.close()
 
 
-def test_a_dead_local_worker_is_resumed_at_once_not_after_its_lease(tmp_path: Path) -> None:
-    """After kill -9 and a restart, the epoch a dead worker on this host held resumes without waiting lease_s."""
-    import socket
-    import subprocess
-    import sys
-
-    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}", processing={"lease_s": 1800.0})
-    _epochs(ctx, 2)
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
-                          check=True)
-    host = socket.gethostname()
+def test_a_silent_or_stopped_worker_on_any_host_is_retaken_at_once_not_after_its_lease(tmp_path: Path) -> None:
+    """The workers table's heartbeats, not a local pid check: dead workers on other hosts lose their job too."""
+    ctx = make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}",
+                      processing={"lease_s": 1800.0, "heartbeat_s": 5.0, "worker_timeout_s": 30.0})
+    _epochs(ctx, 3)
     now = now_utc()
+    held: dict[str, int] = {}
     with transaction(ctx.sessions) as s:
-        held_by_dead = claim(s, f"{host}:{int(dead.stdout)}", now, 1800.0)
-        held_by_live = claim(s, f"{host}:{os.getpid()}", now, 1800.0)
-        assert held_by_dead is not None and held_by_live is not None
-        dead_epoch, live_epoch = held_by_dead.epoch_id, held_by_live.epoch_id
-    assert process_available(ctx) == ["done"]
+        for name, seen_s_ago, stopped in (("far-a:11", 31.0, False), ("far-b:12", 2.0, False),
+                                          ("far-c:13", 1.0, True)):
+            s.add(Worker(name=name, host=name[:5], pid=int(name[-2:]), executor="celery",
+                         started_at=now - timedelta(hours=1), seen_at=now - timedelta(seconds=seen_s_ago),
+                         stopped_at=now if stopped else None))
+            job = claim(s, name, now, 1800.0)
+            assert job is not None
+            held[name] = job.epoch_id
+    assert process_available(ctx, worker="here:1") == ["done", "done"]
     with ctx.sessions() as s:
         states = {j.epoch_id: (j.state, j.attempts) for j in s.scalars(select(Job)).all()}
-    assert states == {dead_epoch: ("done", 2), live_epoch: ("running", 1)}
+    assert states == {held["far-a:11"]: ("done", 2), held["far-b:12"]: ("running", 1),
+                      held["far-c:13"]: ("done", 2)}
     ctx.close()
 
 
