@@ -29,8 +29,9 @@ from server.db.session import database_problem
 from server.ingest.watcher import InboxWatcher
 from server.mail import send_pending
 from server.pairing import pair_pending
+from server.processing.dispatch import run_due
 from server.processing.stages import check_stages
-from server.processing.worker import process_available, worker_loop
+from server.processing.worker import worker_loop
 from shared.config import load_config, parse_config
 from shared.config.context import check_context
 from shared.config.server import ServerConfig
@@ -102,7 +103,8 @@ def prepare(ctx: ServerContext) -> None:
 
 def tick(ctx: ServerContext, now: datetime | None = None, *, process: bool = True, health: bool = True,
          mail: bool = True) -> dict[str, Any]:
-    """One round: ingest, pair, process due epochs (in this process), evaluate alerts, send mail.
+    """One round: ingest, pair, process due epochs (here; with executor = 'celery' hand them to the workers),
+    evaluate alerts, send mail.
 
     Each step runs even when an earlier one failed (a broken ingest must not silence the alerts); the
     failures are logged and listed under "errors" by step.
@@ -120,7 +122,7 @@ def tick(ctx: ServerContext, now: datetime | None = None, *, process: bool = Tru
     step("ingest", lambda: InboxWatcher(ctx).run_once(now).as_dict())
     step("new_epochs", lambda: pair_pending(ctx, now))
     if process:
-        step("processed", lambda: process_available(ctx))
+        step("processed", lambda: run_due(ctx))
     step("notifications", lambda: evaluate(ctx, now, health=health))
     if mail:
         def _mail() -> dict[str, Any]:
@@ -168,6 +170,8 @@ class BackgroundServer:
         self.ctx = ServerContext.open(config_path)
         prepare(self.ctx)
         self.workers = self.ctx.config.processing.workers if workers is None else workers
+        if self.ctx.config.processing.executor == "celery":
+            self.workers = 0  # the Celery workers (`slopewatch server worker`) run the jobs; the rounds dispatch
         self.api = api
         self._spawn = multiprocessing.get_context("spawn")
         self.procs: list[Any] = []

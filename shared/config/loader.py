@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, TypeVar
@@ -41,6 +42,14 @@ def _file_key(loc: tuple[Any, ...], data: Any) -> str:
     return ".".join(parts)
 
 
+URL_PASSWORD = re.compile(r"(://[^:/@\s'\"]+:)[^@\s'\"]+@")
+
+
+def hide_passwords(text: str) -> str:
+    """URLs in a message with their passwords replaced by ***."""
+    return URL_PASSWORD.sub(r"\1***@", text)
+
+
 def describe_errors(exc: ValidationError, data: Any = None) -> list[str]:
     """One line per problem: key (as written in the file), bad value and what was expected."""
     lines = []
@@ -53,7 +62,7 @@ def describe_errors(exc: ValidationError, data: Any = None) -> list[str]:
             lines.append(f"key '{key}': missing; this key is required")
         else:
             lines.append(f"key '{key}': bad value {err.get('input')!r}: expected {err['msg'].lower()}")
-    return lines
+    return [hide_passwords(line) for line in lines]
 
 
 def parse_config(data: dict[str, Any], model: type[ModelT], source: str) -> ModelT:

@@ -52,9 +52,34 @@ class PairingSection(ConfigModel):
 DEFAULT_STAGES = ("verify", "stabilise", "surface", "change")
 
 
+BROKER_SCHEMES = ("amqp", "amqps", "pyamqp")
+
+
+def _shown(url: str) -> str:
+    """A broker URL with its password hidden."""
+    head, sep, rest = url.partition("://")
+    creds, at, host = rest.rpartition("@")
+    if not at or ":" not in creds:
+        return url
+    return f"{head}{sep}{creds.partition(':')[0]}:***@{host}"
+
+
 class ProcessingSection(ConfigModel):
     """The durable epoch queue and its worker processes."""
 
+    executor: Literal["local", "celery"] = Field(
+        default="local",
+        description="who runs the jobs: 'local' worker processes of `serve` (nothing else to install or run) or "
+                    "'celery' workers (`slopewatch server worker`) on any host, over the broker at broker_url",
+    )
+    broker_url: str | None = Field(
+        default=None, description="executor = 'celery': the RabbitMQ broker, amqp://user:password@host:5672//"
+    )
+    broker_queue: str = Field(
+        default="slopewatch.jobs", pattern=r"^[A-Za-z0-9._-]{1,200}$",
+        description="executor = 'celery': the broker queue of this installation (distinct per installation "
+                    "sharing a broker)",
+    )
     stages: list[str] = Field(
         default_factory=lambda: list(DEFAULT_STAGES),
         description="stage names in order: built-in (verify, stabilise, surface, change), registered by a "
@@ -84,6 +109,20 @@ class ProcessingSection(ConfigModel):
         description="surface stage: a point at every N-th rectified pixel; 2 quarters the point clouds "
                     "(at 21 MP, 1 writes ~730 MB of LAS, PLY and TXT an epoch)",
     )
+
+    @model_validator(mode="after")
+    def _executor_and_broker(self) -> ProcessingSection:
+        if self.executor == "celery":
+            if not self.broker_url:
+                raise ValueError("executor = 'celery' needs broker_url (e.g. amqp://guest:guest@127.0.0.1:5672//)")
+            scheme = self.broker_url.partition("://")[0]
+            if "://" not in self.broker_url or scheme not in BROKER_SCHEMES:
+                raise ValueError(f"broker_url {_shown(self.broker_url)!r}: expected a RabbitMQ URL "
+                                 f"({' or '.join(s + '://' for s in BROKER_SCHEMES)}host:5672//)")
+        elif self.broker_url is not None:
+            raise ValueError("broker_url is set but executor = 'local' does not use a broker; set executor = "
+                             "'celery' or remove broker_url")
+        return self
 
     @model_validator(mode="after")
     def _heartbeat_within_lease(self) -> ProcessingSection:
