@@ -152,10 +152,29 @@ class Job(Base):
     next_run_at: Mapped[datetime]
     lease_until: Mapped[datetime | None]
     lease_token: Mapped[str | None] = mapped_column(String(32), doc="the claim's token; a commit must present it")
+    priority: Mapped[int] = mapped_column(Integer, default=0, doc="claimed lowest first: 0 live, 10 archive, 20 low")
+    batch_id: Mapped[int | None] = mapped_column(ForeignKey("batches.id"), index=True,
+                                                 doc="the reprocessing batch that queued it (None: live)")
     worker: Mapped[str | None] = mapped_column(String(64))
     last_error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime]
     updated_at: Mapped[datetime]
+
+
+class Batch(Base):
+    """A reprocessing batch (`slopewatch server reprocess`): the archive epochs of a time range, queued at once."""
+
+    __tablename__ = "batches"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    created_at: Mapped[datetime]
+    from_utc: Mapped[datetime]
+    to_utc: Mapped[datetime] = mapped_column(doc="exclusive")
+    stages: Mapped[list[str]] = mapped_column(JSON, doc="the stages re-run")
+    priority: Mapped[str] = mapped_column(String(16), doc="normal|low")
+    total: Mapped[int] = mapped_column(Integer, doc="epochs queued")
+    state: Mapped[str] = mapped_column(String(16), default="running", doc="running|finished")
+    finished_at: Mapped[datetime | None]
+    summary: Mapped[str | None] = mapped_column(Text, doc="the one line said instead of alert mail")
 
 
 class Worker(Base):

@@ -9,6 +9,7 @@ retaken after a missed heartbeat) never overwrites a newer result.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Sequence
 from datetime import datetime, timedelta
 
 from sqlalchemy import or_, select, update
@@ -21,11 +22,22 @@ class LeaseLost(Exception):
     """The job's lease token changed or its lease ran out: this attempt may not commit."""
 
 
-def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = False) -> Job:
-    """Queue an epoch for processing (again, when it has a job); fresh reruns even the stages already done."""
+LIVE_PRIORITY = 0
+ARCHIVE_PRIORITY = {"normal": 10, "low": 20}
+
+
+def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = False,
+            rerun: Sequence[str] | None = None, priority: int = LIVE_PRIORITY, batch_id: int | None = None) -> Job:
+    """Queue an epoch for processing (again, when it has a job).
+
+    fresh reruns even the stages already done (rerun: only those); live epochs (priority 0, no batch) are
+    claimed before any archive batch's.
+    """
     if fresh:
-        session.execute(update(StageRun).where(StageRun.epoch_id == epoch.id, StageRun.status == "done")
-                        .values(status="superseded"))
+        done = (StageRun.epoch_id == epoch.id) & (StageRun.status == "done")
+        if rerun is not None:
+            done = done & StageRun.stage.in_(list(rerun))
+        session.execute(update(StageRun).where(done).values(status="superseded"))
     job = session.scalar(select(Job).where(Job.epoch_id == epoch.id))
     if job is None:
         job = Job(epoch_id=epoch.id, state="queued", attempts=0, next_run_at=now, created_at=now, updated_at=now)
@@ -33,17 +45,19 @@ def enqueue(session: Session, epoch: Epoch, now: datetime, *, fresh: bool = Fals
     else:
         job.state, job.next_run_at, job.updated_at, job.attempts, job.last_error = "queued", now, now, 0, None
         job.lease_until, job.lease_token = None, None
+    job.priority, job.batch_id = priority, batch_id
     epoch.state = "queued"
     return job
 
 
 def claim(session: Session, worker: str, now: datetime, lease_s: float) -> Job | None:
-    """Take the oldest due job, or a running one whose lease ran out (its worker died), with a new lease token."""
+    """Take the most urgent due job (live before archive, then oldest), or a running one whose lease ran out
+    (its worker died), with a new lease token."""
     candidates = session.scalars(
         select(Job.id).where(or_(
             (Job.state == "queued") & (Job.next_run_at <= now),
             (Job.state == "running") & (Job.lease_until < now),
-        )).order_by(Job.next_run_at, Job.id).limit(5)
+        )).order_by(Job.priority, Job.next_run_at, Job.id).limit(5)
     ).all()
     for job_id in candidates:
         taken = session.execute(

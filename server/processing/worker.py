@@ -239,8 +239,11 @@ def _run_stages(ctx: ServerContext, job_id: int, epoch_id: int, attempt: int, to
             return "failed" if state == "failed" else "retry"
     with transaction(ctx.sessions) as session:
         fence(session, job_id, token, now_utc())
-        session.execute(update(Epoch).where(Epoch.id == epoch_id).values(
-            state="done", processed_at=now_utc(), qc={"stages": results}))
+        historical = session.scalar(select(Job.batch_id).where(Job.id == job_id)) is not None
+        done: dict[str, Any] = {"state": "done", "processed_at": now_utc(), "qc": {"stages": results}}
+        if historical:  # a reprocessed archive epoch updates the series but raises no alert (batch summary)
+            done["alerts_done"] = True
+        session.execute(update(Epoch).where(Epoch.id == epoch_id).values(**done))
         session.execute(update(Job).where(Job.id == job_id).values(state="done", lease_until=None,
                                                                   lease_token=None))
     log.info("epoch_done", epoch=epoch_id)
