@@ -33,7 +33,8 @@ def link_tree(source: Path, target: Path) -> None:
 def start_attempt(final: Path, token: str) -> Path:
     """A fresh attempt folder holding what the epoch has committed so far."""
     attempt = attempt_dir(final, token)
-    discard(attempt)
+    for stale in [*final.parent.glob(f"{final.name}.attempt-*"), *final.glob(f".{final.name}.attempt-*")]:
+        discard(stale)  # left by a killed attempt (this one holds the lease now: the old one cannot commit)
     if final.is_dir():
         link_tree(final, attempt)
     else:

@@ -8,6 +8,7 @@ import threading
 from datetime import datetime
 
 from sqlalchemy import update
+from sqlalchemy.orm import Session
 
 from server.context import ServerContext, now_utc
 from server.db.models import Worker
@@ -32,17 +33,24 @@ def worker_name() -> str:
 
 def register_worker(ctx: ServerContext, name: str, executor: str) -> None:
     """Record (or revive) this worker's row with a fresh heartbeat."""
-    now = now_utc()
-    host, _, pid = name.rpartition(":")
     with transaction(ctx.sessions) as session:
-        row = session.get(Worker, name)
-        if row is None:
-            session.add(Worker(name=name, host=host[:64], pid=int(pid) if pid.isdigit() else 0,
-                               executor=executor, started_at=now, seen_at=now))
-        else:
-            if row.stopped_at is not None:
-                row.started_at = now
-            row.executor, row.seen_at, row.stopped_at = executor, now, None
+        alive(session, name, now_utc(), executor)
+
+
+def alive(session: Session, name: str, now: datetime, executor: str | None = None) -> None:
+    """Renew (or create) this worker's row in a transaction, e.g. the one that claims a job for it."""
+    row = session.get(Worker, name)
+    if row is None:
+        host, _, pid = name.rpartition(":")
+        session.add(Worker(name=name, host=host[:64], pid=int(pid) if pid.isdigit() else 0,
+                           executor=executor or "local", started_at=now, seen_at=now))
+        session.flush()
+        return
+    if row.stopped_at is not None:
+        row.started_at = now
+    row.seen_at, row.stopped_at = now, None
+    if executor is not None:
+        row.executor = executor
 
 
 def beat(ctx: ServerContext, name: str, now: datetime | None = None) -> None:

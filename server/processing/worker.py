@@ -20,7 +20,7 @@ from server.db.models import Capture, Epoch, Job, Product, SeriesValue, Stabilis
 from server.db.session import transaction
 from server.epoch.refusals import classify
 from server.processing.attempts import discard, in_final, promote, start_attempt
-from server.processing.heartbeats import JobHeartbeat, register_worker, worker_name, worker_stopped
+from server.processing.heartbeats import JobHeartbeat, alive, register_worker, worker_name, worker_stopped
 from server.processing.queue import LeaseLost, claim, fail, fence, release_dead_workers
 from server.processing.stage_types import CaptureInfo, EpochContext, ReferenceInfo, StageResult
 from server.processing.stages import load_plugins, resolve_stage
@@ -286,6 +286,7 @@ def claim_next(ctx: ServerContext, worker: str) -> Job | None:
     cfg = ctx.config.processing
     with transaction(ctx.sessions) as session:
         now = now_utc()
+        alive(session, worker, now)  # fresh before it holds a job: its first beat is heartbeat_s away
         for job_id in release_dead_workers(session, now, cfg.worker_timeout_s):
             log.warning("dead_worker_lease_released", job=job_id)
         return claim(session, worker, now, cfg.lease_s)
