@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from datetime import datetime
 from typing import Any
 
@@ -73,3 +74,25 @@ def run_due(ctx: ServerContext) -> Any:
         return {"dispatched": dispatch(ctx)}
     from server.processing.worker import process_available
     return process_available(ctx)
+
+
+def broker_reachable(url: str, timeout_s: float = 3.0) -> bool:
+    """True when the broker at url accepts a connection (for checks and tests)."""
+    try:
+        with _connection(url, connect_timeout=timeout_s) as conn:
+            conn.ensure_connection(max_retries=1)
+        return True
+    except Exception:
+        return False
+
+
+def delete_queue(url: str, queue: str) -> None:
+    """Remove a queue and its messages from the broker (a test's or a benchmark's own queue)."""
+    with _connection(url, connect_timeout=3.0) as conn:
+        conn.default_channel.queue_delete(queue=queue)
+
+
+def _connection(url: str, connect_timeout: float) -> Any:
+    """A kombu connection to the broker (kombu is untyped: Any)."""
+    kombu: Any = importlib.import_module("kombu")
+    return kombu.Connection(url, connect_timeout=connect_timeout)

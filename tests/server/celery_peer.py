@@ -21,13 +21,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def rabbitmq_available() -> bool:
     """True when the broker at AMQP_URL accepts a connection."""
-    from kombu import Connection
-    try:
-        with Connection(AMQP_URL, connect_timeout=3) as conn:
-            conn.ensure_connection(max_retries=1)
-        return True
-    except Exception:
-        return False
+    from server.processing.dispatch import broker_reachable
+    return broker_reachable(AMQP_URL)
 
 
 @contextmanager
@@ -38,9 +33,8 @@ def private_queue() -> Iterator[str]:
     try:
         yield name
     finally:
-        from kombu import Connection
-        with Connection(AMQP_URL, connect_timeout=3) as conn:
-            conn.default_channel.queue_delete(queue=name)
+        from server.processing.dispatch import delete_queue
+        delete_queue(AMQP_URL, name)
 
 
 def celery_processing(queue: str, **extra: object) -> dict[str, object]:

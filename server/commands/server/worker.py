@@ -30,7 +30,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Start the Celery worker in this process (returns when it stops)."""
-    from server.processing.celery_app import CONFIG_ENV, make_app, worker_argv
+    try:
+        from server.processing.celery_app import CONFIG_ENV, make_app, worker_argv
+    except ModuleNotFoundError as exc:
+        raise SlopewatchError(f"the Python module {exc.name!r} is not installed; `server worker` needs Celery: "
+                              "pip install 'slopewatch[server]'") from None
     from server.processing.heartbeats import HOST_ENV, worker_host
     ctx = open_ctx(args)
     try:
