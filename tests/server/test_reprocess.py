@@ -8,17 +8,18 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 
 from server.alerts.engine import evaluate
-from server.context import ServerContext
-from server.db.models import Epoch, Job, Notification, SeriesValue, StageRun
+from server.context import ServerContext, now_utc
+from server.db.models import Epoch, Job, Notification, SeriesValue, StageRun, Worker
+from server.db.session import transaction
 from server.ingest.watcher import InboxWatcher
 from server.pairing import pair_pending
 from server.processing.batches import create_batch, parse_when, progress, rerun_stages
 from server.processing.worker import claim_next, process_available, run_job
 from shared.errors import SlopewatchError
-from tests.server.celery_peer import CLI, ROOT
+from tests.server.celery_peer import CLI, ROOT, wait_for
 from tests.server.factory import T0, make_server, upload_pair
 
 STAGES = ["verify", "tests.server.celery_stages:marked"]
@@ -114,11 +115,18 @@ def test_the_command_queues_detached_and_watch_reattaches(tmp_path: Path) -> Non
     assert queued.returncode == 0, queued.stderr
     doc = json.loads(queued.stdout)
     assert (doc["queued"], doc["skipped_reference"]) == (3, 1)
+    with transaction(ctx.sessions) as s:  # the worker process_available recorded above stopped long ago
+        s.execute(update(Worker).values(seen_at=now_utc() - timedelta(hours=1)))
+    err_path = tmp_path / "watch.stderr"
+    with open(err_path, "w") as err:
+        watching = subprocess.Popen([*CLI, "reprocess", "--config", config, "--watch", str(doc["batch_id"]),
+                                     "--json", "--interval-s", "0.1"], stdout=subprocess.PIPE, stderr=err,
+                                    text=True, env=env)
+    wait_for(lambda: "no worker has been seen" in err_path.read_text(), 30, "the hint that no worker runs")
     assert process_available(ctx) == ["done"] * 3
-    watched = subprocess.run([*CLI, "reprocess", "--config", config, "--watch", str(doc["batch_id"]), "--json"],
-                             capture_output=True, text=True, env=env, timeout=60)
-    assert watched.returncode == 0, watched.stderr
-    last = json.loads(watched.stdout.splitlines()[-1])
+    out, _ = watching.communicate(timeout=60)
+    assert watching.returncode == 0, err_path.read_text()
+    last = json.loads(out.splitlines()[-1])
     assert (last["finished_epochs"], last["total"], last["left"], last["finished"]) == (3, 3, 0, True)
     with ctx.sessions() as s:
         assert {j.state for j in s.scalars(select(Job)).all()} == {"done"}

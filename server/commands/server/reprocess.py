@@ -74,6 +74,10 @@ def _watch(ctx: ServerContext, args: argparse.Namespace, batch_id: int) -> int:
     from server.processing.batches import progress
     from server.processing.dispatch import dispatch
     celery = ctx.config.processing.executor == "celery"
+    if not celery and not _local_worker_seen(ctx):
+        print(f"no worker has been seen in the last {ctx.config.processing.worker_timeout_s:g} s: batch {batch_id} "
+              "waits for `slopewatch server serve` (its workers) or `slopewatch server process`", file=sys.stderr,
+              flush=True)
     last = None
     try:
         while True:
@@ -96,6 +100,20 @@ def _watch(ctx: ServerContext, args: argparse.Namespace, batch_id: int) -> int:
     except KeyboardInterrupt:
         print(f"\nstopped watching; the batch goes on: --watch {batch_id}", file=sys.stderr)
         return 130
+
+
+def _local_worker_seen(ctx: ServerContext) -> bool:
+    """True when a local worker process beat within worker_timeout_s (idle ones beat every poll)."""
+    from datetime import timedelta
+
+    from sqlalchemy import func, select
+
+    from server.context import now_utc
+    from server.db.models import Worker
+    since = now_utc() - timedelta(seconds=ctx.config.processing.worker_timeout_s)
+    with ctx.sessions() as s:
+        return bool(s.scalar(select(func.count()).select_from(Worker).where(
+            Worker.stopped_at.is_(None), Worker.seen_at >= since, Worker.executor == "local")))
 
 
 def _say(args: argparse.Namespace, doc: dict[str, object], text: str) -> None:
