@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from server.pipeline.correspond import EpochGrid, Vectors, patch_height_change, plane_xy
+from server.pipeline.correspond import EpochGrid, Vectors, patch_height_changes, plane_xy
 from server.pipeline.grid import BoolArray, FloatArray
-from server.pipeline.similarity import refine_translation, subpixel_peak
+from server.pipeline.similarity import refine_translations, subpixel_peak
 from server.pipeline.vector_outliers import median_test
 
 
@@ -93,31 +93,38 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     if region is not None:
         keep &= region[rows, cols]
     rows, cols = rows[keep], cols[keep]
-    starts, ends, quality = [], [], []
+    # per chip only what needs its own window (NCC and its peak); the sub-pixel refinement and the heights
+    # then run for all accepted chips at once (refine_translations, patch_height_changes: the same rules)
+    at_r, at_c, peak_c, peak_r, quality = [], [], [], [], []
+    finite1 = np.isfinite(img1)
     for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
         chip = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
-        if chip.std() <= 0 or np.isfinite(img1[r - hw : r + hw + 1, c - hw : c + hw + 1]).mean() < p.min_valid:
+        if chip.std() <= 0 or finite1[r - hw : r + hw + 1, c - hw : c + hw + 1].mean() < p.min_valid:
             continue  # holes are filled with the mean; a chip that is mostly holes has no texture to match
         win = i2[r - hw - s : r + hw + s + 1, c - hw - s : c + hw + s + 1]
-        rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED).astype(np.float64)
+        rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED)
         pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)
         if rho[pr, pc] < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
             continue  # weak, or on the window edge (the move may be larger than the search)
-        sc, sr = subpixel_peak(rho, int(pr), int(pc))
-        c2, r2, _ = refine_translation(chip, i2, c + sc - s, r + sr - s)
-        z1 = float(earlier.height[r, c])
-        dz = patch_height_change(earlier.height, later.height, c, r, c2 - c, r2 - r, hw)
-        if not np.isfinite(dz):
-            continue
-        z2 = z1 + dz
-        x1, y1 = plane_xy(earlier.geometry, np.array([float(c)]), np.array([float(r)]))
-        x2, y2 = plane_xy(later.geometry, np.array([c2]), np.array([r2]))
-        starts.append((x1[0], y1[0], z1))
-        ends.append((x2[0], y2[0], z2))
+        sc, sr = subpixel_peak(rho.astype(np.float64), int(pr), int(pc))
+        at_r.append(r)
+        at_c.append(c)
+        peak_c.append(c + sc - s)
+        peak_r.append(r + sr - s)
         quality.append(float(rho[pr, pc]))
-    start = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
-    end = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
-    q = np.asarray(quality, dtype=np.float64)
+    r1, c1 = np.asarray(at_r, dtype=np.int64), np.asarray(at_c, dtype=np.int64)
+    chips = np.lib.stride_tricks.sliding_window_view(i1, (2 * hw + 1, 2 * hw + 1))[r1 - hw, c1 - hw]
+    c2, r2, _ = refine_translations(chips, i2, np.asarray(peak_c, dtype=np.float64),
+                                    np.asarray(peak_r, dtype=np.float64))
+    dz = patch_height_changes(earlier.height, later.height, c1, r1, c2 - c1, r2 - r1, hw)
+    measured = np.isfinite(dz)
+    r1, c1, c2, r2, dz = r1[measured], c1[measured], c2[measured], r2[measured], dz[measured]
+    z1 = earlier.height[r1, c1].astype(np.float64)
+    x1, y1 = plane_xy(earlier.geometry, c1.astype(np.float64), r1.astype(np.float64))
+    x2, y2 = plane_xy(later.geometry, c2, r2)
+    start = np.column_stack([x1, y1, z1]).reshape(-1, 3)
+    end = np.column_stack([x2, y2, z1 + dz]).reshape(-1, 3)
+    q = np.asarray(quality, dtype=np.float64)[measured]
     correlated = len(q)
     if p.median_test is not None:
         keep = median_test(start, end - start, eps_m=p.median_test_eps_cells * px,

@@ -6,7 +6,8 @@ Pure: both epochs come in as `EpochGrid`s on one grid (the command resamples and
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,6 +60,7 @@ class ChangeParams:
     point_min_valid: float = 0.95  # a virtual point's chips must lie on data: stereo holes move unlike ground
     fill_gap_cells: int = 3  # matchers see grids with gaps <= 3 cells interpolated (fill_gaps); 0 = raw grids
     grid_min_vectors: int = 20  # the displacement grid takes the relaxation vectors, the area ones below this
+    threads: int = 2  # the vector matchers run side by side (results do not depend on it)
     seed: int = 0
 
 
@@ -189,17 +191,26 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         ep_m = _gap_filled(epoch, p.fill_gap_cells)
         if coreg is not None:
             ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
-    vectors: dict[str, Vectors] = {"relaxation": match_correspondences(ref_m, ep_m, changed, p.match)}
+    # the matchers are independent of each other: they run side by side (their bulk numpy, OpenCV and k-d
+    # tree work releases the GIL), each on its own inputs, and are collected in a fixed order
+    jobs: dict[str, Callable[[], Vectors]] = {
+        "relaxation": lambda: match_correspondences(ref_m, ep_m, changed, p.match)}
     if p.area is not None:
         # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
         # along its own surface barely changes the height along the normal, so the change mask misses it
-        vectors["area"] = area_correlation(ref_m, ep_m, area, p.area)
+        jobs["area"] = lambda: area_correlation(ref_m, ep_m, area, p.area)
     if p.voxel_icp is not None:
-        vectors["icp_voxels"] = _voxel_vectors(reference, aligned, changed, p.voxel_icp)
-    points = None
+        voxel = p.voxel_icp
+        jobs["icp_voxels"] = lambda: _voxel_vectors(reference, aligned, changed, voxel)
     if points_xy is not None and len(points_xy):
-        vectors["virtual_points"] = point_vectors(ref_m, ep_m, points_xy, p.point_radius_m, p.area,
-                                                  p.point_min_valid)
+        chosen = points_xy
+        jobs["virtual_points"] = lambda: point_vectors(ref_m, ep_m, chosen, p.point_radius_m, p.area,
+                                                       p.point_min_valid)
+    with ThreadPoolExecutor(max_workers=min(p.threads, len(jobs))) as pool:
+        futures = {name: pool.submit(job) for name, job in jobs.items()}
+        vectors: dict[str, Vectors] = {name: f.result() for name, f in futures.items()}
+    points = None
+    if "virtual_points" in vectors and points_xy is not None:
         points = point_displacements(vectors["virtual_points"], points_xy, p.point_radius_m)
     grid_source = "relaxation"
     if len(vectors["relaxation"]) < p.grid_min_vectors and len(vectors.get("area", vectors["relaxation"])) > len(

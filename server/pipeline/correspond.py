@@ -87,6 +87,25 @@ def plane_xy(geometry: GridGeometry, cols: FloatArray, rows: FloatArray) -> tupl
     return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
 
 
+def patch_height_changes(h1: FloatArray, h2: FloatArray, cols: NDArray[np.int64], rows: NDArray[np.int64],
+                         dcols: FloatArray, drows: FloatArray, half_px: int) -> FloatArray:
+    """patch_height_change for N patches at once (checked against it in the tests)."""
+    if len(rows) == 0:
+        return np.zeros(0)
+    off = np.arange(-half_px, half_px + 1)
+    rr = (rows[:, None, None] + off[None, :, None]) + np.zeros((1, 1, off.size), dtype=np.int64)
+    cc = (cols[:, None, None] + off[None, None, :]) + np.zeros((1, off.size, 1), dtype=np.int64)
+    z1 = h1[rr, cc].reshape(len(rows), -1)
+    z2 = sample_bilinear(h2, (cc + dcols[:, None, None]).ravel().astype(np.float64),
+                         (rr + drows[:, None, None]).ravel().astype(np.float64)).reshape(len(rows), -1)
+    dz = z2 - z1
+    enough = np.isfinite(dz).sum(axis=1) * 2 >= off.size * off.size
+    out = np.full(len(rows), np.nan)
+    if enough.any():
+        out[enough] = np.nanmedian(dz[enough], axis=1)
+    return out
+
+
 def _grey32(image: FloatArray) -> NDArray[np.float32]:
     fill = float(np.nanmean(image)) if np.isfinite(image).any() else 0.0
     return np.where(np.isfinite(image), image, fill).astype(np.float32)

@@ -10,6 +10,7 @@ largest, must exceed ``min_rotation_conditioning``; otherwise only the translati
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -202,6 +203,38 @@ class VoxelIcpParams:
     max_distance_m: float = 1.0  # above the largest move between epochs (pairs beyond are not the same ground)
 
 
+def _voxel_fit(source: FloatArray, target: FloatArray, normals: FloatArray, params: IcpParams,
+               candidates: NDArray[np.int64] | None = None) -> IcpFit:
+    """icp_point_to_plane of one voxel's points against the target points near them only.
+
+    Pairs lie within max_distance_m of a moved source point, so the target points beyond the source's box
+    grown by the shift plus max_distance_m never take part: the fit runs against the points (among
+    candidates, in their order, when given) within a margin of 3 x max_distance_m (a k-d tree of a voxel's
+    neighbourhood, not of the whole surface, per voxel), and again against all of them when its shift came
+    closer than max_distance_m to that margin.
+    """
+    margin = 3.0 * params.max_distance_m
+    lo, hi = source.min(axis=0) - margin, source.max(axis=0) + margin
+    pool = np.arange(len(target)) if candidates is None else candidates
+    sub = target[pool]
+    near = pool[np.all((sub >= lo) & (sub <= hi), axis=1)]
+    fit = icp_point_to_plane(source, target[near], normals[near], params)
+    if float(np.max(np.abs(fit.translation_m))) + params.max_distance_m >= margin:
+        fit = icp_point_to_plane(source, target, normals, params)
+    return fit
+
+
+def _voxel_groups(keys: NDArray[np.int64]) -> dict[tuple[int, int], NDArray[np.int64]]:
+    """Indices (ascending) of the points in each voxel key."""
+    if len(keys) == 0:
+        return {}
+    order = np.lexsort((keys[:, 1], keys[:, 0]))
+    k = keys[order]
+    cut = np.flatnonzero(np.any(k[1:] != k[:-1], axis=1)) + 1
+    bounds = np.concatenate([[0], cut, [len(k)]])
+    return {(int(k[a, 0]), int(k[a, 1])): np.sort(order[a:b]) for a, b in itertools.pairwise(bounds)}
+
+
 def voxel_icp_vectors(ref_points: FloatArray, ref_normals: FloatArray, ref_changed: NDArray[np.bool_],
                       epoch_points: FloatArray, params: VoxelIcpParams | None = None,
                       ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -212,17 +245,22 @@ def voxel_icp_vectors(ref_points: FloatArray, ref_normals: FloatArray, ref_chang
     key_r = np.floor(ref_points[:, :2] / p.voxel_m).astype(np.int64)
     key_e = np.floor(epoch_points[:, :2] / p.voxel_m).astype(np.int64)
     starts, ends, rms = [], [], []
+    groups_r, groups_e = _voxel_groups(key_r), _voxel_groups(key_e)
+    empty = np.zeros(0, dtype=np.int64)
+    near_ok = 3.0 * p.max_distance_m <= p.voxel_m  # the fit's margin stays inside the 3 x 3 voxels around
     for kx, ky in {(int(a), int(b)) for a, b in key_r[ref_changed]}:
-        in_r = (key_r[:, 0] == kx) & (key_r[:, 1] == ky)
-        if np.count_nonzero(in_r) < p.min_points or ref_changed[in_r].mean() < p.min_changed_fraction:
+        in_r = groups_r.get((kx, ky), empty)
+        if len(in_r) < p.min_points or ref_changed[in_r].mean() < p.min_changed_fraction:
             continue
-        in_e = (key_e[:, 0] == kx) & (key_e[:, 1] == ky)
-        if np.count_nonzero(in_e) < p.min_points:
+        in_e = groups_e.get((kx, ky), empty)
+        if len(in_e) < p.min_points:
             continue
+        cand = np.sort(np.concatenate([groups_r.get((kx + i, ky + j), empty) for i in (-1, 0, 1)
+                                       for j in (-1, 0, 1)])) if near_ok else None
         try:
-            fit = icp_point_to_plane(epoch_points[in_e], ref_points, ref_normals,
-                                     IcpParams(max_distance_m=p.max_distance_m, estimate_rotation=False,
-                                               min_pairs=p.min_points // 2))
+            fit = _voxel_fit(epoch_points[in_e], ref_points, ref_normals,
+                             IcpParams(max_distance_m=p.max_distance_m, estimate_rotation=False,
+                                       min_pairs=p.min_points // 2), cand)
         except IcpError:
             continue
         centre = ref_points[in_r].mean(axis=0)

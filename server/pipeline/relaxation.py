@@ -146,7 +146,8 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
             break
         e_i = resid_vec[:, :, None, None, :]  # (F, n, 1, 1, 3)
         e_k = resid_vec[nbr][:, None, :, :, :]  # (F, 1, K, n, 3)
-        c = np.exp(-np.linalg.norm(e_i - e_k, axis=-1) / p.lambda_m)  # eq. 13
+        d_ik = e_i - e_k
+        c = np.exp(-np.sqrt(np.einsum("...c,...c->...", d_ik, d_ik)) / p.lambda_m)  # eq. 13: exp(-|e_i - e_k| / lambda)
         c = np.where(valid[:, :, None, None] & valid[nbr][:, None, :, :], c, 0.0)
         support = np.einsum("fk,fikl,fkl->fi", w, c, prob[nbr]) / w_sum[:, None]  # eq. 14, dp
         q = p.c0 * prob + p.c1 * support

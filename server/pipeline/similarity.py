@@ -102,3 +102,69 @@ def refine_translation(template: NDArray[np.float32], image: NDArray[np.float32]
         if float(np.hypot(dp[0], dp[1])) < tolerance_px:
             return c, r, True
     return c, r, True
+
+
+def sample_patches(image: NDArray[np.float32], cols: FloatArray, rows: FloatArray, shape: tuple[int, int],
+                   ) -> FloatArray:
+    """(N, h, w) bilinear patches of image centred on (cols, rows), borders replicated (cv2.getRectSubPix)."""
+    th, tw = shape
+    ih, iw = image.shape
+    x = cols[:, None] - (tw - 1) * 0.5 + np.arange(tw)[None, :]
+    y = rows[:, None] - (th - 1) * 0.5 + np.arange(th)[None, :]
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None, :], (y - y0)[:, :, None]
+    xa, xb = np.clip(x0, 0, iw - 1).astype(np.intp), np.clip(x0 + 1, 0, iw - 1).astype(np.intp)
+    ya, yb = np.clip(y0, 0, ih - 1).astype(np.intp), np.clip(y0 + 1, 0, ih - 1).astype(np.intp)
+    img = image.astype(np.float64, copy=False) if image.dtype != np.float64 else image
+    ya_, yb_ = ya[:, :, None], yb[:, :, None]
+    xa_, xb_ = xa[:, None, :], xb[:, None, :]
+    top = img[ya_, xa_] * (1 - fx) + img[ya_, xb_] * fx
+    bottom = img[yb_, xa_] * (1 - fx) + img[yb_, xb_] * fx
+    return np.asarray(top * (1 - fy) + bottom * fy, dtype=np.float64)
+
+
+def refine_translations(templates: NDArray[np.float32], image: NDArray[np.float32], cols: FloatArray,
+                        rows: FloatArray, iterations: int = 12, tolerance_px: float = 0.002,
+                        ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """refine_translation for N templates (N, h, w) at once: (cols, rows, converged), same rules per template.
+
+    The fast path of the area matcher (checked against refine_translation in the tests): every still
+    moving template takes its Lucas-Kanade step together, patches sampled bilinearly in one gather.
+    """
+    n, th, tw = templates.shape
+    col0, row0 = np.asarray(cols, dtype=np.float64), np.asarray(rows, dtype=np.float64)
+    out_c, out_r, ok = col0.copy(), row0.copy(), np.zeros(n, dtype=bool)
+    if n == 0:
+        return out_c, out_r, ok
+    t = templates.astype(np.float64)
+    t = (t - t.mean(axis=(1, 2), keepdims=True)) / np.maximum(
+        templates.std(axis=(1, 2), dtype=np.float32).astype(np.float64), 1e-6)[:, None, None]
+    gy, gx = np.gradient(t, axis=(1, 2))
+    jac = np.stack([gx.reshape(n, -1), gy.reshape(n, -1)], axis=2)  # (N, h w, 2)
+    hess = np.einsum("nki,nkj->nij", jac, jac)
+    good = np.linalg.cond(hess) <= 1e6
+    hinv = np.zeros_like(hess)
+    hinv[good] = np.linalg.inv(hess[good])
+    active = np.flatnonzero(good)
+    c, r = col0.copy(), row0.copy()
+    for _ in range(iterations):
+        if active.size == 0:
+            break
+        patch = sample_patches(image, c[active], r[active], (th, tw)).reshape(active.size, -1)
+        sd = patch.std(axis=1)
+        flat = sd <= 1e-9
+        err = (patch - patch.mean(axis=1, keepdims=True)) / np.where(flat, 1.0, sd)[:, None] \
+            - t[active].reshape(active.size, -1)
+        dp = np.einsum("nij,nj->ni", hinv[active], np.einsum("nki,nk->ni", jac[active], err))
+        nc, nr = c[active] - dp[:, 0], r[active] - dp[:, 1]
+        off = (np.abs(nc - col0[active]) > 1.0) | (np.abs(nr - row0[active]) > 1.0)
+        done = ~flat & ~off & (np.hypot(dp[:, 0], dp[:, 1]) < tolerance_px)
+        c[active], r[active] = np.where(flat, c[active], nc), np.where(flat, r[active], nr)
+        failed = flat | off
+        c[active[failed]], r[active[failed]] = col0[active[failed]], row0[active[failed]]
+        out_c[active[done]], out_r[active[done]] = c[active[done]], r[active[done]]
+        ok[active[done]] = True
+        active = active[~(failed | done)]
+    # templates that used every step end where they are, as refine_translation
+    out_c[active], out_r[active], ok[active] = c[active], r[active], True
+    return out_c, out_r, ok
