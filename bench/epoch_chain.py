@@ -127,8 +127,8 @@ def ensure_twin(twin: Path) -> float:
 
 def accuracy(product_dir: Path, reference_dir: Path, twin: Path) -> dict[str, Any]:
     """The change products scored against the twin's truth by change_twin_stereo's code."""
-    sys.path.insert(0, str(ROOT))
-    from bench.change_twin_stereo import detection, vector_truth
+    sys.path.insert(0, str(ROOT / "bench"))
+    from change_twin_stereo import detection, vector_truth
 
     change = product_dir / "change"
     report = json.loads((change / "report.json").read_text())
