@@ -153,7 +153,7 @@ def surface_run(site: Path, left: Path, right: Path, out: Path, gate: float | No
         shutil.rmtree(out)
     args = ["pipeline", "surface", "--site", str(site), "--left", str(left), "--right", str(right),
             "--left-camera", LEFT, "--right-camera", RIGHT, "--out", str(out), "--json",
-            "--rectify-frame", frame, "--band", band]
+            "--rectify-frame", frame, "--band", band, "--formats", "ply,las,txt"]
     if gate is not None:
         args += ["--max-median-sigma-px", str(gate)]
     if island_min_px is not None:

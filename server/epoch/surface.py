@@ -16,7 +16,16 @@ from numpy.typing import NDArray
 from server.epoch.files import read_picture
 from server.epoch.refusals import EpochRefused
 from server.epoch.results import SurfaceResult, products_in
-from server.epoch.surface_folder import check_out, discard, publish, read_reference, staging_dir, write_epoch
+from server.epoch.surface_folder import (
+    CLOUD_FORMATS,
+    DEFAULT_CLOUD_FORMATS,
+    check_out,
+    discard,
+    publish,
+    read_reference,
+    staging_dir,
+    write_epoch,
+)
 from server.pipeline.match import MatchParams
 from server.pipeline.stereo_surface import SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
@@ -47,6 +56,7 @@ class SurfaceOptions:
     lsm_window_px: int = SubpixelParams().window_px
     lsm_prefilter_px: float = SubpixelParams().prefilter_sigma_px
     island_min_px: int = MatchParams().segment_min_px or 0
+    cloud_formats: tuple[str, ...] = DEFAULT_CLOUD_FORMATS  # the text cloud (6 M lines at 21 MP) is opt-in
 
     def check(self) -> None:
         """Refuse values out of range, naming the option."""
@@ -63,6 +73,10 @@ class SurfaceOptions:
         if not 0 <= self.cell_neighbour_weight <= 1:
             raise SlopewatchError(f"--cell-neighbour-weight {self.cell_neighbour_weight}: expected 0 (own points "
                                   "only) .. 1")
+        unknown = [f for f in self.cloud_formats if f not in CLOUD_FORMATS]
+        if unknown or len(set(self.cloud_formats)) != len(self.cloud_formats):
+            raise SlopewatchError(f"--formats {','.join(self.cloud_formats)}: expected point cloud formats from "
+                                  f"{', '.join(CLOUD_FORMATS)}, each once")
         if not 0 <= self.island_min_px <= 1_000_000:
             raise SlopewatchError(f"--island-min-px {self.island_min_px}: expected 0 (keep islands) .. 1000000 px")
 
@@ -129,7 +143,7 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
                          "python": platform.python_version()},
             "timings_s": timings,
         }
-        write_epoch(stage, result, site.site_id, site.crs_epsg, report)
+        write_epoch(stage, result, site.site_id, site.crs_epsg, report, o.cloud_formats)
         timings["write_s"] = time.perf_counter() - t0
         timings["total_s"] = time.perf_counter() - t_start
         rounded = {k: round(v, 3) for k, v in timings.items()}

@@ -2,7 +2,8 @@
 
 Layout of DIR (all files written into a staging folder beside DIR, which is renamed to DIR at the end, so
 DIR never holds a partial set):
-  cloud.ply, cloud.las, cloud.txt (+ cloud.txt.json)   point cloud in world coordinates (site CRS)
+  cloud.ply, cloud.las (cloud.txt + cloud.txt.json)   point cloud in world coordinates (site CRS); which of
+                                                      the three: the formats option (text cloud opt-in)
   mesh.ply                                            triangulated slope-frame grid, world coordinates
   surface_map.tif                                     map view (world CRS): height Z, count, spread, precision
   ortho_map.tif                                       map-view orthoimage (RGB)
@@ -17,6 +18,8 @@ import contextlib
 import json
 import os
 import shutil
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +38,8 @@ from shared.versions import document_version
 
 SURFACE_FORMAT = "slopewatch-surface"
 SURFACE_FORMAT_VERSION = 1
+CLOUD_FORMATS = ("ply", "las", "txt")
+DEFAULT_CLOUD_FORMATS = ("ply", "las")  # the text cloud is opt-in: 6 M lines (~200 MB) at 21 MP
 
 
 def check_out(out: Path) -> None:
@@ -100,17 +105,51 @@ def _grid_bands(grid: SurfaceGrid) -> np.ndarray:
     return np.stack([grid.height_m, count, grid.spread_m, grid.precision_m])
 
 
-def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int,
-                report: dict[str, Any]) -> dict[str, str]:
-    """Write every product into the staging folder; returns {product: file name}."""
+def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, report: dict[str, Any],
+                cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS) -> dict[str, str]:
+    """Write every product into the staging folder (the cloud in cloud_formats); returns {product: file name}.
+
+    The cloud files and the mesh are written side by side in two threads (their byte packing is numpy
+    and the writes release the GIL); the rasters meanwhile in this one.
+    """
     from server.products.geotiff import write_geotiff
 
     c = result.cloud
     comments = [f"site {site_id}", f"crs EPSG:{crs_epsg}", "precision = 1-sigma along the left ray, metres"]
-    write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments)
-    write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg)
-    write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)
-    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, comments)
+    writers: dict[str, Callable[[], Any]] = {
+        "ply": lambda: write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments),
+        "las": lambda: write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg),
+        "txt": lambda: write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)}
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        clouds = [pool.submit(writers[f]) for f in CLOUD_FORMATS if f in cloud_formats]
+        mesh = pool.submit(write_surface_mesh, stage / "mesh.ply", result.slope_grid, comments)
+        _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
+        for job in clouds:
+            job.result()
+        n_vert, n_face = mesh.result()
+    frame = result.frame
+    spec = result.slope_grid.spec
+    meta = {
+        "format": SURFACE_FORMAT, "format_version": SURFACE_FORMAT_VERSION, "site_id": site_id,
+        "crs_epsg": crs_epsg,
+        "slope_frame": {"origin_m": [float(v) for v in frame.origin_m],
+                        "axes": [[float(v) for v in row] for row in frame.axes]},
+        "slope_grid": {"u0_m": spec.u0_m, "v0_m": spec.v0_m, "cell_m": spec.cell_m, "rows": spec.rows,
+                       "cols": spec.cols, "file": "surface_slope.tif"},
+    }
+    atomic_write_text(stage / "surface.json", json.dumps(meta, indent=2) + "\n")
+    products = {f"cloud_{f}": f"cloud.{f}" for f in CLOUD_FORMATS if f in cloud_formats}
+    products.update({"mesh_ply": "mesh.ply", "surface_map": "surface_map.tif", "ortho_map": "ortho_map.tif",
+                     "surface_slope": "surface_slope.tif", "ortho_slope": "ortho_slope.tif",
+                     "surface_json": "surface.json"})
+    report = jsonable({**report, "products": products, "mesh": {"vertices": n_vert, "faces": n_face}})
+    atomic_write_text(stage / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    return products
+
+
+def _write_rasters(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int,
+                   write_geotiff: Callable[..., Any]) -> None:
+    """The map-view and slope-frame height and ortho GeoTIFFs."""
     names = ("height_m", "count", "spread_m", "precision_m")
     frame = result.frame
     frame_tags = {"frame": "slope (seed 000 eqs. 1-3): u along Xe, v along Ye, height along Ze",
@@ -126,23 +165,6 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int,
     write_geotiff(stage / "ortho_slope.tif", np.moveaxis(result.slope_grid.ortho_rgb, -1, 0),
                   result.slope_grid.spec.transform(), None, nodata=None, band_names=("red", "green", "blue"),
                   tags=frame_tags)
-    spec = result.slope_grid.spec
-    meta = {
-        "format": SURFACE_FORMAT, "format_version": SURFACE_FORMAT_VERSION, "site_id": site_id,
-        "crs_epsg": crs_epsg,
-        "slope_frame": {"origin_m": [float(v) for v in frame.origin_m],
-                        "axes": [[float(v) for v in row] for row in frame.axes]},
-        "slope_grid": {"u0_m": spec.u0_m, "v0_m": spec.v0_m, "cell_m": spec.cell_m, "rows": spec.rows,
-                       "cols": spec.cols, "file": "surface_slope.tif"},
-    }
-    atomic_write_text(stage / "surface.json", json.dumps(meta, indent=2) + "\n")
-    products = {"cloud_ply": "cloud.ply", "cloud_las": "cloud.las", "cloud_txt": "cloud.txt", "mesh_ply": "mesh.ply",
-                "surface_map": "surface_map.tif", "ortho_map": "ortho_map.tif",
-                "surface_slope": "surface_slope.tif", "ortho_slope": "ortho_slope.tif",
-                "surface_json": "surface.json"}
-    report = jsonable({**report, "products": products, "mesh": {"vertices": n_vert, "faces": n_face}})
-    atomic_write_text(stage / "report.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-    return products
 
 
 def read_reference(folder: Path, site_id: str) -> ReferenceSurface:

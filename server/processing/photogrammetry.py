@@ -87,9 +87,10 @@ def stabilise_stage(ctx: EpochContext) -> StageResult:
 
 
 def surface_options(ctx: EpochContext) -> SurfaceOptions:
-    """The surface options of the server: its cameras and point spacing."""
+    """The surface options of the server: its cameras, point spacing and point cloud formats."""
     return SurfaceOptions(left_camera=ctx.config.pairing.left_camera, right_camera=ctx.config.pairing.right_camera,
-                          grid_step_px=ctx.config.processing.point_spacing_px)
+                          grid_step_px=ctx.config.processing.point_spacing_px,
+                          cloud_formats=tuple(dict.fromkeys(ctx.config.processing.point_cloud_formats)))
 
 
 def surface_stage(ctx: EpochContext) -> StageResult:

@@ -12,6 +12,8 @@ from shared.wire import ID_PATTERN
 SERVER_FORMAT_VERSION = 1
 
 AlertLevel = Literal["attention", "alert", "alarm"]
+CloudFormat = Literal["ply", "las", "txt"]
+DEFAULT_CLOUD_FORMATS: tuple[CloudFormat, ...] = ("ply", "las")  # server/epoch/surface_folder.py's default too
 
 
 class IngestSection(ConfigModel):
@@ -75,7 +77,11 @@ class ProcessingSection(ConfigModel):
     point_spacing_px: int = Field(
         default=1, ge=1, le=64,
         description="surface stage: a point at every N-th rectified pixel; 2 quarters the point clouds "
-                    "(at 21 MP, 1 writes ~730 MB of LAS, PLY and TXT an epoch)",
+                    "(at 21 MP, 1 writes ~530 MB of LAS and PLY an epoch, ~200 MB more with TXT)",
+    )
+    point_cloud_formats: list[CloudFormat] = Field(
+        default_factory=lambda: list(DEFAULT_CLOUD_FORMATS), min_length=1,
+        description="surface stage: point cloud files per epoch (the text cloud, 6 M lines at 21 MP, is opt-in)",
     )
 
 

@@ -55,7 +55,8 @@ def test_surface_command_writes_products_that_open(epoch, capsys):
     tmp, site, frame = epoch
     out = tmp / "e000"
     code = main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"),
-                 "--right", str(tmp / "R.jpg"), "--out", str(out), "--grid-step-px", "1", "--json"])
+                 "--right", str(tmp / "R.jpg"), "--out", str(out), "--grid-step-px", "1", "--json",
+                 "--formats", "ply,las,txt"])
     assert code == 0
     report = json.loads(capsys.readouterr().out)
     assert report == json.loads((out / "report.json").read_text())
@@ -88,6 +89,9 @@ def test_surface_command_writes_products_that_open(epoch, capsys):
                  "--right", str(tmp / "R.jpg"), "--reference", str(out), "--out", str(out2)]) == 0
     r2 = json.loads((out2 / "report.json").read_text())
     assert r2["qc"]["band"] == "reference"
+    # the text cloud is opt-in (--formats): by default PLY and LAS only, and the report lists what was written
+    assert (out2 / "cloud.ply").is_file() and (out2 / "cloud.las").is_file() and not (out2 / "cloud.txt").exists()
+    assert "cloud_txt" not in r2["products"] and report["products"]["cloud_txt"] == "cloud.txt"
     s1 = read_geotiff(out / "surface_slope.tif").array
     s2 = read_geotiff(out2 / "surface_slope.tif").array
     assert s1.shape == s2.shape
@@ -195,6 +199,7 @@ def test_surface_command_refuses_bad_input_without_products(epoch, capsys, tmp_p
          "--lsm-prefilter-px"),
         (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--cell-neighbour-weight", "1.5"],
          "--cell-neighbour-weight"),
+        (["--left", str(tmp / "L.jpg"), "--right", str(tmp / "R.jpg"), "--formats", "ply,xyz"], "--formats ply,xyz"),
     ]
     for extra, message in cases:
         out = tmp_path / "out"

@@ -13,11 +13,13 @@ from pathlib import Path
 from typing import Any
 
 from server.commands.pipeline._exits import EXIT_OK, call_service
+from server.commands.pipeline.surface import formats_arg
 from server.epoch.change import ChangeOptions
 from server.epoch.folder import EpochPictures, read_reference_folder
 from server.epoch.results import EpochResult
 from server.epoch.run import capture_time, process_epoch
 from server.epoch.surface import SurfaceOptions
+from server.epoch.surface_folder import DEFAULT_CLOUD_FORMATS
 from shared.clitools import print_json
 from shared.config.loader import load_config
 from shared.config.site import SiteConfig
@@ -42,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid-step-px", type=int, default=1,
                         help="a point at every N-th rectified pixel (the server's processing.point_spacing_px)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the stabilisation's robust estimator")
+    parser.add_argument("--formats", type=formats_arg, default=DEFAULT_CLOUD_FORMATS, metavar="LIST",
+                        help="point cloud files, comma-separated from ply, las, txt (default ply,las)")
     parser.add_argument("--json", action="store_true", help="print one JSON summary")
 
 
@@ -70,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     when, source = capture_time(args.left)
     pictures = EpochPictures({args.left_camera: args.left, args.right_camera: args.right}, when)
     options = SurfaceOptions(left_camera=args.left_camera, right_camera=args.right_camera,
-                             grid_step_px=args.grid_step_px)
+                             grid_step_px=args.grid_step_px, cloud_formats=args.formats)
     result = call_service(NAME, lambda: process_epoch(site, pictures, args.out, reference, surface_options=options,
                                                       change_options=ChangeOptions(), seed=args.seed,
                                                       time_source=source))

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from server.commands.pipeline._exits import EXIT_OK, call_service
 from server.epoch.surface import SurfaceOptions, build_surface
+from server.epoch.surface_folder import DEFAULT_CLOUD_FORMATS
 from server.pipeline.match import MatchParams
 from server.pipeline.subpixel import SubpixelParams
 from server.pipeline.surface import NEIGHBOUR_WEIGHT
@@ -58,7 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop regions of the refined disparity smaller than this, cut off from the surface "
                              "around them by steps > 1 px or holes (islands of wrong matches), px; 0 keeps "
                              "them (default 200)")
+    parser.add_argument("--formats", type=formats_arg, default=DEFAULT_CLOUD_FORMATS, metavar="LIST",
+                        help="point cloud files, comma-separated from ply, las, txt (default ply,las; the "
+                             "text cloud is opt-in: 6 M lines at 21 MP)")
     parser.add_argument("--json", action="store_true", help="print report.json on stdout")
+
+
+def formats_arg(text: str) -> tuple[str, ...]:
+    """The --formats list: comma-separated point cloud formats (checked by SurfaceOptions, naming the option)."""
+    return tuple(f.strip().lower() for f in text.split(",") if f.strip())
 
 
 def options_from(args: argparse.Namespace) -> SurfaceOptions:
@@ -67,7 +76,8 @@ def options_from(args: argparse.Namespace) -> SurfaceOptions:
                           cell_height=args.cell_height, cell_neighbour_weight=args.cell_neighbour_weight,
                           grid_step_px=args.grid_step_px, max_median_sigma_px=args.max_median_sigma_px,
                           rectify_frame=args.rectify_frame, band=args.band, lsm_window_px=args.lsm_window_px,
-                          lsm_prefilter_px=args.lsm_prefilter_px, island_min_px=args.island_min_px)
+                          lsm_prefilter_px=args.lsm_prefilter_px, island_min_px=args.island_min_px,
+                          cloud_formats=args.formats)
 
 
 def run(args: argparse.Namespace) -> int:
