@@ -231,6 +231,7 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
     t0 = time.perf_counter()
     if not replace_out:
         check_out(out)
+    timings: dict[str, float] = {}
     ref_meta, ref_s, ref_grey = read_surface_folder(reference.surface_dir, o.frame, o.min_cell_fraction)
     ep_meta, ep_s, ep_grey = read_surface_folder(epoch.surface_dir, o.frame, o.min_cell_fraction)
     for label, meta in (("reference", ref_meta), ("epoch", ep_meta)):
@@ -258,6 +259,8 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
     if not (np.isfinite(ref_grid.height) & np.isfinite(ep_grid.height)).any():
         raise EpochRefused("the reference and epoch surface models do not overlap", "no_overlap")
 
+    timings["read_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
     rows, cols = ref_grid.height.shape
     gx, gy = cell_centres(tuple(geometry.transform), (rows, cols))  # type: ignore[arg-type]
     plane = np.stack([gx.ravel(), gy.ravel(), np.nan_to_num(ref_grid.height).ravel()], axis=1)
@@ -271,10 +274,16 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
     if site.virtual_points:
         vp = np.array([[v.x_m, v.y_m, v.z_m] for v in site.virtual_points])
         points_xy = (frame.to_slope(vp) if o.frame == "slope" and frame is not None else vp)[:, :2]
+    timings["masks_s"] = time.perf_counter() - t1
+    t1 = time.perf_counter()
     result = measure_change(ref_grid, ep_grid, stable, area, params, points_xy)
+    timings["measure_s"] = time.perf_counter() - t1
+    timings.update(result.timings_s)
+    t1 = time.perf_counter()
     points = [] if points_xy is None else [[v.x_m, v.y_m, v.z_m] for v in site.virtual_points]
     tracks, track_info = _tracks(site, reference, epoch, points, None if frame is None else frame.normal,
                                  o.track_in_pictures)
+    timings["tracks_s"] = time.perf_counter() - t1
     report: dict[str, Any] = {
         "format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
         "epoch_time_utc": epoch_time_utc, "epoch_time_source": time_source,
@@ -289,6 +298,7 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
     rows_out = point_displacements(result, site, slope_frame, tracks, date,
                                    float(report["virtual_point_radius_m"]))
     stage = staging_dir(out, replace=replace_out)
+    t1 = time.perf_counter()
     try:
         tags = frame_tags(site, slope_frame, o.frame)
         write_products(stage, result, site, slope_frame, ref_s, date, tags, rows_out,
@@ -296,7 +306,9 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
         report["virtual_points"] = [p.row() for p in rows_out]
         if previous_rows is not None:
             report["series"] = write_series(stage, previous_rows + report["virtual_points"], site.site_id)
-        report["timings_s"] = {"total_s": round(time.perf_counter() - t0, 3)}
+        timings["write_s"] = time.perf_counter() - t1  # the report itself aside
+        timings["total_s"] = time.perf_counter() - t0
+        report["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
         atomic_write_text(stage / "report.json", json.dumps(jsonable(report), indent=2, allow_nan=False) + "\n")
         publish(stage, out)
     except BaseException:

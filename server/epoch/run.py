@@ -83,7 +83,10 @@ def process_epoch(site: SiteConfig, pictures: EpochPictures, out: Path, referenc
                                                               reference.site),
                                             SurfaceSide(surface.folder, pics, stab.site), out / CHANGE_DIR,
                                             change_options, epoch_time_utc=when, time_source=time_source)
-        write_manifest(out, site.site_id, pics, reference=reference)
+        timings = {"surface": surface.timings_s}
+        if stab is not None and change is not None:
+            timings = {"stabilise": stab.timings_s, **timings, "change": change.timings_s}
+        write_manifest(out, site.site_id, pics, reference=reference, extra={"timings_s": timings})
     except BaseException:
         if created:
             shutil.rmtree(out, ignore_errors=True)

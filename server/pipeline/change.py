@@ -6,6 +6,7 @@ Pure: both epochs come in as `EpochGrid`s on one grid (the command resamples and
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -83,6 +84,7 @@ class ChangeResult:
     points: list[PointDisplacement] | None = None  # per virtual point, in the order given (plane frame)
     grid_source: str = "relaxation"  # matcher whose vectors went into the grid and the cubic field
     ortho_check: dict[str, Any] | None = None  # coregister.ortho_agreement (issue #29.2)
+    timings_s: dict[str, float] = field(default_factory=dict)  # wall time per step (matchers: each its own)
 
 
 def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArray | None = None,
@@ -151,6 +153,8 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     p = params or ChangeParams()
     if reference.height.shape != epoch.height.shape:
         raise ValueError("reference and epoch must be on one grid")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
     notes: list[str] = []
     ok = np.isfinite(reference.height) & np.isfinite(epoch.height)
     if not (stable & ok).any():
@@ -166,12 +170,16 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
             ortho_check = coreg.ortho_check
             move_ortho = bool(ortho_check and ortho_check["agrees"])
         aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
+    timings["coregister_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     icp = None
     if p.icp_qc:
         try:
             icp = _icp_qc(reference, aligned, stable, p)
         except IcpError as exc:
             notes.append(f"icp skipped: {exc}")
+    timings["icp_qc_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     px_w, px_h = reference.geometry.pixel_size_m()
     before = normal_difference(reference.height, epoch.height, (px_w, px_h))
     diff = normal_difference(reference.height, aligned.height, (px_w, px_h))
@@ -206,9 +214,20 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
         chosen = points_xy
         jobs["virtual_points"] = lambda: point_vectors(ref_m, ep_m, chosen, p.point_radius_m, p.area,
                                                        p.point_min_valid)
+    timings["mask_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+
+    def timed(name: str, job: Callable[[], Vectors]) -> Vectors:
+        start = time.perf_counter()
+        out = job()
+        timings[f"{name}_s"] = time.perf_counter() - start
+        return out
+
     with ThreadPoolExecutor(max_workers=min(p.threads, len(jobs))) as pool:
-        futures = {name: pool.submit(job) for name, job in jobs.items()}
+        futures = {name: pool.submit(timed, name, job) for name, job in jobs.items()}
         vectors: dict[str, Vectors] = {name: f.result() for name, f in futures.items()}
+    timings["matchers_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     points = None
     if "virtual_points" in vectors and points_xy is not None:
         points = point_displacements(vectors["virtual_points"], points_xy, p.point_radius_m)
@@ -232,9 +251,11 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     else:
         notes.append(f"cubic field (eq. 18) not fitted: {len(main)} vectors < 20")
     area_after = diff_stats(diff, area) if area is not None else None
+    timings["aggregate_s"] = time.perf_counter() - t0
     return ChangeResult(aligned=aligned, coreg=coreg, icp=icp, difference_m=diff, stable_before=st_before,
                         stable_after=st_after, area_after=area_after, mask=mask, vectors=vectors, grid=grid,
-                        cubic=cubic, notes=notes, points=points, grid_source=grid_source, ortho_check=ortho_check)
+                        cubic=cubic, notes=notes, points=points, grid_source=grid_source, ortho_check=ortho_check,
+                        timings_s=timings)
 
 
 def change_report(result: ChangeResult) -> dict[str, Any]:

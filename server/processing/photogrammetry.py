@@ -68,10 +68,17 @@ def _products(files: list[ProductFile]) -> list[ProductOut]:
     return [ProductOut(name=p.name, path=p.path, kind=p.kind) for p in files]
 
 
-def _manifest(ctx: EpochContext) -> None:
-    """epoch.json of the product folder, so that it serves as a reference folder (`pipeline epoch`) too."""
+def _manifest(ctx: EpochContext, timings_s: dict[str, Any] | None = None) -> None:
+    """epoch.json of the product folder, so that it serves as a reference folder (`pipeline epoch`) too.
+
+    It carries each stage's timings so far (the earlier stages' from their QC, this one's as given).
+    """
     ref = None if is_reference(ctx) else reference_of(ctx)
-    write_manifest(ctx.product_dir, ctx.site.site_id, pictures_of(ctx), epoch_id=ctx.epoch_id, reference=ref)
+    stages = {name: qc["timings_s"] for name, qc in ctx.results.items()
+              if isinstance(qc, dict) and isinstance(qc.get("timings_s"), dict)}
+    stages.update(timings_s or {})
+    write_manifest(ctx.product_dir, ctx.site.site_id, pictures_of(ctx), epoch_id=ctx.epoch_id, reference=ref,
+                   extra={"timings_s": stages} if stages else None)
 
 
 def stabilise_stage(ctx: EpochContext) -> StageResult:
@@ -111,7 +118,7 @@ def surface_stage(ctx: EpochContext) -> StageResult:
         raise EpochRefused(f"{outcome.reason}; but the epoch was not stabilised against the reference (no "
                            "'stabilise' stage before 'surface' in processing.stages), and an uncorrected box "
                            "rotation gives the same symptom", "not_stabilised") from exc
-    _manifest(ctx)
+    _manifest(ctx, {"surface": result.timings_s})
     qc = {"points": result.points, "coverage": result.coverage, "timings_s": result.timings_s}
     return StageResult(qc=qc, products=_products(result.products))
 
@@ -127,7 +134,7 @@ def change_stage(ctx: EpochContext) -> StageResult:
         ctx.site, SurfaceSide(reference.surface_dir, reference.pictures, reference.site),
         SurfaceSide(ctx.product_dir / SURFACE_DIR, pictures, epoch_site(ctx)), ctx.product_dir / CHANGE_DIR,
         epoch_time_utc=when, time_source="epoch (database)", replace_out=True)
-    _manifest(ctx)
+    _manifest(ctx, {"change": result.timings_s})
     series = [SeriesOut(p.point_id, p.magnitude_m, p.zone, p.dx_m, p.dy_m, p.dz_m)
               for p in result.points if p.magnitude_m is not None]
     qc: dict[str, Any] = {**result.qc, "reference_epoch_id": reference.epoch_id, "timings_s": result.timings_s}

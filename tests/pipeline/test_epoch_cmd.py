@@ -88,7 +88,18 @@ def test_a_later_epoch_is_measured_against_a_reference_folder(twin: dict[str, An
     assert lobe >= 3
     with rasterio.open(later / "change" / "difference_map.tif") as ds:
         assert ds.crs.to_epsg() == site.crs_epsg
-    assert json.loads((later / "epoch.json").read_text())["reference"]["time_utc"] == manifest["time_utc"]
+    later_manifest = json.loads((later / "epoch.json").read_text())
+    assert later_manifest["reference"]["time_utc"] == manifest["time_utc"]
+    # per-stage times in the epoch's manifest, the change stage's by step and matcher in its report (#25)
+    assert set(manifest["timings_s"]) == {"surface"}
+    stages = later_manifest["timings_s"]
+    assert set(stages) == {"stabilise", "surface", "change"}
+    assert {"match_s", "grid_s", "write_s", "total_s"} <= set(stages["surface"])
+    change_t = json.loads((later / "change" / "report.json").read_text())["timings_s"]
+    assert change_t == stages["change"]
+    assert {"read_s", "coregister_s", "mask_s", "relaxation_s", "area_s", "icp_voxels_s", "matchers_s",
+            "tracks_s", "write_s", "total_s"} <= set(change_t)
+    assert 0 < change_t["matchers_s"] <= change_t["measure_s"] <= change_t["total_s"]
 
 
 def test_fog_is_rejected_with_exit_3_and_nothing_written(twin: dict[str, Any], tmp_path: Path) -> None:
