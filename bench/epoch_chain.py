@@ -72,7 +72,9 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
     if product_dir.exists():
         shutil.rmtree(product_dir)
     results: dict[str, dict[str, Any]] = {}
+    load_before = os.getloadavg()[0]  # the machine is shared: the 1-minute load beside each run
     times: dict[str, float] = {}
+    peaks: dict[str, float] = {}  # the process's peak RSS after each stage: the first that raises it set it
     t_all = time.perf_counter()
     for name in ctx.config.processing.stages:
         ectx = EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
@@ -81,11 +83,13 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
         t0 = time.perf_counter()
         out = resolve_stage(name)(ectx)
         times[name] = time.perf_counter() - t0
+        peaks[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         results[name] = out.qc
     total = time.perf_counter() - t_all
     ctx.close()
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {"stages_s": times, "total_s": total, "peak_rss_mb": peak_mb, "product_dir": str(product_dir),
+    return {"stages_s": times, "total_s": total, "peak_rss_mb": peak_mb, "peak_rss_mb_after": peaks,
+            "product_dir": str(product_dir), "load_1min": [load_before, os.getloadavg()[0]],
             "qc": json.loads(json.dumps(results, default=str))}
 
 
@@ -253,6 +257,12 @@ def markdown(r: dict[str, Any]) -> str:
     lines += ["", "Each run (s): " + "; ".join(
         f"{label} " + ", ".join(f"{run['total_s']:.1f}" for run in r[label]["runs"])
         for label in ("base", "head")), "",
+        "1-minute load average before / after each run (2 cores, shared with other work): " + "; ".join(
+            f"{label} " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in (run["load_1min"] for run in r[label]["runs"]))
+            for label in ("base", "head")), "",
+        "Peak RSS after each stage (MB, last run; the stage that raises it sets the peak): " + "; ".join(
+            f"{label} " + ", ".join(f"{k} {v:.0f}" for k, v in r[label]["runs"][-1]["peak_rss_mb_after"].items())
+            for label in ("base", "head")), "",
         "Reference epoch (once each, s): " + "; ".join(
             f"{label} {r[label]['reference_epoch']['total_s']:.1f} (" + ", ".join(
                 f"{k} {v:.1f}" for k, v in r[label]['reference_epoch']['stages_s'].items()) + ")"

@@ -133,6 +133,8 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
     disp = np.where(valid[..., None], disparity_m, 0.0)
     converged = False
     iterations = 0
+    # candidate pairs (i's l-th, its k-th neighbour's m-th) where both are valid: the same every iteration
+    pair_valid = valid[:, :, None, None] & valid[nbr][:, None, :, :]
     fitted = np.zeros((f, 3))
     resid = np.zeros((f, n))
     for iterations in range(1, p.max_iterations + 1):  # noqa: B007 - count is reported
@@ -148,7 +150,7 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
         e_k = resid_vec[nbr][:, None, :, :, :]  # (F, 1, K, n, 3)
         d_ik = e_i - e_k
         c = np.exp(-np.sqrt(np.einsum("...c,...c->...", d_ik, d_ik)) / p.lambda_m)  # eq. 13: exp(-|e_i - e_k| / lambda)
-        c = np.where(valid[:, :, None, None] & valid[nbr][:, None, :, :], c, 0.0)
+        c = np.where(pair_valid, c, 0.0)
         support = np.einsum("fk,fikl,fkl->fi", w, c, prob[nbr]) / w_sum[:, None]  # eq. 14, dp
         q = p.c0 * prob + p.c1 * support
         q = np.where(valid, q, 0.0)

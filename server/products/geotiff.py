@@ -98,7 +98,7 @@ def write_geotiff(
     profile: dict[str, Any] = {
         "driver": "GTiff", "width": data.shape[2], "height": data.shape[1], "count": data.shape[0],
         "dtype": np.dtype(dtype).name, "crs": _as_crs(crs), "transform": _as_transform(transform),
-        "nodata": nodata, "compress": "deflate",
+        "nodata": nodata, "compress": "deflate", "num_threads": "ALL_CPUS",  # GDAL compresses blocks in parallel
     }
     if floating:
         profile["predictor"] = 3
