@@ -86,10 +86,12 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
         peaks[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         results[name] = out.qc
     total = time.perf_counter() - t_all
+    use = resource.getrusage(resource.RUSAGE_SELF)
     ctx.close()
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return {"stages_s": times, "total_s": total, "peak_rss_mb": peak_mb, "peak_rss_mb_after": peaks,
             "product_dir": str(product_dir), "load_1min": [load_before, os.getloadavg()[0]],
+            "cpu_s": use.ru_utime + use.ru_stime,  # of the whole process (imports and set-up included)
             "qc": json.loads(json.dumps(results, default=str))}
 
 
@@ -151,6 +153,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     stages = list(runs[0]["stages_s"])
     return {"stages_median_s": {s: statistics.median(r["stages_s"][s] for r in runs) for s in stages},
             "total_median_s": statistics.median(r["total_s"] for r in runs),
+            "cpu_median_s": statistics.median(r.get("cpu_s", float("nan")) for r in runs),
             "peak_rss_mb_max": max(r["peak_rss_mb"] for r in runs),
             "runs": runs}
 
@@ -243,7 +246,7 @@ def markdown(r: dict[str, Any]) -> str:
         f"{r['inputs']['repeats']} runs, base and head alternating in the same run.", "",
         f"- base: `{r['commits']['base'][:12]}` (the commit this work started from, a `git worktree add` of it)",
         f"- head: `{r['commits']['head'][:12]}{'' if '+' not in r['commits']['head'] else ' + uncommitted'}`",
-        f"- target: <= {r['targets']['wall_s']:g} s and <= {r['targets']['peak_gb']:g} GB "
+        f"- target: <= {r['targets']['wall_s']:g} s and <= {r['targets']['peak_gb']:g} GB (3000 MB) "
         f"(goal {r['targets']['goal_s']:g} s)",
         "", "## Later epoch, per stage (median s)", "",
         "| stage | base | head | head / base |", "|---|---|---|---|"]
@@ -252,8 +255,10 @@ def markdown(r: dict[str, Any]) -> str:
         lines.append(f"| {s} | {tb:.2f} | {th:.2f} | {th / tb if tb else float('nan'):.2f} |")
     lines.append(f"| **total** | **{b['total_median_s']:.1f}** | **{h['total_median_s']:.1f}** | "
                  f"**{h['total_median_s'] / b['total_median_s']:.2f}** |")
-    lines.append(f"| peak RSS (max over runs) | {b['peak_rss_mb_max'] / 1024:.2f} GB | "
-                 f"{h['peak_rss_mb_max'] / 1024:.2f} GB | |")
+    lines.append(f"| CPU time of the process (user + sys, median) | {b['cpu_median_s']:.1f} | "
+                 f"{h['cpu_median_s']:.1f} | {h['cpu_median_s'] / b['cpu_median_s']:.2f} |")
+    lines.append(f"| peak RSS (max over runs) | {b['peak_rss_mb_max']:.0f} MB | {h['peak_rss_mb_max']:.0f} MB | "
+                 f"{h['peak_rss_mb_max'] / b['peak_rss_mb_max']:.2f} |")
     lines += ["", "Each run (s): " + "; ".join(
         f"{label} " + ", ".join(f"{run['total_s']:.1f}" for run in r[label]["runs"])
         for label in ("base", "head")), "",
