@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -275,15 +276,23 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
         vp = np.array([[v.x_m, v.y_m, v.z_m] for v in site.virtual_points])
         points_xy = (frame.to_slope(vp) if o.frame == "slope" and frame is not None else vp)[:, :2]
     timings["masks_s"] = time.perf_counter() - t1
-    t1 = time.perf_counter()
-    result = measure_change(ref_grid, ep_grid, stable, area, params, points_xy)
-    timings["measure_s"] = time.perf_counter() - t1
-    timings.update(result.timings_s)
-    t1 = time.perf_counter()
     points = [] if points_xy is None else [[v.x_m, v.y_m, v.z_m] for v in site.virtual_points]
-    tracks, track_info = _tracks(site, reference, epoch, points, None if frame is None else frame.normal,
-                                 o.track_in_pictures)
-    timings["tracks_s"] = time.perf_counter() - t1
+
+    def tracked() -> tuple[list[Any] | None, dict[str, Any]]:
+        start = time.perf_counter()
+        out = _tracks(site, reference, epoch, points, None if frame is None else frame.normal, o.track_in_pictures)
+        timings["tracks_s"] = time.perf_counter() - start
+        return out
+
+    # the virtual points tracked in the pictures need none of the grids' results: decoded and matched in a
+    # thread beside the comparison (JPEG decoding and OpenCV's matching release the GIL)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        tracks_job = pool.submit(tracked)
+        t1 = time.perf_counter()
+        result = measure_change(ref_grid, ep_grid, stable, area, params, points_xy)
+        timings["measure_s"] = time.perf_counter() - t1
+        timings.update(result.timings_s)
+        tracks, track_info = tracks_job.result()
     report: dict[str, Any] = {
         "format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
         "epoch_time_utc": epoch_time_utc, "epoch_time_source": time_source,

@@ -109,8 +109,9 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, 
                 cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS) -> dict[str, str]:
     """Write every product into the staging folder (the cloud in cloud_formats); returns {product: file name}.
 
-    The cloud files and the mesh are written side by side in two threads (their byte packing is numpy
-    and the writes release the GIL); the rasters meanwhile in this one.
+    The cloud files (one after the other: each packs the whole cloud into its record buffer) and the mesh
+    are written side by side in two threads (their byte packing is numpy and the writes release the GIL);
+    the rasters meanwhile in this one.
     """
     from server.products.geotiff import write_geotiff
 
@@ -120,12 +121,16 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, 
         "ply": lambda: write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments),
         "las": lambda: write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg),
         "txt": lambda: write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)}
+    def clouds() -> None:
+        for f in CLOUD_FORMATS:
+            if f in cloud_formats:
+                writers[f]()
+
     with ThreadPoolExecutor(max_workers=2) as pool:
-        clouds = [pool.submit(writers[f]) for f in CLOUD_FORMATS if f in cloud_formats]
+        cloud_job = pool.submit(clouds)
         mesh = pool.submit(write_surface_mesh, stage / "mesh.ply", result.slope_grid, comments)
         _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
-        for job in clouds:
-            job.result()
+        cloud_job.result()
         n_vert, n_face = mesh.result()
     frame = result.frame
     spec = result.slope_grid.spec

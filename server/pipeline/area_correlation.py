@@ -96,11 +96,21 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     # per chip only what needs its own window (NCC and its peak); the sub-pixel refinement and the heights
     # then run for all accepted chips at once (refine_translations, patch_height_changes: the same rules)
     at_r, at_c, peak_c, peak_r, quality = [], [], [], [], []
-    finite1 = np.isfinite(img1)
-    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+    # holes are filled with the mean; a chip that is mostly holes has no texture to match. Both tests for all
+    # chips at once: the valid cells counted by a box sum, flat chips found by their min = max (those few get
+    # numpy's std, so the test is the one-by-one test exactly)
+    size = (2 * hw + 1, 2 * hw + 1)
+    n_valid = cv2.boxFilter(np.isfinite(img1).astype(np.float32), -1, size, normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)[rows, cols]
+    enough = n_valid / float(size[0] * size[1]) >= p.min_valid
+    kernel = np.ones(size, np.uint8)
+    flat = (cv2.dilate(i1, kernel) == cv2.erode(i1, kernel))[rows, cols]
+    for r, c, ok, level in zip(rows.tolist(), cols.tolist(), enough.tolist(), flat.tolist(), strict=True):
+        if not ok:
+            continue
         chip = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
-        if chip.std() <= 0 or finite1[r - hw : r + hw + 1, c - hw : c + hw + 1].mean() < p.min_valid:
-            continue  # holes are filled with the mean; a chip that is mostly holes has no texture to match
+        if level and chip.std() <= 0:
+            continue
         win = i2[r - hw - s : r + hw + s + 1, c - hw - s : c + hw + s + 1]
         rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED)
         pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)

@@ -69,7 +69,7 @@ def write_points_ply(path: str | Path, xyz_m: NDArray[np.float64], rgb: NDArray[
     rec["precision"] = precision_m
     with atomic_writer(path) as fh:
         fh.write(_header(POINTS_FORMAT, rec.dtype, n, None, comments or []))
-        fh.write(rec.tobytes())
+        fh.write(rec.data)  # the record buffer itself: no second copy of a 6 M-point cloud
 
 
 def write_mesh_ply(path: str | Path, vertices_m: NDArray[np.float64], rgb: NDArray[np.uint8],
@@ -86,8 +86,8 @@ def write_mesh_ply(path: str | Path, vertices_m: NDArray[np.float64], rgb: NDArr
         raise ValueError("a face refers to a vertex that does not exist")
     with atomic_writer(path) as fh:
         fh.write(_header(MESH_FORMAT, dtype, len(rec), len(faces), comments or []))
-        fh.write(rec.tobytes())
-        fh.write(face_rec.tobytes())
+        fh.write(rec.data)
+        fh.write(face_rec.data)
 
 
 def read_ply(path: str | Path) -> PlyData:

@@ -34,8 +34,13 @@ def _rows(start: np.ndarray, end: np.ndarray, quality: np.ndarray, probability: 
 def vectors_geojson(start: np.ndarray, end: np.ndarray, quality: np.ndarray, probability: np.ndarray,
                     residual: np.ndarray, epsg: int | None, meta: dict[str, Any] | None = None) -> dict[str, Any]:
     """A GeoJSON FeatureCollection of 3D LineStrings; properties carry the components."""
+    return _geojson(_rows(start, end, quality, probability, residual), epsg, meta)
+
+
+def _geojson(rows: list[list[float | None]], epsg: int | None, meta: dict[str, Any] | None) -> dict[str, Any]:
+    """The FeatureCollection of rows as _rows makes them."""
     feats = []
-    for row in _rows(start, end, quality, probability, residual):
+    for row in rows:
         props = dict(zip(CSV_FIELDS[6:], row[6:], strict=True))
         feats.append({"type": "Feature", "geometry": {"type": "LineString", "coordinates": [row[0:3], row[3:6]]},
                       "properties": props})
@@ -53,13 +58,13 @@ def write_vectors(directory: str | Path, stem: str, start: np.ndarray, end: np.n
     folder = Path(directory)
     folder.mkdir(parents=True, exist_ok=True)
     gj = folder / f"{stem}.geojson"
-    atomic_write_text(gj, json.dumps(vectors_geojson(start, end, quality, probability, residual, epsg, meta),
-                                     allow_nan=False))
+    rows = _rows(start, end, quality, probability, residual)  # once for both files
+    atomic_write_text(gj, json.dumps(_geojson(rows, epsg, meta), allow_nan=False))
     buf = io.StringIO()
     buf.write(f"# {FORMAT_NAME} {FORMAT_VERSION}" + (f" EPSG:{epsg}" if epsg else "") + "\n")
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_FIELDS)
-    for row in _rows(start, end, quality, probability, residual):
+    for row in rows:
         w.writerow(["" if v is None else v for v in row])
     path_csv = folder / f"{stem}.csv"
     atomic_write_text(path_csv, buf.getvalue())
