@@ -174,8 +174,9 @@ def main() -> int:
         return 0
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                           check=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                                capture_output=True, text=True, check=True).stdout.strip())
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "server", "shared",
+                                 "station", "bench/*.py"], cwd=ROOT, capture_output=True, text=True,
+                                check=True).stdout.strip())  # code only: reports and README do not count
     btree, bsha = base_tree(a.base)
     t_render = ensure_twin(a.twin)
     trees = {"base": btree, "head": ROOT}

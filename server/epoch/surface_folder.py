@@ -19,7 +19,6 @@ import json
 import os
 import shutil
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -109,29 +108,21 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, 
                 cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS) -> dict[str, str]:
     """Write every product into the staging folder (the cloud in cloud_formats); returns {product: file name}.
 
-    The cloud files (one after the other: each packs the whole cloud into its record buffer) and the mesh
-    are written side by side in two threads (their byte packing is numpy and the writes release the GIL);
-    the rasters meanwhile in this one.
+    One after the other: written side by side (threads) to save about a second, the cloud writers' buffers
+    took the surface stage's peak from 2.83 to 3.07 GB in one of three full-res twin runs (epoch_chain_x1).
     """
     from server.products.geotiff import write_geotiff
 
     c = result.cloud
     comments = [f"site {site_id}", f"crs EPSG:{crs_epsg}", "precision = 1-sigma along the left ray, metres"]
-    writers: dict[str, Callable[[], Any]] = {
-        "ply": lambda: write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments),
-        "las": lambda: write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg),
-        "txt": lambda: write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)}
-    def clouds() -> None:
-        for f in CLOUD_FORMATS:
-            if f in cloud_formats:
-                writers[f]()
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        cloud_job = pool.submit(clouds)
-        mesh = pool.submit(write_surface_mesh, stage / "mesh.ply", result.slope_grid, comments)
-        _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
-        cloud_job.result()
-        n_vert, n_face = mesh.result()
+    if "ply" in cloud_formats:
+        write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments)
+    if "las" in cloud_formats:
+        write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg)
+    if "txt" in cloud_formats:
+        write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)
+    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, comments)
+    _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
     frame = result.frame
     spec = result.slope_grid.spec
     meta = {
