@@ -9,7 +9,6 @@ geometry in one remap): a second bicubic resampling blurs the sub-pixel texture 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -22,7 +21,7 @@ from server.epoch.folder import SITE_FILE, EpochPictures, ReferenceEpoch
 from server.epoch.refusals import EpochRefused
 from server.epoch.results import CameraRotation, StabiliseResult, products_in
 from server.epoch.surface_folder import discard, publish, staging_dir
-from server.pipeline.stabilise import Stabilisation, stabilise
+from server.pipeline.stabilise import stabilise
 from shared.config.loader import parse_config
 from shared.config.site import SiteConfig
 from shared.fsutil import atomic_write_bytes
@@ -60,27 +59,15 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
     t0 = time.perf_counter()
     doc = site.model_dump(mode="json", exclude_none=True)
     cameras: dict[str, CameraRotation] = {}
-    pairs: dict[str, tuple[Path, Path]] = {}
     for key, path in sorted(pictures.files.items()):
         if key not in site.cameras:
             raise EpochRefused(f"picture of camera {key!r}, which site {site.site_id!r} does not have", "input")
         ref_path = reference.pictures.files.get(key)
         if ref_path is None:
             raise EpochRefused(f"the reference epoch has no picture of camera {key!r}", "no_reference")
-        pairs[key] = (path, ref_path)
-
-    def one(key: str) -> Stabilisation:
-        """Decode both pictures of a camera and fit its rotation (each camera its own seeded generator)."""
-        path, ref_path = pairs[key]
         model = camera_model_of(site.cameras[key])
         image, ref_image = read_picture(path, f"picture of camera {key!r}"), read_picture(ref_path, "reference picture")
-        return stabilise(ref_image, image, model, stable_mask_from_site(site, key), MODEL, rng=seed)
-
-    # the cameras are independent: decoding and SIFT (OpenCV, GIL released) run side by side, one thread each
-    with ThreadPoolExecutor(max_workers=max(1, min(2, len(pairs)))) as pool:
-        jobs = {key: pool.submit(one, key) for key in pairs}
-        results = {key: job.result() for key, job in jobs.items()}
-    for key, result in results.items():
+        result = stabilise(ref_image, image, model, stable_mask_from_site(site, key), MODEL, rng=seed)
         qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
         if result.verdict != "ok":
             which = "" if reference.epoch_id is None else f" epoch {reference.epoch_id}"
