@@ -226,8 +226,13 @@ def test_a_fresh_install_measures_and_refuses_fog(tmp_path: Path) -> None:
                 last = s.scalars(select(Epoch).order_by(Epoch.t_utc.desc())).first()
                 assert last is not None
                 last_id, t0 = last.id, utc(last.t_utc) + timedelta(seconds=4)
-            assert t0 + timedelta(seconds=4 * FOG_EPOCHS) < datetime.now(UTC)  # captures after the good ones, not
-            for i in range(FOG_EPOCHS):                                    # in the future
+            # captures after the good ones, not in the future: wait for their times when processing the good
+            # ones took less than that (it does since issue #25 made the change stage faster)
+            ahead_s = (t0 + timedelta(seconds=4 * FOG_EPOCHS) - datetime.now(UTC)).total_seconds()
+            if ahead_s > 0:
+                time.sleep(ahead_s + 0.5)
+            assert t0 + timedelta(seconds=4 * FOG_EPOCHS) < datetime.now(UTC)
+            for i in range(FOG_EPOCHS):
                 for key, cam in sorted(ctx.site.cameras.items()):
                     fog_upload(ctx, cam.station_id, (base / manifest["pictures"][key]).resolve(),
                                t0 + timedelta(seconds=4 * i + (0.2 if key == "right" else 0.0)), 100 + i)
