@@ -115,6 +115,12 @@ def test_the_command_queues_detached_and_watch_reattaches(tmp_path: Path) -> Non
     assert queued.returncode == 0, queued.stderr
     doc = json.loads(queued.stdout)
     assert (doc["queued"], doc["skipped_reference"]) == (3, 1)
+    status = subprocess.run([*CLI, "status", "--config", config], capture_output=True, text=True, env=env,
+                            timeout=60)
+    assert status.returncode == 0, status.stderr
+    (running,) = json.loads(status.stdout)["batches"]["running"]  # an operator sees the batch in server status
+    assert (running["batch_id"], running["total"], running["left"], running["finished"]) == (doc["batch_id"], 3, 3,
+                                                                                              False)
     with transaction(ctx.sessions) as s:  # the worker process_available recorded above stopped long ago
         s.execute(update(Worker).values(seen_at=now_utc() - timedelta(hours=1)))
     err_path = tmp_path / "watch.stderr"
@@ -133,4 +139,7 @@ def test_the_command_queues_detached_and_watch_reattaches(tmp_path: Path) -> Non
     human = subprocess.run([*CLI, "reprocess", "--config", config, "--watch", str(doc["batch_id"])],
                            capture_output=True, text=True, env=env, timeout=60)
     assert human.returncode == 0 and "3/3" in human.stdout and "no alert mail sent" in human.stdout
+    after = json.loads(subprocess.run([*CLI, "status", "--config", config], capture_output=True, text=True, env=env,
+                                      timeout=60).stdout)["batches"]
+    assert after == {"running": [], "finished": 1}
     ctx.close()
