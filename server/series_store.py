@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import hashlib
+from collections.abc import Iterable, Sequence
 from datetime import datetime
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from server.db.models import SeriesValue
@@ -15,11 +16,28 @@ from server.processing.stages import SeriesOut
 
 SECONDS_PER_DAY = 86_400.0
 NOTE_CHARS = 200  # SeriesValue.kinematics_note
+LOCK_CLASS = 0x5357  # the first key of the series' advisory locks ("SW"), so that other users' locks differ
+
+
+def lock_points(session: Session, point_ids: Iterable[str]) -> None:
+    """Serialise the writers of these points' series until the transaction ends.
+
+    Storing a value re-estimates its neighbours in the window: two workers writing one point's series at
+    once (a live epoch and a reprocessed one) would each update rows the other deletes or has not seen
+    (StaleDataError, or estimates missing a value). On PostgreSQL a transaction-scoped advisory lock per point,
+    taken in sorted order (no deadlock); SQLite's writers are serialised already (BEGIN IMMEDIATE).
+    """
+    if session.get_bind().dialect.name != "postgresql":
+        return
+    for point_id in sorted(set(point_ids)):
+        key = int.from_bytes(hashlib.sha256(point_id.encode()).digest()[:4], "big", signed=True)
+        session.execute(text("SELECT pg_advisory_xact_lock(:cls, :key)"), {"cls": LOCK_CLASS, "key": key})
 
 
 def add_series_values(session: Session, epoch_id: int, t_utc: datetime, values: Sequence[SeriesOut],
                       window_days: float = DEFAULT_WINDOW_DAYS) -> None:
     """Store each point's displacement, then re-estimate the kinematics of the epochs whose window holds it."""
+    lock_points(session, [v.point_id for v in values])
     for value in values:
         old = session.scalar(select(SeriesValue).where(SeriesValue.point_id == value.point_id,
                                                        SeriesValue.epoch_id == epoch_id))
@@ -42,7 +60,8 @@ def update_kinematics(session: Session, point_id: str, around: datetime,
     is fitted on the last window_days and earlier ones are refined as later epochs arrive.
     """
     rows = list(session.scalars(select(SeriesValue).where(SeriesValue.point_id == point_id)
-                                .order_by(SeriesValue.t_utc, SeriesValue.id)).all())
+                                .order_by(SeriesValue.t_utc, SeriesValue.id)
+                                .execution_options(populate_existing=True)).all())  # as committed now
     if not rows:
         return 0
     t0 = rows[0].t_utc

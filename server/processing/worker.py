@@ -25,7 +25,7 @@ from server.processing.queue import LeaseLost, claim, fail, fence, release_dead_
 from server.processing.stage_types import CaptureInfo, EpochContext, ReferenceInfo, StageResult
 from server.processing.stages import load_plugins, resolve_stage
 from server.reference import settle_reference
-from server.series_store import add_series_values
+from server.series_store import add_series_values, lock_points
 from shared.log import get_logger
 
 log = get_logger("server.worker")
@@ -133,7 +133,9 @@ def _store_result(ctx: ServerContext, session: Any, epoch: EpochContext, run: St
                                   residual_rms_px=s.residual_rms_px))
     if result.series:  # one set of series rows per epoch: values of points this run no longer measures go
         kept = {v.point_id for v in result.series}
-        for old in session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == epoch.epoch_id)).all():
+        stored = session.scalars(select(SeriesValue).where(SeriesValue.epoch_id == epoch.epoch_id)).all()
+        lock_points(session, kept | {old.point_id for old in stored})
+        for old in stored:
             if old.point_id not in kept:
                 session.delete(old)
         session.flush()

@@ -12,6 +12,7 @@ import json
 import os
 import signal
 import subprocess
+from contextlib import ExitStack
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -60,10 +61,11 @@ def _holder(ctx: ServerContext, host: str) -> tuple[int, int, Any] | None:
 @pytest.mark.postgres
 def test_an_archive_batch_over_three_celery_workers_survives_a_kill_and_a_pause(tmp_path: Path,
                                                                                pg_url: str) -> None:
-    with private_queue() as queue:
+    with private_queue() as queue, ExitStack() as closing:
         ctx = make_server(tmp_path, pg_url, processing=celery_processing(
             queue, stages=STAGES, heartbeat_s=0.25, worker_timeout_s=2.0, lease_s=3.0, stage_timeout_s=60.0),
             alerts={"rules": RULES, "recipients": ["hazard@example.org"]})
+        closing.callback(ctx.close)  # also when an assertion fails: no connection left for a later test's GC
         for i in range(ARCHIVE + 1):  # the reference and 40 archive epochs, 6 h apart
             upload_pair(ctx, T0 + timedelta(hours=6 * i), i)
         InboxWatcher(ctx).run_once()
@@ -173,4 +175,3 @@ def test_an_archive_batch_over_three_celery_workers_survives_a_kill_and_a_pause(
             assert sha256_file(folder / "marked" / "result.json") == products[(epoch_id, "result.json")]
         assert sorted(p.name for p in ctx.paths.products.iterdir()) == sorted(
             f"epoch-{k:06d}" for k in {k[0] for k in products}), "an attempt folder was left behind"
-        ctx.close()

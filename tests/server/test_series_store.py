@@ -74,3 +74,56 @@ def test_stored_velocity_is_the_robust_estimate_with_sigma(db_url: str) -> None:
         (o_sure,) = threshold_observations(session, AlertsSection(rules=[sure]), site, newest.epoch_id)
     assert o_plain.level == "attention" and o_sure.level is None
     engine.dispose()
+
+
+@pytest.mark.postgres
+def test_two_workers_writing_one_points_series_at_once_wait_for_each_other(pg_url: str) -> None:
+    """A reprocessed epoch replaces its value while a live epoch re-estimates the same window (issue #27)."""
+    import threading
+    import time
+
+    engine = make_engine(pg_url)
+    upgrade(engine)
+    sessions = make_sessionmaker(engine)
+    ids = []
+    for i in range(6):
+        t = T0 + timedelta(hours=6 * i)
+        with transaction(sessions) as session:
+            epoch = Epoch(t_utc=t, complete=True, state="done", is_reference=i == 0, created_at=t, alerts_done=True)
+            session.add(epoch)
+            session.flush()
+            ids.append((epoch.id, t))
+    for epoch_id, t in ids[:5]:
+        with transaction(sessions) as session:
+            add_series_values(session, epoch_id, t, [SeriesOut("p1", 0.01 * epoch_id, "lobe")])
+    replaced, errors = threading.Event(), []
+
+    def reprocess() -> None:  # epoch 3 again: its row is deleted and written anew, held 0.5 s before commit
+        with transaction(sessions) as session:
+            add_series_values(session, ids[2][0], ids[2][1], [SeriesOut("p1", 0.5, "lobe")])
+            replaced.set()
+            time.sleep(0.5)
+
+    def live() -> None:  # the newest epoch re-estimates every row in its window, epoch 3's among them
+        replaced.wait(10)
+        try:
+            with transaction(sessions) as session:
+                add_series_values(session, ids[5][0], ids[5][1], [SeriesOut("p1", 0.06, "lobe")])
+        except Exception as exc:  # StaleDataError without the lock: the row it updates was deleted meanwhile
+            errors.append(exc)
+
+    threads = [threading.Thread(target=reprocess), threading.Thread(target=live)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(30)
+    assert not errors, errors
+    with transaction(sessions) as session:
+        rows = session.scalars(select(SeriesValue).order_by(SeriesValue.t_utc)).all()
+        assert [round(r.displacement_m, 6) for r in rows] == [0.01, 0.02, 0.5, 0.04, 0.05, 0.06]
+        days = np.array([(r.t_utc - rows[0].t_utc).total_seconds() / 86400.0 for r in rows])
+        y = np.array([r.displacement_m for r in rows])
+        for r, d in zip(rows, days, strict=True):  # every estimate saw every value: as if written one by one
+            est = kinematics_at(days, y, float(d), None)
+            assert r.velocity_m_per_day == pytest.approx(est.velocity_m_per_day, nan_ok=True)
+    engine.dispose()
