@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import re
 from datetime import UTC, datetime
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
     BaseModel,
@@ -22,7 +22,9 @@ from pydantic import (
 )
 
 from shared.errors import FormatError
-from shared.versions import check_version, document_version
+from shared.versions import document_version
+
+_M = TypeVar("_M", bound=BaseModel)
 
 SIDECAR_FORMAT_VERSION = 1
 SIDECAR_SUFFIX = ".json"
@@ -156,15 +158,7 @@ def dump_sidecar(sidecar: CaptureSidecar) -> str:
 
 def load_sidecar(text: str | bytes, source: str = "sidecar") -> CaptureSidecar:
     """Parse and validate a sidecar; raise FormatError naming the field when it is refused."""
-    data = parse_json_object(text, source)
-    version = data.get("format_version")
-    if not isinstance(version, int) or isinstance(version, bool):
-        raise FormatError(source, "format_version", f"expected an integer, got {version!r}")
-    check_version(version, source, SIDECAR_FORMAT_VERSION)
-    try:
-        return CaptureSidecar.model_validate(data)
-    except ValidationError as exc:
-        raise validation_to_format_error(source, exc) from None
+    return parse_document(CaptureSidecar, text, source, SIDECAR_FORMAT_VERSION)
 
 
 MAX_JSON_DEPTH = 16
@@ -201,6 +195,16 @@ def _depth(value: Any) -> int:
                 nxt.extend(item)
         level = nxt
     return depth - 1
+
+
+def parse_document(model: type[_M], text: str | bytes, source: str, supported: int) -> _M:
+    """A JSON document from the other side: strict JSON object, format_version checked, then the model."""
+    doc = parse_json_object(text, source)
+    document_version(doc, source, supported)
+    try:
+        return model.model_validate(doc)
+    except ValidationError as exc:
+        raise validation_to_format_error(source, exc) from None
 
 
 def parse_json_object(text: str | bytes, source: str, *, max_depth: int = MAX_JSON_DEPTH) -> dict[str, Any]:
@@ -293,12 +297,7 @@ def dump_receipt(receipt: Receipt) -> bytes:
 
 def parse_receipt(data: str | bytes, source: str = "receipt") -> Receipt:
     """Parse and check a receipt; FormatError naming the field."""
-    doc = parse_json_object(data, source)
-    document_version(doc, source, RECEIPT_FORMAT_VERSION)
-    try:
-        return Receipt.model_validate(doc)
-    except ValidationError as exc:
-        raise validation_to_format_error(source, exc) from None
+    return parse_document(Receipt, data, source, RECEIPT_FORMAT_VERSION)
 
 
 # -- telemetry: the station's status document, uploaded every few minutes --------------------------------
@@ -396,9 +395,4 @@ def dump_telemetry(doc: TelemetryDocument) -> str:
 
 def parse_telemetry(data: str | bytes, source: str = "telemetry") -> TelemetryDocument:
     """Parse and check a telemetry document; FormatError naming the field."""
-    doc = parse_json_object(data, source)
-    document_version(doc, source, TELEMETRY_FORMAT_VERSION)
-    try:
-        return TelemetryDocument.model_validate(doc)
-    except ValidationError as exc:
-        raise validation_to_format_error(source, exc) from None
+    return parse_document(TelemetryDocument, data, source, TELEMETRY_FORMAT_VERSION)
