@@ -133,25 +133,29 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
     disp = np.where(valid[..., None], disparity_m, 0.0)
     converged = False
     iterations = 0
-    # candidate pairs (i's l-th, its k-th neighbour's m-th) where both are valid: the same every iteration
-    pair_valid = valid[:, :, None, None] & valid[nbr][:, None, :, :]
+    # candidate pairs (i's l-th, its k-th neighbour's m-th) where both are valid: the same every iteration, and
+    # few (full-res twin: a fifth of the candidates valid, so 4 % of the pairs): the support is summed over
+    # them alone instead of over the dense (F, n, K, n) block, which left the fixed 300 rounds at 15 ms each
+    fi, li, ki, mi = np.nonzero(valid[:, :, None, None] & valid[nbr][:, None, :, :])
+    nj = nbr[fi, ki]
+    pair_w = w[fi, ki]
+    target = fi * n + li
+    no_support = g.sum(axis=1) == 0
     fitted = np.zeros((f, 3))
     resid = np.zeros((f, n))
     for iterations in range(1, p.max_iterations + 1):  # noqa: B007 - count is reported
         mean_d = np.einsum("fn,fnc->fc", prob, disp)
         fitted = np.einsum("fk,fkc->fc", g, mean_d[nbr]) if k >= 1 else mean_d
-        no_support = g.sum(axis=1) == 0
         fitted[no_support] = mean_d[no_support]
         resid_vec = disp - fitted[:, None, :]
         resid = np.where(valid, np.linalg.norm(resid_vec, axis=-1), np.inf)
         if k < 1:
             break
-        e_i = resid_vec[:, :, None, None, :]  # (F, n, 1, 1, 3)
-        e_k = resid_vec[nbr][:, None, :, :, :]  # (F, 1, K, n, 3)
-        d_ik = e_i - e_k
-        c = np.exp(-np.sqrt(np.einsum("...c,...c->...", d_ik, d_ik)) / p.lambda_m)  # eq. 13: exp(-|e_i - e_k| / lambda)
-        c = np.where(pair_valid, c, 0.0)
-        support = np.einsum("fk,fikl,fkl->fi", w, c, prob[nbr]) / w_sum[:, None]  # eq. 14, dp
+        d_ik = resid_vec[fi, li] - resid_vec[nj, mi]
+        c = np.exp(-np.sqrt(np.einsum("pc,pc->p", d_ik, d_ik)) / p.lambda_m)  # eq. 13: exp(-|e_i - e_k| / lambda)
+        # eq. 14, dp: sum_k w_k sum_l C p_kl over the valid pairs (an invalid one carries no support)
+        support = np.bincount(target, weights=pair_w * c * prob[nj, mi], minlength=f * n).reshape(f, n)
+        support = support / w_sum[:, None]
         q = p.c0 * prob + p.c1 * support
         q = np.where(valid, q, 0.0)
         qs = q.sum(axis=1, keepdims=True)
