@@ -21,6 +21,7 @@ from server.epoch.folder import SITE_FILE, EpochPictures, ReferenceEpoch
 from server.epoch.refusals import EpochRefused
 from server.epoch.results import CameraRotation, StabiliseResult, products_in
 from server.epoch.surface_folder import discard, publish, staging_dir
+from server.pipeline.reference_features import ReferenceFeatures, file_sha256
 from server.pipeline.stabilise import stabilise
 from shared.config.loader import parse_config
 from shared.config.site import SiteConfig
@@ -28,6 +29,7 @@ from shared.fsutil import atomic_write_bytes
 from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
 
 MODEL: Literal["rotation"] = "rotation"
+REFERENCE_FEATURES_DIR = "stabilise_reference"  # beside the reference's products, rebuilt when they do not fit
 # the stabilisation's reasons (server/pipeline/stabilise.py) and the cause each one names
 REASON_CAUSES = (("too few inliers", "too_few_inliers"), ("poor coverage", "poor_coverage"),
                  ("residual too high", "residual"))
@@ -42,6 +44,11 @@ def corrected_orientation(orientation: dict[str, Any], rotation: NDArray[np.floa
     r_ref = opk_deg_to_r_cw(orientation["omega_deg"], orientation["phi_deg"], orientation["kappa_deg"])
     omega, phi, kappa = r_cw_to_opk_deg(r_ref @ np.asarray(rotation, np.float64))
     return {**orientation, "omega_deg": omega, "phi_deg": phi, "kappa_deg": kappa}
+
+
+def reference_features_file(reference: ReferenceEpoch, camera: str) -> Path:
+    """Where the reference picture's stabilisation features of one camera are kept: in the reference's folder."""
+    return reference.folder / REFERENCE_FEATURES_DIR / f"{camera}.npz"
 
 
 def _cause(reason: str) -> str:
@@ -67,8 +74,11 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
             raise EpochRefused(f"the reference epoch has no picture of camera {key!r}", "no_reference")
         model = camera_model_of(site.cameras[key])
         image, ref_image = read_picture(path, f"picture of camera {key!r}"), read_picture(ref_path, "reference picture")
-        result = stabilise(ref_image, image, model, stable_mask_from_site(site, key), MODEL, rng=seed)
+        features = ReferenceFeatures(reference_features_file(reference, key), file_sha256(ref_path))
+        result = stabilise(ref_image, image, model, stable_mask_from_site(site, key), MODEL, rng=seed,
+                           reference_features=features)
         qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
+        qc["reference_features"] = "computed" if features.misses else "read"  # from the reference's folder
         if result.verdict != "ok":
             which = "" if reference.epoch_id is None else f" epoch {reference.epoch_id}"
             raise EpochRefused(f"camera {key!r} not stabilised against the reference{which}: {result.reason}",

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from server.pipeline.reference_features import ReferenceFeatures
 from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
 from server.pipeline.stabilise_features import (
     Matches,
@@ -390,7 +391,7 @@ def _detection_scales(shape: tuple[int, int], search: NDArray[np.uint8] | None, 
 
 def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraModel,
             mask: NDArray[np.uint8] | None, model: ModelName, p: StabiliseParams, gen: np.random.Generator,
-            condition: tuple[float, float]) -> list[_Level]:
+            condition: tuple[float, float], cache: ReferenceFeatures | None = None) -> list[_Level]:
     """SIFT and a robust fit at the coarse scale, then at finer scales while too few inliers survive.
 
     The image's features are sought inside the stable area grown by the largest expected rotation, so they
@@ -406,7 +407,7 @@ def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraMo
         scales = scales[:1]
     levels: list[_Level] = []
     for scale in scales:
-        m = sift_matches_at(ref_g, img_g, mask, img_mask, scale, p.max_features, p.ratio, p.max_detect_px**2)
+        m = sift_matches_at(ref_g, img_g, mask, img_mask, scale, p.max_features, p.ratio, p.max_detect_px**2, cache)
         fit = _fit(camera, m.uv_ref, m.uv_img, model, p.coarse_threshold_px / scale, gen)
         got = 0 if fit is None else int(fit.inliers.sum())
         levels.append(_Level(scale, m, fit, got))
@@ -417,8 +418,13 @@ def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraMo
 
 def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_model: CameraModel,
               mask: NDArray[np.uint8] | None = None, model: ModelName = "rotation",
-              rng: np.random.Generator | int | None = 0, params: StabiliseParams | None = None) -> Stabilisation:
-    """Fit the attitude correction taking `image` onto `reference` (same camera); see the module docstring."""
+              rng: np.random.Generator | int | None = 0, params: StabiliseParams | None = None,
+              reference_features: ReferenceFeatures | None = None) -> Stabilisation:
+    """Fit the attitude correction taking `image` onto `reference` (same camera); see the module docstring.
+
+    reference_features: where the reference picture's SIFT features and corners are kept between epochs (they
+    are the same for every image stabilised against it); None computes them each time.
+    """
     p = params or StabiliseParams()
     _check_inputs(reference, image, camera_model, mask, model)
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
@@ -426,7 +432,7 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
     frame: Literal["distorted_px", "undistorted_px"] = "undistorted_px" if distorted else "distorted_px"
     ref_g, img_g = to_gray(reference), to_gray(image)
     condition = scene_condition(ref_g, img_g, mask)
-    levels = _coarse(ref_g, img_g, camera_model, mask, model, p, gen, condition)
+    levels = _coarse(ref_g, img_g, camera_model, mask, model, p, gen, condition, reference_features)
     tried = tuple(levels)
     last = levels[-1]
     m, coarse, coarse_thr = last.matches, last.fit, p.coarse_threshold_px / last.scale
@@ -443,7 +449,7 @@ def stabilise(reference: NDArray[np.uint8], image: NDArray[np.uint8], camera_mod
     thr = coarse_thr
     if p.refine_full_resolution:
         start = uv_ref
-        extra = stable_corners(ref_g, mask, p.max_detect_px, p.extra_corners)
+        extra = stable_corners(ref_g, mask, p.max_detect_px, p.extra_corners, cache=reference_features)
         if len(extra):
             h_, w_ = ref_g.shape
             b = p.lk_window_px  # a window that reaches the frame edge sees content the other image lacks

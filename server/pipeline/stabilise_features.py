@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+
+from server.pipeline.reference_features import ReferenceFeatures, array_sha256
 
 Array = NDArray[np.float64]
 Gray = NDArray[np.uint8]
@@ -71,13 +74,21 @@ def mask_box(mask: Gray | None, shape: tuple[int, ...]) -> tuple[int, int, int, 
     return int(xs[0]), int(ys[0]), int(xs[-1]) + 1, int(ys[-1]) + 1
 
 
+def _box_size(box: tuple[int, int, int, int], scale: float) -> tuple[int, int]:
+    """(width, height) of a box resampled by scale (the box itself at scale >= 1)."""
+    x0, y0, x1, y1 = box
+    if scale >= 1.0:
+        return x1 - x0, y1 - y0
+    return max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+
+
 def _reduce_box(image: Gray, box: tuple[int, int, int, int], scale: float) -> tuple[Gray, float, float]:
     """The box of an image resampled by scale, and the exact x and y factors the resampling used."""
     x0, y0, x1, y1 = box
     crop = image[y0:y1, x0:x1]
     if scale >= 1.0:
         return crop, 1.0, 1.0
-    w, h = max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale))
+    w, h = _box_size(box, scale)
     out: Gray = np.asarray(cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA), dtype=np.uint8)
     return out, w / (x1 - x0), h / (y1 - y0)
 
@@ -132,12 +143,14 @@ def _sift(image: Gray, mask: Gray | None, max_features: int, tile_px: int) -> tu
 
 
 def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray | None, scale: float,
-                    max_features: int = 2500, ratio: float = 0.8, tile_px: int = 1600 * 1600) -> Matches:
+                    max_features: int = 2500, ratio: float = 0.8, tile_px: int = 1600 * 1600,
+                    cache: ReferenceFeatures | None = None) -> Matches:
     """SIFT at one detection scale, reference keypoints inside ref_mask and image keypoints inside img_mask.
 
     Only the bounding box of the masks is resampled and searched, so a finer scale over a small stable area
     costs what that area costs, not the whole frame; a box larger than tile_px is searched in tiles (see
-    `_sift`). Then Lowe's ratio test and mutual best match over all the box's features.
+    `_sift`). Then Lowe's ratio test and mutual best match over all the box's features. cache: the reference's
+    features come from there when it holds them for this box, scale, mask and these settings.
     """
     box = mask_box(img_mask, ref.shape)  # the whole frame when the image has no mask
     if ref_mask is not None and img_mask is not None:
@@ -146,10 +159,22 @@ def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray 
     empty = np.empty((0, 2))
     if box[2] <= box[0] or box[3] <= box[1]:
         return Matches(empty, empty, scale, 0, 0)
-    ref_s, sx, sy = _reduce_box(ref, box, scale)
+    size = _box_size(box, scale)
+    sx, sy = size[0] / (box[2] - box[0]), size[1] / (box[3] - box[1])
+
+    def reference_sift() -> dict[str, NDArray[Any]]:
+        ref_s, _, _ = _reduce_box(ref, box, scale)
+        k, d = _sift(ref_s, _level_mask(ref_mask, box, size), max_features, tile_px)
+        return {"points": k, "descriptors": d}
+
+    if cache is None:
+        found = reference_sift()
+    else:
+        found = cache.get(f"sift-{scale:.6g}", {"box": list(box), "scale": scale, "max_features": max_features,
+                                                 "tile_px": tile_px, "mask_sha256": array_sha256(ref_mask)},
+                          reference_sift)
+    kr, dr = found["points"], found["descriptors"]
     img_s, _, _ = _reduce_box(img, box, scale)
-    size = (ref_s.shape[1], ref_s.shape[0])
-    kr, dr = _sift(ref_s, _level_mask(ref_mask, box, size), max_features, tile_px)
     ki, di = _sift(img_s, _level_mask(img_mask, box, size), max_features, tile_px)
     if len(kr) < 2 or len(ki) < 2:
         return Matches(empty, empty, scale, len(kr), len(ki))
@@ -306,14 +331,21 @@ def lk_refine_patches(ref: Gray, img: Gray, uv_ref: Array, uv_img_pred: Array, w
 
 
 def stable_corners(ref: Gray, mask: Gray | None, max_detect_px: int, count: int,
-                   min_distance_px: float = 7.0) -> Array:
+                   min_distance_px: float = 7.0, cache: ReferenceFeatures | None = None) -> Array:
     """Shi-Tomasi corners of the reference (inside the mask) on the reduced level, in full-res pixels.
 
     They densify the LK refinement beyond the SIFT inliers: more, better-spread points measure the rotation
-    (and kappa, which needs points far from the centre) more precisely for nearly no cost.
+    (and kappa, which needs points far from the centre) more precisely for nearly no cost. cache: read from
+    there when it holds them for this mask and these settings.
     """
     if count <= 0:
         return np.empty((0, 2))
+    if cache is not None:
+        key = {"shape": list(ref.shape), "max_detect_px": max_detect_px, "count": count,
+               "min_distance_px": min_distance_px, "mask_sha256": array_sha256(mask)}
+        got = cache.get("corners", key, lambda: {"points": stable_corners(ref, mask, max_detect_px, count,
+                                                                          min_distance_px)})
+        return np.asarray(got["points"], np.float64)
     scale = detect_scale_for(ref.shape, max_detect_px)
     small = _reduce(ref, scale)
     m = None
