@@ -23,6 +23,7 @@ from server.epoch.results import CameraRotation, StabiliseResult, products_in
 from server.epoch.surface_folder import discard, publish, staging_dir
 from server.pipeline.reference_features import ReferenceFeatures, file_sha256
 from server.pipeline.stabilise import stabilise
+from server.pipeline.stabilise_features import to_gray
 from shared.config.loader import parse_config
 from shared.config.site import SiteConfig
 from shared.fsutil import atomic_write_bytes
@@ -51,6 +52,12 @@ def reference_features_file(reference: ReferenceEpoch, camera: str) -> Path:
     return reference.folder / REFERENCE_FEATURES_DIR / f"{camera}.npz"
 
 
+def _reference_gray(features: ReferenceFeatures, path: Path) -> NDArray[np.uint8]:
+    """The reference picture's grey levels, kept with its features (decoding its JPEG costs 0.4 s at 21 MP)."""
+    got = features.get("gray", {}, lambda: {"gray": to_gray(read_picture(path, "reference picture"))})
+    return np.asarray(got["gray"], np.uint8)
+
+
 def _cause(reason: str) -> str:
     return next((cause for prefix, cause in REASON_CAUSES if reason.startswith(prefix)), "not_stabilised")
 
@@ -73,10 +80,12 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
         if ref_path is None:
             raise EpochRefused(f"the reference epoch has no picture of camera {key!r}", "no_reference")
         model = camera_model_of(site.cameras[key])
-        image, ref_image = read_picture(path, f"picture of camera {key!r}"), read_picture(ref_path, "reference picture")
-        features = ReferenceFeatures(reference_features_file(reference, key), file_sha256(ref_path))
-        result = stabilise(ref_image, image, model, stable_mask_from_site(site, key), MODEL, rng=seed,
-                           reference_features=features)
+        image = read_picture(path, f"picture of camera {key!r}")
+        if not ref_path.is_file():
+            read_picture(ref_path, "reference picture")  # the error it gives for a missing file
+        with ReferenceFeatures(reference_features_file(reference, key), file_sha256(ref_path)) as features:
+            result = stabilise(_reference_gray(features, ref_path), image, model, stable_mask_from_site(site, key),
+                               MODEL, rng=seed, reference_features=features)
         qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
         qc["reference_features"] = "computed" if features.misses else "read"  # from the reference's folder
         if result.verdict != "ok":

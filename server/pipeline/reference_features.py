@@ -53,7 +53,8 @@ class ReferenceFeatures:
     """Named feature arrays of one reference picture, computed once and read back from path while the key holds.
 
     path None: an in-memory cache only (nothing is written). Entries are dicts of arrays; key is what they
-    depend on besides the picture (settings, mask hash), as JSON-serialisable values.
+    depend on besides the picture (settings, mask hash), as JSON-serialisable values. Computed entries are
+    written by save() (or on leaving a with block), all in one file write.
     """
 
     def __init__(self, path: Path | None, picture_sha256: str) -> None:
@@ -95,7 +96,7 @@ class ReferenceFeatures:
             log.warning("reference features not kept in %s (%s): later epochs recompute them", self.path, exc)
 
     def get(self, name: str, key: Mapping[str, Any], compute: Callable[[], Arrays]) -> Arrays:
-        """The entry name for key: the stored one when its key matches, else computed, stored and returned."""
+        """The entry name for key: the stored one when its key matches, else computed (kept by save())."""
         full = self._full_key(name, key)
         stored = self._stored.get(name)
         if stored is not None and stored[0] == full:
@@ -104,6 +105,15 @@ class ReferenceFeatures:
         self.misses.append(name)
         arrays = compute()
         self._stored[name] = (full, arrays)
-        if self.path is not None:
-            self._write()
         return arrays
+
+    def save(self) -> None:
+        """Write the file (once, atomically) when an entry was computed since it was read."""
+        if self.path is not None and self.misses:
+            self._write()
+
+    def __enter__(self) -> ReferenceFeatures:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.save()

@@ -48,6 +48,7 @@ def mask(hole: bool = False) -> np.ndarray:
 
 
 PARAMS = StabiliseParams(max_detect_px=500, extra_corners=300)
+NAMES = {"sift-0.694444", "corners", "grown_mask"}  # what stabilise keeps of the reference and its mask
 
 
 @pytest.fixture()
@@ -71,13 +72,14 @@ def test_second_epoch_reads_the_reference_features_and_gets_the_same_result(tmp_
     assert plain.verdict == "ok" and abs(abs(plain.rotation_deg[1]) - 0.3) < 0.02
     detections_without_cache = len(counted_sift)
     path = tmp_path / "ref" / "left.npz"
-    first = ReferenceFeatures(path, "sha-of-ref")
-    built = stabilise(ref, img, CAM, mask(), params=PARAMS, rng=3, reference_features=first)
-    assert path.is_file() and first.hits == [] and set(first.misses) == {"sift-0.694444", "corners"}
+    with ReferenceFeatures(path, "sha-of-ref") as first:
+        built = stabilise(ref, img, CAM, mask(), params=PARAMS, rng=3, reference_features=first)
+        assert not path.exists()  # written once, when the epoch is done with it
+    assert path.is_file() and first.hits == [] and set(first.misses) == NAMES
     second = ReferenceFeatures(path, "sha-of-ref")
     counted_sift.clear()
     read = stabilise(ref, img, CAM, mask(), params=PARAMS, rng=3, reference_features=second)
-    assert second.misses == [] and set(second.hits) == {"sift-0.694444", "corners"}
+    assert second.misses == [] and set(second.hits) == NAMES
     assert len(counted_sift) == detections_without_cache // 2  # the image's SIFT only
     assert plain.to_dict() == built.to_dict() == read.to_dict()
 
@@ -85,15 +87,16 @@ def test_second_epoch_reads_the_reference_features_and_gets_the_same_result(tmp_
 def test_a_changed_mask_or_setting_is_recomputed(tmp_path: Path) -> None:
     ref, img = texture(2), turned(texture(2), -0.2)
     path = tmp_path / "right.npz"
-    stabilise(ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=ReferenceFeatures(path, "a"))
+    with ReferenceFeatures(path, "a") as cache:
+        stabilise(ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=cache)
     other_mask = ReferenceFeatures(path, "a")
     got = stabilise(ref, img, CAM, mask(hole=True), params=PARAMS, rng=0, reference_features=other_mask)
-    assert set(other_mask.misses) == {"sift-0.694444", "corners"}
+    assert set(other_mask.misses) == NAMES
     assert got.to_dict() == stabilise(ref, img, CAM, mask(hole=True), params=PARAMS, rng=0).to_dict()
-    fewer = StabiliseParams(max_detect_px=500, extra_corners=200, max_features=1500)
+    fewer = StabiliseParams(max_detect_px=500, extra_corners=200, max_features=1500, max_rotation_deg=2.0)
     other_params = ReferenceFeatures(path, "a")
-    stabilise(ref, img, CAM, mask(hole=True), params=fewer, rng=0, reference_features=other_params)
-    assert set(other_params.misses) == {"sift-0.694444", "corners"}
+    stabilise(ref, img, CAM, mask(), params=fewer, rng=0, reference_features=other_params)
+    assert set(other_params.misses) == NAMES
 
 
 def test_a_new_reference_picture_ignores_the_old_features(tmp_path: Path) -> None:
@@ -105,8 +108,8 @@ def test_a_new_reference_picture_ignores_the_old_features(tmp_path: Path) -> Non
         assert cv2.imwrite(str(tmp_path / name), picture)
         files.append(tmp_path / name)
     path = tmp_path / "cache" / "left.npz"
-    stabilise(old_ref, img, CAM, mask(), params=PARAMS, rng=0,
-              reference_features=ReferenceFeatures(path, file_sha256(files[0])))
+    with ReferenceFeatures(path, file_sha256(files[0])) as old:
+        stabilise(old_ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=old)
     cache = ReferenceFeatures(path, file_sha256(files[1]))
     got = stabilise(new_ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=cache)
     assert cache.hits == []
@@ -123,11 +126,12 @@ def test_a_damaged_file_is_rebuilt_and_an_unwritable_folder_only_costs_time(tmp_
         calls.append(1)
         return {"points": np.arange(6.0).reshape(3, 2)}
 
-    got = ReferenceFeatures(path, "a").get("corners", {"count": 3}, compute)
+    with ReferenceFeatures(path, "a") as cache:
+        got = cache.get("corners", {"count": 3}, compute)
     again = ReferenceFeatures(path, "a").get("corners", {"count": 3}, compute)
     assert calls == [1] and np.array_equal(got["points"], again["points"])
     blocked = tmp_path / "file-not-folder"
     blocked.write_text("x")
-    cache = ReferenceFeatures(blocked / "left.npz", "a")
-    assert np.array_equal(cache.get("corners", {"count": 3}, compute)["points"], got["points"])
+    with ReferenceFeatures(blocked / "left.npz", "a") as cache:
+        assert np.array_equal(cache.get("corners", {"count": 3}, compute)["points"], got["points"])
     assert calls == [1, 1] and blocked.read_text() == "x"

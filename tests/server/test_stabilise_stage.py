@@ -65,6 +65,9 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
     # the reference picture's features, computed for epoch 2, are kept in the reference's folder for the next
     kept = ctx.paths.products / "epoch-000001" / "stabilise_reference"
     assert sorted(p.name for p in kept.iterdir()) == ["left.npz", "right.npz"]
+    with np.load(kept / "left.npz") as z:
+        assert {"gray/gray", "grown_mask/mask", "corners/points"} <= set(z.files)
+        assert z["gray/gray"].shape == (H, W)
     with ctx.sessions() as s:
         history = {h.epoch_id: dict(h.inliers) for h in load_history(s, 1)}
     assert history == {e: {k: rows[(e, k)].inliers for k in ("left", "right")} for e in (2, 3)}
