@@ -66,7 +66,7 @@ def test_known_rotation_is_recovered_and_a_jump_alerts(tmp_path: Path, monkeypat
     kept = ctx.paths.products / "epoch-000001" / "stabilise_reference"
     assert sorted(p.name for p in kept.iterdir()) == ["left.npz", "right.npz"]
     with np.load(kept / "left.npz") as z:
-        assert {"gray/gray", "grown_mask/mask", "corners/points"} <= set(z.files)
+        assert {"gray/gray", "sift-1/points", "sift-1/descriptors", "corners/points"} <= set(z.files)
         assert z["gray/gray"].shape == (H, W)
     with ctx.sessions() as s:
         history = {h.epoch_id: dict(h.inliers) for h in load_history(s, 1)}
