@@ -142,13 +142,12 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
     target = fi * n + li
     no_support = g.sum(axis=1) == 0
     fitted = np.zeros((f, 3))
-    resid = np.zeros((f, n))
+    resid_vec = np.zeros((f, n, 3))
     for iterations in range(1, p.max_iterations + 1):  # noqa: B007 - count is reported
         mean_d = np.einsum("fn,fnc->fc", prob, disp)
         fitted = np.einsum("fk,fkc->fc", g, mean_d[nbr]) if k >= 1 else mean_d
         fitted[no_support] = mean_d[no_support]
         resid_vec = disp - fitted[:, None, :]
-        resid = np.where(valid, np.linalg.norm(resid_vec, axis=-1), np.inf)
         if k < 1:
             break
         d_ik = resid_vec[fi, li] - resid_vec[nj, mi]
@@ -165,6 +164,8 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
         if change <= p.tolerance:
             converged = True
             break
+    # the residuals of the last round's fit (the probabilities' last update does not move it)
+    resid = np.where(valid, np.linalg.norm(resid_vec, axis=-1), np.inf)
     best = np.argmax(np.where(valid, prob, -1.0), axis=1).astype(np.int64)
     best_res = resid[np.arange(f), best]
     limit = p.accept_residual_m
