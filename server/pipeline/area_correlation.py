@@ -113,15 +113,16 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
             continue
         win = i2[r - hw - s : r + hw + s + 1, c - hw - s : c + hw + s + 1]
         rho = cv2.matchTemplate(win, chip, cv2.TM_CCOEFF_NORMED)
-        pr, pc = np.unravel_index(int(np.argmax(rho)), rho.shape)
-        if rho[pr, pc] < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
+        pr, pc = divmod(int(np.argmax(rho)), rho.shape[1])
+        top = float(rho[pr, pc])
+        if top < p.min_rho or pr in (0, rho.shape[0] - 1) or pc in (0, rho.shape[1] - 1):
             continue  # weak, or on the window edge (the move may be larger than the search)
-        sc, sr = subpixel_peak(rho.astype(np.float64), int(pr), int(pc))
+        sc, sr = subpixel_peak(rho, pr, pc)  # in float64, as rho's values are exactly
         at_r.append(r)
         at_c.append(c)
         peak_c.append(c + sc - s)
         peak_r.append(r + sr - s)
-        quality.append(float(rho[pr, pc]))
+        quality.append(top)
     r1, c1 = np.asarray(at_r, dtype=np.int64), np.asarray(at_c, dtype=np.int64)
     chips = np.lib.stride_tricks.sliding_window_view(i1, (2 * hw + 1, 2 * hw + 1))[r1 - hw, c1 - hw]
     c2, r2, _ = refine_translations(chips, i2, np.asarray(peak_c, dtype=np.float64),

@@ -100,8 +100,10 @@ def sample_bilinear(array: FloatArray, cols: FloatArray, rows: FloatArray) -> Fl
     c1c = np.clip(c0 + 1, 0, w - 1)
     r1c = np.clip(r0 + 1, 0, h - 1)
     inside &= ((c0 + 1 < w) | (fc == 0)) & ((r0 + 1 < h) | (fr == 0))
-    v00, v01 = array[r0c, c0c], array[r0c, c1c]
-    v10, v11 = array[r1c, c0c], array[r1c, c1c]
+    flat = np.ascontiguousarray(array).ravel()  # one flat take per corner: faster than the 2-D fancy index
+    top, bottom = r0c * w, r1c * w
+    v00, v01 = flat.take(top + c0c), flat.take(top + c1c)
+    v10, v11 = flat.take(bottom + c0c), flat.take(bottom + c1c)
     with np.errstate(invalid="ignore"):
         v01 = np.where(fc == 0, v00, v01)
         v10 = np.where(fr == 0, v00, v10)

@@ -7,6 +7,8 @@ contrast agrees, towards 0 when one patch is flat or saturated), so q Var is in 
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -32,20 +34,25 @@ def similarity_map(template: NDArray[np.float32], window: NDArray[np.float32], q
     return np.clip(rho, 0.0, 1.0) + q * v, rho
 
 
-def subpixel_peak(surface: FloatArray, row: int, col: int) -> tuple[float, float]:
-    """Sub-pixel (col, row) of a peak by separable parabolas through the 3 x 3 neighbourhood."""
+def subpixel_peak(surface: NDArray[Any], row: int, col: int) -> tuple[float, float]:
+    """Sub-pixel (col, row) of a peak by separable parabolas through the 3 x 3 neighbourhood.
+
+    The five values are taken as Python floats (float64, exact for float32 surfaces too): called once per chip,
+    numpy's scalar arithmetic and np.clip cost more than the parabolas themselves.
+    """
     h, w = surface.shape
     dc = dr = 0.0
+    mid = float(surface[row, col])
     if 0 < col < w - 1:
-        left, mid, right = surface[row, col - 1], surface[row, col], surface[row, col + 1]
+        left, right = float(surface[row, col - 1]), float(surface[row, col + 1])
         den = left - 2 * mid + right
         if den < 0:
-            dc = float(np.clip(0.5 * (left - right) / den, -0.5, 0.5))
+            dc = min(max(0.5 * (left - right) / den, -0.5), 0.5)
     if 0 < row < h - 1:
-        up, mid, down = surface[row - 1, col], surface[row, col], surface[row + 1, col]
+        up, down = float(surface[row - 1, col]), float(surface[row + 1, col])
         den = up - 2 * mid + down
         if den < 0:
-            dr = float(np.clip(0.5 * (up - down) / den, -0.5, 0.5))
+            dr = min(max(0.5 * (up - down) / den, -0.5), 0.5)
     return col + dc, row + dr
 
 
@@ -104,7 +111,7 @@ def refine_translation(template: NDArray[np.float32], image: NDArray[np.float32]
     return c, r, True
 
 
-def sample_patches(image: NDArray[np.float32], cols: FloatArray, rows: FloatArray, shape: tuple[int, int],
+def sample_patches(image: NDArray[np.floating[Any]], cols: FloatArray, rows: FloatArray, shape: tuple[int, int],
                    ) -> FloatArray:
     """(N, h, w) bilinear patches of image centred on (cols, rows), borders replicated (cv2.getRectSubPix)."""
     th, tw = shape
@@ -115,11 +122,11 @@ def sample_patches(image: NDArray[np.float32], cols: FloatArray, rows: FloatArra
     fx, fy = (x - x0)[:, None, :], (y - y0)[:, :, None]
     xa, xb = np.clip(x0, 0, iw - 1).astype(np.intp), np.clip(x0 + 1, 0, iw - 1).astype(np.intp)
     ya, yb = np.clip(y0, 0, ih - 1).astype(np.intp), np.clip(y0 + 1, 0, ih - 1).astype(np.intp)
-    img = image.astype(np.float64, copy=False) if image.dtype != np.float64 else image
-    ya_, yb_ = ya[:, :, None], yb[:, :, None]
+    flat = np.ascontiguousarray(image, dtype=np.float64).ravel()  # flat takes: faster than 2-D fancy indexing
+    ya_, yb_ = ya[:, :, None] * iw, yb[:, :, None] * iw
     xa_, xb_ = xa[:, None, :], xb[:, None, :]
-    top = img[ya_, xa_] * (1 - fx) + img[ya_, xb_] * fx
-    bottom = img[yb_, xa_] * (1 - fx) + img[yb_, xb_] * fx
+    top = flat.take(ya_ + xa_) * (1 - fx) + flat.take(ya_ + xb_) * fx
+    bottom = flat.take(yb_ + xa_) * (1 - fx) + flat.take(yb_ + xb_) * fx
     return np.asarray(top * (1 - fy) + bottom * fy, dtype=np.float64)
 
 
@@ -147,10 +154,11 @@ def refine_translations(templates: NDArray[np.float32], image: NDArray[np.float3
     hinv[good] = np.linalg.inv(hess[good])
     active = np.flatnonzero(good)
     c, r = col0.copy(), row0.copy()
+    image64 = image.astype(np.float64)  # once, not in every step's sample_patches
     for _ in range(iterations):
         if active.size == 0:
             break
-        patch = sample_patches(image, c[active], r[active], (th, tw)).reshape(active.size, -1)
+        patch = sample_patches(image64, c[active], r[active], (th, tw)).reshape(active.size, -1)
         sd = patch.std(axis=1)
         flat = sd <= 1e-9
         err = (patch - patch.mean(axis=1, keepdims=True)) / np.where(flat, 1.0, sd)[:, None] \
