@@ -138,6 +138,28 @@ def smoothing_cells(cell_m: float, smooth_m: float) -> int:
     return max(1, 2 * round((n - 1.0) / 2.0) + 1)
 
 
+def percentile_above(values: FloatArray, percentile: float, size: int, level: float) -> BoolArray:
+    """ndimage.percentile_filter(values, percentile, size, mode="constant") > level, by counting.
+
+    The window's value at the filter's rank exceeds level exactly when at least (size^2 - rank) of its cells
+    do (cells beyond the grid count as 0, as the filter's constant mode pads), so a box count of the cells
+    above level (an integral image, exact) answers it without sorting each window: 0.4 s -> 0.03 s on the
+    full-res twin's grid. NaN values (no order) take the filter itself.
+    """
+    if np.isnan(values).any() or level < 0.0:
+        return np.asarray(ndimage.percentile_filter(values, percentile, size=size, mode="constant") > level)
+    n = size * size
+    rank = n - 1 if percentile == 100.0 else int(float(n) * percentile / 100.0)  # as scipy's _rank_filter
+    above = (values > level).astype(np.int64)
+    h, w = above.shape
+    lo = size // 2  # the window of output i covers inputs i - size // 2 .. i - size // 2 + size - 1
+    s = np.zeros((h + size, w + size), np.int64)
+    s[lo + 1 : lo + 1 + h, lo + 1 : lo + 1 + w] = above
+    s = s.cumsum(axis=0).cumsum(axis=1)  # s[a, b]: the cells above level in rows < a - lo, cols < b - lo
+    count = s[size:, size:] - s[:h, size:] - s[size:, :w] + s[:h, :w]
+    return np.asarray(count >= n - rank)
+
+
 def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray | None = None,
                 sigma_cell_m: FloatArray | None = None, params: ChangeMaskParams | None = None) -> ChangeMask:
     """Cells that fail the smoothed, the per-cell or the quarter test (module docstring), in regions >= min_area_m2."""
@@ -178,10 +200,9 @@ def change_mask(difference: FloatArray, cell_area_m2: float, stable: BoolArray |
         width_q = width_q if width_q >= p.quarter_min_cells else 0
         if width_q:  # a quarter of the window over its cells' thresholds; windows at least half measured
             ratio = np.where(finite, np.abs(filled) / thr_cell, 0.0)
-            upper = ndimage.percentile_filter(ratio, 100.0 * (1.0 - p.quarter_fraction), size=width_q,
-                                              mode="constant")
+            upper_passes = percentile_above(ratio, 100.0 * (1.0 - p.quarter_fraction), width_q, 1.0)
             measured = ndimage.uniform_filter(finite.astype(np.float64), size=width_q, mode="constant")
-            raw |= finite & (measured >= 0.5) & (upper > 1.0)
+            raw |= finite & (measured >= 0.5) & upper_passes
         thr = np.minimum(thr, thr_cell)
     region: RegionTest | None = None
     if p.region_test or p.coherent_window_m > 0:
