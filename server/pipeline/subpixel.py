@@ -38,7 +38,7 @@ the chunk's median, so that float32 window sums stay precise and memory stays bo
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -183,11 +183,23 @@ def _chosen_sigma(sigma: F32, good: NDArray[np.bool_], choice: NDArray[np.int8],
 
 @dataclass
 class _Window:
-    """One chunk's fixed inputs of the window solution: the weights and the window's size."""
+    """One chunk's fixed inputs of the window solution: the weights, the window's size and, from them once
+    rather than every iteration, the weight sums, their inverse, the counts and the degrees of freedom."""
 
     wgt: F32
     n: int
     affine: bool
+    wsum: F32 = field(init=False)
+    inv: F32 = field(init=False)
+    count: F32 = field(init=False)
+    dof: F32 = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.wsum = _box(self.wgt, self.n)
+        with np.errstate(divide="ignore"):
+            self.inv = np.where(self.wsum > 0, 1.0 / self.wsum, 0.0).astype(np.float32)
+        self.count = self.wsum * np.float32(self.n * self.n)
+        self.dof = np.maximum(self.count - np.float32(4.0 if self.affine else 2.0), 1.0)
 
 
 def _moment(img: F32, n: int, px: int, py: int) -> F32:
@@ -202,9 +214,8 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
     """Least-squares update of every pixel's window at the current disparities: (d_new, t1, t2, sigma, good)."""
     n = win.n
     rho = (left - warped) - g * d
-    wsum = _box(win.wgt, n)
+    inv = win.inv
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(wsum > 0, 1.0 / wsum, 0.0).astype(np.float32)
         gw, rw = g * win.wgt, rho * win.wgt  # weights are 0 or 1: products of these are weighted too
 
         def mean(f: F32, px: int = 0, py: int = 0) -> F32:
@@ -217,8 +228,7 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
         suu = m1 - mu * mu
         sur = r1 - mu * mr
         srr = mean(rw * rho) - mr * mr
-        count = wsum * np.float32(n * n)
-        dof = np.maximum(count - np.float32(4.0 if win.affine else 2.0), 1.0)
+        count, dof = win.count, win.dof
         t1 = t2 = np.zeros_like(d)
         if win.affine:
             # the disparity may vary linearly inside the window (slanted surfaces): d + a (x_q - x_p) +
