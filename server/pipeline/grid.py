@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -124,6 +125,13 @@ class ShiftSampler:
         self._array = array
         self._rows, self._cols = rows, cols
         self._pad(margin)
+
+    def at(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> ShiftSampler:
+        """A sampler of the same array at other cells, sharing this one's padded copy (no new padding)."""
+        other = copy.copy(self)
+        other._rows, other._cols = rows, cols
+        other._base = (rows + self.margin) * self._width + (cols + self.margin)
+        return other
 
     def _pad(self, margin: int) -> None:
         self.margin = margin

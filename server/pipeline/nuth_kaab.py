@@ -112,13 +112,26 @@ def fit_nuth_kaab(
     if reference.shape != dem.shape:
         raise CoregistrationError(f"grids differ in shape: {reference.shape} vs {dem.shape}")
     slope_tan, aspect = slope_aspect_px(reference)
-    usable = np.isfinite(reference) & np.isfinite(slope_tan) & (slope_tan > p.min_slope_tan) & np.isfinite(dem)
+    usable = _usable(reference, dem, slope_tan, p)
     if stable is not None:
         usable &= stable
+    return _fit(reference, dem, usable, slope_tan, aspect, p, stable is not None, None)
+
+
+def _usable(reference: FloatArray, dem: FloatArray, slope_tan: FloatArray, p: NuthKaabParams) -> BoolArray:
+    """Cells both grids measure where the reference is not flat."""
+    out: BoolArray = np.isfinite(reference) & np.isfinite(slope_tan) & (slope_tan > p.min_slope_tan) & np.isfinite(dem)
+    return out
+
+
+def _fit(reference: FloatArray, dem: FloatArray, usable: BoolArray, slope_tan: FloatArray, aspect: FloatArray,
+         p: NuthKaabParams, masked: bool, padded: ShiftSampler | None) -> NuthKaabFit:
+    """fit_nuth_kaab on the usable cells, with the reference's slope and aspect given (masked: a stable mask
+    took part in usable, for the error message; padded: a sampler of dem whose padding can be shared)."""
     n_usable = int(np.count_nonzero(usable))
     if n_usable < p.min_points:
         raise CoregistrationError(
-            f"only {n_usable} usable pixels (overlap of both DEMs{', stable mask' if stable is not None else ''}"
+            f"only {n_usable} usable pixels (overlap of both DEMs{', stable mask' if masked else ''}"
             f", non-flat); need {p.min_points}")
     rows, cols = np.nonzero(usable)
     if n_usable > p.max_points:  # random subsample, as xdem does (subsample=5e5)
@@ -132,7 +145,7 @@ def fit_nuth_kaab(
     centres = np.asarray(-math.pi + (np.arange(p.aspect_bins) + 0.5) * (2 * math.pi / p.aspect_bins),
                          dtype=np.float64)
     ref_u, tan_u = reference[rows, cols], slope_tan[rows, cols]
-    sampler = ShiftSampler(dem, rows, cols)
+    sampler = ShiftSampler(dem, rows, cols) if padded is None else padded.at(rows, cols)
     x = y = 0.0
     history: list[tuple[float, float, float]] = []
     converged = False
@@ -176,16 +189,22 @@ def tile_spread_px(reference: FloatArray, dem: FloatArray, stable: BoolArray | N
     cosine's residuals miss. NaN with fewer than 3 parts holding enough stable cells.
     """
     p = params or NuthKaabParams()
+    if reference.shape != dem.shape:
+        return math.nan, math.nan, 0  # no part can be fitted
     rows, cols = reference.shape
     ests: list[tuple[float, float]] = []
+    slope_tan, aspect = slope_aspect_px(reference)  # once for the parts, not once each
+    usable = _usable(reference, dem, slope_tan, p)
+    if stable is not None:
+        usable &= stable
+    padded = ShiftSampler(dem, np.zeros(0, np.int64), np.zeros(0, np.int64))  # dem padded once for all parts
     for i in range(tiles):
         for j in range(tiles):
             part = np.zeros((rows, cols), bool)
-            part[i * rows // tiles:(i + 1) * rows // tiles, j * cols // tiles:(j + 1) * cols // tiles] = True
-            if stable is not None:
-                part &= stable
+            sel = (slice(i * rows // tiles, (i + 1) * rows // tiles), slice(j * cols // tiles, (j + 1) * cols // tiles))
+            part[sel] = usable[sel]
             try:
-                f = fit_nuth_kaab(reference, dem, part, p)
+                f = _fit(reference, dem, part, slope_tan, aspect, p, True, padded)
             except CoregistrationError:
                 continue
             ests.append((f.x_px, f.y_px))
