@@ -135,3 +135,12 @@ def test_a_damaged_file_is_rebuilt_and_an_unwritable_folder_only_costs_time(tmp_
     with ReferenceFeatures(blocked / "left.npz", "a") as cache:
         assert np.array_equal(cache.get("corners", {"count": 3}, compute)["points"], got["points"])
     assert calls == [1, 1] and blocked.read_text() == "x"
+
+
+def test_binary_masks_by_threshold_are_the_where_definition() -> None:
+    rng = np.random.default_rng(9)
+    m = (rng.integers(0, 4, (97, 131)) * 60).astype(np.uint8)
+    for a in (m, m[3:90, 5:120], m.T, (m > 100), m.astype(np.int32) - 60):
+        want = np.where(a > 0, 255, 0).astype(np.uint8)
+        got = features_mod._binary(a)  # type: ignore[arg-type]
+        assert got.dtype == np.uint8 and np.array_equal(got, want)
