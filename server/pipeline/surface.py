@@ -163,10 +163,23 @@ def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.in
 
 
 def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
-    """World points (N, 3) to slope coordinates, column by column (faster than a (N, 3) @ (3, 3) product)."""
+    """World points (N, 3) to slope coordinates, column by column (faster than a (N, 3) @ (3, 3) product).
+
+    Each column is summed in place in one buffer and written into the output (at 6 M points a temporary is
+    50 MB: fifteen of them and a column_stack copy cost 0.5 s), in the same order of operations.
+    """
     a = frame.axes
     d = [xyz_m[:, i] - frame.origin_m[i] for i in range(3)]
-    return np.column_stack([a[r, 0] * d[0] + a[r, 1] * d[1] + a[r, 2] * d[2] for r in range(3)])
+    out = np.empty((len(xyz_m), 3))
+    col, tmp = np.empty(len(xyz_m)), np.empty(len(xyz_m))
+    for r in range(3):
+        np.multiply(a[r, 0], d[0], out=col)
+        np.multiply(a[r, 1], d[1], out=tmp)
+        col += tmp
+        np.multiply(a[r, 2], d[2], out=tmp)
+        col += tmp
+        out[:, r] = col
+    return out
 
 
 def _with_neighbours(sums: Array, med: Array, plane: tuple[Array, Array, Array], spec: GridSpec,

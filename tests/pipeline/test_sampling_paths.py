@@ -8,6 +8,8 @@ import numpy as np
 
 from server.pipeline.grid import sample_bilinear
 from server.pipeline.similarity import sample_patches, subpixel_peak
+from server.pipeline.surface import to_frame
+from shared.geometry.slope_frame import SlopeFrame
 
 
 def test_peak_of_a_sampled_paraboloid_in_float32_and_float64() -> None:
@@ -51,3 +53,15 @@ def test_grid_samples_follow_the_bilinear_definition_and_its_nan_rules() -> None
     assert got[6] == grid[19, 5]
     strided = np.asfortranarray(grid)[::1, ::1]
     np.testing.assert_array_equal(sample_bilinear(strided, cols, rows), got)
+
+
+def test_slope_coordinates_by_columns_are_the_frame_product() -> None:
+    frame = SlopeFrame.from_normal(np.array([0.3, -0.5, 0.8]), np.array([1200.0, 5300.0, 640.0]))
+    rng = np.random.default_rng(6)
+    xyz = np.array([1200.0, 5300.0, 640.0]) + rng.uniform(-80, 80, (5000, 3))
+    want = (xyz - frame.origin_m) @ frame.axes.T
+    for points in (xyz, xyz.astype(np.float32)):
+        got = to_frame(frame, points)
+        assert got.shape == (5000, 3) and got.dtype == np.float64
+        np.testing.assert_allclose(got, (points.astype(np.float64) - frame.origin_m) @ frame.axes.T, atol=1e-9)
+    np.testing.assert_allclose(to_frame(frame, xyz), want, atol=1e-9)
