@@ -118,7 +118,7 @@ def _solve3(s: list[list[F32]], b: list[F32]) -> tuple[F32, F32, F32, F32]:
     c02 = a01 * a12 - a02 * a11
     det = a00 * c00 + a01 * c01 + a02 * c02
     good = np.abs(det) > 1e-6 * np.maximum(np.abs(a00 * a11 * a22), 1e-30)
-    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan).astype(np.float32)
+    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan).astype(np.float32, copy=False)
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
@@ -151,7 +151,7 @@ def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool
     belong to instead of being blurred or lost (full-res twin: points off by > 0.2 m 4.5 -> 3.5 %).
     Returns (d, sigma, good, choice): choice is -1 for the centred window, else the index in _OFFSETS.
     """
-    own = np.where(good, sigma, np.inf).astype(np.float32)
+    own = np.where(good, sigma, np.inf).astype(np.float32, copy=False)
     best = own.copy()
     d_out, s_out, g_out = d.copy(), sigma.copy(), good.copy()
     choice = np.full(d.shape, -1, np.int8)
@@ -252,8 +252,8 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
             resid = srr - sur * sur / np.where(good, suu, np.inf)
             var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
         s0 = np.maximum(resid, 0.0) * count / dof
-        sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
-    return d_new.astype(np.float32), t1, t2, sigma, good
+        sigma = np.sqrt(s0 * var_dd / count).astype(np.float32, copy=False)
+    return d_new.astype(np.float32, copy=False), t1, t2, sigma, good
 
 
 def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
@@ -300,7 +300,7 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
         last = np.abs(d_new - d)
-        d = np.where(ok, d_new, d0).astype(np.float32)
+        d = np.where(ok, d_new, d0).astype(np.float32, copy=False)
         moved = last[ok]
         step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
         if step < p.step_tol_px:
