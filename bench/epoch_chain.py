@@ -162,7 +162,7 @@ def main() -> int:
     """Run the chain for the base commit and this tree, alternating, and write the report."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--base", default=os.environ.get("EPOCH_CHAIN_BASE", "f1b5410"),
+    ap.add_argument("--base", default=os.environ.get("EPOCH_CHAIN_BASE", "f86d2ad"),
                     help="the commit to compare with (default: the commit this work started from)")
     ap.add_argument("--twin", type=Path, default=OUT / "twin")
     ap.add_argument("--child", nargs=5, metavar=("DATA", "TWIN", "TWIN_EPOCH", "EPOCH_ID", "REFERENCE_ID"))
@@ -234,6 +234,14 @@ def _acc_rows(acc: dict[str, Any]) -> dict[str, str]:
     return cells
 
 
+def _features_state(run: dict[str, Any]) -> str:
+    """How one run's stabilisation got the reference picture's features: computed, read (or mixed per camera)."""
+    qc = (run.get("qc") or {}).get("stabilise") or {}
+    states = {str(v.get("reference_features", "computed")) for v in qc.values() if isinstance(v, dict)
+              and "inliers" in v}  # one dict per camera; the base's have no such entry: they compute them
+    return "/".join(sorted(states)) if states else "-"
+
+
 def markdown(r: dict[str, Any]) -> str:
     """The report as Markdown."""
     b, h = r["base"], r["head"]
@@ -269,6 +277,10 @@ def markdown(r: dict[str, Any]) -> str:
         "Peak RSS after each stage (MB, last run; the stage that raises it sets the peak): " + "; ".join(
             f"{label} " + ", ".join(f"{k} {v:.0f}" for k, v in r[label]["runs"][-1]["peak_rss_mb_after"].items())
             for label in ("base", "head")), "",
+        "Stabilisation's reference features per run (computed by the first later epoch, read by the next; "
+        "the base computes them every time): " + "; ".join(
+            f"{label} " + ", ".join(_features_state(run) for run in r[label]["runs"]) for label in ("base", "head")),
+        "",
         "Reference epoch (once each, s): " + "; ".join(
             f"{label} {r[label]['reference_epoch']['total_s']:.1f} (" + ", ".join(
                 f"{k} {v:.1f}" for k, v in r[label]['reference_epoch']['stages_s'].items()) + ")"
