@@ -37,6 +37,7 @@ the chunk's median, so that float32 window sums stay precise and memory stays bo
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -263,6 +264,24 @@ def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
     return warped, g
 
 
+def _step_below(last: F32, ok: NDArray[np.bool_], tol_px: float) -> bool | None:
+    """Whether the STEP_QUANTILE of the steps last[ok] is below tol_px, when counting steps decides it for sure.
+
+    The quantile interpolates the sorted steps at ranks floor(q (n - 1)) and the next: it is below tol_px when
+    more than that many steps are (a rank and a ulp of margin either way), and not when fewer are; counting costs
+    a tenth of np.quantile's partition. None: too close to call, the caller takes np.quantile itself.
+    """
+    n = int(np.count_nonzero(ok))
+    if n == 0:
+        return True  # nothing moves: the step is 0
+    lo = math.floor(STEP_QUANTILE * (n - 1))
+    if np.count_nonzero(ok & (last < np.float64(tol_px * (1.0 - 1e-6)))) > min(lo + 1, n - 1) + 1:
+        return True
+    if np.count_nonzero(ok & (last < np.float64(tol_px * (1.0 + 1e-6)))) < lo - 1:
+        return False
+    return None
+
+
 def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams,
                   raw: tuple[F32, F32, F32] | None = None) -> tuple[F32, F32, int, float, bool]:
     """Refine one chunk: left/d_in are the chunk, right/grad the same rows at full width, x0 its first column.
@@ -301,9 +320,12 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
         last = np.abs(d_new - d)
         d = np.where(ok, d_new, d0).astype(np.float32, copy=False)
-        moved = last[ok]
-        step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
-        if step < p.step_tol_px:
+        below = _step_below(last, ok, p.step_tol_px)
+        if below is None or below or iterations == p.max_iterations:  # the step itself when it is reported
+            moved = last[ok]
+            step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
+            below = step < p.step_tol_px
+        if below:
             converged = True
             break
     if p.restless_step_px is not None:
