@@ -156,18 +156,23 @@ def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool
     best = own.copy()
     d_out, s_out, g_out = d.copy(), sigma.copy(), good.copy()
     choice = np.full(d.shape, -1, np.int8)
+    h, w = d.shape
     for k, (ry, rx) in enumerate(_OFFSETS):
         oy, ox = ry * shift, rx * shift
-        cs = _from(own, oy, ox, np.inf)
-        better = cs < SHIFT_GAIN * best
+        # pixel (y, x) against the window at (y + oy, x + ox): only where both lie in the chunk (beyond it the
+        # side window's sigma counts as infinite, never better), on views instead of shifted copies
+        at = (slice(max(0, -oy), h - max(0, oy)), slice(max(0, -ox), w - max(0, ox)))
+        src = (slice(max(0, oy), h + min(0, oy)), slice(max(0, ox), w + min(0, ox)))
+        cs = own[src]
+        better = cs < SHIFT_GAIN * best[at]
         if not better.any():
             continue
-        plane = d - t1 * np.float32(ox) if ox else d - t2 * np.float32(oy)
-        np.copyto(d_out, _from(plane, oy, ox, np.nan), where=better)
-        np.copyto(s_out, cs, where=better)
-        np.copyto(best, cs, where=better)
-        choice[better] = k
-        g_out |= better
+        plane = d[src] - t1[src] * np.float32(ox) if ox else d[src] - t2[src] * np.float32(oy)
+        np.copyto(d_out[at], plane, where=better)
+        np.copyto(s_out[at], cs, where=better)
+        np.copyto(best[at], cs, where=better)
+        choice[at][better] = k
+        g_out[at] |= better
     return d_out, s_out, g_out, choice
 
 
