@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -100,8 +101,10 @@ def sample_bilinear(array: FloatArray, cols: FloatArray, rows: FloatArray) -> Fl
     c1c = np.clip(c0 + 1, 0, w - 1)
     r1c = np.clip(r0 + 1, 0, h - 1)
     inside &= ((c0 + 1 < w) | (fc == 0)) & ((r0 + 1 < h) | (fr == 0))
-    v00, v01 = array[r0c, c0c], array[r0c, c1c]
-    v10, v11 = array[r1c, c0c], array[r1c, c1c]
+    flat = np.ascontiguousarray(array).ravel()  # one flat take per corner: faster than the 2-D fancy index
+    top, bottom = r0c * w, r1c * w
+    v00, v01 = flat.take(top + c0c), flat.take(top + c1c)
+    v10, v11 = flat.take(bottom + c0c), flat.take(bottom + c1c)
     with np.errstate(invalid="ignore"):
         v01 = np.where(fc == 0, v00, v01)
         v10 = np.where(fr == 0, v00, v10)
@@ -122,6 +125,13 @@ class ShiftSampler:
         self._array = array
         self._rows, self._cols = rows, cols
         self._pad(margin)
+
+    def at(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> ShiftSampler:
+        """A sampler of the same array at other cells, sharing this one's padded copy (no new padding)."""
+        other = copy.copy(self)
+        other._rows, other._cols = rows, cols
+        other._base = (rows + self.margin) * self._width + (cols + self.margin)
+        return other
 
     def _pad(self, margin: int) -> None:
         self.margin = margin

@@ -37,8 +37,9 @@ the chunk's median, so that float32 window sums stay precise and memory stays bo
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -118,7 +119,7 @@ def _solve3(s: list[list[F32]], b: list[F32]) -> tuple[F32, F32, F32, F32]:
     c02 = a01 * a12 - a02 * a11
     det = a00 * c00 + a01 * c01 + a02 * c02
     good = np.abs(det) > 1e-6 * np.maximum(np.abs(a00 * a11 * a22), 1e-30)
-    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan).astype(np.float32)
+    inv_det = np.where(good, 1.0 / np.where(good, det, 1.0), np.nan).astype(np.float32, copy=False)
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
@@ -151,22 +152,27 @@ def _shifted_windows(d: F32, t1: F32, t2: F32, sigma: F32, good: NDArray[np.bool
     belong to instead of being blurred or lost (full-res twin: points off by > 0.2 m 4.5 -> 3.5 %).
     Returns (d, sigma, good, choice): choice is -1 for the centred window, else the index in _OFFSETS.
     """
-    own = np.where(good, sigma, np.inf).astype(np.float32)
+    own = np.where(good, sigma, np.inf).astype(np.float32, copy=False)
     best = own.copy()
     d_out, s_out, g_out = d.copy(), sigma.copy(), good.copy()
     choice = np.full(d.shape, -1, np.int8)
+    h, w = d.shape
     for k, (ry, rx) in enumerate(_OFFSETS):
         oy, ox = ry * shift, rx * shift
-        cs = _from(own, oy, ox, np.inf)
-        better = cs < SHIFT_GAIN * best
+        # pixel (y, x) against the window at (y + oy, x + ox): only where both lie in the chunk (beyond it the
+        # side window's sigma counts as infinite, never better), on views instead of shifted copies
+        at = (slice(max(0, -oy), h - max(0, oy)), slice(max(0, -ox), w - max(0, ox)))
+        src = (slice(max(0, oy), h + min(0, oy)), slice(max(0, ox), w + min(0, ox)))
+        cs = own[src]
+        better = cs < SHIFT_GAIN * best[at]
         if not better.any():
             continue
-        plane = d - t1 * np.float32(ox) if ox else d - t2 * np.float32(oy)
-        np.copyto(d_out, _from(plane, oy, ox, np.nan), where=better)
-        np.copyto(s_out, cs, where=better)
-        np.copyto(best, cs, where=better)
-        choice[better] = k
-        g_out |= better
+        plane = d[src] - t1[src] * np.float32(ox) if ox else d[src] - t2[src] * np.float32(oy)
+        np.copyto(d_out[at], plane, where=better)
+        np.copyto(s_out[at], cs, where=better)
+        np.copyto(best[at], cs, where=better)
+        choice[at][better] = k
+        g_out[at] |= better
     return d_out, s_out, g_out, choice
 
 
@@ -183,11 +189,23 @@ def _chosen_sigma(sigma: F32, good: NDArray[np.bool_], choice: NDArray[np.int8],
 
 @dataclass
 class _Window:
-    """One chunk's fixed inputs of the window solution: the weights and the window's size."""
+    """One chunk's fixed inputs of the window solution: the weights, the window's size and, from them once
+    rather than every iteration, the weight sums, their inverse, the counts and the degrees of freedom."""
 
     wgt: F32
     n: int
     affine: bool
+    wsum: F32 = field(init=False)
+    inv: F32 = field(init=False)
+    count: F32 = field(init=False)
+    dof: F32 = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.wsum = _box(self.wgt, self.n)
+        with np.errstate(divide="ignore"):
+            self.inv = np.where(self.wsum > 0, 1.0 / self.wsum, 0.0).astype(np.float32)
+        self.count = self.wsum * np.float32(self.n * self.n)
+        self.dof = np.maximum(self.count - np.float32(4.0 if self.affine else 2.0), 1.0)
 
 
 def _moment(img: F32, n: int, px: int, py: int) -> F32:
@@ -202,9 +220,8 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
     """Least-squares update of every pixel's window at the current disparities: (d_new, t1, t2, sigma, good)."""
     n = win.n
     rho = (left - warped) - g * d
-    wsum = _box(win.wgt, n)
+    inv = win.inv
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(wsum > 0, 1.0 / wsum, 0.0).astype(np.float32)
         gw, rw = g * win.wgt, rho * win.wgt  # weights are 0 or 1: products of these are weighted too
 
         def mean(f: F32, px: int = 0, py: int = 0) -> F32:
@@ -217,8 +234,7 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
         suu = m1 - mu * mu
         sur = r1 - mu * mr
         srr = mean(rw * rho) - mr * mr
-        count = wsum * np.float32(n * n)
-        dof = np.maximum(count - np.float32(4.0 if win.affine else 2.0), 1.0)
+        count, dof = win.count, win.dof
         t1 = t2 = np.zeros_like(d)
         if win.affine:
             # the disparity may vary linearly inside the window (slanted surfaces): d + a (x_q - x_p) +
@@ -242,8 +258,8 @@ def _solve_windows(left: F32, warped: F32, g: F32, d: F32, win: _Window) -> tupl
             resid = srr - sur * sur / np.where(good, suu, np.inf)
             var_dd = np.where(good, 1.0 / np.where(good, suu, 1.0), np.nan)
         s0 = np.maximum(resid, 0.0) * count / dof
-        sigma = np.sqrt(s0 * var_dd / count).astype(np.float32)
-    return d_new.astype(np.float32), t1, t2, sigma, good
+        sigma = np.sqrt(s0 * var_dd / count).astype(np.float32, copy=False)
+    return d_new.astype(np.float32, copy=False), t1, t2, sigma, good
 
 
 def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
@@ -251,6 +267,24 @@ def _warp(right: F32, grad: F32, mapx: F32, yv: F32) -> tuple[F32, F32]:
     warped = np.asarray(cv2.remap(right, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
     g = np.asarray(cv2.remap(grad, mapx, yv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), np.float32)
     return warped, g
+
+
+def _step_below(last: F32, ok: NDArray[np.bool_], tol_px: float) -> bool | None:
+    """Whether the STEP_QUANTILE of the steps last[ok] is below tol_px, when counting steps decides it for sure.
+
+    The quantile interpolates the sorted steps at ranks floor(q (n - 1)) and the next: it is below tol_px when
+    more than that many steps are (a rank and a ulp of margin either way), and not when fewer are; counting costs
+    a tenth of np.quantile's partition. None: too close to call, the caller takes np.quantile itself.
+    """
+    n = int(np.count_nonzero(ok))
+    if n == 0:
+        return True  # nothing moves: the step is 0
+    lo = math.floor(STEP_QUANTILE * (n - 1))
+    if np.count_nonzero(ok & (last < np.float64(tol_px * (1.0 - 1e-6)))) > min(lo + 1, n - 1) + 1:
+        return True
+    if np.count_nonzero(ok & (last < np.float64(tol_px * (1.0 + 1e-6)))) < lo - 1:
+        return False
+    return None
 
 
 def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: SubpixelParams,
@@ -290,10 +324,13 @@ def _refine_chunk(left: F32, right: F32, grad: F32, d_in: F32, x0: int, p: Subpi
         d_new = np.clip(d_new, d - 0.5, d + 0.5)
         ok &= good & (np.abs(d_new - d0) <= p.max_step_px)
         last = np.abs(d_new - d)
-        d = np.where(ok, d_new, d0).astype(np.float32)
-        moved = last[ok]
-        step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
-        if step < p.step_tol_px:
+        d = np.where(ok, d_new, d0).astype(np.float32, copy=False)
+        below = _step_below(last, ok, p.step_tol_px)
+        if below is None or below or iterations == p.max_iterations:  # the step itself when it is reported
+            moved = last[ok]
+            step = float(np.quantile(moved, STEP_QUANTILE)) if moved.size else 0.0
+            below = step < p.step_tol_px
+        if below:
             converged = True
             break
     if p.restless_step_px is not None:
