@@ -21,12 +21,12 @@ from server.epoch.folder import SITE_FILE, EpochPictures, ReferenceEpoch
 from server.epoch.refusals import EpochRefused
 from server.epoch.results import CameraRotation, StabiliseResult, products_in
 from server.epoch.surface_folder import discard, publish, staging_dir
-from server.pipeline.reference_features import ReferenceFeatures, file_sha256
+from server.pipeline.reference_features import ReferenceFeatures
 from server.pipeline.stabilise import stabilise
 from server.pipeline.stabilise_features import to_gray
 from shared.config.loader import parse_config
 from shared.config.site import SiteConfig
-from shared.fsutil import atomic_write_bytes
+from shared.fsutil import atomic_write_bytes, sha256_file
 from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
 
 MODEL: Literal["rotation"] = "rotation"
@@ -83,7 +83,7 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
         image = read_picture(path, f"picture of camera {key!r}")
         if not ref_path.is_file():
             read_picture(ref_path, "reference picture")  # the error it gives for a missing file
-        with ReferenceFeatures(reference_features_file(reference, key), file_sha256(ref_path)) as features:
+        with ReferenceFeatures(reference_features_file(reference, key), sha256_file(ref_path)) as features:
             result = stabilise(_reference_gray(features, ref_path), image, model, stable_mask_from_site(site, key),
                                MODEL, rng=seed, reference_features=features)
         qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}

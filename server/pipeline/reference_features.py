@@ -30,15 +30,6 @@ log = logging.getLogger(__name__)
 Arrays = dict[str, NDArray[Any]]
 
 
-def file_sha256(path: Path) -> str:
-    """SHA-256 (hex) of a file's bytes, read in 1 MB blocks."""
-    h = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def array_sha256(array: NDArray[Any] | None) -> str:
     """SHA-256 (hex) of an array's shape, type and bytes ('none' for no array)."""
     if array is None:

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 import server.pipeline.stabilise_features as features_mod
-from server.pipeline.reference_features import ReferenceFeatures, file_sha256
+from server.pipeline.reference_features import ReferenceFeatures
 from server.pipeline.stabilise import StabiliseParams, focal_camera, stabilise
+from shared.fsutil import sha256_file
 
 H, W = 480, 720
 CAM = focal_camera(W, H, 1600.0)
@@ -108,9 +109,9 @@ def test_a_new_reference_picture_ignores_the_old_features(tmp_path: Path) -> Non
         assert cv2.imwrite(str(tmp_path / name), picture)
         files.append(tmp_path / name)
     path = tmp_path / "cache" / "left.npz"
-    with ReferenceFeatures(path, file_sha256(files[0])) as old:
+    with ReferenceFeatures(path, sha256_file(files[0])) as old:
         stabilise(old_ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=old)
-    cache = ReferenceFeatures(path, file_sha256(files[1]))
+    cache = ReferenceFeatures(path, sha256_file(files[1]))
     got = stabilise(new_ref, img, CAM, mask(), params=PARAMS, rng=0, reference_features=cache)
     assert cache.hits == []
     assert got.to_dict() == stabilise(new_ref, img, CAM, mask(), params=PARAMS, rng=0).to_dict()
