@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -24,11 +25,8 @@ def _rows(start: np.ndarray, end: np.ndarray, quality: np.ndarray, probability: 
           residual: np.ndarray) -> list[list[float | None]]:
     d = end - start
     mag = np.linalg.norm(d, axis=1)
-    out = []
-    for i in range(len(start)):
-        vals = [*start[i], *end[i], *d[i], mag[i], quality[i], probability[i], residual[i]]
-        out.append([None if not np.isfinite(v) else round(float(v), 5) for v in vals])
-    return out
+    table = np.column_stack([start, end, d, mag, quality, probability, residual]).astype(np.float64).tolist()
+    return [[round(v, 5) if math.isfinite(v) else None for v in row] for row in table]
 
 
 def vectors_geojson(start: np.ndarray, end: np.ndarray, quality: np.ndarray, probability: np.ndarray,
