@@ -6,7 +6,9 @@ baseline C_right - C_left, whose z axis is the mean optical axis made orthogonal
 the focal length (the mean of the originals, so the area of interest keeps full resolution) and the row
 coordinate cy; each keeps its own cx so that its image centre stays in view (or, frame "fit", a larger
 canvas holds each image's whole rectified footprint: strongly convergent pairs). Hence for a rectified left pixel
-(x, y) with disparity d (right x = left x - d):
+(x, y) with disparity d (right x = left x - d). A baseline along the image's columns (one camera above the
+other) is rectified the same way: the rectified images are the pictures turned by about 90 deg, and the
+"centre" canvas swaps the left image's width and height so that it still holds the picture:
 
     Z = f B / (d - doffs),   doffs = cx_left - cx_right,   X = (x - cx_left) Z / f,   Y = (y - cy) Z / f
 
@@ -83,11 +85,20 @@ def rectifying_rotation(left: Pose, right: Pose) -> Array:
     if np.linalg.norm(z) < 1e-6 or float(left.r_cw[:, 2] @ right.r_cw[:, 2]) < 0.0:
         raise RectifyError("the cameras look in opposite directions or along the baseline: no stereo overlap")
     z /= np.linalg.norm(z)
-    if float(x @ left.r_cw[:, 0]) <= 0.0:
+    # the baseline in the left image: along its rows (the usual pair) or its columns (one camera above the
+    # other, the rectified images then turned by 90 deg); within 45 deg of the image's -x the names are swapped
+    along_x, along_y = float(x @ left.r_cw[:, 0]), float(x @ left.r_cw[:, 1])
+    if along_x < -abs(along_y):
         raise RectifyError("the 'left' camera stands to the right of the 'right' camera (baseline points along "
                            "the image's -x): swap the cameras")
     y = np.cross(z, x)
     return np.column_stack([x, y, z])
+
+
+def image_turned(camera: Camera, r_cw_rect: Array) -> bool:
+    """Whether the camera's image x axis lies nearer the rectified columns than the rows (baseline vertical)."""
+    x_rect = r_cw_rect.T @ camera.pose.r_cw[:, 0]
+    return abs(float(x_rect[1])) > abs(float(x_rect[0]))
 
 
 def _focal(left: Camera, right: Camera) -> float:
@@ -153,9 +164,10 @@ def rectify_pair(left: Camera, right: Camera, scale: float = 1.0, frame: str = "
                  max_pixels_factor: float = 4.0) -> Rectification:
     """Rectification of a pair (original, distorted images) from their calibrations and orientations.
 
-    scale < 1 gives smaller rectified images (a coarse pass). frame "centre" (default): the left image's size,
-    each original image centre in view; "fit": a canvas holding both images' whole rectified footprints
-    (the rows both see), at most max_pixels_factor x the left image's pixels.
+    scale < 1 gives smaller rectified images (a coarse pass). frame "centre" (default): the left image's size
+    (width and height swapped when the baseline runs along its columns), each original image centre in view;
+    "fit": a canvas holding both images' whole rectified footprints (the rows both see), at most
+    max_pixels_factor x the left image's pixels.
     """
     r_cw = rectifying_rotation(left.pose, right.pose)
     f = _focal(left, right) * scale
@@ -165,6 +177,8 @@ def rectify_pair(left: Camera, right: Camera, scale: float = 1.0, frame: str = "
     elif frame == "centre":
         w = round(left.model.width_px * scale)
         h = round(left.model.height_px * scale)
+        if image_turned(left, r_cw):  # a baseline along the image's columns: the picture lies on its side
+            w, h = h, w
 
         def centre_px(cam: Camera) -> Array:
             """Where the original image centre lands in a rectified camera with principal point at 0."""

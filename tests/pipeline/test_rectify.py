@@ -91,3 +91,24 @@ def test_impossible_pairs_are_refused():
     away = Camera(right.model, Pose(right.pose.centre_m, right.pose.r_cw @ rz(np.pi) @ np.diag([1.0, -1, -1])))
     with pytest.raises(RectifyError):
         rectify_pair(left, away)
+
+
+@pytest.mark.parametrize("below", [True, False])
+def test_a_baseline_along_the_image_columns_is_rectified_with_the_picture_on_its_side(below):
+    # one camera 0.1 m above the other, both 0.6 m from an object (a close-range rig mounted vertically)
+    model = CameraModel(700, 468, 975.0, 975.0, 352.0, 231.0, -0.04, 0.08, 2e-5, -1e-5, 0.0)
+    target = np.array([0.0, 0.6, 0.0])
+    c_top, c_bottom = np.array([0.0, 0.0, 0.05]), np.array([0.0, 0.0, -0.05])
+    top = Camera(model, Pose(c_top, look_at_r_cw(c_top, target, 0.0)))
+    bottom = Camera(model, Pose(c_bottom, look_at_r_cw(c_bottom, target, 0.0)))
+    left, right = (top, bottom) if below else (bottom, top)
+    rect = rectify_pair(left, right)
+    assert (rect.width_px, rect.height_px) == (468, 700)  # the picture lies on its side: the canvas holds it
+    assert valid_mask(rect, "left").mean() > 0.85 and valid_mask(rect, "right").mean() > 0.85
+    rng = np.random.default_rng(2)
+    pts = target + rng.uniform([-0.15, -0.05, -0.1], [0.15, 0.05, 0.1], (200, 3))
+    rl = original_to_rectified(rect, "left", left.project(pts))
+    rr = original_to_rectified(rect, "right", right.project(pts))
+    np.testing.assert_allclose(rl[:, 1], rr[:, 1], atol=1e-6)
+    depth = (pts - left.pose.centre_m) @ rect.r_cw_rect[:, 2]
+    np.testing.assert_allclose(rl[:, 0] - rr[:, 0], [rect.disparity_for_depth(z) for z in depth], rtol=1e-9)
