@@ -8,7 +8,8 @@ pictures a 1:5 copy of the scene would give, the object 0.42-1.0 m away (median 
   vertical    both pictures turned 90 deg clockwise, their calibration (principal points) and attitude turned
               with them: the baseline runs along the image's columns, the right camera below the left one
 Variants per layout, each through our own cameras and rectification (rectify_pair):
-  ours        surface_from_pair with the defaults (pyramid band over the depth range --depth-range-m)
+  ours        surface_from_pair with the defaults over --depth-range-m (78 px of disparity: searched whole at
+              full resolution; the code before #29.8's full-range search went through a level at quarter size)
   plain-sgbm  plain full-range OpenCV SGBM (3-way, block 5, disp12MaxDiff 1) on the same rectified pair,
               over the same depth range, triangulated the same way (its points pass SGBM's own left-right check)
 Every point is projected into the published left picture and its disparity (f B / Z - doffs) compared with

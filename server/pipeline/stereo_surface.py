@@ -4,7 +4,9 @@ Pure: images, cameras and an optional reference in; point cloud, grids, QC and t
 horizontal strips (each strip matched, refined and triangulated before the next) so that memory stays
 bounded at 21 MP. The search band per pixel comes from the reference surface when one is given (its grid
 projected into the rectified left image), else from a coarse pass at reduced resolution over the site's
-depth range (coarse-to-fine), so that the full-resolution search is always a narrow band.
+depth range (coarse-to-fine), so that the full-resolution search is always a narrow band; a depth range
+that spans at most SurfaceParams.coarse_max_range_px of disparity (a close-range pair) is searched whole at
+full resolution instead.
 """
 
 from __future__ import annotations
@@ -108,19 +110,24 @@ def _filled_band(pred: F32) -> F32:
 
 
 def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceParams,
-                      roi: NDArray[np.bool_] | None = None) -> tuple[F32, float]:
+                      roi: NDArray[np.bool_] | None = None) -> tuple[F32 | None, float]:
     """Predicted full-resolution disparity from a pyramid (factor 4 per level) and the margin to use.
 
     The coarsest level, chosen so that the whole range spans at most coarse_max_range_px, searches it all;
     every finer level searches +- level_margin_px around the level above (16 SGBM disparities). With
     coarse_refine each level is refined to sub-pixel precision and its holes are interpolated across: a
     level's error grows four-fold at the next, and a prediction off by more than the band, or with steps that
-    are not in the ground, leaves the residual search nothing to find.
+    are not in the ground, leaves the residual search nothing to find. A range that spans at most
+    coarse_max_range_px at full resolution needs no pyramid: (None, 0) and the whole range is searched there
+    (a close-range pair, Middlebury Motorcycle at 1:5: within 1 px of the truth on 80.1 % of its pixels
+    against 75.5 % through a level at quarter size, which loses the thin parts; plain SGBM 78.4 %).
     """
     span = max(d_hi - d_lo, 1.0)
-    levels = 1
+    levels = 0
     while span / 4.0 ** levels > p.coarse_max_range_px and levels < 6:
         levels += 1
+    if levels == 0:
+        return None, 0.0
     h, w = left.shape[:2]
     pred: F32 | None = None
     prev_sx = 1.0
@@ -270,6 +277,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     d_hi = rect.disparity_for_depth(near * 0.95)
     d_lo = rect.disparity_for_depth(far * 1.05)
     n_features: int | None = None
+    pred: F32 | None
     if reference is not None:
         pred, margin = _band_from_reference(rect, reference, params)
     elif params.band == "features":
@@ -279,6 +287,7 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     else:
         raise ValueError(f"band '{params.band}': expected 'pyramid' or 'features'")
     timings["band_s"] = time.perf_counter() - t0
+    direct = pred is None  # the whole range searched at full resolution (a narrow one)
 
     if params.grid_step_px > 1:
         on_grid = np.zeros_like(keep_mask)
@@ -296,7 +305,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
             s1 = min(h, s0 + params.strip_rows)
             a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
             res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
-                             predicted_px=np.ascontiguousarray(pred[a0:a1]), margin_px=margin,
+                             predicted_px=None if pred is None else np.ascontiguousarray(pred[a0:a1]),
+                             margin_px=margin,
                              roi=None if roi is None else roi[a0:a1])
             qcs.append(res.qc)
             core = slice(s0 - a0, s1 - a0)
@@ -369,8 +379,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         "occlusion_rejected_fraction": frac("occlusion_rejected_fraction"),
         "median_sigma_px": median_sigma_px,
         "median_point_precision_m": float(np.median(cloud.sigma_m)),
-        "band": "reference" if reference is not None else ("features" if n_features is not None
-                                                           else "coarse-to-fine"),
+        "band": ("reference" if reference is not None else "features" if n_features is not None
+                 else "full-range" if direct else "coarse-to-fine"),
         "feature_matches": n_features,
         "rectified_size_px": [rect.width_px, rect.height_px],
         "band_margin_px": margin,

@@ -75,8 +75,11 @@ def test_vertical_baseline_pair_gives_the_surface_of_the_same_pair_along_the_row
     good_cols, bad_cols = _consistent(cols.cloud.xyz_m, gt)
     assert len(cols.cloud) == pytest.approx(len(rows.cloud), rel=0.01)
     assert good_cols == pytest.approx(good_rows, abs=0.01) and bad_cols == pytest.approx(bad_rows, abs=0.01)
-    # beside plain SGBM on the same rectified pair: fewer points off by more than 1 px, and nearly as many
-    # consistent ones
+    # the range (0.35-1.2 m: 78 px) is searched whole at full resolution: a level at quarter size loses the
+    # thin parts (75.5 % within 1 px of the truth)
+    assert cols.qc["band"] == "full-range"
+    # beside plain SGBM on the same rectified pair: fewer points off by more than 1 px, and at least as many
+    # within 1 px of the truth
     rect = rectify_pair(*_cameras("columns", h, w))
     rl, rr = remap_image(turned[0], rect.map_left), remap_image(turned[1], rect.map_right)
     d_lo, d_hi = rect.disparity_for_depth(DEPTH_RANGE_M[1]), rect.disparity_for_depth(DEPTH_RANGE_M[0])
@@ -84,4 +87,4 @@ def test_vertical_baseline_pair_gives_the_surface_of_the_same_pair_along_the_row
     plain = triangulate(rect, disp, np.full(disp.shape, 0.02, np.float32), rl, mask=valid_mask(rect, "left"))
     good_plain, bad_plain = _consistent(plain.xyz_m, gt)
     assert bad_cols < bad_plain
-    assert good_cols > 0.9 * good_plain
+    assert good_cols >= good_plain

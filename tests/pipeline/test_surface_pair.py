@@ -27,9 +27,11 @@ def pair():
     return frame, left, right, render(left, frame, tex, cell), render(right, frame, tex, cell)
 
 
-def test_surface_of_a_plane_matches_truth(pair):
+@pytest.mark.parametrize("coarse_max_range_px", [160.0, 40.0])
+def test_surface_of_a_plane_matches_truth(pair, coarse_max_range_px):
+    # the range (~100 px) searched at full resolution, or (40) through one pyramid level at quarter size
     frame, left, right, il, ir = pair
-    params = replace(SurfaceParams(), strip_rows=128, grid_step_px=1)
+    params = replace(SurfaceParams(), strip_rows=128, grid_step_px=1, coarse_max_range_px=coarse_max_range_px)
     out = surface_from_pair(il, ir, left, right, (450.0, 700.0), params)
     dist = frame.to_slope(out.cloud.xyz_m)[:, 2]
     assert len(out.cloud) > 0.6 * il.size
@@ -45,7 +47,7 @@ def test_surface_of_a_plane_matches_truth(pair):
     # predicted precision is of the size of the observed error
     assert 0.02 < float(np.median(out.cloud.sigma_m)) < 0.3
     assert set(out.timings_s) >= {"rectify_s", "match_s", "triangulate_s", "grid_s"}
-    assert out.qc["band"] == "coarse-to-fine"
+    assert out.qc["band"] == ("full-range" if coarse_max_range_px > 120 else "coarse-to-fine")
 
 
 def test_reference_band_finds_a_moved_surface(pair):
@@ -141,12 +143,21 @@ def _sloped_pair(blank: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def test_pyramid_band_carries_the_slope_across_a_blank_patch():
     """Where a pyramid level cannot match (a blank patch), the prediction follows the slope across it."""
     left, right, true_d = _sloped_pair(blank=True)
-    pred, margin = _band_from_coarse(left, right, 0.0, 120.0, SurfaceParams())
+    pred, margin = _band_from_coarse(left, right, 0.0, 120.0, replace(SurfaceParams(), coarse_max_range_px=40.0))
+    assert pred is not None  # one level at quarter size
     err = np.abs(pred - true_d)
     patch = err[140:240, 400:660]
     # background fill (coarse_refine=False) gave a median of 1.4 px and 9.4 px at worst: beyond the band
     assert float(np.median(patch)) < 0.8 and float(patch.max()) < 0.5 * margin
     assert float(np.median(err[:100])) < 0.3  # refined levels (the SGBM level alone: 0.56 px)
+
+
+def test_a_range_narrow_at_full_resolution_needs_no_pyramid():
+    """A range of at most coarse_max_range_px is searched whole at full resolution: no prediction, no margin."""
+    left, right, _ = _sloped_pair(blank=False)
+    assert _band_from_coarse(left, right, 0.0, 120.0, SurfaceParams()) == (None, 0.0)
+    pred, _ = _band_from_coarse(left, right, 0.0, 200.0, SurfaceParams())
+    assert pred is not None and pred.shape == left.shape
 
 
 def test_pyramid_band_matches_each_level_only_around_the_area_of_interest(monkeypatch):
@@ -201,8 +212,10 @@ def test_pyramid_and_reference_band_give_the_same_surface(pair):
     refinement at different disparities; iterated to convergence they agree (3 fixed iterations: -8 mm median,
     2.5 cm mean difference, 11 cm at the 90th percentile; 1 px is ~3.7 m of depth here), so epochs can mix them."""
     _, left, right, il, ir = pair
-    first = surface_from_pair(il, ir, left, right, (450.0, 700.0))
-    again = surface_from_pair(il, ir, left, right, (450.0, 700.0),
+    pyramid = replace(SurfaceParams(), coarse_max_range_px=40.0)  # one level at quarter size for this range
+    first = surface_from_pair(il, ir, left, right, (450.0, 700.0), pyramid)
+    assert first.qc["band"] == "coarse-to-fine"
+    again = surface_from_pair(il, ir, left, right, (450.0, 700.0), pyramid,
                               reference=ReferenceSurface(first.frame, first.slope_grid))
     assert again.qc["band"] == "reference"
     diff = again.slope_grid.height_m - first.slope_grid.height_m
