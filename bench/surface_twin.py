@@ -22,7 +22,9 @@ of the area of interest 'slope' inside the rectified left image. Visible coverag
 measured points at pixels whose true ground both cameras see / those pixels: the pixels hidden from the
 right camera (behind ridges, boulders) or outside its image, found by tracing the truth (twin_visibility.py,
 outside the timed part), do not count. The surface model itself (the slope grid users open) is compared with
-the truth at the cell centres (dem_errors).
+the truth at the cell centres (dem_errors). What the points' height error along Ze is made of (issue #29.8):
+its RMS, NMAD and share of the squared error per class of points, by matching sigma over the pair's median,
+by distance to the nearest unmatched pixel of interest, by incidence (height_error_breakdown).
 
 --layout flank renders the twin's second layout (shared/twin/README.md "Layouts"); the default tag is then
 x<scale>_flank. Writes bench/reports/surface_twin_<tag>.json and .md.
@@ -126,7 +128,7 @@ def depth_errors(twin: Path, centre: np.ndarray, xyz: np.ndarray) -> dict[str, n
     cos_inc = np.abs(np.einsum("ij,ij->i", normal, ray))
     dz = p[:, 2] - w_at(p[:, 0], p[:, 1])
     ok = np.isfinite(err) & np.isfinite(cos_inc) & np.isfinite(dz)
-    return {"depth_m": err[ok], "cos_incidence": cos_inc[ok], "height_m": dz[ok]}
+    return {"depth_m": err[ok], "cos_incidence": cos_inc[ok], "height_m": dz[ok], "index": np.flatnonzero(ok)}
 
 
 def incidence_classes(e: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
@@ -136,6 +138,51 @@ def incidence_classes(e: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
                       ("cos_lt_0.2", e["cos_incidence"] < 0.2)):
         if sel.any():
             out[name] = {"points_fraction": float(sel.mean()), **_stats(e["depth_m"][sel])}
+    return out
+
+
+def point_classes(rect: Any, cloud: Any, keep: np.ndarray) -> dict[str, np.ndarray]:
+    """Per point: its matching sigma over the median, and its distance (px) to the nearest unmatched keep pixel.
+
+    sigma_px is sigma_m back through triangulate's propagation (sigma_m = Z^2 / (f B) |ray| sigma_px).
+    """
+    rows, cols = cloud.pixel_rc[:, 0].astype(np.float64), cloud.pixel_rc[:, 1].astype(np.float64)
+    z = (cloud.xyz_m - rect.left.pose.centre_m) @ rect.r_cw_rect[:, 2]
+    xn, yn = (cols - rect.cx_left_px) / rect.focal_px, (rows - rect.cy_px) / rect.focal_px
+    sigma_px = cloud.sigma_m / (z * z / (rect.focal_px * rect.baseline_m) * np.sqrt(xn * xn + yn * yn + 1.0))
+    matched = ~keep  # pixels outside the keep mask are no holes
+    matched[cloud.pixel_rc[:, 0], cloud.pixel_rc[:, 1]] = True
+    dist = cv2.distanceTransform(matched.astype(np.uint8), cv2.DIST_L2, 3)
+    return {"sigma_rel": sigma_px / float(np.median(sigma_px)),
+            "hole_px": dist[cloud.pixel_rc[:, 0], cloud.pixel_rc[:, 1]]}
+
+
+def height_error_breakdown(errs: dict[str, np.ndarray], classes: dict[str, np.ndarray]) -> dict[str, Any]:
+    """What the points' height error along Ze is made of: by sigma, by distance to a hole, by incidence.
+
+    Per class: share of the points, RMS, NMAD and share of the squared error (what the RMS is made of).
+    """
+    dz = errs["height_m"]
+    total = float(np.sum(dz * dz))
+    sig, hole = classes["sigma_rel"][errs["index"]], classes["hole_px"][errs["index"]]
+    cos = errs["cos_incidence"]
+    groups = {"sigma < 1 x median": sig < 1, "sigma 1-2 x median": (sig >= 1) & (sig < 2),
+              "sigma 2-3 x median": (sig >= 2) & (sig < 3), "sigma >= 3 x median": sig >= 3,
+              "next to a hole (1 px)": hole < 1.5, "2-3 px from a hole": (hole >= 1.5) & (hole < 3.5),
+              "> 3 px from a hole": hole >= 3.5, "cos >= 0.7": cos >= 0.7, "cos 0.3-0.7": (cos >= 0.3) & (cos < 0.7),
+              "cos < 0.3": cos < 0.3, "error beyond +-10 cm": np.abs(dz) > 0.1,
+              "error beyond +-20 cm": np.abs(dz) > 0.2}
+    if not np.ptp(sig) > 1e-3:  # one sigma for all (plain SGBM): no sigma classes
+        groups = {k: v for k, v in groups.items() if not k.startswith("sigma")}
+    out: dict[str, Any] = {}
+    for name, sel in groups.items():
+        e = dz[sel]
+        if not e.size:
+            continue
+        med = float(np.median(e))
+        out[name] = {"points_fraction": float(sel.mean()), "rms_m": float(np.sqrt(np.mean(e * e))),
+                     "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "mean_m": float(np.mean(e)),
+                     "squared_error_share": float(np.sum(e * e) / max(total, 1e-30))}
     return out
 
 
@@ -327,9 +374,11 @@ def _variant(name: str, twin: str, q: Any) -> None:
     err = errs["depth_m"]
     dem = None if grid is None else dem_errors(twin_p, grid)
     vis = _visible_coverage(twin_p, rect, keep, cloud, overlap, grid)
+    breakdown = height_error_breakdown(errs, point_classes(rect, cloud, keep))
     q.put({"variant": label, "seconds": seconds, "points": len(cloud), "coverage": len(cloud) / max(overlap, 1),
            **vis, "peak_rss_mb": rss_mb, "depth_error": _stats(err),
            "depth_error_by_incidence": incidence_classes(errs), "height_error_ze": _stats(errs["height_m"]),
+           "height_error_breakdown": breakdown,
            "dem_error": dem,
            "median_sigma_m": float(np.median(cloud.sigma_m)), **{k: v for k, v in extra.items()}})
 
@@ -442,6 +491,15 @@ def main() -> int:
         graze = f"{100 * g['points_fraction']:.1f}%, {g['rms_m']:.3f}" if g else "n/a"
         lines.append(f"| {name} | {cells[0]} | {cells[1]} | {graze} | {z['rms_m']:.3f}, {z['nmad_m']:.3f}, "
                      f"{100 * z['gross_gt_50cm_fraction']:.3f}% |")
+    lines += ["", "What the points' height error along Ze is made of (issue #29.8): per class of points, its share of "
+              "the points, RMS, NMAD, mean and share of the squared error (sigma: the point's matching sigma over "
+              "the pair's median; hole: distance to the nearest unmatched pixel of interest; cos: incidence):", "",
+              "| variant | class | points | RMS m | NMAD m | mean m | share of squared error |",
+              "|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        for cls, c in (r.get("height_error_breakdown") or {}).items():
+            lines.append(f"| {name} | {cls} | {100 * c['points_fraction']:.2f}% | {c['rms_m']:.3f} | "
+                         f"{c['nmad_m']:.3f} | {c['mean_m']:+.4f} | {100 * c['squared_error_share']:.1f}% |")
     lines += ["", "Sub-pixel refinement (issue #29.1): iterations (largest over the chunks), final step (the 90th "
               "percentile of a chunk's steps, largest chunk), and for the reference band its surface minus the "
               "pyramid band's on the same pair, per slope-grid cell:", "",
