@@ -13,7 +13,8 @@ memory is per variant):
   ours-lsm9          ours-c2f with a 9 px sub-pixel window (`pipeline surface --lsm-window-px 9`; default 7)
   ours-c2f-3it, ours-reference-3it  the same with the refinement before issue #29.1 (3 fixed iterations);
                   ours-reference also reports its surface minus the pyramid band's (same pair, per cell);
-                  suffix -keep-restless: converged, keeping the pixels still moving at the last iteration
+                  suffix -keep-restless: converged, keeping the pixels still moving at the last iteration;
+                  suffix -lr1: the left-right check at 1 px (MatchParams.lr_tolerance_px before #29.8)
   plain-sgbm      plain full-range OpenCV SGBM (3-way, block 5, common settings) on the same rectified pair,
                   the site's whole depth range, no refinement, triangulated the same way, epoch 0
 and compares every point with the twin's true epoch-0 surface: the depth error along the left camera's ray
@@ -329,7 +330,8 @@ def _variant(name: str, twin: str, q: Any) -> None:
     else:
         fixed3 = name.endswith("-3it")  # the refinement before issue #29.1: 3 iterations, no convergence test
         keep_restless = name.endswith("-keep-restless")  # converged, but pixels still moving are kept
-        name = name.removesuffix("-3it").removesuffix("-keep-restless")
+        lr1 = name.endswith("-lr1")  # the left-right check before issue #29.8
+        name = name.removesuffix("-3it").removesuffix("-keep-restless").removesuffix("-lr1")
         params = SurfaceParams(cell_height="median" if name == "ours-median-cells" else "plane")
         if fixed3:
             params = replace(params, match=replace(params.match, subpixel=replace(
@@ -337,6 +339,8 @@ def _variant(name: str, twin: str, q: Any) -> None:
         if keep_restless:
             params = replace(params, match=replace(params.match, subpixel=replace(params.match.subpixel,
                                                                                   restless_step_px=None)))
+        if lr1:
+            params = replace(params, match=replace(params.match, lr_tolerance_px=1.0))
         if name == "ours-own-cells":
             params = replace(params, cell_neighbour_weight=0.0)
         if name == "ours-sgbm-levels":

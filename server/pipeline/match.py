@@ -55,7 +55,13 @@ class MatchParams:
     mode: str = "3way"  # "3way" (bounded memory), "hh" (8 paths, full image), "sgbm" (5 paths)
     tile_px: int = 768
     tile_overlap_px: int = 48
-    lr_tolerance_px: float = 1.0
+    # issue #29.8: 1.0 px kept pixels that half-failed the check, most next to holes (full-res flank twin: the
+    # points beside an unmatched pixel 13 cm RMS along Ze, 45 % of the squared error). 0.5 px: points' height
+    # RMS along Ze flank 6.2 -> 5.7 cm for 2.1 % of the points, saxe 4.2 -> 4.1 cm for 1.1 %, the flank DEM
+    # 10.2 -> 9.1 cm (surface_twin_x1_flank_lr.md, surface_twin_x1_lr.md); the close-range Motorcycle pair
+    # keeps more pixels within 1 px of the truth than plain SGBM (79.7 / 78.4 %) at bad-1 4.7 / 7.9 %
+    # (surface_close_range.md)
+    lr_tolerance_px: float = 0.5
     discontinuity_step_px: int = 2
     discontinuity_threshold_px: float = 2.0
     discontinuity_min_agree: float = 0.5

@@ -119,8 +119,8 @@ def _band_from_coarse(left: U8, right: U8, d_lo: float, d_hi: float, p: SurfaceP
     level's error grows four-fold at the next, and a prediction off by more than the band, or with steps that
     are not in the ground, leaves the residual search nothing to find. A range that spans at most
     coarse_max_range_px at full resolution needs no pyramid: (None, 0) and the whole range is searched there
-    (a close-range pair, Middlebury Motorcycle at 1:5: within 1 px of the truth on 80.0 % of its pixels
-    against 75.5 % through a level at quarter size, which loses the thin parts; plain SGBM 78.4 %).
+    (a close-range pair, Middlebury Motorcycle at 1:5: within 1 px of the truth on 79.7 % of its pixels
+    against 75.5 % before #29.8, through a level at quarter size that loses the thin parts; plain SGBM 78.4 %).
     """
     span = max(d_hi - d_lo, 1.0)
     levels = 0
