@@ -99,6 +99,15 @@ def _prediction_weights(xy: FloatArray, nbr: NDArray[np.int64], w: FloatArray, r
     return g
 
 
+def update_probabilities(prob: FloatArray, support: FloatArray, valid: BoolArray,
+                         p: RelaxationParams) -> tuple[FloatArray, float]:
+    """One round of eq. 14: c0 p + c1 support over the valid candidates, renormalised; and the largest change."""
+    q = np.where(valid, p.c0 * prob + p.c1 * support, 0.0)
+    qs = q.sum(axis=1, keepdims=True)
+    new = np.where(qs > 0, q / np.where(qs > 0, qs, 1.0), prob)
+    return new, float(np.max(np.abs(new - prob)))
+
+
 def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArray, valid: BoolArray,
           params: RelaxationParams | None = None) -> RelaxationResult:
     """Run the relaxation for F features with n candidates: positions (F, 2|3), disparity (F, n, 3)."""
@@ -154,13 +163,7 @@ def relax(positions_m: FloatArray, disparity_m: FloatArray, similarity: FloatArr
         c = np.exp(-np.sqrt(np.einsum("pc,pc->p", d_ik, d_ik)) / p.lambda_m)  # eq. 13: exp(-|e_i - e_k| / lambda)
         # eq. 14, dp: sum_k w_k sum_l C p_kl over the valid pairs (an invalid one carries no support)
         support = np.bincount(target, weights=pair_w * c * prob[nj, mi], minlength=f * n).reshape(f, n)
-        support = support / w_sum[:, None]
-        q = p.c0 * prob + p.c1 * support
-        q = np.where(valid, q, 0.0)
-        qs = q.sum(axis=1, keepdims=True)
-        new = np.where(qs > 0, q / np.where(qs > 0, qs, 1.0), prob)
-        change = float(np.max(np.abs(new - prob)))
-        prob = new
+        prob, change = update_probabilities(prob, support / w_sum[:, None], valid, p)
         if change <= p.tolerance:
             converged = True
             break

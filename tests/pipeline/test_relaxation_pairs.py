@@ -11,7 +11,13 @@ import pytest
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from server.pipeline.relaxation import RelaxationParams, RelaxationResult, _prediction_weights, relax
+from server.pipeline.relaxation import (
+    RelaxationParams,
+    RelaxationResult,
+    _prediction_weights,
+    relax,
+    update_probabilities,
+)
 
 F64 = NDArray[np.float64]
 
@@ -48,11 +54,7 @@ def dense_relax(positions_m: F64, disparity_m: F64, similarity: F64, valid: NDAr
         d_ik = resid_vec[:, :, None, None, :] - resid_vec[nbr][:, None, :, :, :]
         c = np.where(pair_valid, np.exp(-np.sqrt(np.einsum("...c,...c->...", d_ik, d_ik)) / p.lambda_m), 0.0)
         support = np.einsum("fk,fikl,fkl->fi", w, c, prob[nbr]) / w_sum[:, None]
-        q = np.where(valid, p.c0 * prob + p.c1 * support, 0.0)
-        qs = q.sum(axis=1, keepdims=True)
-        new = np.where(qs > 0, q / np.where(qs > 0, qs, 1.0), prob)
-        change = float(np.max(np.abs(new - prob)))
-        prob = new
+        prob, change = update_probabilities(prob, support, valid, p)
         if change <= p.tolerance:
             converged = True
             break
