@@ -72,9 +72,29 @@ def get_logger(component: str) -> EventLogger:
     return EventLogger(component)
 
 
+class StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
+    """A stream handler writing to whatever sys.stderr is when a line is logged (not when it was set up).
+
+    A process that replaces sys.stderr later (a test runner capturing output, a daemon redirecting it) would
+    otherwise keep writing to the closed stream it had at setup, and every later log line would fail.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> Any:
+        """The current sys.stderr."""
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: Any) -> None:
+        """Ignored: the stream is always the current sys.stderr."""
+
+
 def setup_logging(level: str = "info", with_time: bool = False) -> None:
     """Send every slopewatch log line to stderr in key=value form (call once per process)."""
-    handler = logging.StreamHandler(sys.stderr)
+    handler = StderrHandler()
     handler.setFormatter(KeyValueFormatter(with_time=with_time))
     root = logging.getLogger()
     root.handlers[:] = [handler]
