@@ -33,6 +33,7 @@ from server.pipeline.icp import (
     grid_to_points,
     icp_point_to_plane,
     voxel_icp_vectors,
+    voxel_vectors_consistent,
 )
 from server.pipeline.nuth_kaab import NuthKaabParams, apply_shift
 from server.pipeline.series import MEDIAN_SE, PointDisplacement, displacement_at
@@ -108,8 +109,10 @@ def _voxel_vectors(reference: EpochGrid, aligned: EpochGrid, changed: BoolArray,
     ref_pts, ref_n, rows, cols = grid_points_indexed(reference.height, reference.geometry)
     ep_pts, _ = grid_to_points(aligned.height, aligned.geometry)
     start, end, rms = voxel_icp_vectors(ref_pts, ref_n, changed[rows, cols], ep_pts, p)
-    return Vectors(start_m=start, end_m=end, quality=rms, probability=np.ones(len(rms)),
-                   residual_m=rms, method="voxel_icp_seed001", stats={"voxels": float(len(rms))})
+    keep = voxel_vectors_consistent(start, end, p)
+    return Vectors(start_m=start[keep], end_m=end[keep], quality=rms[keep], probability=np.ones(int(keep.sum())),
+                   residual_m=rms[keep], method="voxel_icp_seed001",
+                   stats={"voxels": float(len(rms)), "median_test_rejected": float(len(rms) - keep.sum())})
 
 
 def point_vectors(reference: EpochGrid, aligned: EpochGrid, points_xy: FloatArray, radius_m: float,

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from server.pipeline.grid import FloatArray, GridGeometry
+from server.pipeline.vector_outliers import median_test
 
 NMAD_K = 1.4826
 
@@ -201,6 +202,12 @@ class VoxelIcpParams:
     min_changed_fraction: float = 0.2  # voxels mostly stable give a null vector, not information
     min_points: int = 200  # a plane-fit needs far fewer, but a rough-surface lock needs texture in 3D
     max_distance_m: float = 1.0  # above the largest move between epochs (pairs beyond are not the same ground)
+    # the normalised median test (vector_outliers.py) against the adjacent voxels (within 1.5 voxels), as the
+    # area matcher's field: a voxel locked on the wrong ground disagrees with all its neighbours. eps 5 cm: the
+    # voxel fits' own scatter. Full-res twin, saxe epoch 2: one voxel 2.28 m off (fit RMS 0.23 m) took the
+    # > 0.5 m bin to 21.9 cm RMS; with the test 3 of 157 vectors dropped, 5.4 cm over all; epoch 1 keeps all 146
+    median_test: float | None = 2.0
+    median_test_eps_m: float = 0.05
 
 
 def _voxel_fit(source: FloatArray, target: FloatArray, normals: FloatArray, params: IcpParams,
@@ -269,3 +276,12 @@ def voxel_icp_vectors(ref_points: FloatArray, ref_normals: FloatArray, ref_chang
         rms.append(fit.rms_after_m)
     return (np.asarray(starts, dtype=np.float64).reshape(-1, 3), np.asarray(ends, dtype=np.float64).reshape(-1, 3),
             np.asarray(rms, dtype=np.float64))
+
+
+def voxel_vectors_consistent(start_m: FloatArray, end_m: FloatArray, params: VoxelIcpParams) -> NDArray[np.bool_]:
+    """True for the voxel vectors that pass the normalised median test against the adjacent voxels."""
+    if params.median_test is None:
+        return np.ones(len(start_m), dtype=bool)
+    return median_test(start_m, end_m - start_m, eps_m=params.median_test_eps_m, radius_m=1.5 * params.voxel_m,
+                       threshold=params.median_test)
+
