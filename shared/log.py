@@ -73,23 +73,21 @@ def get_logger(component: str) -> EventLogger:
 
 
 class StderrHandler(logging.StreamHandler):  # type: ignore[type-arg]
-    """A stream handler writing to whatever sys.stderr is when a line is logged (not when it was set up).
+    """The stderr of setup time; once that stream is closed, the sys.stderr of the moment.
 
-    A process that replaces sys.stderr later (a test runner capturing output, a daemon redirecting it) would
-    otherwise keep writing to the closed stream it had at setup, and every later log line would fail.
+    A test runner closes the stream it captured with after each test, and every later line would fail with a
+    'Logging error' traceback. The stream stays the one of setup while it is open: a Celery worker replaces
+    sys.stderr by a proxy that logs what is written to it, and writing there would loop the lines away.
     """
 
     def __init__(self) -> None:
         super().__init__(sys.stderr)
 
-    @property
-    def stream(self) -> Any:
-        """The current sys.stderr."""
-        return sys.stderr
-
-    @stream.setter
-    def stream(self, _value: Any) -> None:
-        """Ignored: the stream is always the current sys.stderr."""
+    def emit(self, record: logging.LogRecord) -> None:
+        """Write the record, first moving to the current sys.stderr if the stream of setup was closed."""
+        if getattr(self.stream, "closed", False):
+            self.stream = sys.stderr
+        super().emit(record)
 
 
 def setup_logging(level: str = "info", with_time: bool = False) -> None:
