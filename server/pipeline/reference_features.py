@@ -40,6 +40,12 @@ def array_sha256(array: NDArray[Any] | None) -> str:
     return h.hexdigest()
 
 
+def cached(cache: ReferenceFeatures | None, name: str, key: Callable[[], Mapping[str, Any]],
+           compute: Callable[[], Arrays]) -> Arrays:
+    """cache.get(name, key(), compute), or compute() when there is no cache (key() hashes masks: not then)."""
+    return compute() if cache is None else cache.get(name, key(), compute)
+
+
 class ReferenceFeatures:
     """Named feature arrays of one reference picture, computed once and read back from path while the key holds.
 

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from server.pipeline.reference_features import ReferenceFeatures, array_sha256
+from server.pipeline.reference_features import ReferenceFeatures, array_sha256, cached
 from server.pipeline.rotation_solver import kabsch, ransac_rotation, refine_rotation
 from server.pipeline.stabilise_features import (
     Matches,
@@ -401,11 +401,9 @@ def _coarse(ref_g: NDArray[np.uint8], img_g: NDArray[np.uint8], camera: CameraMo
     img_mask = None
     if mask is not None and p.max_rotation_deg is not None:
         radius = rotation_reach_px(camera, p.max_rotation_deg)
-        if cache is None:
-            img_mask = grow_mask(mask, radius)
-        else:  # the same for every epoch: kept beside the reference's features (0.25 s at 21 MP)
-            img_mask = cache.get("grown_mask", {"mask_sha256": array_sha256(mask), "radius_px": radius},
-                                 lambda: {"mask": grow_mask(mask, radius)})["mask"]
+        # the same for every epoch: kept beside the reference's features (0.25 s at 21 MP)
+        img_mask = cached(cache, "grown_mask", lambda: {"mask_sha256": array_sha256(mask), "radius_px": radius},
+                          lambda: {"mask": grow_mask(mask, radius)})["mask"]
     contrast, brightness = condition
     scales = _detection_scales(ref_g.shape[:2], img_mask if img_mask is not None else mask, p)
     if p.max_rotation_deg is None or contrast < 0.5 or brightness < 0.35:

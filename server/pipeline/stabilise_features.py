@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from server.pipeline.reference_features import ReferenceFeatures, array_sha256
+from server.pipeline.reference_features import ReferenceFeatures, array_sha256, cached
 
 Array = NDArray[np.float64]
 Gray = NDArray[np.uint8]
@@ -170,12 +170,9 @@ def sift_matches_at(ref: Gray, img: Gray, ref_mask: Gray | None, img_mask: Gray 
         k, d = _sift(ref_s, _level_mask(ref_mask, box, size), max_features, tile_px)
         return {"points": k, "descriptors": d}
 
-    if cache is None:
-        found = reference_sift()
-    else:
-        found = cache.get(f"sift-{scale:.6g}", {"box": list(box), "scale": scale, "max_features": max_features,
-                                                 "tile_px": tile_px, "mask_sha256": array_sha256(ref_mask)},
-                          reference_sift)
+    found = cached(cache, f"sift-{scale:.6g}",
+                   lambda: {"box": list(box), "scale": scale, "max_features": max_features, "tile_px": tile_px,
+                            "mask_sha256": array_sha256(ref_mask)}, reference_sift)
     kr, dr = found["points"], found["descriptors"]
     img_s, _, _ = _reduce_box(img, box, scale)
     ki, di = _sift(img_s, _level_mask(img_mask, box, size), max_features, tile_px)
@@ -343,20 +340,21 @@ def stable_corners(ref: Gray, mask: Gray | None, max_detect_px: int, count: int,
     """
     if count <= 0:
         return np.empty((0, 2))
-    if cache is not None:
-        key = {"shape": list(ref.shape), "max_detect_px": max_detect_px, "count": count,
-               "min_distance_px": min_distance_px, "mask_sha256": array_sha256(mask)}
-        got = cache.get("corners", key, lambda: {"points": stable_corners(ref, mask, max_detect_px, count,
-                                                                          min_distance_px)})
-        return np.asarray(got["points"], np.float64)
-    scale = detect_scale_for(ref.shape, max_detect_px)
-    small = _reduce(ref, scale)
-    m = None
-    if mask is not None:
-        m = _reduce(np.where(mask > 0, 255, 0).astype(np.uint8), scale)
-        m = np.where(m >= 128, 255, 0).astype(np.uint8)
-    pts = cv2.goodFeaturesToTrack(small, count, 0.01, min_distance_px, mask=m, blockSize=5)
-    if pts is None:
-        return np.empty((0, 2))
-    out: Array = (np.asarray(pts, np.float64).reshape(-1, 2) + 0.5) / scale - 0.5
-    return out
+
+    def corners() -> dict[str, NDArray[Any]]:
+        scale = detect_scale_for(ref.shape, max_detect_px)
+        small = _reduce(ref, scale)
+        m = None
+        if mask is not None:
+            m = _reduce(_binary(mask), scale)
+            m = np.where(m >= 128, 255, 0).astype(np.uint8)
+        pts = cv2.goodFeaturesToTrack(small, count, 0.01, min_distance_px, mask=m, blockSize=5)
+        if pts is None:
+            return {"points": np.empty((0, 2))}
+        return {"points": (np.asarray(pts, np.float64).reshape(-1, 2) + 0.5) / scale - 0.5}
+
+    def key() -> dict[str, Any]:
+        return {"shape": list(ref.shape), "max_detect_px": max_detect_px, "count": count,
+                "min_distance_px": min_distance_px, "mask_sha256": array_sha256(mask)}
+
+    return np.asarray(cached(cache, "corners", key, corners)["points"], np.float64)
