@@ -16,6 +16,11 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
+# the public data with ground truth: ../shared/data beside the checkout (two levels up from a worktree under
+# ../wt/NAME), or where SLOPEWATCH_SHARED_DATA says
+SHARED_DATA = Path(os.environ.get("SLOPEWATCH_SHARED_DATA") or next(
+    (p / "shared" / "data" for p in (ROOT.parent, ROOT.parent.parent) if (p / "shared" / "data").is_dir()),
+    ROOT.parent / "shared" / "data"))
 
 SERVE = """
 import sys, uvicorn

@@ -34,9 +34,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_common import SHARED_DATA  # noqa: E402
+
 from server.pipeline.match import MatchParams, match_pair, plain_sgbm  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = SHARED_DATA
 
 
 def _imread(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:

@@ -33,6 +33,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_common import SHARED_DATA  # noqa: E402
+
 from server.pipeline.rotation_solver import kabsch  # noqa: E402
 from server.pipeline.stabilise import (  # noqa: E402
     MODELS,
@@ -45,7 +47,7 @@ from shared.fsutil import atomic_write_text  # noqa: E402
 from shared.geometry.camera import CameraModel  # noqa: E402
 from shared.geometry.rotation import small_rotation_cam  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data"
+DATA = SHARED_DATA
 H13 = np.array([[7.6285898e-01, -2.9922929e-01, 2.2567123e02], [3.3443473e-01, 1.0143901e00, -7.6999973e01],
                 [3.4663091e-04, -1.4364524e-05, 1.0]])
 

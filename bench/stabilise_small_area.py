@@ -33,12 +33,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_common import SHARED_DATA  # noqa: E402
+
 from server.pipeline.stabilise import Stabilisation, StabiliseParams, focal_camera, stabilise  # noqa: E402
 from shared.fsutil import atomic_write_text  # noqa: E402
 from shared.geometry.camera import CameraModel  # noqa: E402
 from shared.geometry.rotation import small_rotation_cam  # noqa: E402
 
-DATA = Path(os.environ.get("SLOPEWATCH_SHARED_DATA", str(ROOT.parent / "shared" / "data")))
+DATA = SHARED_DATA
 MASKS = ROOT / "bench" / "data" / "belvedere_masks.json"
 IMAGES = {"cam1": ["IMG_2637", "IMG_2658", "IMG_2671", "IMG_2687"],
           "cam2": ["IMG_1112", "IMG_1133", "IMG_1146", "IMG_1162"]}

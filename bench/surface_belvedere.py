@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench_common import machine  # noqa: E402
+from bench_common import SHARED_DATA, machine  # noqa: E402
 
 from server.epoch.files import read_image  # noqa: E402
 from server.pipeline.feature_band import (  # noqa: E402
@@ -62,7 +62,7 @@ from shared.config.site import SiteConfig  # noqa: E402
 from shared.fsutil import atomic_write_text  # noqa: E402
 from shared.geometry.camera import Camera, CameraModel, Pose, camera_from_site  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data" / "icepy4d-belvedere"
+DATA = SHARED_DATA / "icepy4d-belvedere"
 ASSETS = DATA / "assets"
 REPORTS = ROOT / "bench" / "reports"
 AOI_FILE = ROOT / "bench" / "data" / "belvedere_aoi.json"

@@ -39,15 +39,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, os.environ.get("SLOPEWATCH_TREE", str(ROOT)))
 
+from bench_common import SHARED_DATA  # noqa: E402
+
 from server.pipeline.match import plain_sgbm  # noqa: E402
 from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
 from server.pipeline.stereo_surface import surface_from_pair  # noqa: E402
 from server.pipeline.triangulate import triangulate  # noqa: E402
 from shared.geometry.camera import Camera, CameraModel, Pose  # noqa: E402
 
-# ../shared beside the checkout (a worktree under ../wt/NAME: two levels up)
-DATA = next((p / "shared" / "data" / "middlebury2014-motorcycle-q" for p in (ROOT.parent, ROOT.parent.parent)
-             if (p / "shared" / "data").is_dir()), ROOT.parent / "shared" / "data" / "middlebury2014-motorcycle-q")
+DATA = SHARED_DATA / "middlebury2014-motorcycle-q"
 F_PX, CX_PX, CY_PX, DOFFS_PX, BASELINE_M = 994.978, 311.193, 254.877, 31.086, 0.193001
 TURN = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera axes of a picture turned clockwise
 
