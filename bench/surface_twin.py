@@ -54,6 +54,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from server.epoch.files import read_image  # noqa: E402
+from server.pipeline.dem_difference import nmad  # noqa: E402
 from server.pipeline.match import plain_sgbm  # noqa: E402
 from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
 from server.pipeline.stereo_surface import (  # noqa: E402
@@ -180,9 +181,8 @@ def height_error_breakdown(errs: dict[str, np.ndarray], classes: dict[str, np.nd
         e = dz[sel]
         if not e.size:
             continue
-        med = float(np.median(e))
         out[name] = {"points_fraction": float(sel.mean()), "rms_m": float(np.sqrt(np.mean(e * e))),
-                     "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "mean_m": float(np.mean(e)),
+                     "nmad_m": nmad(e), "mean_m": float(np.mean(e)),
                      "squared_error_share": float(np.sum(e * e) / max(total, 1e-30))}
     return out
 
@@ -214,7 +214,7 @@ def dem_errors(twin: Path, grid: Any) -> dict[str, Any]:
     def stats(e: np.ndarray) -> dict[str, float]:
         med = float(np.median(e))
         return {"cells": int(e.size), "rms_m": float(np.sqrt(np.mean(e ** 2))), "median_m": med,
-                "nmad_m": float(1.4826 * np.median(np.abs(e - med))), "gt_10cm": float(np.mean(np.abs(e) > 0.1)),
+                "nmad_m": nmad(e), "gt_10cm": float(np.mean(np.abs(e) > 0.1)),
                 "gt_50cm": float(np.mean(np.abs(e) > 0.5))}
 
     return {"all": stats(err[fin]), "usable": stats(err[fin & usable])}
@@ -224,7 +224,7 @@ def _stats(err: np.ndarray) -> dict[str, float]:
     a = np.abs(err)
     med = float(np.median(err))
     return {"rms_m": float(np.sqrt(np.mean(err ** 2))), "median_m": med, "mean_m": float(np.mean(err)),
-            "nmad_m": float(1.4826 * np.median(np.abs(err - med))), "p95_abs_m": float(np.percentile(a, 95)),
+            "nmad_m": nmad(err), "p95_abs_m": float(np.percentile(a, 95)),
             "rms_inliers_m": float(np.sqrt(np.mean(err[a < 1.0] ** 2))),
             "gross_gt_1m_fraction": float(np.mean(a >= 1.0)), "gross_gt_50cm_fraction": float(np.mean(a >= 0.5))}
 
@@ -303,7 +303,7 @@ def _band_agreement(diff_m: np.ndarray) -> dict[str, float]:
     d = diff_m[np.isfinite(diff_m)]
     med = float(np.median(d))
     return {"cells": int(d.size), "mean_m": float(np.mean(d)), "median_m": med,
-            "nmad_m": float(1.4826 * np.median(np.abs(d - med))), "p90_abs_m": float(np.quantile(np.abs(d), 0.9))}
+            "nmad_m": nmad(d), "p90_abs_m": float(np.quantile(np.abs(d), 0.9))}
 
 
 def _variant(name: str, twin: str, q: Any) -> None:
