@@ -35,37 +35,26 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench_common import SHARED_DATA  # noqa: E402
+from middlebury import imread, load_motorcycle  # noqa: E402
 
 from server.pipeline.match import MatchParams, match_pair, plain_sgbm  # noqa: E402
 
 DATA = SHARED_DATA
 
 
-def _imread(path: Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
-    """cv2.imread that names a missing or unreadable file instead of returning None."""
-    img = cv2.imread(str(path), flags)
-    if img is None:
-        raise FileNotFoundError(f"{path}: missing or not an image OpenCV reads")
-    return np.asarray(img)
-
-
 def load_pairs() -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]]:
     """name -> (left, right, ground truth with NaN unknown, disparity search range)."""
     out = {}
-    m = DATA / "middlebury2014-motorcycle-q"
-    gt = np.load(m / "motorcycle_disp.npz")["arr_0"].astype(np.float32)
-    gt[~np.isfinite(gt)] = np.nan
-    out["motorcycle-q"] = (_imread(m / "motorcycle_left.png"), _imread(m / "motorcycle_right.png"),
-                           gt, (0, 80))
+    out["motorcycle-q"] = (*load_motorcycle(), (0, 80))
     c = DATA / "middlebury2003-cones-q"
-    gt = _imread(c / "disp_left.tif", cv2.IMREAD_UNCHANGED).astype(np.float32)
+    gt = imread(c / "disp_left.tif", cv2.IMREAD_UNCHANGED).astype(np.float32)
     gt[gt == 0] = np.nan
-    out["cones-q"] = (_imread(c / "left.png", cv2.IMREAD_GRAYSCALE),
-                      _imread(c / "right.png", cv2.IMREAD_GRAYSCALE), gt, (0, 64))
+    out["cones-q"] = (imread(c / "left.png", cv2.IMREAD_GRAYSCALE),
+                      imread(c / "right.png", cv2.IMREAD_GRAYSCALE), gt, (0, 64))
     t = DATA / "middlebury2001-tsukuba"
-    gt = _imread(t / "truedisp.row3.col3.pgm", cv2.IMREAD_UNCHANGED).astype(np.float32) / 16.0
+    gt = imread(t / "truedisp.row3.col3.pgm", cv2.IMREAD_UNCHANGED).astype(np.float32) / 16.0
     gt[gt == 0] = np.nan
-    out["tsukuba"] = (_imread(t / "scene1.row3.col3.ppm"), _imread(t / "scene1.row3.col4.ppm"),
+    out["tsukuba"] = (imread(t / "scene1.row3.col3.ppm"), imread(t / "scene1.row3.col4.ppm"),
                       gt, (0, 16))
     return out
 

@@ -39,32 +39,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, os.environ.get("SLOPEWATCH_TREE", str(ROOT)))
 
-from bench_common import SHARED_DATA  # noqa: E402
+from middlebury import MOTORCYCLE, load_motorcycle  # noqa: E402
 
+from server.pipeline.dem_difference import nmad  # noqa: E402
 from server.pipeline.match import plain_sgbm  # noqa: E402
 from server.pipeline.rectify import rectify_pair, remap_image, valid_mask  # noqa: E402
 from server.pipeline.stereo_surface import surface_from_pair  # noqa: E402
 from server.pipeline.triangulate import triangulate  # noqa: E402
 from shared.geometry.camera import Camera, CameraModel, Pose  # noqa: E402
 
-DATA = SHARED_DATA / "middlebury2014-motorcycle-q"
 F_PX, CX_PX, CY_PX, DOFFS_PX, BASELINE_M = 994.978, 311.193, 254.877, 31.086, 0.193001
 TURN = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera axes of a picture turned clockwise
-
-
-def _imread(path: Path) -> np.ndarray:
-    """cv2.imread that names a missing or unreadable file instead of returning None."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"{path}: missing or not an image OpenCV reads")
-    return np.asarray(img)
-
-
-def load_motorcycle(data: Path = DATA) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Left, right picture and the left ground-truth disparity (NaN unknown; the file's +inf)."""
-    gt = np.load(data / "motorcycle_disp.npz")["arr_0"].astype(np.float32)
-    gt[~np.isfinite(gt)] = np.nan
-    return _imread(data / "motorcycle_left.png"), _imread(data / "motorcycle_right.png"), gt
 
 
 def cameras(layout: str, size: tuple[int, int], scale: float) -> tuple[Camera, Camera]:
@@ -115,7 +100,7 @@ def score(xyz_m: np.ndarray, gt: np.ndarray, scale: float) -> tuple[dict[str, An
              "depth_error_nmad_mm": float("nan")}
     if err.size:
         dz = z[inside][known] * err / (d[known] + DOFFS_PX)  # dZ = Z dd / (d + doffs)
-        stats["depth_error_nmad_mm"] = float(1.4826e3 * np.median(np.abs(dz - np.median(dz))))
+        stats["depth_error_nmad_mm"] = 1e3 * nmad(dz)
     return stats, covered, good
 
 
@@ -209,7 +194,7 @@ def main() -> int:
         "benchmark": "surface_close_range", "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "opencv": cv2.__version__, "numpy": np.__version__},
-        "inputs": {"pair": str(DATA), "image_px": [gt.shape[1], gt.shape[0]],
+        "inputs": {"pair": str(MOTORCYCLE), "image_px": [gt.shape[1], gt.shape[0]],
                    "truth_pixels": int(np.isfinite(gt).sum()),
                    "scale_geometry": args.scale_geometry, "baseline_m": BASELINE_M * args.scale_geometry,
                    "depth_range_m": list(depth_range), "object_depth_m": [z_lo, z_med, z_hi], "runs": args.runs,
