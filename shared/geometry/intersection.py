@@ -23,7 +23,7 @@ def intersect_rays(centres: FloatArray, directions: FloatArray) -> FloatArray:
     b = np.einsum("cnij,cj->ni", proj, c)
     n = a.shape[0]
     out = np.full((n, 3), np.nan)
-    ok = np.all(np.isfinite(a.reshape(n, -1)), axis=1) & np.all(np.isfinite(b), axis=1)
+    ok = np.all(np.isfinite(a.reshape(n, 9)), axis=1) & np.all(np.isfinite(b), axis=1)
     ok[ok] = np.abs(np.linalg.det(a[ok])) > 1e-12  # parallel rays: no single closest point
     if ok.any():
         out[ok] = np.linalg.solve(a[ok], b[ok][..., None])[..., 0]

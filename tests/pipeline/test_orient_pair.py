@@ -180,6 +180,15 @@ def test_orient_pair_command_fixes_the_rows_and_writes_the_site(rendered, tmp_pa
         assert rep["moved_m"] > 0.3
 
 
+def test_orient_pair_command_with_every_gcp_used_has_no_check_points(rendered, tmp_path, capsys):
+    p = _write_case(tmp_path, rendered)
+    assert main([*_args(p), "--json"]) == 0  # no --check: every GCP in the adjustment, none left to check
+    out = json.loads(capsys.readouterr().out)
+    assert out["check_points"] == []
+    assert [c["label"] for c in out["control_points"]] == ["G0", "G1", "G2", "G3", "G4"]
+    assert out["row_error_px"]["after"] < 0.3
+
+
 @pytest.mark.parametrize(("extra", "message"), [
     (["--check", "G9"], "not among the GCPs seen in both pictures"),
     (["--check", "G3", "--right-points", "RIGHT_WITHOUT_G3"], "not among the GCPs seen in both pictures"),

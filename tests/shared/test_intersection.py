@@ -28,3 +28,9 @@ def test_parallel_or_non_finite_rays_give_nan_not_an_exception() -> None:
     out = intersect_rays(centres, dirs)
     assert np.isnan(out[0]).all() and np.isnan(out[1]).all()
     np.testing.assert_allclose(out[2], [75.0, 375.0, 0.0], atol=1e-9)
+
+
+def test_an_empty_bundle_gives_no_points_not_an_exception() -> None:
+    centres = np.array([[0.0, 0.0, 0.0], [150.0, 0.0, 0.0]])
+    out = intersect_rays(centres, np.empty((2, 0, 3)))
+    assert out.shape == (0, 3)
