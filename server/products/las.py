@@ -24,14 +24,26 @@ VLR_USER = "slopewatch"
 VLR_RECORD = 1
 
 
+CHUNK_POINTS = 1 << 20  # points packed and written at a time: the buffers stay ~40 MB whatever the cloud's size
+
+
 def write_points_las(path: str | Path, xyz_m: NDArray[np.float64], rgb: NDArray[np.uint8],
                      precision_m: NDArray[np.floating], crs_epsg: int | None, resolution_m: float = 0.001) -> None:
-    """Write a LAS file atomically (coordinates stored at resolution_m; colour scaled to 16 bits)."""
+    """Write a LAS file atomically (coordinates stored at resolution_m; colour scaled to 16 bits).
+
+    The points are packed into laspy's record chunk by chunk (laspy's own scaling: round((x - offset) / scale))
+    and streamed through its writer, which grows the header's bounds and counts over the chunks: the same
+    bytes as one LasData of the whole cloud, without a second copy of it or laspy's growing of an empty record.
+    """
+    n = len(xyz_m)
+    if not (len(rgb) == n and len(precision_m) == n):
+        raise ValueError("xyz, rgb and precision must have one row per point")
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.add_extra_dim(laspy.ExtraBytesParams(name="precision", type=np.float32,
                                                 description="1-sigma along ray, m"))
     header.generating_software = f"slopewatch pointcloud v{FORMAT_VERSION}"
-    mins = xyz_m.min(axis=0) if len(xyz_m) else np.zeros(3)
+    # column by column: the same minima as xyz_m.min(axis=0), several times faster on an (N, 3) array
+    mins = np.array([xyz_m[:, i].min() for i in range(3)]) if n else np.zeros(3)
     header.offsets = np.floor(mins)
     header.scales = np.array([resolution_m] * 3)
     header.vlrs.append(laspy.VLR(user_id=VLR_USER, record_id=VLR_RECORD, description="format_version",
@@ -40,15 +52,26 @@ def write_points_las(path: str | Path, xyz_m: NDArray[np.float64], rgb: NDArray[
         wkt = CRS.from_epsg(crs_epsg).to_wkt()
         header.vlrs.append(WktCoordinateSystemVlr(wkt))
         header.global_encoding.wkt = True
-    las = laspy.LasData(header)
-    las.x, las.y, las.z = xyz_m[:, 0], xyz_m[:, 1], xyz_m[:, 2]
     scale16 = np.uint16(257)
-    las.red = rgb[:, 0].astype(np.uint16) * scale16
-    las.green = rgb[:, 1].astype(np.uint16) * scale16
-    las.blue = rgb[:, 2].astype(np.uint16) * scale16
-    las.precision = np.asarray(precision_m, np.float32)
-    with atomic_writer(path) as fh:
-        las.write(fh)
+    offsets, scales = header.offsets, header.scales
+    if n:
+        maxs = np.array([xyz_m[:, i].max() for i in range(3)])
+        top = np.iinfo(np.int32).max * scales + offsets
+        if not (np.isfinite(maxs).all() and np.isfinite(mins).all() and (maxs <= top).all()):
+            raise ValueError(f"{path}: coordinates up to {maxs.tolist()} m do not fit a LAS file at {resolution_m} m "
+                             f"resolution from the offset {offsets.tolist()} (or are not finite)")
+    with atomic_writer(path) as fh, laspy.LasWriter(fh, header, do_compress=False, closefd=False) as writer:
+        for a in range(0, n, CHUNK_POINTS):
+            b = min(n, a + CHUNK_POINTS)
+            rec = laspy.PackedPointRecord.zeros(b - a, writer.header.point_format)
+            for i, name in enumerate("XYZ"):
+                rec.array[name] = np.round((xyz_m[a:b, i] - offsets[i]) / scales[i])
+            for i, name in enumerate(("red", "green", "blue")):
+                rec.array[name] = rgb[a:b, i].astype(np.uint16) * scale16
+            rec.array["precision"] = np.asarray(precision_m[a:b], np.float32)
+            writer.write_points(rec)
+        if n == 0:
+            writer.header.mins = writer.header.maxs = np.zeros(3)  # what LasData writes for an empty cloud
 
 
 def read_las(path: str | Path) -> tuple[laspy.LasData, int | None]:

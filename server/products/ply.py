@@ -57,19 +57,26 @@ def _header(kind: str, vertex_dtype: np.dtype[np.void], n_vertex: int, n_face: i
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
+CHUNK_POINTS = 1 << 20  # records packed and written at a time (31 MB), not a second copy of the whole cloud
+
+
 def write_points_ply(path: str | Path, xyz_m: NDArray[np.float64], rgb: NDArray[np.uint8],
                      precision_m: NDArray[np.floating], comments: list[str] | None = None) -> None:
-    """Write a binary PLY point cloud atomically (precision: 1-sigma, metres)."""
+    """Write a binary PLY point cloud atomically (precision: 1-sigma, metres), CHUNK_POINTS records at a time."""
     n = len(xyz_m)
     if not (len(rgb) == n and len(precision_m) == n):
         raise ValueError("xyz, rgb and precision must have one row per point")
-    rec = np.empty(n, point_dtype())
-    rec["x"], rec["y"], rec["z"] = xyz_m[:, 0], xyz_m[:, 1], xyz_m[:, 2]
-    rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    rec["precision"] = precision_m
+    dtype = point_dtype()
+    buf = np.empty(min(n, CHUNK_POINTS), dtype)
     with atomic_writer(path) as fh:
-        fh.write(_header(POINTS_FORMAT, rec.dtype, n, None, comments or []))
-        fh.write(rec.data)  # the record buffer itself: no second copy of a 6 M-point cloud
+        fh.write(_header(POINTS_FORMAT, dtype, n, None, comments or []))
+        for a in range(0, n, CHUNK_POINTS):
+            b = min(n, a + CHUNK_POINTS)
+            rec = buf[:b - a]
+            rec["x"], rec["y"], rec["z"] = xyz_m[a:b, 0], xyz_m[a:b, 1], xyz_m[a:b, 2]
+            rec["red"], rec["green"], rec["blue"] = rgb[a:b, 0], rgb[a:b, 1], rgb[a:b, 2]
+            rec["precision"] = precision_m[a:b]
+            fh.write(rec.data)  # the record buffer itself, no bytes copy
 
 
 def write_mesh_ply(path: str | Path, vertices_m: NDArray[np.float64], rgb: NDArray[np.uint8],

@@ -98,6 +98,58 @@ def test_newer_las_is_refused(tmp_path, cloud, monkeypatch):
         read_las(tmp_path / "c.las")
 
 
+def test_ply_written_in_chunks_is_the_one_block_file(tmp_path, cloud, monkeypatch):
+    xyz, rgb, sigma = cloud
+    write_points_ply(tmp_path / "one.ply", xyz, rgb, sigma, comments=["x"])
+    monkeypatch.setattr(ply_mod, "CHUNK_POINTS", 777)  # several chunks and a short last one
+    write_points_ply(tmp_path / "chunks.ply", xyz, rgb, sigma, comments=["x"])
+    assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "chunks.ply").read_bytes()
+
+
+def _lasdata_file(path, xyz, rgb, sigma, crs_epsg):
+    """The writer before chunking: one laspy LasData of the whole cloud (the reference for the bytes)."""
+    import laspy
+    from laspy.vlrs.known import WktCoordinateSystemVlr
+    from rasterio.crs import CRS
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.add_extra_dim(laspy.ExtraBytesParams(name="precision", type=np.float32, description="1-sigma along ray, m"))
+    header.generating_software = "slopewatch pointcloud v1"
+    header.offsets = np.floor(xyz.min(axis=0))
+    header.scales = np.array([0.001] * 3)
+    header.vlrs.append(laspy.VLR(user_id="slopewatch", record_id=1, description="format_version", record_data=b"1"))
+    header.vlrs.append(WktCoordinateSystemVlr(CRS.from_epsg(crs_epsg).to_wkt()))
+    header.global_encoding.wkt = True
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.red, las.green, las.blue = (rgb[:, i].astype(np.uint16) * np.uint16(257) for i in range(3))
+    las.precision = sigma
+    las.write(str(path))
+
+
+@pytest.mark.parametrize("chunk", [1 << 20, 999])
+def test_las_chunks_give_the_bytes_of_one_lasdata(tmp_path, cloud, monkeypatch, chunk):
+    xyz, rgb, sigma = cloud
+    monkeypatch.setattr(las_mod, "CHUNK_POINTS", chunk)
+    write_points_las(tmp_path / "new.las", xyz, rgb, sigma, crs_epsg=2056)
+    _lasdata_file(tmp_path / "old.las", xyz, rgb, sigma, 2056)
+    new, old = (tmp_path / "new.las").read_bytes(), (tmp_path / "old.las").read_bytes()
+    las, _ = read_las(tmp_path / "new.las")
+    start = las.header.offset_to_point_data
+    # the header (bounds, counts) and the points byte for byte; the extra-bytes VLR between them holds
+    # deprecated fields that laspy leaves uninitialised, whichever way it is written
+    assert len(new) == len(old) and new[:375] == old[:375] and new[start:] == old[start:]
+
+
+def test_las_refuses_coordinates_beyond_its_integers(tmp_path, cloud):
+    xyz, rgb, sigma = cloud
+    far = xyz.copy()
+    far[0, 2] = 5e7  # 50 000 km above the offset: more millimetres than an int32 holds
+    with pytest.raises(ValueError, match="do not fit a LAS file"):
+        write_points_las(tmp_path / "c.las", far, rgb, sigma, crs_epsg=None)
+    assert not list(tmp_path.iterdir())
+
+
 def test_txt_round_trip_and_sidecar(tmp_path, cloud):
     xyz, rgb, _ = cloud
     write_points_txt(tmp_path / "c.txt", xyz, rgb, crs_epsg=2056, chunk=1234)

@@ -1,0 +1,292 @@
+"""Bench (issue #25): the SURFACE stage of a later full-resolution twin epoch alone, head against a base commit.
+
+The twin's epoch 0 is processed once as the reference (all stages) and epoch 1 is stabilised against it, by
+the base commit's code (the shared set-up; bench/out/surface_speed/data). Each timed run is a fresh process
+that calls build_surface, the queue's surface stage, on that stabilised epoch with the server's surface
+options (what surface_stage does, without the manifest), with base and head alternating, --repeats times:
+wall, CPU (user + sys of the call), peak RSS of the process and the stage's own timings. The last run of
+each is compared file by file: the clouds' points, the grids' bands and the mesh, bitwise or by their
+largest difference.
+
+Run: .venv/bin/python bench/surface_speed.py [--repeats 3] [--base fb6d53d] [--twin DIR]
+     -> bench/reports/surface_speed.{json,md}
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "bench" / "out" / "surface_speed"
+REPORTS = ROOT / "bench" / "reports"
+# the full-res twin as bench/epoch_chain.py renders it: this tree's, else the other helper's (read only)
+TWIN_CANDIDATES = (ROOT / "bench" / "out" / "epoch_chain" / "twin",
+                   ROOT.parent / "speedchg" / "bench" / "out" / "epoch_chain" / "twin")
+DEFAULT_BASE = "fb6d53d"
+REF_ID, LATER_ID = 1, 2
+
+
+def _rss_mb() -> float:
+    """The process's peak RSS so far, MB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _context(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None) -> Any:
+    """The worker's EpochContext of a twin epoch in data (server.toml made by init_server when missing)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from epoch_chain import _captures
+
+    from server.context import ServerContext
+    from server.processing.stage_types import EpochContext, ReferenceInfo
+    from server.service import init_server
+
+    config = data / "server.toml"
+    if not config.exists():
+        init_server(data, twin / "site.toml")
+    ctx = ServerContext.open(config)
+    caps = _captures(twin / "epochs" / f"{twin_epoch:03d}")
+    reference = None
+    if reference_id is not None:
+        reference = ReferenceInfo(reference_id, _captures(twin / "epochs" / "000"),
+                                  ctx.paths.products / f"epoch-{reference_id:06d}", {})
+    return ctx, EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
+                             captures=caps, site=ctx.site, config=ctx.config,
+                             product_dir=ctx.paths.products / f"epoch-{epoch_id:06d}", results={},
+                             reference=reference, attempt=1)
+
+
+def setup(data: Path, twin: Path) -> dict[str, Any]:
+    """The reference epoch (every configured stage) and the later epoch's stages before surface."""
+    from dataclasses import replace
+
+    from server.processing.stages import resolve_stage
+
+    out: dict[str, Any] = {}
+    for twin_epoch, epoch_id, ref in ((0, REF_ID, None), (1, LATER_ID, REF_ID)):
+        ctx, ectx = _context(data, twin, twin_epoch, epoch_id, ref)
+        stages = list(ctx.config.processing.stages)
+        if ref is not None:
+            stages = stages[:stages.index("surface")]
+        results: dict[str, Any] = {}
+        for name in stages:
+            t0 = time.perf_counter()
+            res = resolve_stage(name)(replace(ectx, results=dict(results)))
+            results[name] = res.qc
+            out[f"epoch {epoch_id} {name}_s"] = time.perf_counter() - t0
+        ctx.close()
+    return out
+
+
+def timed_surface(data: Path, twin: Path, out: Path) -> dict[str, Any]:
+    """build_surface of the later epoch into out, as the queue's surface stage calls it: wall, CPU, peak RSS."""
+    from server.epoch.surface import build_surface
+    from server.processing.photogrammetry import epoch_site, pictures_of, reference_of, surface_options
+
+    ctx, ectx = _context(data, twin, 1, LATER_ID, REF_ID)
+    options = surface_options(ectx)
+    left, right = pictures_of(ectx).pair(options.left_camera, options.right_camera)
+    site, ref_surface = epoch_site(ectx), reference_of(ectx).surface_dir
+    if out.exists():
+        shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rss_before = _rss_mb()
+    load = os.getloadavg()[0]
+    u0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    result = build_surface(site, left, right, out, options, reference_surface=ref_surface, replace_out=True)
+    wall = time.perf_counter() - t0
+    u1 = resource.getrusage(resource.RUSAGE_SELF)
+    ctx.close()
+    return {"wall_s": wall, "cpu_s": (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime),
+            "peak_rss_mb": _rss_mb(), "rss_before_mb": rss_before, "load_1min": [load, os.getloadavg()[0]],
+            "timings_s": result.timings_s, "points": result.points, "out": str(out)}
+
+
+# --------------------------------------------------------------------------------------------- parent side
+
+def child(tree: Path, *args: str) -> dict[str, Any]:
+    """Run this file's child mode with tree's code first on the path; its JSON."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args], env=env, cwd=tree,
+                          capture_output=True, text=True, timeout=3600, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{tree}: {' '.join(args)}: {proc.stderr.strip()[-3000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def base_tree(rev: str) -> tuple[Path, str]:
+    """A detached worktree of rev under /tmp (made once), and the commit it is at."""
+    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    tree = Path("/tmp") / f"slopewatch-base-{sha[:12]}"
+    if not (tree / "server").is_dir():
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=ROOT, check=True,
+                       capture_output=True)
+    return tree, sha
+
+
+def find_twin(given: Path | None) -> Path:
+    """The rendered full-res twin (epochs 0 and 1): the given folder or the first candidate that holds it."""
+    for twin in ([given] if given else list(TWIN_CANDIDATES)):
+        if (twin / "epochs" / "001" / "right.jpg").exists():
+            return twin
+    raise SystemExit(f"no rendered full-res twin in {given or ', '.join(map(str, TWIN_CANDIDATES))}: run "
+                     "bench/epoch_chain.py once (it renders bench/out/epoch_chain/twin) or pass --twin")
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _max_diff(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Largest |a - b| where both are finite; None when the shapes or the NaN patterns differ."""
+    if a.shape != b.shape or not np.array_equal(np.isfinite(a), np.isfinite(b)):
+        return None
+    fin = np.isfinite(a)
+    return float(np.max(np.abs(a[fin].astype(np.float64) - b[fin].astype(np.float64)))) if fin.any() else 0.0
+
+
+def compare(base: Path, head: Path) -> dict[str, Any]:
+    """Each product of two surface folders: bitwise equal, else its largest difference per field or band."""
+    import rasterio
+
+    from server.products.ply import read_ply
+
+    out: dict[str, Any] = {}
+    for f in sorted(p.name for p in base.iterdir()):
+        if f == "report.json":
+            rb, rh = (json.loads((d / f).read_text()) for d in (base, head))
+            out[f] = {"qc_equal": rb["qc"] == rh["qc"], "points_equal": rb["points"] == rh["points"]}
+            continue
+        hb, hh = base / f, head / f
+        if not hh.exists():
+            out[f] = {"missing_in_head": True}
+            continue
+        entry: dict[str, Any] = {"bitwise": _sha(hb) == _sha(hh)}
+        if not entry["bitwise"]:
+            if f.endswith(".ply"):
+                pb, ph = read_ply(hb), read_ply(hh)
+                vb, vh = pb.elements["vertex"], ph.elements["vertex"]
+                entry["vertices"] = [len(vb), len(vh)]
+                if len(vb) == len(vh):
+                    entry["max_diff"] = {n: _max_diff(vb[n], vh[n]) for n in vb.dtype.names or ()}
+            elif f.endswith(".tif"):
+                with rasterio.open(hb) as a, rasterio.open(hh) as b:
+                    entry["max_diff"] = [_max_diff(a.read(i), b.read(i)) for i in range(1, a.count + 1)]
+            elif f.endswith(".las"):
+                import laspy
+
+                la, lb = laspy.read(str(hb)), laspy.read(str(hh))
+                entry["points"] = [len(la.points), len(lb.points)]
+                if len(la.points) == len(lb.points):
+                    entry["max_diff"] = {n: _max_diff(np.asarray(la[n]), np.asarray(lb[n]))
+                                         for n in ("X", "Y", "Z", "red", "green", "blue", "precision")}
+        out[f] = entry
+    return out
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Medians of the runs (wall, CPU, each stage timing) and the largest peak RSS."""
+    keys = list(runs[0]["timings_s"])
+    return {"wall_median_s": statistics.median(r["wall_s"] for r in runs),
+            "cpu_median_s": statistics.median(r["cpu_s"] for r in runs),
+            "timings_median_s": {k: statistics.median(r["timings_s"][k] for r in runs) for k in keys},
+            "peak_rss_mb_max": max(r["peak_rss_mb"] for r in runs), "runs": runs}
+
+
+def markdown(r: dict[str, Any]) -> str:
+    """The report as Markdown."""
+    b, h = r["base"], r["head"]
+    lines = ["# The surface stage of a later full-res twin epoch, alone (issue #25)", "",
+             f"{r['created_utc']}, {r['machine']['platform']}, {r['machine']['cpus']} CPUs (shared with another "
+             f"helper's work: compare the ratios); twin {r['inputs']['twin']} (saxe seed 7, 5616 x 3744), "
+             "epoch 0 as the reference, epoch 1 stabilised against it (set up once by the base's code), then "
+             "`build_surface` with the server's surface options in a fresh process per run; base and head "
+             f"alternating, median of {r['inputs']['repeats']}.", "",
+             f"- base: `{r['commits']['base'][:12]}`", f"- head: `{r['commits']['head'][:12]}`", "",
+             "| | base | head | head / base |", "|---|---|---|---|"]
+    rows = [("**wall (s)**", b["wall_median_s"], h["wall_median_s"]),
+            ("CPU of the call (user + sys, s)", b["cpu_median_s"], h["cpu_median_s"])]
+    rows += [(k, b["timings_median_s"][k], h["timings_median_s"].get(k, float("nan")))
+             for k in b["timings_median_s"]]
+    rows.append(("peak RSS of the process (MB, max)", b["peak_rss_mb_max"], h["peak_rss_mb_max"]))
+    for name, vb, vh in rows:
+        lines.append(f"| {name} | {vb:.2f} | {vh:.2f} | {vh / vb if vb else float('nan'):.2f} |")
+    lines += ["", "Each run, wall / CPU (s): " + "; ".join(
+        f"{lab} " + ", ".join(f"{x['wall_s']:.1f}/{x['cpu_s']:.1f}" for x in r[lab]["runs"]) for lab in ("base", "head")),
+        "", "1-minute load before / after each run: " + "; ".join(
+        f"{lab} " + ", ".join(f"{x['load_1min'][0]:.1f}/{x['load_1min'][1]:.1f}" for x in r[lab]["runs"])
+        for lab in ("base", "head")),
+        "", "## Same results? (last run of each, file by file)", "", "| file | result |", "|---|---|"]
+    for f, e in r["compare"].items():
+        lines.append(f"| {f} | {json.dumps(e)} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    """Set up once, run base and head alternating, compare their products, write the report."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--base", default=DEFAULT_BASE)
+    ap.add_argument("--twin", type=Path, default=None)
+    ap.add_argument("--only", choices=("base", "head"), default=None, help="run one side only (profiling)")
+    ap.add_argument("--setup-child", nargs=2, metavar=("DATA", "TWIN"))
+    ap.add_argument("--child", nargs=3, metavar=("DATA", "TWIN", "OUT"))
+    a = ap.parse_args()
+    if a.setup_child:
+        print(json.dumps(setup(Path(a.setup_child[0]), Path(a.setup_child[1]))))
+        return 0
+    if a.child:
+        print(json.dumps(timed_surface(*(Path(x) for x in a.child))))
+        return 0
+    twin = find_twin(a.twin)
+    btree, bsha = base_tree(a.base)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "server", "shared"],
+                                cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip())
+    data = OUT / "data"
+    if not (data / "products" / f"epoch-{LATER_ID:06d}").is_dir():
+        shutil.rmtree(data, ignore_errors=True)
+        print("set-up:", child(btree, "--setup-child", str(data), str(twin)), flush=True)
+    trees = {"base": btree, "head": ROOT}
+    if a.only:
+        trees = {a.only: trees[a.only]}
+    runs: dict[str, list[dict[str, Any]]] = {k: [] for k in trees}
+    for rep in range(a.repeats):
+        for label, tree in trees.items():
+            res = child(tree, "--child", str(data), str(twin), str(OUT / "runs" / label / "surface"))
+            runs[label].append(res)
+            print(f"{label} run {rep + 1}: wall {res['wall_s']:.2f} s cpu {res['cpu_s']:.2f} s "
+                  f"peak {res['peak_rss_mb']:.0f} MB {res['timings_s']}", flush=True)
+    if a.only:
+        return 0
+    doc = {"bench": "surface_speed", "created_utc": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+           "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+           "inputs": {"twin": str(twin), "repeats": a.repeats, "reference_epoch": 0, "later_epoch": 1},
+           "commits": {"base": bsha, "head": head + ("+uncommitted" if dirty else "")},
+           "base": summarise(runs["base"]), "head": summarise(runs["head"]),
+           "compare": compare(OUT / "runs" / "base" / "surface", OUT / "runs" / "head" / "surface")}
+    REPORTS.mkdir(parents=True, exist_ok=True)
+    (REPORTS / "surface_speed.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    (REPORTS / "surface_speed.md").write_text(markdown(doc))
+    print(markdown(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
