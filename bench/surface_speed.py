@@ -45,6 +45,44 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+class RssSampler:
+    """The process's resident set every 20 ms in a thread, to place the peak among the stage's phases."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.samples: list[tuple[float, float]] = []
+        self._stop = threading.Event()
+        self._page_mb = os.sysconf("SC_PAGE_SIZE") / 2.0 ** 20
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        with open("/proc/self/statm") as fh:
+            while not self._stop.wait(0.02):
+                fh.seek(0)
+                self.samples.append((time.perf_counter(), int(fh.read().split()[1]) * self._page_mb))
+
+    def __enter__(self) -> RssSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def per_phase(self, t0: float, timings: dict[str, float]) -> dict[str, float]:
+        """Largest sampled RSS (MB) within each phase, the phases taken one after the other from t0."""
+        out: dict[str, float] = {}
+        start = t0
+        for name, dt in timings.items():
+            if name in ("total_s", "cloud_write_s"):  # the whole, and the cloud's writing beside the grids
+                continue
+            inside = [r for t, r in self.samples if start <= t < start + dt]
+            out[name] = round(max(inside), 0) if inside else float("nan")
+            start += dt
+        return out
+
+
 def _context(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None) -> Any:
     """The worker's EpochContext of a twin epoch in data (server.toml made by init_server when missing)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -106,14 +144,16 @@ def timed_surface(data: Path, twin: Path, out: Path) -> dict[str, Any]:
     rss_before = _rss_mb()
     load = os.getloadavg()[0]
     u0 = resource.getrusage(resource.RUSAGE_SELF)
-    t0 = time.perf_counter()
-    result = build_surface(site, left, right, out, options, reference_surface=ref_surface, replace_out=True)
-    wall = time.perf_counter() - t0
+    with RssSampler() as rss:
+        t0 = time.perf_counter()
+        result = build_surface(site, left, right, out, options, reference_surface=ref_surface, replace_out=True)
+        wall = time.perf_counter() - t0
     u1 = resource.getrusage(resource.RUSAGE_SELF)
     ctx.close()
     return {"wall_s": wall, "cpu_s": (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime),
             "peak_rss_mb": _rss_mb(), "rss_before_mb": rss_before, "load_1min": [load, os.getloadavg()[0]],
-            "timings_s": result.timings_s, "points": result.points, "out": str(out)}
+            "timings_s": result.timings_s, "points": result.points, "out": str(out),
+            "rss_mb_per_phase": rss.per_phase(t0, result.timings_s)}
 
 
 # --------------------------------------------------------------------------------------------- parent side
@@ -221,13 +261,15 @@ def markdown(r: dict[str, Any]) -> str:
              "| | base | head | head / base |", "|---|---|---|---|"]
     rows = [("**wall (s)**", b["wall_median_s"], h["wall_median_s"]),
             ("CPU of the call (user + sys, s)", b["cpu_median_s"], h["cpu_median_s"])]
-    rows += [(k, b["timings_median_s"][k], h["timings_median_s"].get(k, float("nan")))
-             for k in b["timings_median_s"]]
+    keys = dict.fromkeys([*b["timings_median_s"], *h["timings_median_s"]])
+    rows += [(k, b["timings_median_s"].get(k, float("nan")), h["timings_median_s"].get(k, float("nan")))
+             for k in keys]
     rows.append(("peak RSS of the process (MB, max)", b["peak_rss_mb_max"], h["peak_rss_mb_max"]))
     for name, vb, vh in rows:
         lines.append(f"| {name} | {vb:.2f} | {vh:.2f} | {vh / vb if vb else float('nan'):.2f} |")
     lines += ["", "Each run, wall / CPU (s): " + "; ".join(
-        f"{lab} " + ", ".join(f"{x['wall_s']:.1f}/{x['cpu_s']:.1f}" for x in r[lab]["runs"]) for lab in ("base", "head")),
+        f"{lab} " + ", ".join(f"{x['wall_s']:.1f}/{x['cpu_s']:.1f}" for x in r[lab]["runs"])
+        for lab in ("base", "head")),
         "", "1-minute load before / after each run: " + "; ".join(
         f"{lab} " + ", ".join(f"{x['load_1min'][0]:.1f}/{x['load_1min'][1]:.1f}" for x in r[lab]["runs"])
         for lab in ("base", "head")),
@@ -272,7 +314,7 @@ def main() -> int:
             res = child(tree, "--child", str(data), str(twin), str(OUT / "runs" / label / "surface"))
             runs[label].append(res)
             print(f"{label} run {rep + 1}: wall {res['wall_s']:.2f} s cpu {res['cpu_s']:.2f} s "
-                  f"peak {res['peak_rss_mb']:.0f} MB {res['timings_s']}", flush=True)
+                  f"peak {res['peak_rss_mb']:.0f} MB {res['timings_s']} rss {res['rss_mb_per_phase']}", flush=True)
     if a.only:
         return 0
     doc = {"bench": "surface_speed", "created_utc": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import platform
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -24,12 +25,14 @@ from server.epoch.surface_folder import (
     publish,
     read_reference,
     staging_dir,
+    write_cloud,
     write_epoch,
 )
 from server.pipeline.match import MatchParams
 from server.pipeline.stereo_surface import SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
 from server.pipeline.surface import NEIGHBOUR_WEIGHT
+from server.pipeline.triangulate import PointCloud
 from shared import __version__
 from shared.config.site import SiteConfig
 from shared.errors import SlopewatchError
@@ -122,10 +125,24 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
     aoi: list[NDArray[np.float64]] = [np.array(p.vertices_px, float) for p in site.areas_of_interest
                                       if p.camera == o.left_camera]
     t_load = time.perf_counter() - t_start
-    result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, o.params(),
-                               reference=reference, aoi_polygons_px=aoi)
     stage = staging_dir(out, replace=replace_out)
+    # the cloud is written in a thread while the grids are made (the stage reports success only after
+    # publish, when every file is complete and in place)
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="surface-cloud-writer")
+    cloud_job: list[Future[None]] = []
+    cloud_s: dict[str, float] = {}
+
+    def write_cloud_timed(cloud: PointCloud) -> None:
+        t = time.perf_counter()
+        write_cloud(stage, cloud, site.site_id, site.crs_epsg, o.cloud_formats)
+        cloud_s["cloud_write_s"] = time.perf_counter() - t
+
+    def write_cloud_meanwhile(cloud: PointCloud) -> None:
+        cloud_job.append(writer.submit(write_cloud_timed, cloud))
+
     try:
+        result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, o.params(),
+                                   reference=reference, aoi_polygons_px=aoi, on_cloud=write_cloud_meanwhile)
         t0 = time.perf_counter()
         timings = {"load_s": t_load, **result.timings_s}
         report: dict[str, Any] = {
@@ -143,8 +160,10 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
                          "python": platform.python_version()},
             "timings_s": timings,
         }
-        write_epoch(stage, result, site.site_id, site.crs_epsg, report, o.cloud_formats)
-        timings["write_s"] = time.perf_counter() - t0
+        write_epoch(stage, result, site.site_id, site.crs_epsg, report, o.cloud_formats,
+                    cloud_written=cloud_job[0] if cloud_job else None)
+        timings["write_s"] = time.perf_counter() - t0  # what is left after the grids
+        timings.update(cloud_s)  # the cloud's writing, beside the grids
         timings["total_s"] = time.perf_counter() - t_start
         rounded = {k: round(v, 3) for k, v in timings.items()}
         # the report again with the write timing (the folder is still private)
@@ -153,8 +172,11 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
         atomic_write_text(stage / "report.json", json.dumps(on_disk, indent=2, allow_nan=False) + "\n")
         publish(stage, out)
     except BaseException:
+        writer.shutdown(wait=True, cancel_futures=True)  # nothing may still write into the folder removed
         discard(stage)
         raise
+    finally:
+        writer.shutdown(wait=True)
     coverage = {k: float(v) for k, v in on_disk["coverage"].items()}
     return SurfaceResult(folder=out, points=len(result.cloud), coverage=coverage, qc=on_disk["qc"],
                          timings_s=rounded, report=on_disk, products=products_in(out, out.name))

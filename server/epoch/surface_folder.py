@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,7 @@ import numpy as np
 
 from server.pipeline.stereo_surface import EpochSurface, ReferenceSurface
 from server.pipeline.surface import GridSpec, SurfaceGrid
+from server.pipeline.triangulate import PointCloud
 from server.products.las import write_points_las
 from server.products.mesh import write_surface_mesh
 from server.products.ply import write_points_ply
@@ -104,24 +106,38 @@ def _grid_bands(grid: SurfaceGrid) -> np.ndarray:
     return np.stack([grid.height_m, count, grid.spread_m, grid.precision_m])
 
 
+def write_cloud(stage: Path, cloud: PointCloud, site_id: str, crs_epsg: int,
+                cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS) -> None:
+    """Write the point cloud into the staging folder in cloud_formats (one file each, atomically)."""
+    comments = _comments(site_id, crs_epsg)
+    if "ply" in cloud_formats:
+        write_points_ply(stage / "cloud.ply", cloud.xyz_m, cloud.rgb, cloud.sigma_m, comments)
+    if "las" in cloud_formats:
+        write_points_las(stage / "cloud.las", cloud.xyz_m, cloud.rgb, cloud.sigma_m, crs_epsg)
+    if "txt" in cloud_formats:
+        write_points_txt(stage / "cloud.txt", cloud.xyz_m, cloud.rgb, crs_epsg)
+
+
+def _comments(site_id: str, crs_epsg: int) -> list[str]:
+    return [f"site {site_id}", f"crs EPSG:{crs_epsg}", "precision = 1-sigma along the left ray, metres"]
+
+
 def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, report: dict[str, Any],
-                cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS) -> dict[str, str]:
+                cloud_formats: Sequence[str] = DEFAULT_CLOUD_FORMATS, *,
+                cloud_written: Future[None] | None = None) -> dict[str, str]:
     """Write every product into the staging folder (the cloud in cloud_formats); returns {product: file name}.
 
-    One after the other: written side by side (threads) to save about a second, the cloud writers' buffers
-    took the surface stage's peak from 2.83 to 3.07 GB in one of three full-res twin runs (epoch_chain_x1).
+    cloud_written: the cloud is being written already (write_cloud started by the caller, e.g. while the
+    grids were made): the other products are written meanwhile and the report last, once it has finished.
+    The cloud writers stream their points in chunks (las.py, ply.py), so that writing beside the grids adds
+    ~0.1 GB, not the 0.24 GB of whole-cloud buffers that took the peak from 2.83 to 3.07 GB in one of three
+    runs when the writers ran side by side before (epoch_chain_x1).
     """
     from server.products.geotiff import write_geotiff
 
-    c = result.cloud
-    comments = [f"site {site_id}", f"crs EPSG:{crs_epsg}", "precision = 1-sigma along the left ray, metres"]
-    if "ply" in cloud_formats:
-        write_points_ply(stage / "cloud.ply", c.xyz_m, c.rgb, c.sigma_m, comments)
-    if "las" in cloud_formats:
-        write_points_las(stage / "cloud.las", c.xyz_m, c.rgb, c.sigma_m, crs_epsg)
-    if "txt" in cloud_formats:
-        write_points_txt(stage / "cloud.txt", c.xyz_m, c.rgb, crs_epsg)
-    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, comments)
+    if cloud_written is None:
+        write_cloud(stage, result.cloud, site_id, crs_epsg, cloud_formats)
+    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, _comments(site_id, crs_epsg))
     _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
     frame = result.frame
     spec = result.slope_grid.spec
@@ -134,6 +150,8 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, 
                        "cols": spec.cols, "file": "surface_slope.tif"},
     }
     atomic_write_text(stage / "surface.json", json.dumps(meta, indent=2) + "\n")
+    if cloud_written is not None:
+        cloud_written.result()  # its error, if any, is the stage's
     products = {f"cloud_{f}": f"cloud.{f}" for f in CLOUD_FORMATS if f in cloud_formats}
     products.update({"mesh_ply": "mesh.ply", "surface_map": "surface_map.tif", "ortho_map": "ortho_map.tif",
                      "surface_slope": "surface_slope.tif", "ortho_slope": "ortho_slope.tif",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -251,8 +252,13 @@ def _depth_outside_range(rect: Rectification, rl: U8, rr: U8, depth_range_m: tup
 
 def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, depth_range_m: tuple[float, float],
                       params: SurfaceParams = SurfaceParams(), reference: ReferenceSurface | None = None,
-                      aoi_polygons_px: list[Array] | None = None) -> EpochSurface:
-    """All the stages for one epoch (original, distorted images; cameras with corrected orientations)."""
+                      aoi_polygons_px: list[Array] | None = None,
+                      on_cloud: Callable[[PointCloud], None] | None = None) -> EpochSurface:
+    """All the stages for one epoch (original, distorted images; cameras with corrected orientations).
+
+    on_cloud (optional) is called with the point cloud as soon as it has passed the QC tests, before the
+    grids are made: the caller may start writing it meanwhile (it must not change it).
+    """
     timings: dict[str, float] = {}
     for name, img, cam in (("left", left_img, left), ("right", right_img, right)):
         if img.shape[:2] != (cam.model.height_px, cam.model.width_px):
@@ -343,6 +349,8 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
         raise SurfaceInputError(f"median matching precision {median_sigma_px:.2f} px exceeds "
                                 f"{params.max_median_sigma_px} px: low contrast (fog, snow, haze, blur), or "
                                 "pictures that do not show the same ground")
+    if on_cloud is not None:
+        on_cloud(cloud)
 
     t0 = time.perf_counter()
     frame = reference.frame if reference is not None else fit_slope_frame(cloud.xyz_m, rng=params.seed)

@@ -264,3 +264,40 @@ def test_disparity_command_on_cones(tmp_path, capsys):
         assert main(full) == 1
         assert message in capsys.readouterr().err
     assert not (tmp_path / "bad.pfm").exists()
+
+
+@pytest.mark.parametrize("failing", ["cloud", "grid"])
+def test_surface_failing_beside_the_cloud_writer_leaves_nothing(epoch, tmp_path, monkeypatch, failing):
+    """The cloud is written in a thread while the grids are made: a failure of either (a full disk, a bad
+    grid) is the stage's error, and neither the output nor its staging folder is left behind."""
+    from server.epoch import surface as service
+    from server.pipeline import stereo_surface
+
+    tmp, site, _ = epoch
+    if failing == "cloud":
+        def full_disk(*args, **kwargs):
+            raise OSError(28, "No space left on device")
+        monkeypatch.setattr(service, "write_cloud", full_disk)
+    else:
+        def bad_grid(*args, **kwargs):
+            raise ValueError("grid of 1 x 1 cells is too large")
+        monkeypatch.setattr(stereo_surface, "map_view_surface", bad_grid)
+    out = tmp_path / "out"
+    try:
+        code = main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                     str(tmp / "R.jpg"), "--out", str(out)])
+    except (OSError, ValueError) as exc:  # the command lets an unexpected error through, with its traceback
+        assert ("No space left" if failing == "cloud" else "too large") in str(exc)
+    else:
+        assert code != 0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_surface_report_times_the_cloud_written_beside_the_grids(epoch, tmp_path):
+    tmp, site, _ = epoch
+    out = tmp_path / "out"
+    assert main(["pipeline", "surface", "--site", str(site), "--left", str(tmp / "L.jpg"), "--right",
+                 str(tmp / "R.jpg"), "--out", str(out)]) == 0
+    timings = json.loads((out / "report.json").read_text())["timings_s"]
+    assert timings["cloud_write_s"] > 0 and {"grid_s", "write_s", "total_s"} <= set(timings)
+    assert (out / "cloud.ply").stat().st_size > 0 and (out / "cloud.las").stat().st_size > 0
