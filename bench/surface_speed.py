@@ -285,6 +285,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--base", default=DEFAULT_BASE)
     ap.add_argument("--twin", type=Path, default=None)
+    ap.add_argument("--head", default=None, help="a commit to run as the head instead of this tree (a worktree of "
+                    "it under /tmp, so that the tree may change while the bench runs)")
     ap.add_argument("--only", choices=("base", "head"), default=None, help="run one side only (profiling)")
     ap.add_argument("--setup-child", nargs=2, metavar=("DATA", "TWIN"))
     ap.add_argument("--child", nargs=3, metavar=("DATA", "TWIN", "OUT"))
@@ -299,13 +301,17 @@ def main() -> int:
     btree, bsha = base_tree(a.base)
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                           check=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "server", "shared"],
-                                cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip())
+    htree = ROOT
+    if a.head:
+        htree, head = base_tree(a.head)
+    dirty = not a.head and bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                                "server", "shared"], cwd=ROOT, capture_output=True, text=True,
+                                               check=True).stdout.strip())
     data = OUT / "data"
     if not (data / "products" / f"epoch-{LATER_ID:06d}").is_dir():
         shutil.rmtree(data, ignore_errors=True)
         print("set-up:", child(btree, "--setup-child", str(data), str(twin)), flush=True)
-    trees = {"base": btree, "head": ROOT}
+    trees = {"base": btree, "head": htree}
     if a.only:
         trees = {a.only: trees[a.only]}
     runs: dict[str, list[dict[str, Any]]] = {k: [] for k in trees}
