@@ -28,6 +28,7 @@ from server.epoch.surface_folder import (
     write_cloud,
     write_epoch,
 )
+from server.pipeline.heap import limit_arenas
 from server.pipeline.match import MatchParams
 from server.pipeline.stereo_surface import SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
@@ -115,6 +116,7 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
     """
     o = options or SurfaceOptions()
     o.check()
+    limit_arenas()  # the strips matched in threads would otherwise leave fragmented arenas to the grids (heap.py)
     t_start = time.perf_counter()
     left_cam = oriented_camera(site, o.left_camera, "left-camera")
     right_cam = oriented_camera(site, o.right_camera, "right-camera")

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server.pipeline.feature_band import feature_disparities, interpolate_disparity
-from server.pipeline.match import MatchParams, MatchQC, fill_rows_linear, match_pair
+from server.pipeline.match import Disparity, MatchParams, MatchQC, fill_rows_linear, match_pair
 from server.pipeline.orthoimage import footprint_blur, projected_ortho
 from server.pipeline.rectify import Rectification, original_to_rectified, rectify_pair, remap_image, valid_mask
 from server.pipeline.slope_frame import fit_slope_frame
@@ -52,6 +52,7 @@ class SurfaceParams:
     grid_step_px: int = 1  # a point at every pixel of interest (seed 002 step 4 used a 2 px grid)
     strip_rows: int = 1024
     strip_overlap_rows: int = 32
+    strip_threads: int = 2  # strips matched at a time (1: one after the other; the same result either way)
     coarse_max_range_px: float = 160.0
     level_margin_px: float = 7.0  # band half-width at each finer pyramid level (7 px -> 16 SGBM disparities)
     # pyramid levels refined by least squares, holes interpolated along the rows (fill_rows_linear), 5 px
@@ -303,29 +304,39 @@ def surface_from_pair(left_img: U8, right_img: U8, left: Camera, right: Camera, 
     h = rect.height_px
     qcs: list[MatchQC] = []
     kept_sigma: list[F32] = []  # precision of the pixels that become points (the area of interest)
-    # each strip is triangulated in a second thread while the next one is matched (numpy single-threaded
-    # parts of the matcher leave a core free)
-    with ThreadPoolExecutor(max_workers=1) as tri_pool:
+    # two strips are matched at a time (each in its own thread; the matcher's single-threaded numpy parts leave
+    # a core free, which the other strip's SGBM or refinement takes), and each strip is triangulated in a third
+    # thread once matched; strips are independent, so the result is the same as one after the other
+    strips = []
+    for s0 in range(0, h, params.strip_rows):
+        s1 = min(h, s0 + params.strip_rows)
+        strips.append((s0, s1, max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)))
+
+    def match_strip(a0: int, a1: int, band: F32 | None) -> Disparity:
+        return match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
+                          predicted_px=None if band is None else np.ascontiguousarray(band[a0:a1]),
+                          margin_px=margin, roi=None if roi is None else roi[a0:a1])
+
+    with ThreadPoolExecutor(max_workers=max(1, params.strip_threads)) as match_pool, \
+            ThreadPoolExecutor(max_workers=1) as tri_pool:
+        matching = [match_pool.submit(match_strip, a0, a1, pred) for _, _, a0, a1 in strips]
         jobs: list[Future[PointCloud]] = []
-        for s0 in range(0, h, params.strip_rows):
-            s1 = min(h, s0 + params.strip_rows)
-            a0, a1 = max(0, s0 - params.strip_overlap_rows), min(h, s1 + params.strip_overlap_rows)
-            res = match_pair(rl[a0:a1], rr[a0:a1], d_lo, d_hi, params.match,
-                             predicted_px=None if pred is None else np.ascontiguousarray(pred[a0:a1]),
-                             margin_px=margin,
-                             roi=None if roi is None else roi[a0:a1])
+        for (s0, s1, a0, _), job in zip(strips, matching, strict=True):
+            res = job.result()
             qcs.append(res.qc)
             core = slice(s0 - a0, s1 - a0)
             kept_sigma.append(res.sigma_px[core][res.measured[core] & keep_mask[s0:s1]])
             disp = np.where(res.measured[core], res.disparity_px[core], np.nan).astype(np.float32)
             jobs.append(tri_pool.submit(triangulate, rect, disp, res.sigma_px[core], rl, keep_mask, 1e-3, s0))
+            del res, job
+        matching.clear()
         timings["match_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         clouds = [j.result() for j in jobs]
     cloud = PointCloud(np.concatenate([c.xyz_m for c in clouds]), np.concatenate([c.rgb for c in clouds]),
                        np.concatenate([c.sigma_m for c in clouds]), np.concatenate([c.pixel_rc for c in clouds]))
     timings["triangulate_s"] = time.perf_counter() - t1  # what is left after matching
-    del clouds, jobs, res, pred  # strips and the band: ~1 GB at 21 MP that the grids can use
+    del clouds, jobs, pred  # strips and the band: ~1 GB at 21 MP that the grids can use
     measured = len(cloud) / max(int(keep_mask.sum()), 1)
     n_pix = sum(q.pixels for q in qcs)
 

@@ -226,3 +226,31 @@ def test_pyramid_and_reference_band_give_the_same_surface(pair):
         assert 1 <= out.qc["lsm_iterations"] <= SurfaceParams().match.subpixel.max_iterations
         assert 0.0 <= out.qc["lsm_final_step_px"] <= 0.1  # the 90th percentile: the last 10 % restless
         assert out.qc["lsm_step_tol_px"] == SurfaceParams().match.subpixel.step_tol_px
+
+
+def test_strips_matched_two_at_a_time_give_the_surface_of_one_after_the_other(pair):
+    """Strips are matched in parallel threads (strip_threads): the same points and grids, bit for bit."""
+    frame, left, right, il, ir = pair
+    one, two = (surface_from_pair(il, ir, left, right, (450.0, 700.0),
+                                  replace(SurfaceParams(), strip_rows=96, strip_threads=k)) for k in (1, 2))
+    for a, b in ((one.cloud.xyz_m, two.cloud.xyz_m), (one.cloud.sigma_m, two.cloud.sigma_m),
+                 (one.cloud.rgb, two.cloud.rgb), (one.cloud.pixel_rc, two.cloud.pixel_rc),
+                 (one.slope_grid.height_m, two.slope_grid.height_m), (one.map_grid.height_m, two.map_grid.height_m),
+                 (one.slope_grid.ortho_rgb, two.slope_grid.ortho_rgb)):
+        np.testing.assert_array_equal(a, b)
+    assert one.qc == two.qc
+
+
+def test_on_cloud_sees_the_cloud_before_the_grids(pair, monkeypatch):
+    frame, left, right, il, ir = pair
+    seen = []
+
+    def grid_after_cloud(*args, **kwargs):
+        assert seen, "the grid was made before on_cloud was called"
+        return real(*args, **kwargs)
+
+    real = stereo_surface.slope_surface
+    monkeypatch.setattr(stereo_surface, "slope_surface", grid_after_cloud)
+    out = surface_from_pair(il, ir, left, right, (450.0, 700.0), replace(SurfaceParams(), strip_rows=128),
+                            on_cloud=seen.append)
+    assert len(seen) == 1 and seen[0] is out.cloud
