@@ -230,7 +230,7 @@ def test_pyramid_and_reference_band_give_the_same_surface(pair):
 
 def test_strips_matched_two_at_a_time_give_the_surface_of_one_after_the_other(pair):
     """Strips are matched in parallel threads (strip_threads): the same points and grids, bit for bit."""
-    frame, left, right, il, ir = pair
+    _frame, left, right, il, ir = pair
     one, two = (surface_from_pair(il, ir, left, right, (450.0, 700.0),
                                   replace(SurfaceParams(), strip_rows=96, strip_threads=k)) for k in (1, 2))
     for a, b in ((one.cloud.xyz_m, two.cloud.xyz_m), (one.cloud.sigma_m, two.cloud.sigma_m),
@@ -242,7 +242,7 @@ def test_strips_matched_two_at_a_time_give_the_surface_of_one_after_the_other(pa
 
 
 def test_on_cloud_sees_the_cloud_before_the_grids(pair, monkeypatch):
-    frame, left, right, il, ir = pair
+    _frame, left, right, il, ir = pair
     seen = []
 
     def grid_after_cloud(*args, **kwargs):
