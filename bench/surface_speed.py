@@ -232,6 +232,11 @@ def compare(base: Path, head: Path) -> dict[str, Any]:
 
                 la, lb = laspy.read(str(hb)), laspy.read(str(hh))
                 entry["points"] = [len(la.points), len(lb.points)]
+                # laspy leaves the extra-bytes VLR's deprecated fields uninitialised: the header and the
+                # point records are what must agree
+                bb, bh = hb.read_bytes(), hh.read_bytes()
+                start = la.header.offset_to_point_data
+                entry["header_and_points_bitwise"] = bb[:375] == bh[:375] and bb[start:] == bh[start:]
                 if len(la.points) == len(lb.points):
                     entry["max_diff"] = {n: _max_diff(np.asarray(la[n]), np.asarray(lb[n]))
                                          for n in ("X", "Y", "Z", "red", "green", "blue", "precision")}

@@ -21,6 +21,20 @@ from server.pipeline.rectify import Rectification
 
 Array = NDArray[np.float64]
 F32 = NDArray[np.float32]
+BLOCK_ROWS = 8192  # rows per matrix product in rows_times
+
+
+def rows_times(a: Array, m: Array) -> Array:
+    """a @ m for many rows a (N, 3) and a small m (3, k), BLOCK_ROWS rows at a time.
+
+    OpenBLAS runs a product this small on the calling thread; a whole strip's (2 M rows) starts its thread
+    team, whose threads then spin beside the matcher's (5 % of the surface stage's CPU on the full-res twin).
+    Each row is the same kernel's product either way: the result is the same to the bit (tested).
+    """
+    out = np.empty((a.shape[0], m.shape[1]), np.result_type(a, m))
+    for r0 in range(0, a.shape[0], BLOCK_ROWS):
+        np.matmul(a[r0:r0 + BLOCK_ROWS], m, out=out[r0:r0 + BLOCK_ROWS])
+    return out
 
 
 @dataclass(frozen=True)
@@ -62,7 +76,7 @@ def triangulate(rect: Rectification, disparity_px: F32, sigma_px: F32, colour: N
     xn = (cols - rect.cx_left_px) / f
     yn = (rows - rect.cy_px) / f
     p_rect = np.stack([xn * z, yn * z, z], axis=1)
-    xyz = rect.left.pose.centre_m + p_rect @ rect.r_cw_rect.T
+    xyz = rect.left.pose.centre_m + rows_times(p_rect, rect.r_cw_rect.T)
     ray_len = np.sqrt(xn * xn + yn * yn + 1.0)
     sigma = (z * z / (f * b) * ray_len * sigma_px[srows, cols]).astype(np.float32)
     picked = colour[rows, cols]
@@ -73,7 +87,7 @@ def triangulate(rect: Rectification, disparity_px: F32, sigma_px: F32, colour: N
 
 def predicted_disparity(rect: Rectification, xyz_m: Array) -> tuple[Array, Array, Array]:
     """Rectified left pixel (col, row) and disparity of world points, e.g. of a reference surface."""
-    p = (np.asarray(xyz_m, float) - rect.left.pose.centre_m) @ rect.r_cw_rect
+    p = rows_times(np.asarray(xyz_m, float) - rect.left.pose.centre_m, rect.r_cw_rect)
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         col = rect.focal_px * p[:, 0] / z + rect.cx_left_px

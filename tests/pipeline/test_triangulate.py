@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from server.pipeline.rectify import original_to_rectified, rectify_pair
-from server.pipeline.triangulate import depth_precision_m, predicted_disparity, triangulate
+from server.pipeline.triangulate import depth_precision_m, predicted_disparity, rows_times, triangulate
 from tests.pipeline.test_rectify import stereo_cameras
 
 
@@ -55,3 +56,12 @@ def test_seed_002_theoretical_precision():
     near = depth_precision_m(500.0, 7800.0, 150.0, 0.25)
     far = depth_precision_m(650.0, 7800.0, 150.0, 0.25)
     assert 0.05 < near < 0.06 and 0.085 < far < 0.095
+
+
+@pytest.mark.parametrize("n", [0, 1, 8191, 8192, 8193, 250_003])
+def test_rows_times_is_the_whole_product_to_the_bit(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(n, 3)) * np.array([120.0, 80.0, 640.0])
+    m = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    np.testing.assert_array_equal(rows_times(a, m.T), a @ m.T)
+    np.testing.assert_array_equal(rows_times(a, m), a @ m)
