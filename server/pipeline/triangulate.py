@@ -12,6 +12,7 @@ This is the relation behind seed 002 sect. 2.2 (5.5-9 cm at 0.25 px, B = 150 m, 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,11 +30,16 @@ def rows_times(a: Array, m: Array) -> Array:
 
     OpenBLAS runs a product this small on the calling thread; a whole strip's (2 M rows) starts its thread
     team, whose threads then spin beside the matcher's (5 % of the surface stage's CPU on the full-res twin).
-    Each row is the same kernel's product either way: the result is the same to the bit (tested).
+    Each row is the same kernel's product either way: the result is the same to the bit (tested). A block
+    is never a single row (unless a is): numpy takes a vector-matrix product for one, another kernel.
     """
-    out = np.empty((a.shape[0], m.shape[1]), np.result_type(a, m))
-    for r0 in range(0, a.shape[0], BLOCK_ROWS):
-        np.matmul(a[r0:r0 + BLOCK_ROWS], m, out=out[r0:r0 + BLOCK_ROWS])
+    n = a.shape[0]
+    out = np.empty((n, m.shape[1]), np.result_type(a, m))
+    edges = list(range(0, n, BLOCK_ROWS)) or [0]
+    if len(edges) > 1 and n - edges[-1] == 1:
+        edges.pop()  # the one-row tail joins the block before it
+    for r0, r1 in itertools.pairwise([*edges, n]):
+        np.matmul(a[r0:r1], m, out=out[r0:r1])
     return out
 
 

@@ -58,7 +58,7 @@ def test_seed_002_theoretical_precision():
     assert 0.05 < near < 0.06 and 0.085 < far < 0.095
 
 
-@pytest.mark.parametrize("n", [0, 1, 8191, 8192, 8193, 250_003])
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 8191, 8192, 8193, 8194, 16385, 250_003])
 def test_rows_times_is_the_whole_product_to_the_bit(n):
     rng = np.random.default_rng(n)
     a = rng.normal(size=(n, 3)) * np.array([120.0, 80.0, 640.0])
