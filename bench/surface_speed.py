@@ -151,6 +151,7 @@ def timed_surface(data: Path, twin: Path, out: Path) -> dict[str, Any]:
     u1 = resource.getrusage(resource.RUSAGE_SELF)
     ctx.close()
     return {"wall_s": wall, "cpu_s": (u1.ru_utime - u0.ru_utime) + (u1.ru_stime - u0.ru_stime),
+            "sys_s": u1.ru_stime - u0.ru_stime, "minor_faults": u1.ru_minflt - u0.ru_minflt,
             "peak_rss_mb": _rss_mb(), "rss_before_mb": rss_before, "load_1min": [load, os.getloadavg()[0]],
             "timings_s": result.timings_s, "points": result.points, "out": str(out),
             "rss_mb_per_phase": rss.per_phase(t0, result.timings_s)}

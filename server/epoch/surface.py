@@ -122,8 +122,15 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
     right_cam = oriented_camera(site, o.right_camera, "right-camera")
     if not replace_out:
         check_out(out)  # refuse a non-empty --out now, not after minutes of matching
-    left_img, right_img = read_picture(left, "left picture"), read_picture(right, "right picture")
-    reference = read_reference(reference_surface, site.site_id) if reference_surface is not None else None
+    # the two pictures decode (and the reference reads) side by side: OpenCV and GDAL release the GIL; the
+    # first error in the order left, right, reference is the one reported, as one after the other
+    with ThreadPoolExecutor(max_workers=3, thread_name_prefix="surface-read") as readers:
+        left_job = readers.submit(read_picture, left, "left picture")
+        right_job = readers.submit(read_picture, right, "right picture")
+        ref_job = (None if reference_surface is None
+                   else readers.submit(read_reference, reference_surface, site.site_id))
+        left_img, right_img = left_job.result(), right_job.result()
+        reference = None if ref_job is None else ref_job.result()
     aoi: list[NDArray[np.float64]] = [np.array(p.vertices_px, float) for p in site.areas_of_interest
                                       if p.camera == o.left_camera]
     t_load = time.perf_counter() - t_start

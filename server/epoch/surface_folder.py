@@ -19,7 +19,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -137,8 +137,11 @@ def write_epoch(stage: Path, result: EpochSurface, site_id: str, crs_epsg: int, 
 
     if cloud_written is None:
         write_cloud(stage, result.cloud, site_id, crs_epsg, cloud_formats)
-    n_vert, n_face = write_surface_mesh(stage / "mesh.ply", result.slope_grid, _comments(site_id, crs_epsg))
-    _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
+    # the mesh (numpy) beside the rasters (GDAL's deflate)
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="surface-mesh-writer") as pool:
+        mesh_job = pool.submit(write_surface_mesh, stage / "mesh.ply", result.slope_grid, _comments(site_id, crs_epsg))
+        _write_rasters(stage, result, site_id, crs_epsg, write_geotiff)
+        n_vert, n_face = mesh_job.result()
     frame = result.frame
     spec = result.slope_grid.spec
     meta = {
