@@ -271,6 +271,10 @@ def markdown(r: dict[str, Any]) -> str:
     rows += [(k, b["timings_median_s"].get(k, float("nan")), h["timings_median_s"].get(k, float("nan")))
              for k in keys]
     rows.append(("peak RSS of the process (MB, max)", b["peak_rss_mb_max"], h["peak_rss_mb_max"]))
+    for key, name in (("sys_s", "of which system time (s, median)"), ("minor_faults", "minor page faults (median)")):
+        if all(key in x for lab in ("base", "head") for x in r[lab]["runs"]):
+            rows.append((name, statistics.median(x[key] for x in b["runs"]),
+                         statistics.median(x[key] for x in h["runs"])))
     for name, vb, vh in rows:
         lines.append(f"| {name} | {vb:.2f} | {vh:.2f} | {vh / vb if vb else float('nan'):.2f} |")
     lines += ["", "Each run, wall / CPU (s): " + "; ".join(
@@ -279,6 +283,10 @@ def markdown(r: dict[str, Any]) -> str:
         "", "1-minute load before / after each run: " + "; ".join(
         f"{lab} " + ", ".join(f"{x['load_1min'][0]:.1f}/{x['load_1min'][1]:.1f}" for x in r[lab]["runs"])
         for lab in ("base", "head")),
+        "", "Largest RSS sampled in each phase (MB, last run; the cloud is written beside the grids in the head): "
+        + "; ".join(f"{lab} " + ", ".join(f"{k.removesuffix('_s')} {v:.0f}"
+                                          for k, v in r[lab]["runs"][-1].get("rss_mb_per_phase", {}).items())
+                    for lab in ("base", "head")),
         "", "## Same results? (last run of each, file by file)", "", "| file | result |", "|---|---|"]
     for f, e in r["compare"].items():
         lines.append(f"| {f} | {json.dumps(e)} |")
