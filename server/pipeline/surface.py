@@ -165,20 +165,21 @@ def _group_median(keys: NDArray[np.int64], values: Array) -> tuple[NDArray[np.in
 def to_frame(frame: SlopeFrame, xyz_m: Array) -> Array:
     """World points (N, 3) to slope coordinates, column by column (faster than a (N, 3) @ (3, 3) product).
 
-    Each column is summed in place in one buffer and written into the output (at 6 M points a temporary is
-    50 MB: fifteen of them and a column_stack copy cost 0.5 s), in the same order of operations.
+    Each column is summed in place in the output (at 6 M points a temporary is 50 MB: fifteen of them and a
+    column_stack copy cost 0.5 s), in the same order of operations. The output is column-major (an (N, 3) view
+    of a (3, N) array): its columns, which is how the grid reads it, are contiguous.
     """
     a = frame.axes
     d = [xyz_m[:, i] - frame.origin_m[i] for i in range(3)]
-    out = np.empty((len(xyz_m), 3))
-    col, tmp = np.empty(len(xyz_m)), np.empty(len(xyz_m))
+    out = np.empty((3, len(xyz_m))).T
+    tmp = np.empty(len(xyz_m))
     for r in range(3):
+        col = out[:, r]
         np.multiply(a[r, 0], d[0], out=col)
         np.multiply(a[r, 1], d[1], out=tmp)
         col += tmp
         np.multiply(a[r, 2], d[2], out=tmp)
         col += tmp
-        out[:, r] = col
     return out
 
 
