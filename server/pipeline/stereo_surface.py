@@ -1,12 +1,12 @@
 """One epoch's surface from a stereo pair: rectify, match (guided band), triangulate, grid (DESIGN steps 3-6).
 
 Pure: images, cameras and an optional reference in; point cloud, grids, QC and timings out. Matching runs in
-horizontal strips (each strip matched, refined and triangulated before the next) so that memory stays
-bounded at 21 MP. The search band per pixel comes from the reference surface when one is given (its grid
-projected into the rectified left image), else from a coarse pass at reduced resolution over the site's
-depth range (coarse-to-fine), so that the full-resolution search is always a narrow band; a depth range
-that spans at most SurfaceParams.coarse_max_range_px of disparity (a close-range pair) is searched whole at
-full resolution instead.
+horizontal strips (SurfaceParams.strip_threads of them matched and refined at a time, each triangulated once
+matched) so that memory stays bounded at 21 MP. The search band per pixel comes from the reference surface
+when one is given (its grid projected into the rectified left image), else from a coarse pass at reduced
+resolution over the site's depth range (coarse-to-fine), so that the full-resolution search is always a
+narrow band; a depth range that spans at most SurfaceParams.coarse_max_range_px of disparity (a close-range
+pair) is searched whole at full resolution instead.
 """
 
 from __future__ import annotations
