@@ -129,15 +129,18 @@ def setup(data: Path, twin: Path) -> dict[str, Any]:
     return out
 
 
-def timed_surface(data: Path, twin: Path, out: Path) -> dict[str, Any]:
-    """build_surface of the later epoch into out, as the queue's surface stage calls it: wall, CPU, peak RSS."""
+def timed_surface(data: Path, twin: Path, out: Path, first: bool = False) -> dict[str, Any]:
+    """build_surface of the later epoch into out, as the queue's surface stage calls it: wall, CPU, peak RSS.
+
+    first: the reference epoch's instead (epoch 0, no reference surface: the coarse-to-fine band).
+    """
     from server.epoch.surface import build_surface
     from server.processing.photogrammetry import epoch_site, pictures_of, reference_of, surface_options
 
-    ctx, ectx = _context(data, twin, 1, LATER_ID, REF_ID)
+    ctx, ectx = (_context(data, twin, 0, REF_ID, None) if first else _context(data, twin, 1, LATER_ID, REF_ID))
     options = surface_options(ectx)
     left, right = pictures_of(ectx).pair(options.left_camera, options.right_camera)
-    site, ref_surface = epoch_site(ectx), reference_of(ectx).surface_dir
+    site, ref_surface = epoch_site(ectx), None if first else reference_of(ectx).surface_dir
     if out.exists():
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -287,9 +290,15 @@ def markdown(r: dict[str, Any]) -> str:
         + "; ".join(f"{lab} " + ", ".join(f"{k.removesuffix('_s')} {v:.0f}"
                                           for k, v in r[lab]["runs"][-1].get("rss_mb_per_phase", {}).items())
                     for lab in ("base", "head")),
+        "", "The reference epoch's surface (epoch 0, no reference: the coarse-to-fine band), once each: " + "; ".join(
+            f"{lab} wall {x['wall_s']:.1f} s, CPU {x['cpu_s']:.1f} s, peak {x['peak_rss_mb']:.0f} MB"
+            for lab, x in r.get("reference_epoch", {}).items()),
         "", "## Same results? (last run of each, file by file)", "", "| file | result |", "|---|---|"]
     for f, e in r["compare"].items():
         lines.append(f"| {f} | {json.dumps(e)} |")
+    if r.get("compare_reference_epoch"):
+        lines += ["", "The reference epoch's products:", "", "| file | result |", "|---|---|"]
+        lines += [f"| {f} | {json.dumps(e)} |" for f, e in r["compare_reference_epoch"].items()]
     return "\n".join(lines) + "\n"
 
 
@@ -304,12 +313,17 @@ def main() -> int:
     ap.add_argument("--only", choices=("base", "head"), default=None, help="run one side only (profiling)")
     ap.add_argument("--setup-child", nargs=2, metavar=("DATA", "TWIN"))
     ap.add_argument("--child", nargs=3, metavar=("DATA", "TWIN", "OUT"))
+    ap.add_argument("--child-first", nargs=3, metavar=("DATA", "TWIN", "OUT"))
     a = ap.parse_args()
     if a.setup_child:
         print(json.dumps(setup(Path(a.setup_child[0]), Path(a.setup_child[1]))))
         return 0
     if a.child:
-        print(json.dumps(timed_surface(*(Path(x) for x in a.child))))
+        print(json.dumps(timed_surface(Path(a.child[0]), Path(a.child[1]), Path(a.child[2]))))
+        return 0
+    if a.child_first:
+        data, twin_dir, out = (Path(x) for x in a.child_first)
+        print(json.dumps(timed_surface(data, twin_dir, out, first=True)))
         return 0
     twin = find_twin(a.twin)
     btree, bsha = base_tree(a.base)
@@ -337,13 +351,19 @@ def main() -> int:
                   f"peak {res['peak_rss_mb']:.0f} MB {res['timings_s']} rss {res['rss_mb_per_phase']}", flush=True)
     if a.only:
         return 0
+    first: dict[str, dict[str, Any]] = {}  # the reference epoch's surface once each: its peak is the pyramid's
+    for label, tree in trees.items():
+        first[label] = child(tree, "--child-first", str(data), str(twin), str(OUT / "runs" / label / "first"))
+        print(f"{label} reference epoch: wall {first[label]['wall_s']:.2f} s peak {first[label]['peak_rss_mb']:.0f} MB",
+              flush=True)
     doc = {"bench": "surface_speed", "created_utc": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
            "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
            "inputs": {"twin": str(twin), "repeats": a.repeats, "reference_epoch": 0, "later_epoch": 1},
            "commits": {"base": bsha, "head": head + ("+uncommitted" if dirty else "")},
-           "base": summarise(runs["base"]), "head": summarise(runs["head"]),
+           "base": summarise(runs["base"]), "head": summarise(runs["head"]), "reference_epoch": first,
            "compare": compare(OUT / "runs" / "base" / "surface", OUT / "runs" / "head" / "surface")}
     REPORTS.mkdir(parents=True, exist_ok=True)
+    doc["compare_reference_epoch"] = compare(OUT / "runs" / "base" / "first", OUT / "runs" / "head" / "first")
     (REPORTS / "surface_speed.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     (REPORTS / "surface_speed.md").write_text(markdown(doc))
     print(markdown(doc))
