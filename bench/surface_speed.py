@@ -257,6 +257,44 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "peak_rss_mb_max": max(r["peak_rss_mb"] for r in runs), "runs": runs}
 
 
+NOTES = """## All A/B runs of this session
+
+Three runs of this bench, 3 pairs each (heads 533a9fe, 6c3a175 and e68e966, the later ones with the
+picture reads, mesh beside rasters and to_frame; the machine shared with the other helper's epoch benches
+at a 1-minute load of 2.5-4.3 on 2 cores, so that the head's threads rarely found a core idle): median of
+the 9 runs, wall base 28.1 s, head 22.8 s (0.81); CPU 32.2 / 31.1 s (0.97); match 15.7 / 14.1 s (0.90);
+grid + write 7.8 / 7.2 s (0.93); peak RSS 2768-2832 / 2534-2730 MB. The least loaded pair of runs: base
+22.1 s, head 17.6 s (0.80). The quiet-machine figure is the lead's bench/epoch_chain.py.
+
+## What the head changes (all of it the same results: see the table above)
+
+- Strips matched two at a time in threads (SurfaceParams.strip_threads = 2): the matcher's single-threaded
+  numpy parts (band warp, left-right check, filters) no longer leave a core idle; each strip alone is what it
+  was, so the result is the same to the bit (tested). glibc's malloc arenas are capped at 2 for the stage
+  (server/pipeline/heap.py): with a fresh arena per matching thread the grids' peak was 3.07 GB, 2.69-2.73 GB
+  with the cap (the base: 2.78-2.83 GB).
+- The point cloud is written in a thread while the grids are made (surface_from_pair's on_cloud hook); the
+  mesh beside the rasters; the stage publishes its folder only once all is complete. `write_s` is now what is
+  left after the grids, `cloud_write_s` the cloud's writing beside them.
+- LAS and PLY written in chunks of 1 M points (the same bytes; LAS 2.5 M points 0.8 -> 0.45 s alone): the
+  writers' buffers are ~0.1 GB, not 0.24 GB, beside the grids.
+- The (N, 3) x (3, 3) products of triangulation in blocks of 8192 rows (OpenBLAS runs those on the calling
+  thread; a whole strip's started its thread team, which spun beside the matcher: 5.3 % of the stage's CPU
+  in perf before, 0.8 % after); the same products to the bit.
+- The two pictures decode and the reference reads side by side; to_frame writes a column-major output.
+
+## Tried and not kept
+
+- The least-squares refinement's window solution in place (reused work arrays, the same operations: bitwise
+  the same): 3x faster on synthetic data in the main thread, no faster on the twin's strips in the worker
+  threads (5.2 s in the solve either way, line profile): its cost is the arithmetic and the 14 filters.
+- The side windows' plane and copies only at the pixels that take a side window: 20 % of them do in the first
+  iterations, so the gathers cost more (3.6 -> 6.3 ms a call).
+- glibc's mmap/trim thresholds raised (MALLOC_MMAP_THRESHOLD_ 32 MB): minor faults -15 %, system time ~-1 s,
+  but process-wide and it keeps freed memory resident; not set.
+"""
+
+
 def markdown(r: dict[str, Any]) -> str:
     """The report as Markdown."""
     b, h = r["base"], r["head"]
@@ -299,7 +337,7 @@ def markdown(r: dict[str, Any]) -> str:
     if r.get("compare_reference_epoch"):
         lines += ["", "The reference epoch's products:", "", "| file | result |", "|---|---|"]
         lines += [f"| {f} | {json.dumps(e)} |" for f, e in r["compare_reference_epoch"].items()]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n\n" + NOTES
 
 
 def main() -> int:
