@@ -259,8 +259,8 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 NOTES = """## All A/B runs of this session
 
-Three runs of this bench, 3 pairs each (heads 533a9fe, 6c3a175 and e68e966, the later ones with the
-picture reads, mesh beside rasters and to_frame; the machine shared with the other helper's epoch benches
+Three runs of this bench, 3 pairs each (heads 533a9fe; 6c3a175 adds the parallel picture reads and the mesh
+beside the rasters; e68e966 the column-major to_frame; the machine shared with the other helper's epoch benches
 at a 1-minute load of 2.5-4.3 on 2 cores, so that the head's threads rarely found a core idle): median of
 the 9 runs, wall base 28.1 s, head 22.8 s (0.81); CPU 32.2 / 31.1 s (0.97); match 15.7 / 14.1 s (0.90);
 grid + write 7.8 / 7.2 s (0.93); peak RSS 2768-2832 / 2534-2730 MB. The least loaded pair of runs: base
