@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import platform
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -24,12 +25,15 @@ from server.epoch.surface_folder import (
     publish,
     read_reference,
     staging_dir,
+    write_cloud,
     write_epoch,
 )
+from server.pipeline.heap import limit_arenas
 from server.pipeline.match import MatchParams
 from server.pipeline.stereo_surface import SurfaceParams, surface_from_pair
 from server.pipeline.subpixel import SubpixelParams
 from server.pipeline.surface import NEIGHBOUR_WEIGHT
+from server.pipeline.triangulate import PointCloud
 from shared import __version__
 from shared.config.site import SiteConfig
 from shared.errors import SlopewatchError
@@ -112,20 +116,42 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
     """
     o = options or SurfaceOptions()
     o.check()
+    limit_arenas()  # the strips matched in threads would otherwise leave fragmented arenas to the grids (heap.py)
     t_start = time.perf_counter()
     left_cam = oriented_camera(site, o.left_camera, "left-camera")
     right_cam = oriented_camera(site, o.right_camera, "right-camera")
     if not replace_out:
         check_out(out)  # refuse a non-empty --out now, not after minutes of matching
-    left_img, right_img = read_picture(left, "left picture"), read_picture(right, "right picture")
-    reference = read_reference(reference_surface, site.site_id) if reference_surface is not None else None
+    # the two pictures decode (and the reference reads) side by side: OpenCV and GDAL release the GIL; the
+    # first error in the order left, right, reference is the one reported, as one after the other
+    with ThreadPoolExecutor(max_workers=3, thread_name_prefix="surface-read") as readers:
+        left_job = readers.submit(read_picture, left, "left picture")
+        right_job = readers.submit(read_picture, right, "right picture")
+        ref_job = (None if reference_surface is None
+                   else readers.submit(read_reference, reference_surface, site.site_id))
+        left_img, right_img = left_job.result(), right_job.result()
+        reference = None if ref_job is None else ref_job.result()
     aoi: list[NDArray[np.float64]] = [np.array(p.vertices_px, float) for p in site.areas_of_interest
                                       if p.camera == o.left_camera]
     t_load = time.perf_counter() - t_start
-    result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, o.params(),
-                               reference=reference, aoi_polygons_px=aoi)
     stage = staging_dir(out, replace=replace_out)
+    # the cloud is written in a thread while the grids are made (the stage reports success only after
+    # publish, when every file is complete and in place)
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="surface-cloud-writer")
+    cloud_job: list[Future[None]] = []
+    cloud_s: dict[str, float] = {}
+
+    def write_cloud_timed(cloud: PointCloud) -> None:
+        t = time.perf_counter()
+        write_cloud(stage, cloud, site.site_id, site.crs_epsg, o.cloud_formats)
+        cloud_s["cloud_write_s"] = time.perf_counter() - t
+
+    def write_cloud_meanwhile(cloud: PointCloud) -> None:
+        cloud_job.append(writer.submit(write_cloud_timed, cloud))
+
     try:
+        result = surface_from_pair(left_img, right_img, left_cam, right_cam, site.depth_range_m, o.params(),
+                                   reference=reference, aoi_polygons_px=aoi, on_cloud=write_cloud_meanwhile)
         t0 = time.perf_counter()
         timings = {"load_s": t_load, **result.timings_s}
         report: dict[str, Any] = {
@@ -143,8 +169,10 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
                          "python": platform.python_version()},
             "timings_s": timings,
         }
-        write_epoch(stage, result, site.site_id, site.crs_epsg, report, o.cloud_formats)
-        timings["write_s"] = time.perf_counter() - t0
+        write_epoch(stage, result, site.site_id, site.crs_epsg, report, o.cloud_formats,
+                    cloud_written=cloud_job[0] if cloud_job else None)
+        timings["write_s"] = time.perf_counter() - t0  # what is left after the grids
+        timings.update(cloud_s)  # the cloud's writing, beside the grids
         timings["total_s"] = time.perf_counter() - t_start
         rounded = {k: round(v, 3) for k, v in timings.items()}
         # the report again with the write timing (the folder is still private)
@@ -153,8 +181,11 @@ def build_surface(site: SiteConfig, left: Path, right: Path, out: Path, options:
         atomic_write_text(stage / "report.json", json.dumps(on_disk, indent=2, allow_nan=False) + "\n")
         publish(stage, out)
     except BaseException:
+        writer.shutdown(wait=True, cancel_futures=True)  # nothing may still write into the folder removed
         discard(stage)
         raise
+    finally:
+        writer.shutdown(wait=True)
     coverage = {k: float(v) for k, v in on_disk["coverage"].items()}
     return SurfaceResult(folder=out, points=len(result.cloud), coverage=coverage, qc=on_disk["qc"],
                          timings_s=rounded, report=on_disk, products=products_in(out, out.name))
