@@ -9,6 +9,7 @@ geometry in one remap): a second bicubic resampling blurs the sub-pixel texture 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -30,6 +31,7 @@ from shared.fsutil import atomic_write_bytes, sha256_file
 from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
 
 MODEL: Literal["rotation"] = "rotation"
+CAMERA_THREADS = 2  # cameras stabilised side by side (the results do not depend on it)
 REFERENCE_FEATURES_DIR = "stabilise_reference"  # beside the reference's products, rebuilt when they do not fit
 # the stabilisation's reasons (server/pipeline/stabilise.py) and the cause each one names
 REASON_CAUSES = (("too few inliers", "too_few_inliers"), ("poor coverage", "poor_coverage"),
@@ -62,42 +64,60 @@ def _cause(reason: str) -> str:
     return next((cause for prefix, cause in REASON_CAUSES if reason.startswith(prefix)), "not_stabilised")
 
 
+def _stabilise_camera(site: SiteConfig, key: str, path: Path, reference: ReferenceEpoch, seed: int,
+                      ) -> tuple[CameraRotation, dict[str, Any] | None, float]:
+    """One camera's rotation against its reference picture, its corrected orientation (None: the reference
+    site has none) and the seconds it took; refuses the epoch naming the camera and the reason."""
+    t0 = time.perf_counter()
+    if key not in site.cameras:
+        raise EpochRefused(f"picture of camera {key!r}, which site {site.site_id!r} does not have", "input")
+    ref_path = reference.pictures.files.get(key)
+    if ref_path is None:
+        raise EpochRefused(f"the reference epoch has no picture of camera {key!r}", "no_reference")
+    model = camera_model_of(site.cameras[key])
+    image = read_picture(path, f"picture of camera {key!r}")
+    if not ref_path.is_file():
+        read_picture(ref_path, "reference picture")  # the error it gives for a missing file
+    with ReferenceFeatures(reference_features_file(reference, key), sha256_file(ref_path)) as features:
+        result = stabilise(_reference_gray(features, ref_path), image, model, stable_mask_from_site(site, key),
+                           MODEL, rng=seed, reference_features=features)
+    qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
+    qc["reference_features"] = "computed" if features.misses else "read"  # from the reference's folder
+    if result.verdict != "ok":
+        which = "" if reference.epoch_id is None else f" epoch {reference.epoch_id}"
+        raise EpochRefused(f"camera {key!r} not stabilised against the reference{which}: {result.reason}",
+                           _cause(result.reason))
+    ref_orientation = reference.site.cameras[key].orientation if key in reference.site.cameras else None
+    orientation = None
+    if ref_orientation is not None:
+        orientation = corrected_orientation(ref_orientation.model_dump(), result.rotation)
+    omega, phi, kappa = result.rotation_deg
+    return CameraRotation(key, float(omega), float(phi), float(kappa), int(result.inliers),
+                          float(result.residual_px), qc), orientation, time.perf_counter() - t0
+
+
 def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: ReferenceEpoch, out: Path, *,
                     seed: int = 0, replace_out: bool = False) -> StabiliseResult:
     """Rotation of every camera's box against the reference picture (seed 002 sect. 3.1, 3-DoF H = K R K^-1).
 
     Each camera's corrected orientation chains the reference's own orientation (the site's, or its
     stabilised one) with the rotation found. Writes out/site.toml; a camera that cannot be stabilised
-    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason.
+    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason. The cameras are
+    stabilised side by side (JPEG decoding, SIFT and the patch refinement release the GIL; each camera has its
+    own inputs and seed), and their results are taken in camera order: the first camera's refusal is the one
+    raised, as one after the other.
     """
     t0 = time.perf_counter()
     doc = site.model_dump(mode="json", exclude_none=True)
     cameras: dict[str, CameraRotation] = {}
-    for key, path in sorted(pictures.files.items()):
-        if key not in site.cameras:
-            raise EpochRefused(f"picture of camera {key!r}, which site {site.site_id!r} does not have", "input")
-        ref_path = reference.pictures.files.get(key)
-        if ref_path is None:
-            raise EpochRefused(f"the reference epoch has no picture of camera {key!r}", "no_reference")
-        model = camera_model_of(site.cameras[key])
-        image = read_picture(path, f"picture of camera {key!r}")
-        if not ref_path.is_file():
-            read_picture(ref_path, "reference picture")  # the error it gives for a missing file
-        with ReferenceFeatures(reference_features_file(reference, key), sha256_file(ref_path)) as features:
-            result = stabilise(_reference_gray(features, ref_path), image, model, stable_mask_from_site(site, key),
-                               MODEL, rng=seed, reference_features=features)
-        qc = {k: v for k, v in result.to_dict().items() if k not in {"homography", "rotation"}}
-        qc["reference_features"] = "computed" if features.misses else "read"  # from the reference's folder
-        if result.verdict != "ok":
-            which = "" if reference.epoch_id is None else f" epoch {reference.epoch_id}"
-            raise EpochRefused(f"camera {key!r} not stabilised against the reference{which}: {result.reason}",
-                               _cause(result.reason))
-        ref_orientation = reference.site.cameras[key].orientation if key in reference.site.cameras else None
-        if ref_orientation is not None:
-            doc["cameras"][key]["orientation"] = corrected_orientation(ref_orientation.model_dump(), result.rotation)
-        omega, phi, kappa = result.rotation_deg
-        cameras[key] = CameraRotation(key, float(omega), float(phi), float(kappa), int(result.inliers),
-                                      float(result.residual_px), qc)
+    timings: dict[str, float] = {}
+    items = sorted(pictures.files.items())
+    with ThreadPoolExecutor(max_workers=max(1, min(CAMERA_THREADS, len(items)))) as pool:
+        jobs = [(key, pool.submit(_stabilise_camera, site, key, path, reference, seed)) for key, path in items]
+        for key, job in jobs:
+            cameras[key], orientation, timings[f"camera_{key}_s"] = job.result()
+            if orientation is not None:
+                doc["cameras"][key]["orientation"] = orientation
     corrected = parse_config(doc, SiteConfig, "stabilised site")
     stage = staging_dir(out, replace=replace_out)
     try:
@@ -108,4 +128,5 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
         raise
     return StabiliseResult(cameras=cameras, site=corrected, site_file=out / SITE_FILE,
                            reference_epoch_id=reference.epoch_id, products=products_in(out, out.name),
-                           timings_s={"total_s": round(time.perf_counter() - t0, 3)})
+                           timings_s={**{k: round(v, 3) for k, v in timings.items()},
+                                      "total_s": round(time.perf_counter() - t0, 3)})
