@@ -123,7 +123,9 @@ def compare_products(a: Path, b: Path) -> dict[str, Any]:
     """Files of two change folders: which are byte-identical, which differ, which are missing."""
     names = sorted({p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
                    | {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()})
-    same, differ, missing = [], [], []
+    same: list[str] = []
+    differ: list[str] = []
+    missing: list[str] = []
     for name in names:
         pa, pb = a / name, b / name
         if not (pa.is_file() and pb.is_file()):

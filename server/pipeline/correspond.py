@@ -87,22 +87,82 @@ def plane_xy(geometry: GridGeometry, cols: FloatArray, rows: FloatArray) -> tupl
     return np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
 
 
+PATCH_CHUNK = 2048  # patches per block of patch_height_changes: its (chunk, k, k) arrays stay in the caches
+
+
+def _rows_median(dz: FloatArray) -> FloatArray:
+    """np.nanmedian(dz, axis=1) to the bit, for rows holding at least one finite value.
+
+    numpy takes rows this short through a masked sort (NaN last, the mean of the two middle values); rows
+    without NaN need only their middle value, found by a partition (both middles are the same value).
+    """
+    out = np.empty(len(dz))
+    k = dz.shape[1]
+    full = np.isfinite(dz).all(axis=1)
+    if full.any():
+        mid = np.partition(dz[full], [(k - 1) // 2, k // 2], axis=1)
+        out[full] = (mid[:, (k - 1) // 2] + mid[:, k // 2]) / 2.0
+    if not full.all():
+        out[~full] = np.nanmedian(dz[~full], axis=1)
+    return out
+
+
+def _patch_changes(h1: FloatArray, h2: FloatArray, cols: NDArray[np.int64], rows: NDArray[np.int64],
+                   dcols: FloatArray, drows: FloatArray, off: NDArray[np.int64]) -> FloatArray:
+    """One block of patch_height_changes: sample_bilinear's arithmetic, done separably.
+
+    A patch's sample columns depend on the patch and the column only, its rows on the row only, so floors,
+    fractions and bounds are (N, k) arrays and only the four gathers and the weighting are (N, k, k), in
+    sample_bilinear's order of operations (the same values to the bit).
+    """
+    h, w = h2.shape
+    k = off.size
+    x = (cols[:, None] + off[None, :]).astype(np.float64) + dcols[:, None]
+    y = (rows[:, None] + off[None, :]).astype(np.float64) + drows[:, None]
+    c0, r0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fc, fr = x - c0, y - r0
+    in_c = (c0 >= 0) & (c0 < w) & ((c0 + 1 < w) | (fc == 0))
+    in_r = (r0 >= 0) & (r0 < h) & ((r0 + 1 < h) | (fr == 0))
+    c0c, c1c = np.clip(c0, 0, w - 1), np.clip(c0 + 1, 0, w - 1)
+    top, bottom = (np.clip(r0, 0, h - 1) * w)[:, :, None], (np.clip(r0 + 1, 0, h - 1) * w)[:, :, None]
+    flat = np.ascontiguousarray(h2).ravel()
+    v00, v01 = flat.take(top + c0c[:, None, :]), flat.take(top + c1c[:, None, :])
+    v10, v11 = flat.take(bottom + c0c[:, None, :]), flat.take(bottom + c1c[:, None, :])
+    fc3, fr3 = fc[:, None, :], fr[:, :, None]
+    zc, zr = fc3 == 0, fr3 == 0
+    with np.errstate(invalid="ignore"):
+        if zc.any() or zr.any():  # a zero-weight neighbour must not spread its NaN (sample_bilinear's rule)
+            v01 = np.where(zc, v00, v01)
+            v10 = np.where(zr, v00, v10)
+            v11 = np.where(zc | zr, np.where(zc, v10, v01), v11)
+        z2 = v00 * (1 - fc3) * (1 - fr3) + v01 * fc3 * (1 - fr3) + v10 * (1 - fc3) * fr3 + v11 * fc3 * fr3
+    inside = in_r[:, :, None] & in_c[:, None, :]
+    if not inside.all():
+        z2 = np.where(inside, z2, np.nan)
+    z1 = np.ascontiguousarray(h1).ravel().take((rows[:, None] + off[None, :])[:, :, None] * h1.shape[1]
+                                               + (cols[:, None] + off[None, :])[:, None, :])
+    dz = (z2 - z1).reshape(len(rows), k * k)
+    enough = np.isfinite(dz).sum(axis=1) * 2 >= k * k
+    out = np.full(len(rows), np.nan)
+    if enough.any():
+        out[enough] = _rows_median(dz[enough])
+    return out
+
+
 def patch_height_changes(h1: FloatArray, h2: FloatArray, cols: NDArray[np.int64], rows: NDArray[np.int64],
                          dcols: FloatArray, drows: FloatArray, half_px: int) -> FloatArray:
-    """patch_height_change for N patches at once (checked against it in the tests)."""
+    """patch_height_change for N patches at once (checked against it in the tests), in blocks of PATCH_CHUNK."""
     if len(rows) == 0:
         return np.zeros(0)
     off = np.arange(-half_px, half_px + 1)
-    rr = (rows[:, None, None] + off[None, :, None]) + np.zeros((1, 1, off.size), dtype=np.int64)
-    cc = (cols[:, None, None] + off[None, None, :]) + np.zeros((1, off.size, 1), dtype=np.int64)
-    z1 = h1[rr, cc].reshape(len(rows), -1)
-    z2 = sample_bilinear(h2, (cc + dcols[:, None, None]).ravel().astype(np.float64),
-                         (rr + drows[:, None, None]).ravel().astype(np.float64)).reshape(len(rows), -1)
-    dz = z2 - z1
-    enough = np.isfinite(dz).sum(axis=1) * 2 >= off.size * off.size
+    cols, rows = np.asarray(cols, np.int64), np.asarray(rows, np.int64)
+    dcols, drows = np.asarray(dcols, np.float64), np.asarray(drows, np.float64)
     out = np.full(len(rows), np.nan)
-    if enough.any():
-        out[enough] = np.nanmedian(dz[enough], axis=1)
+    # a patch moved by a non-finite shift samples nothing (sample_bilinear's NaN outside the grid)
+    good = np.flatnonzero(np.isfinite(dcols) & np.isfinite(drows))
+    for i in range(0, len(good), PATCH_CHUNK):
+        pick = good[i : i + PATCH_CHUNK]
+        out[pick] = _patch_changes(h1, h2, cols[pick], rows[pick], dcols[pick], drows[pick], off)
     return out
 
 
