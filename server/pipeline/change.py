@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -40,6 +40,9 @@ from server.pipeline.series import MEDIAN_SE, PointDisplacement, displacement_at
 from server.pipeline.similarity import refine_translation, subpixel_peak
 from shared.geometry.camera import Camera
 from shared.geometry.intersection import intersect_rays
+
+_T = TypeVar("_T")
+MATCHERS = ("relaxation", "area", "icp_voxels", "virtual_points")  # the order of ChangeResult.vectors
 
 
 @dataclass(frozen=True)
@@ -166,70 +169,76 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     aligned = epoch
     ortho_check: dict[str, Any] | None = None
     move_ortho = True
-    if p.coregister:
-        coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab,
-                               orthos=(reference.ortho, epoch.ortho))
-        if coreg.fit.x_px or coreg.fit.y_px:  # the orthoimage moves only when its own shift agrees (#29.2)
-            ortho_check = coreg.ortho_check
-            move_ortho = bool(ortho_check and ortho_check["agrees"])
-        aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
-    timings["coregister_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    icp = None
-    if p.icp_qc:
-        try:
-            icp = _icp_qc(reference, aligned, stable, p)
-        except IcpError as exc:
-            notes.append(f"icp skipped: {exc}")
-    timings["icp_qc_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    px_w, px_h = reference.geometry.pixel_size_m()
-    before = normal_difference(reference.height, epoch.height, (px_w, px_h))
-    diff = normal_difference(reference.height, aligned.height, (px_w, px_h))
-    st_before, st_after = diff_stats(before, stable), diff_stats(diff, stable)
-    mask = change_mask(diff, px_w * px_h, stable, params=p.mask)
-    changed = mask.mask
-    if p.match_dilation_m > 0:  # texture next to a changed region moves with it: search a little wider
-        radius = max(1, round(p.match_dilation_m / min(px_w, px_h)))
-        yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
-        changed = ndimage.binary_dilation(changed, structure=(xx * xx + yy * yy) <= radius * radius)
-    if area is not None:
-        changed = changed & area
-    # matchers work on gap-filled grids (filled before the co-registration shift: bilinear shifting spreads
-    # every hole to its neighbours); differences and statistics stay on the measured cells
-    ref_m, ep_m = _gap_filled(reference, p.fill_gap_cells), aligned
-    if p.fill_gap_cells > 0:
-        ep_m = _gap_filled(epoch, p.fill_gap_cells)
-        if coreg is not None:
-            ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
-    # the matchers are independent of each other: they run side by side (their bulk numpy, OpenCV and k-d
-    # tree work releases the GIL), each on its own inputs, and are collected in a fixed order
-    jobs: dict[str, Callable[[], Vectors]] = {
-        "relaxation": lambda: match_correspondences(ref_m, ep_m, changed, p.match)}
-    if p.area is not None:
-        # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
-        # along its own surface barely changes the height along the normal, so the change mask misses it
-        jobs["area"] = lambda: area_correlation(ref_m, ep_m, area, p.area)
-    if p.voxel_icp is not None:
-        voxel = p.voxel_icp
-        jobs["icp_voxels"] = lambda: _voxel_vectors(reference, aligned, changed, voxel)
-    if points_xy is not None and len(points_xy):
-        chosen = points_xy
-        jobs["virtual_points"] = lambda: point_vectors(ref_m, ep_m, chosen, p.point_radius_m, p.area,
-                                                       p.point_min_valid)
-    timings["mask_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    jobs: dict[str, Future[Vectors]] = {}
 
-    def timed(name: str, job: Callable[[], Vectors]) -> Vectors:
+    def timed(name: str, job: Callable[[], _T]) -> _T:
         start = time.perf_counter()
         out = job()
         timings[f"{name}_s"] = time.perf_counter() - start
         return out
 
-    with ThreadPoolExecutor(max_workers=min(p.threads, len(jobs))) as pool:
-        futures = {name: pool.submit(timed, name, job) for name, job in jobs.items()}
-        vectors: dict[str, Vectors] = {name: f.result() for name, f in futures.items()}
-    timings["matchers_s"] = time.perf_counter() - t0
+    # the steps run as soon as their inputs are there, side by side (their bulk numpy, OpenCV and k-d tree work
+    # releases the GIL), each on its own inputs, and are collected in a fixed order: the gap filling beside the
+    # co-registration; the area matcher and the virtual points (they need neither the ICP check nor the change
+    # mask) beside the ICP check and the change mask; then the relaxation and voxel matchers
+    with ThreadPoolExecutor(max_workers=max(1, p.threads)) as pool:
+        # matchers work on gap-filled grids (filled before the co-registration shift: bilinear shifting spreads
+        # every hole to its neighbours); differences and statistics stay on the measured cells
+        ref_fill = pool.submit(_gap_filled, reference, p.fill_gap_cells)
+        ep_fill = pool.submit(_gap_filled, epoch, p.fill_gap_cells) if p.fill_gap_cells > 0 else None
+        if p.coregister:
+            coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab,
+                                   orthos=(reference.ortho, epoch.ortho))
+            if coreg.fit.x_px or coreg.fit.y_px:  # the orthoimage moves only when its own shift agrees (#29.2)
+                ortho_check = coreg.ortho_check
+                move_ortho = bool(ortho_check and ortho_check["agrees"])
+            aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
+        timings["coregister_s"] = time.perf_counter() - t0
+        t_match = time.perf_counter()
+        ref_m, ep_m = ref_fill.result(), aligned
+        if ep_fill is not None:
+            ep_m = ep_fill.result()
+            if coreg is not None:
+                ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
+        if p.area is not None:
+            # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
+            # along its own surface barely changes the height along the normal, so the change mask misses it
+            area_p = p.area
+            jobs["area"] = pool.submit(timed, "area", lambda: area_correlation(ref_m, ep_m, area, area_p))
+        if points_xy is not None and len(points_xy):
+            chosen = points_xy
+            jobs["virtual_points"] = pool.submit(timed, "virtual_points", lambda: point_vectors(
+                ref_m, ep_m, chosen, p.point_radius_m, p.area, p.point_min_valid))
+        icp_job = pool.submit(timed, "icp_qc", lambda: _icp_qc(reference, aligned, stable, p)) if p.icp_qc else None
+        t0 = time.perf_counter()
+        px_w, px_h = reference.geometry.pixel_size_m()
+        before = normal_difference(reference.height, epoch.height, (px_w, px_h))
+        diff = normal_difference(reference.height, aligned.height, (px_w, px_h))
+        st_before, st_after = diff_stats(before, stable), diff_stats(diff, stable)
+        mask = change_mask(diff, px_w * px_h, stable, params=p.mask)
+        changed = mask.mask
+        if p.match_dilation_m > 0:  # texture next to a changed region moves with it: search a little wider
+            radius = max(1, round(p.match_dilation_m / min(px_w, px_h)))
+            yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+            changed = ndimage.binary_dilation(changed, structure=(xx * xx + yy * yy) <= radius * radius)
+        if area is not None:
+            changed = changed & area
+        timings["mask_s"] = time.perf_counter() - t0
+        jobs["relaxation"] = pool.submit(timed, "relaxation", lambda: match_correspondences(ref_m, ep_m, changed,
+                                                                                              p.match))
+        if p.voxel_icp is not None:
+            voxel = p.voxel_icp
+            jobs["icp_voxels"] = pool.submit(timed, "icp_voxels",
+                                             lambda: _voxel_vectors(reference, aligned, changed, voxel))
+        icp = None
+        if icp_job is not None:
+            try:
+                icp = icp_job.result()
+            except IcpError as exc:
+                notes.append(f"icp skipped: {exc}")
+        order = [name for name in MATCHERS if name in jobs]
+        vectors: dict[str, Vectors] = {name: jobs[name].result() for name in order}
+    timings["matchers_s"] = time.perf_counter() - t_match
     t0 = time.perf_counter()
     points = None
     if "virtual_points" in vectors and points_xy is not None:
