@@ -3,11 +3,12 @@
 A fresh data dir (`init_server`, what `slopewatch server init` writes), the twin's epoch 0 processed as the
 reference, then its epoch 1 as a later epoch: the queue's own stage functions (`resolve_stage` over the
 server.toml's `processing.stages`: verify, stabilise, surface, change) on the EpochContext the worker builds,
-each later epoch in a fresh process (its peak RSS is that process's), --repeats times. The same is run for
-the base commit (a `git worktree add` of it, PYTHONPATH pointing there) in the same run, alternating base
-and head so that both see the same machine load; both commits' change products of the last run are scored
-by the same code against the twin's truth (bench/change_twin_stereo.py: recall, false area, vectors, stable
-repeatability).
+each later epoch in a fresh process (its peak RSS is that process's), --repeats times; the stage modules
+are imported before the clock starts and their import is timed apart (a worker process imports them once).
+The same is run for the base commit (a `git worktree add` of it, PYTHONPATH pointing there) in the same
+run, alternating base and head so that both see the same machine load; both commits' change products of
+the last run are scored by the same code against the twin's truth (bench/change_twin_stereo.py: recall,
+false area, vectors, stable repeatability).
 
 Run: .venv/bin/python bench/epoch_chain.py [--repeats 3] [--base REV] [--twin DIR]
      -> bench/reports/epoch_chain_x1.{json,md}
@@ -71,25 +72,34 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
     product_dir = ctx.paths.products / f"epoch-{epoch_id:06d}"
     if product_dir.exists():
         shutil.rmtree(product_dir)
+    # the stage modules are imported before the clock starts, and timed apart: a worker process imports them
+    # once, on its first job (until #25's third round they were timed inside the first stage that needed them,
+    # stabilise: ~1.4 s of its 4.25 s)
+    t_imp = time.perf_counter()
+    fns = {name: resolve_stage(name) for name in ctx.config.processing.stages}
+    import_s = time.perf_counter() - t_imp
     results: dict[str, dict[str, Any]] = {}
     load_before = os.getloadavg()[0]  # the machine is shared: the 1-minute load beside each run
     times: dict[str, float] = {}
+    cpu: dict[str, float] = {}  # the process's CPU time (all threads) per stage
     peaks: dict[str, float] = {}  # the process's peak RSS after each stage: the first that raises it set it
     t_all = time.perf_counter()
     for name in ctx.config.processing.stages:
         ectx = EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
                             captures=caps, site=ctx.site, config=ctx.config, product_dir=product_dir,
                             results=dict(results), reference=reference, attempt=1)
-        t0 = time.perf_counter()
-        out = resolve_stage(name)(ectx)
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fns[name](ectx)
         times[name] = time.perf_counter() - t0
+        cpu[name] = time.process_time() - c0
         peaks[name] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         results[name] = out.qc
     total = time.perf_counter() - t_all
     use = resource.getrusage(resource.RUSAGE_SELF)
     ctx.close()
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return {"stages_s": times, "total_s": total, "peak_rss_mb": peak_mb, "peak_rss_mb_after": peaks,
+    return {"stages_s": times, "stages_cpu_s": cpu, "import_s": import_s, "total_s": total, "peak_rss_mb": peak_mb,
+            "peak_rss_mb_after": peaks,
             "product_dir": str(product_dir), "load_1min": [load_before, os.getloadavg()[0]],
             "cpu_s": use.ru_utime + use.ru_stime,  # of the whole process (imports and set-up included)
             "qc": json.loads(json.dumps(results, default=str))}
@@ -154,6 +164,9 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"stages_median_s": {s: statistics.median(r["stages_s"][s] for r in runs) for s in stages},
             "total_median_s": statistics.median(r["total_s"] for r in runs),
             "cpu_median_s": statistics.median(r.get("cpu_s", float("nan")) for r in runs),
+            "stages_cpu_median_s": {s: statistics.median(r.get("stages_cpu_s", {}).get(s, float("nan")) for r in runs)
+                                    for s in stages},
+            "import_median_s": statistics.median(r.get("import_s", float("nan")) for r in runs),
             "peak_rss_mb_max": max(r["peak_rss_mb"] for r in runs),
             "runs": runs}
 
@@ -251,23 +264,27 @@ def markdown(r: dict[str, Any]) -> str:
         f"twin `{r['inputs']['scenario']}` seed {r['inputs']['seed']} at scale {r['inputs']['scale']} (5616 x 3744), "
         "epoch 0 as the reference, epoch 1 as the later epoch. A fresh data dir (`init_server`), "
         "the queue's stage functions from server.toml's "
-        f"`processing.stages` on the worker's EpochContext, each later epoch in its own process; median of "
+        f"`processing.stages` on the worker's EpochContext, each later epoch in its own process (the stage modules "
+        "imported before the clock starts, timed apart: a worker imports them once); median of "
         f"{r['inputs']['repeats']} runs, base and head alternating in the same run.", "",
         f"- base: `{r['commits']['base'][:12]}` (the commit this work started from, a `git worktree add` of it)",
         f"- head: `{r['commits']['head'][:12]}{'' if '+' not in r['commits']['head'] else ' + uncommitted'}`",
         f"- target: <= {r['targets']['wall_s']:g} s and <= {r['targets']['peak_gb']:g} GB (3000 MB) "
         f"(goal {r['targets']['goal_s']:g} s)",
         "", "## Later epoch, per stage (median s)", "",
-        "| stage | base | head | head / base |", "|---|---|---|---|"]
+        "| stage | base | head | head / base | base CPU | head CPU |", "|---|---|---|---|---|---|"]
     for s, tb in b["stages_median_s"].items():
         th = h["stages_median_s"].get(s, float("nan"))
-        lines.append(f"| {s} | {tb:.2f} | {th:.2f} | {th / tb if tb else float('nan'):.2f} |")
+        cb, ch = b["stages_cpu_median_s"].get(s, float("nan")), h["stages_cpu_median_s"].get(s, float("nan"))
+        lines.append(f"| {s} | {tb:.2f} | {th:.2f} | {th / tb if tb else float('nan'):.2f} | {cb:.2f} | {ch:.2f} |")
     lines.append(f"| **total** | **{b['total_median_s']:.1f}** | **{h['total_median_s']:.1f}** | "
                  f"**{h['total_median_s'] / b['total_median_s']:.2f}** |")
-    lines.append(f"| CPU time of the process (user + sys, median) | {b['cpu_median_s']:.1f} | "
-                 f"{h['cpu_median_s']:.1f} | {h['cpu_median_s'] / b['cpu_median_s']:.2f} |")
+    lines.append(f"| import of the stage modules (once per worker process, before the clock) | "
+                 f"{b['import_median_s']:.2f} | {h['import_median_s']:.2f} | | | |")
+    lines.append(f"| CPU time of the process (user + sys, median; imports included) | {b['cpu_median_s']:.1f} | "
+                 f"{h['cpu_median_s']:.1f} | {h['cpu_median_s'] / b['cpu_median_s']:.2f} | | |")
     lines.append(f"| peak RSS (max over runs) | {b['peak_rss_mb_max']:.0f} MB | {h['peak_rss_mb_max']:.0f} MB | "
-                 f"{h['peak_rss_mb_max'] / b['peak_rss_mb_max']:.2f} |")
+                 f"{h['peak_rss_mb_max'] / b['peak_rss_mb_max']:.2f} | | |")
     lines += ["", "Each run (s): " + "; ".join(
         f"{label} " + ", ".join(f"{run['total_s']:.1f}" for run in r[label]["runs"])
         for label in ("base", "head")), "",
@@ -290,11 +307,12 @@ def markdown(r: dict[str, Any]) -> str:
     ab, ah = _acc_rows(b["accuracy"]), _acc_rows(h["accuracy"])
     for key in dict.fromkeys([*ab, *ah]):
         lines.append(f"| {key} | {ab.get(key, '-')} | {ah.get(key, '-')} |")
-    qc = h["runs"][-1]["qc"]
-    timings = {s: (qc.get(s) or {}).get("timings_s") for s in qc if (qc.get(s) or {}).get("timings_s")}
-    if timings:
-        lines += ["", "The head's per-stage timings as the epoch's QC records them (last run): "
-                  + "; ".join(f"{s}: {json.dumps(t)}" for s, t in timings.items())]
+    for label in ("base", "head"):
+        qc = r[label]["runs"][-1]["qc"]
+        timings = {s: (qc.get(s) or {}).get("timings_s") for s in qc if (qc.get(s) or {}).get("timings_s")}
+        if timings:
+            lines += ["", f"The {label}'s per-stage timings as the epoch's QC records them (last run): "
+                      + "; ".join(f"{s}: {json.dumps(t)}" for s, t in timings.items())]
     return "\n".join(lines) + "\n"
 
 
