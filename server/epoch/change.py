@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -39,6 +40,7 @@ from server.pipeline.change_mask import ChangeMaskParams
 from server.pipeline.correspond import EpochGrid, MatchParams
 from server.pipeline.icp import VoxelIcpParams
 from server.pipeline.map_view import cell_centres
+from server.pipeline.reference_features import ReferenceFeatures, array_sha256
 from server.pipeline.resample import geometry_of, resample_onto
 from server.pipeline.site_masks import polygon_masks
 from server.products.geotiff import read_geotiff
@@ -49,6 +51,8 @@ from shared.geometry.camera import camera_from_site
 from shared.geometry.slope_frame import SlopeFrame
 
 REPORT_FORMAT = "slopewatch-change"
+REFERENCE_CACHE_DIR = "change_reference"  # beside a reference's products: what later epochs' comparisons reuse
+SITE_MASKS_FILE = "site_masks.npz"  # in compare_with_reference's cache_dir: the polygons' cells on the reference
 REPORT_VERSION = 1
 TRACK_KEYS = ("left", "right")
 
@@ -139,9 +143,14 @@ def read_surface_folder(folder: Path, frame: str, min_cell_fraction: float = 0.0
     return meta, surface, grey
 
 
-def _stable_and_area(site: SiteConfig, options: ChangeOptions, ref_s: Any, world: Any,
-                     shape: tuple[int, int]) -> tuple[Any, Any]:
-    """Stable cells (the --stable mask, else the site's stable polygons seen by the cameras) and the AOI."""
+def _stable_and_area(site: SiteConfig, options: ChangeOptions, ref_s: Any, world: Callable[[], Any],
+                     shape: tuple[int, int], cache: ReferenceFeatures | None = None) -> tuple[Any, Any]:
+    """Stable cells (the --stable mask, else the site's stable polygons seen by the cameras) and the AOI.
+
+    The polygons' cells depend only on the reference grid and the site: with a cache (the reference folder's,
+    keyed by the grid's heights, frame and transform, the cameras and the polygons) every later epoch reads
+    them instead of projecting every cell into every camera again.
+    """
     if options.stable_mask is not None:
         m = read_geotiff(options.stable_mask)
         flags = np.where(np.isfinite(m.array), (m.array != 0).astype(float), np.nan)
@@ -157,8 +166,21 @@ def _stable_and_area(site: SiteConfig, options: ChangeOptions, ref_s: Any, world
         st_polys.setdefault(poly.camera, []).append([(float(u), float(v)) for u, v in poly.vertices_px])
     for poly in site.areas_of_interest:
         aoi_polys.setdefault(poly.camera, []).append([(float(u), float(v)) for u, v in poly.vertices_px])
-    st_flat, aoi_flat = polygon_masks(world, cams, st_polys, aoi_polys)
-    return st_flat.reshape(shape), (aoi_flat.reshape(shape) if aoi_polys else None)
+
+    def compute() -> dict[str, Any]:
+        st_flat, aoi_flat = polygon_masks(world(), cams, st_polys, aoi_polys)
+        return {"stable": st_flat.reshape(shape), "area": aoi_flat.reshape(shape)}
+
+    key = {"frame": options.frame, "transform": [float(v) for v in tuple(ref_s.transform)[:6]],
+           "shape": list(shape), "crs": str(ref_s.crs),
+           "cameras": {k: site.cameras[k].model_dump(mode="json") for k in sorted(cams)},
+           "stable_polygons": st_polys, "aoi_polygons": aoi_polys}
+    got = compute() if cache is None else cache.get("site_masks", key, compute)
+    stable, area = np.asarray(got["stable"], bool), np.asarray(got["area"], bool)
+    if stable.shape != shape or area.shape != shape:
+        raise FormatError(str(cache.path if cache is not None else "site masks"), "site_masks",
+                          f"grids of {stable.shape}, not {shape}")
+    return stable.copy(), (area.copy() if aoi_polys else None)
 
 
 def _tracks(site: SiteConfig, reference: SurfaceSide, epoch: SurfaceSide, points: list[list[float]],
@@ -208,13 +230,14 @@ def _tracks(site: SiteConfig, reference: SurfaceSide, epoch: SurfaceSide, points
 def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: SurfaceSide, out: Path,
                            options: ChangeOptions | None = None, *, epoch_time_utc: str | None = None,
                            time_source: str = "given", previous_rows: list[dict[str, Any]] | None = None,
-                           replace_out: bool = False) -> ChangeResult:
+                           replace_out: bool = False, cache_dir: Path | None = None) -> ChangeResult:
     """Difference along the slope normal, change mask, 3D vectors and virtual-point displacements.
 
     Co-registration on stable ground (Nuth & Kaab), the change mask at 5 cm or k sigma, seed 000's Harris +
     relaxation vectors (eqs. 7-18) with seed 001's comparison matchers, 2 x 2 m medians, and each virtual
     point tracked in the pictures when both sides have them. Refuses a non-empty out before computing
-    unless replace_out.
+    unless replace_out. cache_dir: where what depends on the reference alone is kept for the next epochs
+    (the reference folder's; None: computed every time).
     """
     o = options or ChangeOptions()
     o.check()
@@ -252,10 +275,19 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
     timings["read_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     rows, cols = ref_grid.height.shape
-    gx, gy = cell_centres(tuple(geometry.transform), (rows, cols))  # type: ignore[arg-type]
-    plane = np.stack([gx.ravel(), gy.ravel(), np.nan_to_num(ref_grid.height).ravel()], axis=1)
-    world = frame.to_world(plane) if o.frame == "slope" and frame is not None else plane
-    stable, area = _stable_and_area(site, o, ref_s, world, (rows, cols))
+    heights = np.nan_to_num(ref_grid.height)
+
+    def world() -> Any:
+        gx, gy = cell_centres(tuple(geometry.transform), (rows, cols))  # type: ignore[arg-type]
+        plane = np.stack([gx.ravel(), gy.ravel(), heights.ravel()], axis=1)
+        return frame.to_world(plane) if o.frame == "slope" and frame is not None else plane
+
+    if cache_dir is None:
+        stable, area = _stable_and_area(site, o, ref_s, world, (rows, cols))
+    else:  # the reference grid's own hash keys the cache (its frame, too, through the world points)
+        surface_key = array_sha256(heights) + json.dumps(ref_meta.get("slope_frame"), sort_keys=True)
+        with ReferenceFeatures(cache_dir / SITE_MASKS_FILE, surface_key) as cache:
+            stable, area = _stable_and_area(site, o, ref_s, world, (rows, cols), cache)
     stable &= np.isfinite(ref_grid.height) & np.isfinite(ep_grid.height)
     if not stable.any():
         raise EpochRefused("no stable area left inside the overlap of the two surface models", "no_stable_area")

@@ -11,7 +11,7 @@ import shutil
 from datetime import datetime
 from pathlib import Path
 
-from server.epoch.change import ChangeOptions, SurfaceSide, compare_with_reference
+from server.epoch.change import REFERENCE_CACHE_DIR, ChangeOptions, SurfaceSide, compare_with_reference
 from server.epoch.files import read_sidecar
 from server.epoch.folder import (
     CHANGE_DIR,
@@ -82,7 +82,8 @@ def process_epoch(site: SiteConfig, pictures: EpochPictures, out: Path, referenc
             change = compare_with_reference(site, SurfaceSide(reference.surface_dir, reference.pictures,
                                                               reference.site),
                                             SurfaceSide(surface.folder, pics, stab.site), out / CHANGE_DIR,
-                                            change_options, epoch_time_utc=when, time_source=time_source)
+                                            change_options, epoch_time_utc=when, time_source=time_source,
+                                            cache_dir=reference.folder / REFERENCE_CACHE_DIR)
         timings = {"surface": surface.timings_s}
         if stab is not None and change is not None:
             timings = {"stabilise": stab.timings_s, **timings, "change": change.timings_s}

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from server.epoch.change import SurfaceSide, compare_with_reference
+from server.epoch.change import REFERENCE_CACHE_DIR, SurfaceSide, compare_with_reference
 from server.epoch.folder import (
     CHANGE_DIR,
     STABILISED_DIR,
@@ -132,7 +132,8 @@ def change_stage(ctx: EpochContext) -> StageResult:
     result = compare_with_reference(
         ctx.site, SurfaceSide(reference.surface_dir, reference.pictures, reference.site),
         SurfaceSide(ctx.product_dir / SURFACE_DIR, pictures, epoch_site(ctx)), ctx.product_dir / CHANGE_DIR,
-        epoch_time_utc=when, time_source="epoch (database)", replace_out=True)
+        epoch_time_utc=when, time_source="epoch (database)", replace_out=True,
+        cache_dir=reference.folder / REFERENCE_CACHE_DIR)
     _manifest(ctx, {"change": result.timings_s})
     series = [SeriesOut(p.point_id, p.magnitude_m, p.zone, p.dx_m, p.dy_m, p.dz_m)
               for p in result.points if p.magnitude_m is not None]
