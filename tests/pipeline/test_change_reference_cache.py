@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-import server.epoch.change as epoch_change
 from server.epoch.change import SITE_MASKS_FILE, SurfaceSide, compare_with_reference
+from server.pipeline.site_masks import polygon_masks
 from shared.config import load_config
 from shared.config.site import SiteConfig
 from tests.pipeline.test_change_cmd import _generator
@@ -45,13 +45,12 @@ def test_site_masks_are_read_back_and_give_the_same_products(twin: dict[str, Any
     first = _compare(twin, site, tmp_path / "first", cache)
     assert (cache / SITE_MASKS_FILE).is_file()
     calls: list[int] = []
-    real = epoch_change.polygon_masks
 
     def counting(*args: Any, **kwargs: Any) -> Any:
         calls.append(1)
-        return real(*args, **kwargs)
+        return polygon_masks(*args, **kwargs)
 
-    monkeypatch.setattr(epoch_change, "polygon_masks", counting)
+    monkeypatch.setattr("server.epoch.change.polygon_masks", counting)
     second = _compare(twin, site, tmp_path / "second", cache)
     assert calls == []  # read from the cache, not projected again
     assert _digests(tmp_path / "plain") == _digests(tmp_path / "first") == _digests(tmp_path / "second")
