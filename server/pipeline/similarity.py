@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+PATCH_BLOCK = 2048  # patches per block of sample_patches' windows: its (block, h, w) arrays stay in the caches
 
 
 def similarity_map(template: NDArray[np.float32], window: NDArray[np.float32], q: float) -> tuple[
@@ -111,23 +112,61 @@ def refine_translation(template: NDArray[np.float32], image: NDArray[np.float32]
     return c, r, True
 
 
-def sample_patches(image: NDArray[np.floating[Any]], cols: FloatArray, rows: FloatArray, shape: tuple[int, int],
-                   ) -> FloatArray:
-    """(N, h, w) bilinear patches of image centred on (cols, rows), borders replicated (cv2.getRectSubPix)."""
+def _patch_grid(cols: FloatArray, rows: FloatArray, shape: tuple[int, int], image_shape: tuple[int, ...]) -> tuple[
+        FloatArray, FloatArray, NDArray[np.intp], NDArray[np.intp], NDArray[np.intp], NDArray[np.intp]]:
+    """Per patch: column and row fractions (N, 1, w), (N, h, 1) and the clamped neighbour indices xa, xb, ya, yb."""
     th, tw = shape
-    ih, iw = image.shape
+    ih, iw = image_shape
     x = cols[:, None] - (tw - 1) * 0.5 + np.arange(tw)[None, :]
     y = rows[:, None] - (th - 1) * 0.5 + np.arange(th)[None, :]
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = (x - x0)[:, None, :], (y - y0)[:, :, None]
     xa, xb = np.clip(x0, 0, iw - 1).astype(np.intp), np.clip(x0 + 1, 0, iw - 1).astype(np.intp)
     ya, yb = np.clip(y0, 0, ih - 1).astype(np.intp), np.clip(y0 + 1, 0, ih - 1).astype(np.intp)
-    flat = np.ascontiguousarray(image, dtype=np.float64).ravel()  # flat takes: faster than 2-D fancy indexing
+    return fx, fy, xa, xb, ya, yb
+
+
+def _sample_gathered(flat: FloatArray, iw: int, fx: FloatArray, fy: FloatArray, xa: NDArray[np.intp],
+                     xb: NDArray[np.intp], ya: NDArray[np.intp], yb: NDArray[np.intp]) -> FloatArray:
+    """The bilinear patches by four gathers: any neighbour indices (clamped at the image's borders)."""
     ya_, yb_ = ya[:, :, None] * iw, yb[:, :, None] * iw
     xa_, xb_ = xa[:, None, :], xb[:, None, :]
     top = flat.take(ya_ + xa_) * (1 - fx) + flat.take(ya_ + xb_) * fx
     bottom = flat.take(yb_ + xa_) * (1 - fx) + flat.take(yb_ + xb_) * fx
     return np.asarray(top * (1 - fy) + bottom * fy, dtype=np.float64)
+
+
+def sample_patches(image: NDArray[np.floating[Any]], cols: FloatArray, rows: FloatArray, shape: tuple[int, int],
+                   ) -> FloatArray:
+    """(N, h, w) bilinear patches of image centred on (cols, rows), borders replicated (cv2.getRectSubPix).
+
+    Patches whose neighbour rows and columns are consecutive (all but those at the image's borders) take one
+    (h + 1, w + 1) window each and interpolate its h + 1 rows once, a row serving as the bottom of one output
+    row and the top of the next; the others take four gathers. Both do the same arithmetic on the same values
+    (the same result to the bit), the first with a third of the memory traffic.
+    """
+    th, tw = shape
+    iw = image.shape[1]
+    fx, fy, xa, xb, ya, yb = _patch_grid(cols, rows, shape, image.shape)
+    image64 = np.ascontiguousarray(image, dtype=np.float64)
+    flat = image64.ravel()  # flat takes: faster than 2-D fancy indexing
+    regular = (np.all(xa == xa[:, :1] + np.arange(tw), axis=1) & np.all(xb == xa + 1, axis=1)
+               & np.all(ya == ya[:, :1] + np.arange(th), axis=1) & np.all(yb == ya + 1, axis=1))
+    if not regular.any():
+        return _sample_gathered(flat, iw, fx, fy, xa, xb, ya, yb)
+    out = np.empty((len(cols), th, tw))
+    fast = np.flatnonzero(regular)
+    windows = np.lib.stride_tricks.sliding_window_view(image64, (th + 1, tw + 1))
+    for i in range(0, len(fast), PATCH_BLOCK):
+        pick = fast[i : i + PATCH_BLOCK]
+        win = windows[ya[pick, 0], xa[pick, 0]]  # (n, h + 1, w + 1)
+        fxp, fyp = fx[pick], fy[pick]
+        rows_h = win[:, :, :tw] * (1 - fxp) + win[:, :, 1:] * fxp  # each window row interpolated once
+        out[pick] = rows_h[:, :th] * (1 - fyp) + rows_h[:, 1:] * fyp
+    rest = np.flatnonzero(~regular)
+    if rest.size:
+        out[rest] = _sample_gathered(flat, iw, fx[rest], fy[rest], xa[rest], xb[rest], ya[rest], yb[rest])
+    return out
 
 
 def refine_translations(templates: NDArray[np.float32], image: NDArray[np.float32], cols: FloatArray,

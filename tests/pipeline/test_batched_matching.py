@@ -89,3 +89,18 @@ def test_batched_paths_take_no_patches() -> None:
     none = np.zeros(0, dtype=np.int64)
     assert patch_height_changes(img.astype(float), img.astype(float), none, none, np.zeros(0), np.zeros(0), 3
                                 ).shape == (0,)
+
+
+def test_sample_patches_windows_equal_the_gathers_to_the_bit() -> None:
+    from server.pipeline.similarity import _patch_grid, _sample_gathered
+
+    rng = np.random.default_rng(11)
+    img = rng.uniform(0, 255, size=(90, 120)).astype(np.float32)
+    # inside, at the borders (clamped: the gathers) and beyond them; integer centres too (zero fractions)
+    cols = np.concatenate([rng.uniform(12, 108, 300), rng.uniform(-3, 6, 20), [50.0, 60.5, 119.2]])
+    rows = np.concatenate([rng.uniform(12, 78, 300), rng.uniform(84, 93, 20), [40.0, 30.0, 2.0]])
+    for shape in ((21, 21), (7, 9)):
+        got = sample_patches(img, cols, rows, shape)
+        fx, fy, xa, xb, ya, yb = _patch_grid(cols, rows, shape, img.shape)
+        want = _sample_gathered(img.astype(np.float64).ravel(), img.shape[1], fx, fy, xa, xb, ya, yb)
+        assert got.shape == want.shape and np.array_equal(got, want)
