@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +40,7 @@ from shared.config.site import SiteConfig
 from shared.geometry.slope_frame import SlopeFrame
 
 MASK_NODATA = 255
+WRITE_THREADS = 2  # products written side by side (the files do not depend on it)
 
 
 def frame_tags(site: SiteConfig, frame: SlopeFrame | None, frame_name: str) -> dict[str, str]:
@@ -138,36 +141,60 @@ def write_map_view(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame
 
 def write_products(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame | None, ref_s: Any, date: str,
                    tags: dict[str, str], points: list[PointDisplacement], radius_m: float) -> None:
-    """Write every product (module text) into the staging folder."""
+    """Write every product (module text) into the staging folder.
+
+    The files are independent: they are written side by side in WRITE_THREADS threads (GDAL's encoding and
+    numpy release the GIL, so the rasters overlap the Python-bound vectors and maps); the two PNG maps are
+    drawn one after the other in one job (matplotlib is not made for concurrent drawing).
+    """
     crs = ref_s.crs
-    write_geotiff(stage / "difference.tif", result.difference_m, ref_s.transform, crs, tags=tags,
-                  band_names=("normal_difference_m",))
-    write_geotiff(stage / "change_mask.tif", result.mask.mask.astype(np.uint8), ref_s.transform, crs, nodata=None,
-                  tags=tags, band_names=("changed",))
     g = result.grid
-    bands = np.concatenate([g.components_m, g.magnitude_m[None]], axis=0)
-    write_geotiff(stage / "displacement.tif", bands, g.transform, crs, tags=tags,
-                  band_names=("d1_m", "d2_m", "d3_m", "magnitude_m"))
+
+    def rasters() -> None:
+        write_geotiff(stage / "difference.tif", result.difference_m, ref_s.transform, crs, tags=tags,
+                      band_names=("normal_difference_m",))
+        write_geotiff(stage / "change_mask.tif", result.mask.mask.astype(np.uint8), ref_s.transform, crs,
+                      nodata=None, tags=tags, band_names=("changed",))
+        bands = np.concatenate([g.components_m, g.magnitude_m[None]], axis=0)
+        write_geotiff(stage / "displacement.tif", bands, g.transform, crs, tags=tags,
+                      band_names=("d1_m", "d2_m", "d3_m", "magnitude_m"))
+
+    def maps() -> None:
+        labels = ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)",
+                                                                                          "Northing (m)")
+        write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
+                      "Surface change along the slope normal", date, units="m", axis_labels=labels)
+        grid_vectors = result.vectors.get(result.grid_source, result.vectors["relaxation"])
+        write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
+                      date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
+                      vectors=(grid_vectors.start_m[:, :2], grid_vectors.delta_m[:, :2]))
+
+    def vectors(name: str, vec: Any) -> Callable[[], None]:
+        def write() -> None:
+            start, end = vec.start_m, vec.end_m
+            if frame is not None and len(vec):
+                start, end = frame.to_world(start), frame.to_world(end)
+            write_vectors(stage, f"vectors_{name}", start, end, vec.quality, vec.probability, vec.residual_m,
+                          site.crs_epsg, meta={"method": vec.method, "site_id": site.site_id})
+        return write
+
+    def series() -> None:
+        write_series_files(stage, "virtual_points", [p.row() for p in points],
+                           meta={"site_id": site.site_id, "components": "world E, N, Up", "radius_m": radius_m})
+
+    jobs: list[Callable[[], None]] = [maps]
     if frame is not None:
-        write_map_view(stage, result, site, frame, ref_s, tags)
-    labels = ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)", "Northing (m)")
-    write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
-                  "Surface change along the slope normal", date, units="m", axis_labels=labels)
-    main = result.vectors["relaxation"]
-    grid_vectors = result.vectors.get(result.grid_source, main)
-    write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
-                  date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
-                  vectors=(grid_vectors.start_m[:, :2], grid_vectors.delta_m[:, :2]))
-    for name, vec in result.vectors.items():
-        if name == "virtual_points":
-            continue
-        start, end = vec.start_m, vec.end_m
-        if frame is not None and len(vec):
-            start, end = frame.to_world(start), frame.to_world(end)
-        write_vectors(stage, f"vectors_{name}", start, end, vec.quality, vec.probability, vec.residual_m,
-                      site.crs_epsg, meta={"method": vec.method, "site_id": site.site_id})
-    write_series_files(stage, "virtual_points", [p.row() for p in points],
-                       meta={"site_id": site.site_id, "components": "world E, N, Up", "radius_m": radius_m})
+        view_frame = frame
+        jobs.append(lambda: write_map_view(stage, result, site, view_frame, ref_s, tags))
+    jobs.append(rasters)
+    # the largest vector sets first: the pool's two threads then end close together
+    named = sorted(((n, v) for n, v in result.vectors.items() if n != "virtual_points"), key=lambda nv: -len(nv[1]))
+    jobs += [vectors(name, vec) for name, vec in named]
+    jobs.append(series)
+    with ThreadPoolExecutor(max_workers=WRITE_THREADS) as pool:
+        done = [pool.submit(job) for job in jobs]
+        for job in done:
+            job.result()
 
 
 def write_series(stage: Path, rows: list[dict[str, Any]], site_id: str) -> dict[str, Any]:
