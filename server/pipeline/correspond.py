@@ -202,6 +202,7 @@ def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.i
     x1, y1 = plane_xy(earlier.geometry, cols, rows)
     z1 = earlier.height[features[:, 1], features[:, 0]] if f else np.zeros(0)
     start = np.column_stack([x1, y1, z1])
+    found: list[tuple[int, int, int, int, float, float, float, float]] = []  # (i, j, col, row, dc, dr, R, rho)
     for i, (c, r) in enumerate(features):
         if not np.isfinite(z1[i]) or nan1[r - hw : r + hw + 1, c - hw : c + hw + 1].any():
             continue
@@ -222,15 +223,16 @@ def find_candidates(earlier: EpochGrid, later: EpochGrid, features: NDArray[np.i
                 continue
             sc, sr = subpixel_peak(rho, pr, pc)
             fc, fr, _ = refine_translation(tpl, i2, c + sc - s, r + sr - s)  # parabola -> Lucas-Kanade
-            dc, dr = fc - c, fr - r
-            dz = patch_height_change(earlier.height, later.height, int(c), int(r), dc, dr, hw)
-            if not np.isfinite(dz):
-                continue
-            x2, y2 = plane_xy(later.geometry, np.array([c + dc]), np.array([r + dr]))
-            disp[i, j] = (x2[0] - x1[i], y2[0] - y1[i], dz)
-            sim[i, j] = big[pr, pc]
-            rho_out[i, j] = rho[pr, pc]
-            valid[i, j] = True
+            found.append((i, j, int(c), int(r), fc - c, fr - r, float(big[pr, pc]), float(rho[pr, pc])))
+    if found:  # the candidates' heights and plane positions for all at once (the same values, one by one)
+        fi, fj, fc_, fr_ = (np.array([cand[k] for cand in found], dtype=np.int64) for k in range(4))
+        dc_, dr_, big_, rho_ = (np.array([cand[k] for cand in found], dtype=np.float64) for k in range(4, 8))
+        dz = patch_height_changes(earlier.height, later.height, fc_, fr_, dc_, dr_, hw)
+        x2, y2 = plane_xy(later.geometry, fc_ + dc_, fr_ + dr_)
+        ok = np.isfinite(dz)
+        fi, fj = fi[ok], fj[ok]
+        disp[fi, fj] = np.column_stack([x2[ok] - x1[fi], y2[ok] - y1[fi], dz[ok]])
+        sim[fi, fj], rho_out[fi, fj], valid[fi, fj] = big_[ok], rho_[ok], True
     return start, disp, sim, valid, rho_out
 
 
