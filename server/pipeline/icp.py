@@ -97,6 +97,7 @@ def icp_point_to_plane(source: FloatArray, target: FloatArray, target_normals: F
     pairs = 0
     rms = math.nan
     cov = np.full((6, 6), np.nan)
+    last: tuple[FloatArray, FloatArray, FloatArray, FloatArray, int, int] | None = None
     iterations = 0
     for iterations in range(1, p.max_iterations + 1):
         moved = src @ rot.T + trans
@@ -118,9 +119,9 @@ def icp_point_to_plane(source: FloatArray, target: FloatArray, target_normals: F
         rms = float(math.sqrt(float(np.mean(r * r))))
         if iterations == 1:
             rms_before = rms
-        a = np.hstack([np.cross(m, n), n])
-        ata = a.T @ a
-        if use_rotation:
+        if use_rotation:  # the rotation columns (m x n) only when the rotation is estimated
+            a = np.hstack([np.cross(m, n), n])
+            ata = a.T @ a
             rot_block = np.linalg.eigvalsh(ata[:3, :3])
             if rot_block[0] < p.min_rotation_conditioning * max(rot_block[-1], 1e-30):
                 use_rotation = False
@@ -128,23 +129,28 @@ def icp_point_to_plane(source: FloatArray, target: FloatArray, target_normals: F
             x = np.linalg.solve(ata, -a.T @ r)
             omega, dt = x[:3], x[3:]
             dof = 6
+            design = a
         else:
-            at = a[:, 3:]
+            at = n
             x = np.linalg.lstsq(at, -r, rcond=None)[0]
             omega, dt = np.zeros(3), x
             ata = np.zeros((6, 6))
             ata[3:, 3:] = at.T @ at
             dof = 3
+            design = at
         d_rot = _skew_rotation(omega)
         rot = d_rot @ rot
         trans = d_rot @ trans + dt
-        resid_var = float(np.sum((r + a[:, 6 - dof:] @ x) ** 2) / max(pairs - dof, 1))
-        sub = ata[6 - dof:, 6 - dof:]
-        cov = np.full((6, 6), np.nan)
-        cov[6 - dof:, 6 - dof:] = resid_var * np.linalg.pinv(sub)  # pinv: flat ground leaves x, y free
+        last = (design, r, x, ata, dof, pairs)  # the covariance is the last step's: computed once, below
         if float(np.linalg.norm(dt)) < p.tolerance_m and float(np.linalg.norm(omega)) < p.tolerance_m * 1e-2:
             converged = True
             break
+    if last is not None:
+        design, r, x, ata, dof, n_pairs = last
+        resid_var = float(np.sum((r + design @ x) ** 2) / max(n_pairs - dof, 1))
+        sub = ata[6 - dof:, 6 - dof:]
+        cov = np.full((6, 6), np.nan)
+        cov[6 - dof:, 6 - dof:] = resid_var * np.linalg.pinv(sub)  # pinv: flat ground leaves x, y free
     moved = src @ rot.T + trans
     dist, idx = tree.query(moved, distance_upper_bound=p.max_distance_m)
     ok = np.isfinite(dist)
