@@ -8,11 +8,13 @@ Wrong peaks that pass the correlation threshold are then removed by the normalis
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 from scipy import ndimage
 
 from server.pipeline.correspond import EpochGrid, Vectors, patch_height_changes, plane_xy
@@ -68,9 +70,43 @@ def hillshade(height: FloatArray, cell_m: float, azimuth_deg: float = 315.0, alt
     return np.asarray(np.clip(shade, 0.0, 1.0), dtype=np.float64)
 
 
-def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | None,
-                     params: AreaCorrelationParams | None = None) -> Vectors:
-    """2.5D vectors from NCC of chips on a grid inside region (all cells if None)."""
+@dataclass(frozen=True)
+class AreaChips:
+    """The chips of one area matching: grey images, the chip centres to try, their tests, the search radius."""
+
+    earlier: EpochGrid
+    later: EpochGrid
+    params: AreaCorrelationParams
+    i1: NDArray[np.float32]
+    i2: NDArray[np.float32]
+    rows: NDArray[np.int64]  # chip centres inside the region, on the grid of spacing_px
+    cols: NDArray[np.int64]
+    enough: NDArray[np.bool_]  # enough valid cells
+    flat: NDArray[np.bool_]  # min = max over the chip (then numpy's std decides)
+    search_px: int
+    cell_m: float
+
+    def parts(self, n: int) -> list[slice]:
+        """n consecutive parts of the chips (area_match of each, area_vectors of all: area_correlation)."""
+        bounds = np.linspace(0, len(self.rows), max(1, n) + 1).astype(int)
+        return [slice(int(a), int(b)) for a, b in itertools.pairwise(bounds)]
+
+
+@dataclass(frozen=True)
+class AreaMatches:
+    """The accepted chips of a part: start cell, sub-pixel end, height change, correlation peak."""
+
+    r1: NDArray[np.int64]
+    c1: NDArray[np.int64]
+    c2: FloatArray
+    r2: FloatArray
+    dz: FloatArray
+    quality: FloatArray
+
+
+def area_chips(earlier: EpochGrid, later: EpochGrid, region: BoolArray | None,
+               params: AreaCorrelationParams | None = None) -> AreaChips:
+    """The chips area_correlation tries: on a grid inside region (all cells if None), with their tests."""
     p = params or AreaCorrelationParams()
     px = min(earlier.geometry.pixel_size_m())
     if p.source == "shaded":
@@ -93,9 +129,6 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     if region is not None:
         keep &= region[rows, cols]
     rows, cols = rows[keep], cols[keep]
-    # per chip only what needs its own window (NCC and its peak); the sub-pixel refinement and the heights
-    # then run for all accepted chips at once (refine_translations, patch_height_changes: the same rules)
-    at_r, at_c, peak_c, peak_r, quality = [], [], [], [], []
     # holes are filled with the mean; a chip that is mostly holes has no texture to match. Both tests for all
     # chips at once: the valid cells counted by a box sum, flat chips found by their min = max (those few get
     # numpy's std, so the test is the one-by-one test exactly)
@@ -105,7 +138,19 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
     enough = n_valid / float(size[0] * size[1]) >= p.min_valid
     kernel = np.ones(size, np.uint8)
     flat = (cv2.dilate(i1, kernel) == cv2.erode(i1, kernel))[rows, cols]
-    for r, c, ok, level in zip(rows.tolist(), cols.tolist(), enough.tolist(), flat.tolist(), strict=True):
+    return AreaChips(earlier, later, p, i1, i2, rows.astype(np.int64), cols.astype(np.int64), enough, flat, s, px)
+
+
+def area_match(chips: AreaChips, part: slice | None = None) -> AreaMatches:
+    """NCC peak, sub-pixel end and height change of the chips in part (all if None); independent per chip."""
+    p, i1, i2, s = chips.params, chips.i1, chips.i2, chips.search_px
+    hw = p.chip_half_px
+    sel = slice(None) if part is None else part
+    # per chip only what needs its own window (NCC and its peak); the sub-pixel refinement and the heights
+    # then run for all accepted chips at once (refine_translations, patch_height_changes: the same rules)
+    at_r, at_c, peak_c, peak_r, quality = [], [], [], [], []
+    for r, c, ok, level in zip(chips.rows[sel].tolist(), chips.cols[sel].tolist(), chips.enough[sel].tolist(),
+                               chips.flat[sel].tolist(), strict=True):
         if not ok:
             continue
         chip = i1[r - hw : r + hw + 1, c - hw : c + hw + 1]
@@ -124,18 +169,27 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
         peak_r.append(r + sr - s)
         quality.append(top)
     r1, c1 = np.asarray(at_r, dtype=np.int64), np.asarray(at_c, dtype=np.int64)
-    chips = np.lib.stride_tricks.sliding_window_view(i1, (2 * hw + 1, 2 * hw + 1))[r1 - hw, c1 - hw]
-    c2, r2, _ = refine_translations(chips, i2, np.asarray(peak_c, dtype=np.float64),
+    windows = np.lib.stride_tricks.sliding_window_view(i1, (2 * hw + 1, 2 * hw + 1))[r1 - hw, c1 - hw]
+    c2, r2, _ = refine_translations(windows, i2, np.asarray(peak_c, dtype=np.float64),
                                     np.asarray(peak_r, dtype=np.float64))
-    dz = patch_height_changes(earlier.height, later.height, c1, r1, c2 - c1, r2 - r1, hw)
+    dz = patch_height_changes(chips.earlier.height, chips.later.height, c1, r1, c2 - c1, r2 - r1, hw)
+    return AreaMatches(r1, c1, c2, r2, dz, np.asarray(quality, dtype=np.float64))
+
+
+def area_vectors(chips: AreaChips, parts: list[AreaMatches]) -> Vectors:
+    """The 2.5D vectors of the matched parts (in chip order), wrong peaks removed by the median test."""
+    p, px = chips.params, chips.cell_m
+    r1, c1, c2, r2, dz, q = (np.concatenate([getattr(m, k) for m in parts]) if parts else np.zeros(0)
+                             for k in ("r1", "c1", "c2", "r2", "dz", "quality"))
     measured = np.isfinite(dz)
-    r1, c1, c2, r2, dz = r1[measured], c1[measured], c2[measured], r2[measured], dz[measured]
-    z1 = earlier.height[r1, c1].astype(np.float64)
-    x1, y1 = plane_xy(earlier.geometry, c1.astype(np.float64), r1.astype(np.float64))
-    x2, y2 = plane_xy(later.geometry, c2, r2)
+    r1, c1, c2, r2, dz, q = (r1[measured].astype(np.int64), c1[measured].astype(np.int64), c2[measured],
+                             r2[measured], dz[measured], q[measured])
+    z1 = chips.earlier.height[r1, c1].astype(np.float64)
+    x1, y1 = plane_xy(chips.earlier.geometry, c1.astype(np.float64), r1.astype(np.float64))
+    x2, y2 = plane_xy(chips.later.geometry, c2, r2)
     start = np.column_stack([x1, y1, z1]).reshape(-1, 3)
     end = np.column_stack([x2, y2, z1 + dz]).reshape(-1, 3)
-    q = np.asarray(quality, dtype=np.float64)[measured]
+    q = np.asarray(q, dtype=np.float64)
     correlated = len(q)
     if p.median_test is not None:
         keep = median_test(start, end - start, eps_m=p.median_test_eps_cells * px,
@@ -143,5 +197,16 @@ def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | N
         start, end, q = start[keep], end[keep], q[keep]
     return Vectors(start_m=start, end_m=end, quality=q, probability=np.ones(len(q)),
                    residual_m=np.full(len(q), np.nan), method=f"area_ncc_{p.source}_seed001",
-                   stats={"chips": float(len(rows)), "correlated": float(correlated), "accepted": float(len(q)),
+                   stats={"chips": float(len(chips.rows)), "correlated": float(correlated), "accepted": float(len(q)),
                           "median_test_rejected": float(correlated - len(q))})
+
+
+def area_correlation(earlier: EpochGrid, later: EpochGrid, region: BoolArray | None,
+                     params: AreaCorrelationParams | None = None) -> Vectors:
+    """2.5D vectors from NCC of chips on a grid inside region (all cells if None).
+
+    area_chips, area_match and area_vectors in one call; a caller with threads to spare matches parts of the
+    chips side by side (each chip's result does not depend on the others).
+    """
+    chips = area_chips(earlier, later, region, params)
+    return area_vectors(chips, [area_match(chips)])

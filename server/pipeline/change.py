@@ -18,7 +18,16 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
-from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation, fill_gaps
+from server.pipeline.area_correlation import (
+    AreaChips,
+    AreaCorrelationParams,
+    AreaMatches,
+    area_chips,
+    area_correlation,
+    area_match,
+    area_vectors,
+    fill_gaps,
+)
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
 from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
@@ -95,6 +104,12 @@ def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArr
                  move_ortho: bool = True) -> EpochGrid:
     ortho = shift_bilinear(epoch.ortho, coreg.fit.x_px, coreg.fit.y_px) if move_ortho else epoch.ortho
     return EpochGrid(height=coreg.aligned if height is None else height, ortho=ortho, geometry=epoch.geometry)
+
+
+def _timed_part(chips: AreaChips, part: slice) -> tuple[AreaMatches, float]:
+    """area_match of one part of the chips, and the seconds it took."""
+    start = time.perf_counter()
+    return area_match(chips, part), time.perf_counter() - start
 
 
 def _icp_qc(reference: EpochGrid, aligned: EpochGrid, stable: BoolArray, p: ChangeParams) -> IcpFit:
@@ -200,11 +215,17 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
             ep_m = ep_fill.result()
             if coreg is not None:
                 ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
+        chips: AreaChips | None = None
+        area_parts: list[Future[tuple[AreaMatches, float]]] = []
         if p.area is not None:
             # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
-            # along its own surface barely changes the height along the normal, so the change mask misses it
-            area_p = p.area
-            jobs["area"] = pool.submit(timed, "area", lambda: area_correlation(ref_m, ep_m, area, area_p))
+            # along its own surface barely changes the height along the normal, so the change mask misses it.
+            # Its chips are matched in p.threads parts side by side (each chip's result is its own), so that
+            # the longest job of the stage no longer sets its pace
+            start = time.perf_counter()
+            chips = area_chips(ref_m, ep_m, area, p.area)
+            area_s = time.perf_counter() - start
+            area_parts = [pool.submit(_timed_part, chips, part) for part in chips.parts(p.threads)]
         if points_xy is not None and len(points_xy):
             chosen = points_xy
             jobs["virtual_points"] = pool.submit(timed, "virtual_points", lambda: point_vectors(
@@ -236,8 +257,13 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
                 icp = icp_job.result()
             except IcpError as exc:
                 notes.append(f"icp skipped: {exc}")
-        order = [name for name in MATCHERS if name in jobs]
-        vectors: dict[str, Vectors] = {name: jobs[name].result() for name in order}
+        if chips is not None:
+            done = [job.result() for job in area_parts]
+            start = time.perf_counter()
+            area_vec = area_vectors(chips, [m for m, _ in done])
+            timings["area_s"] = area_s + sum(t for _, t in done) + time.perf_counter() - start  # its threads' sum
+        order = [name for name in MATCHERS if name in jobs or (name == "area" and chips is not None)]
+        vectors: dict[str, Vectors] = {name: area_vec if name == "area" else jobs[name].result() for name in order}
     timings["matchers_s"] = time.perf_counter() - t_match
     t0 = time.perf_counter()
     points = None
