@@ -138,3 +138,19 @@ def test_picture_tracking_measures_a_slide_along_the_surface() -> None:
     assert tracks[2].count >= 7 and tracks[2].magnitude_m < 0.015
     with pytest.raises(ValueError, match="two cameras"):
         track_points({"left": before["left"]}, after, cams, cams, points)
+
+
+def test_area_matcher_in_parts_equals_it_in_one_to_the_bit() -> None:
+    from server.pipeline.area_correlation import area_chips, area_correlation, area_match, area_vectors
+
+    ref, ep, _, _ = sliding_block(seed=5)
+    ref_f = EpochGrid(height=fill_gaps(ref.height), ortho=fill_gaps(ref.ortho), geometry=ref.geometry)
+    ep_f = EpochGrid(height=fill_gaps(ep.height), ortho=fill_gaps(ep.ortho), geometry=ep.geometry)
+    whole = area_correlation(ref_f, ep_f, None)
+    assert len(whole) > 50
+    chips = area_chips(ref_f, ep_f, None)
+    for n in (2, 3, 7):
+        split = area_vectors(chips, [area_match(chips, part) for part in chips.parts(n)])
+        assert split.stats == whole.stats
+        for name in ("start_m", "end_m", "quality"):
+            assert np.array_equal(getattr(split, name), getattr(whole, name)), (n, name)
