@@ -20,6 +20,7 @@ import numpy as np
 from server.epoch.change_products import (
     frame_tags,
     point_displacements,
+    write_difference_products,
     write_products,
     write_series,
 )
@@ -305,34 +306,43 @@ def compare_with_reference(site: SiteConfig, reference: SurfaceSide, epoch: Surf
         timings["tracks_s"] = time.perf_counter() - start
         return out
 
-    # the virtual points tracked in the pictures need none of the grids' results: decoded and matched in a
-    # thread beside the comparison (JPEG decoding and OpenCV's matching release the GIL)
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        tracks_job = pool.submit(tracked)
-        t1 = time.perf_counter()
-        result = measure_change(ref_grid, ep_grid, stable, area, params, points_xy)
-        timings["measure_s"] = time.perf_counter() - t1
-        timings.update(result.timings_s)
-        tracks, track_info = tracks_job.result()
-    report: dict[str, Any] = {
-        "format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
-        "epoch_time_utc": epoch_time_utc, "epoch_time_source": time_source,
-        "frame": o.frame, "reference": str(reference.surface_dir), "epoch": str(epoch.surface_dir),
-        "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()), "stable_cells": int(stable.sum())},
-        "virtual_point_radius_m": params.point_radius_m if params.area is not None else 2.0,
-        "virtual_points_source": track_info,
-        **change_report(result)}
+    created = datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     slope_frame = frame if o.frame == "slope" else None
-    date = str(epoch_time_utc or report["created_utc"])
-    rows_out = point_displacements(result, site, slope_frame, tracks, date,
-                                   float(report["virtual_point_radius_m"]))
+    date = str(epoch_time_utc or created)
+    tags = frame_tags(site, slope_frame, o.frame)
     stage = staging_dir(out, replace=replace_out)
-    t1 = time.perf_counter()
     try:
-        tags = frame_tags(site, slope_frame, o.frame)
+        def difference_products(difference: Any, mask: Any) -> None:
+            start = time.perf_counter()
+            write_difference_products(stage, difference, mask, site, slope_frame, ref_s, date, tags)
+            timings["write_early_s"] = time.perf_counter() - start
+
+        # the virtual points tracked in the pictures need none of the grids' results: decoded and matched in a
+        # thread beside the comparison (JPEG decoding and OpenCV's matching release the GIL); the products of the
+        # difference and the change mask are written while the matchers run
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            tracks_job = pool.submit(tracked)
+            t1 = time.perf_counter()
+            result = measure_change(ref_grid, ep_grid, stable, area, params, points_xy,
+                                    after_mask=difference_products)
+            timings["measure_s"] = time.perf_counter() - t1
+            timings.update(result.timings_s)
+            tracks, track_info = tracks_job.result()
+        report: dict[str, Any] = {
+            "format": REPORT_FORMAT, "format_version": REPORT_VERSION, "site_id": site.site_id,
+            "epoch_time_utc": epoch_time_utc, "epoch_time_source": time_source,
+            "frame": o.frame, "reference": str(reference.surface_dir), "epoch": str(epoch.surface_dir),
+            "created_utc": created,
+            "grid": {"shape": [rows, cols], "cell_m": list(geometry.pixel_size_m()),
+                     "stable_cells": int(stable.sum())},
+            "virtual_point_radius_m": params.point_radius_m if params.area is not None else 2.0,
+            "virtual_points_source": track_info,
+            **change_report(result)}
+        rows_out = point_displacements(result, site, slope_frame, tracks, date,
+                                       float(report["virtual_point_radius_m"]))
+        t1 = time.perf_counter()
         write_products(stage, result, site, slope_frame, ref_s, date, tags, rows_out,
-                       float(report["virtual_point_radius_m"]))
+                       float(report["virtual_point_radius_m"]), difference_written=True)
         report["virtual_points"] = [p.row() for p in rows_out]
         if previous_rows is not None:
             report["series"] = write_series(stage, previous_rows + report["virtual_points"], site.site_id)

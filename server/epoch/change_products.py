@@ -102,24 +102,35 @@ def _heights_at(height: np.ndarray, transform: Any, x: np.ndarray, y: np.ndarray
     return sample_bilinear(np.asarray(height, np.float64), col, row)
 
 
-def write_map_view(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame, ref_s: Any,
-                   tags: dict[str, str]) -> None:
-    """difference_map.tif, change_mask_map.tif, displacement_map.tif: the slope-frame rasters in the site CRS."""
-    map_tags = {"product": "slopewatch change", "frame": "map view (site CRS), north up", "site_id": site.site_id,
-                "slope_frame_origin_m": tags["origin_m"], "slope_frame_axes": tags["axes_rows_xe_ye_ze"]}
+def _map_tags(site: SiteConfig, tags: dict[str, str]) -> dict[str, str]:
+    return {"product": "slopewatch change", "frame": "map view (site CRS), north up", "site_id": site.site_id,
+            "slope_frame_origin_m": tags["origin_m"], "slope_frame_axes": tags["axes_rows_xe_ye_ze"]}
+
+
+def write_difference_map_view(stage: Path, difference: Any, mask: Any, site: SiteConfig, frame: SlopeFrame,
+                              ref_s: Any, tags: dict[str, str]) -> None:
+    """difference_map.tif and change_mask_map.tif: the slope-frame difference and mask in the site CRS."""
+    map_tags = _map_tags(site, tags)
     height = np.asarray(ref_s.array[0], np.float64)
     transform = tuple(ref_s.transform)[:6]
     xyz = world_of_cells(transform, height, frame.to_world)
     cell = float(abs(transform[0]))
     grid = map_grid_for(xyz[:, :2], cell)
-    diff = to_map_view(np.asarray(result.difference_m, np.float64).ravel()[None], xyz[:, :2], grid)[0]
+    diff = to_map_view(np.asarray(difference, np.float64).ravel()[None], xyz[:, :2], grid)[0]
     write_geotiff(stage / "difference_map.tif", diff, grid.transform(), site.crs_epsg, tags=map_tags,
                   band_names=("normal_difference_m",))
-    flags = np.where(np.isfinite(height), result.mask.mask.astype(np.float64), np.nan).ravel()
-    mask = to_map_view(flags[None], xyz[:, :2], grid, reduce="max")[0]
-    write_geotiff(stage / "change_mask_map.tif", np.where(np.isfinite(mask), mask, MASK_NODATA).astype(np.uint8),
+    flags = np.where(np.isfinite(height), mask.mask.astype(np.float64), np.nan).ravel()
+    on_map = to_map_view(flags[None], xyz[:, :2], grid, reduce="max")[0]
+    write_geotiff(stage / "change_mask_map.tif", np.where(np.isfinite(on_map), on_map, MASK_NODATA).astype(np.uint8),
                   grid.transform(), site.crs_epsg, nodata=MASK_NODATA, tags=map_tags, band_names=("changed",))
-    g = result.grid
+
+
+def write_displacement_map_view(stage: Path, g: Any, site: SiteConfig, frame: SlopeFrame, ref_s: Any,
+                                tags: dict[str, str]) -> None:
+    """displacement_map.tif: the 2 x 2 m displacement grid's world components (dE, dN, dUp) in the site CRS."""
+    map_tags = _map_tags(site, tags)
+    height = np.asarray(ref_s.array[0], np.float64)
+    transform = tuple(ref_s.transform)[:6]
     u, v = cell_centres(tuple(g.transform), g.magnitude_m.shape)
     h = _heights_at(height, transform, u, v)
     uvh = np.stack([u.ravel(), v.ravel(), h.ravel()], axis=1)
@@ -139,34 +150,54 @@ def write_map_view(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame
                       site.crs_epsg, tags=map_tags, band_names=("dE_m", "dN_m", "dUp_m", "magnitude_m"))
 
 
+def write_map_view(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame, ref_s: Any,
+                   tags: dict[str, str]) -> None:
+    """difference_map.tif, change_mask_map.tif, displacement_map.tif: the slope-frame rasters in the site CRS."""
+    write_difference_map_view(stage, result.difference_m, result.mask, site, frame, ref_s, tags)
+    write_displacement_map_view(stage, result.grid, site, frame, ref_s, tags)
+
+
+def _labels(frame: SlopeFrame | None) -> tuple[str, str]:
+    return ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)", "Northing (m)")
+
+
+def write_difference_products(stage: Path, difference: Any, mask: Any, site: SiteConfig, frame: SlopeFrame | None,
+                              ref_s: Any, date: str, tags: dict[str, str]) -> None:
+    """difference.tif, change_mask.tif, difference.png and their map views: what needs only the difference
+    and the change mask (written while the matchers still run: compare_with_reference)."""
+    write_geotiff(stage / "difference.tif", difference, ref_s.transform, ref_s.crs, tags=tags,
+                  band_names=("normal_difference_m",))
+    write_geotiff(stage / "change_mask.tif", mask.mask.astype(np.uint8), ref_s.transform, ref_s.crs, nodata=None,
+                  tags=tags, band_names=("changed",))
+    if frame is not None:
+        write_difference_map_view(stage, difference, mask, site, frame, ref_s, tags)
+    write_map_png(stage / "difference.png", difference, ref_s.transform, "Surface change along the slope normal",
+                  date, units="m", axis_labels=_labels(frame))
+
+
 def write_products(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame | None, ref_s: Any, date: str,
-                   tags: dict[str, str], points: list[PointDisplacement], radius_m: float) -> None:
-    """Write every product (module text) into the staging folder.
+                   tags: dict[str, str], points: list[PointDisplacement], radius_m: float,
+                   difference_written: bool = False) -> None:
+    """Write every product (module text) into the staging folder (difference_written: all but those of
+    write_difference_products, already there).
 
     The files are independent: they are written side by side in WRITE_THREADS threads (GDAL's encoding and
-    numpy release the GIL, so the rasters overlap the Python-bound vectors and maps); the two PNG maps are
-    drawn one after the other in one job (matplotlib is not made for concurrent drawing).
+    numpy release the GIL, so the rasters overlap the Python-bound vectors and maps); the PNG maps are drawn
+    one after the other in one job (matplotlib is not made for concurrent drawing).
     """
-    crs = ref_s.crs
     g = result.grid
 
-    def rasters() -> None:
-        write_geotiff(stage / "difference.tif", result.difference_m, ref_s.transform, crs, tags=tags,
-                      band_names=("normal_difference_m",))
-        write_geotiff(stage / "change_mask.tif", result.mask.mask.astype(np.uint8), ref_s.transform, crs,
-                      nodata=None, tags=tags, band_names=("changed",))
+    def displacement_raster() -> None:
         bands = np.concatenate([g.components_m, g.magnitude_m[None]], axis=0)
-        write_geotiff(stage / "displacement.tif", bands, g.transform, crs, tags=tags,
+        write_geotiff(stage / "displacement.tif", bands, g.transform, ref_s.crs, tags=tags,
                       band_names=("d1_m", "d2_m", "d3_m", "magnitude_m"))
 
     def maps() -> None:
-        labels = ("u along strike (m)", "v down the dip (m)") if frame is not None else ("Easting (m)",
-                                                                                          "Northing (m)")
-        write_map_png(stage / "difference.png", result.difference_m, ref_s.transform,
-                      "Surface change along the slope normal", date, units="m", axis_labels=labels)
+        if not difference_written:
+            write_difference_products(stage, result.difference_m, result.mask, site, frame, ref_s, date, tags)
         grid_vectors = result.vectors.get(result.grid_source, result.vectors["relaxation"])
         write_map_png(stage / "displacement.png", g.magnitude_m, g.transform, "Displacement |dF| (2 x 2 m medians)",
-                      date, units="m", cmap="viridis", symmetric=False, axis_labels=labels,
+                      date, units="m", cmap="viridis", symmetric=False, axis_labels=_labels(frame),
                       vectors=(grid_vectors.start_m[:, :2], grid_vectors.delta_m[:, :2]))
 
     def vectors(name: str, vec: Any) -> Callable[[], None]:
@@ -185,8 +216,8 @@ def write_products(stage: Path, result: Any, site: SiteConfig, frame: SlopeFrame
     jobs: list[Callable[[], None]] = [maps]
     if frame is not None:
         view_frame = frame
-        jobs.append(lambda: write_map_view(stage, result, site, view_frame, ref_s, tags))
-    jobs.append(rasters)
+        jobs.append(lambda: write_displacement_map_view(stage, g, site, view_frame, ref_s, tags))
+    jobs.append(displacement_raster)
     # the largest vector sets first: the pool's two threads then end close together
     named = sorted(((n, v) for n, v in result.vectors.items() if n != "virtual_points"), key=lambda nv: -len(nv[1]))
     jobs += [vectors(name, vec) for name, vec in named]

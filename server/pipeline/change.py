@@ -169,8 +169,13 @@ def _gap_filled(grid: EpochGrid, max_gap_cells: int) -> EpochGrid:
 
 
 def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, area: BoolArray | None = None,
-                   params: ChangeParams | None = None, points_xy: FloatArray | None = None) -> ChangeResult:
-    """Compare epoch with reference (same grid); stable cells drive co-registration and sigma."""
+                   params: ChangeParams | None = None, points_xy: FloatArray | None = None,
+                   after_mask: Callable[[FloatArray, ChangeMask], None] | None = None) -> ChangeResult:
+    """Compare epoch with reference (same grid); stable cells drive co-registration and sigma.
+
+    after_mask(difference, mask), when given, runs beside the matchers as soon as the change mask is there
+    (the products that need nothing else are written meanwhile); its error is raised when all is collected.
+    """
     p = params or ChangeParams()
     if reference.height.shape != epoch.height.shape:
         raise ValueError("reference and epoch must be on one grid")
@@ -251,6 +256,7 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
             voxel = p.voxel_icp
             jobs["icp_voxels"] = pool.submit(timed, "icp_voxels",
                                              lambda: _voxel_vectors(reference, aligned, changed, voxel))
+        early = pool.submit(after_mask, diff, mask) if after_mask is not None else None
         icp = None
         if icp_job is not None:
             try:
@@ -264,6 +270,8 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
             timings["area_s"] = area_s + sum(t for _, t in done) + time.perf_counter() - start  # its threads' sum
         order = [name for name in MATCHERS if name in jobs or (name == "area" and chips is not None)]
         vectors: dict[str, Vectors] = {name: area_vec if name == "area" else jobs[name].result() for name in order}
+        if early is not None:
+            early.result()
     timings["matchers_s"] = time.perf_counter() - t_match
     t0 = time.perf_counter()
     points = None
