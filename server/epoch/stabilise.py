@@ -31,7 +31,11 @@ from shared.fsutil import atomic_write_bytes, sha256_file
 from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
 
 MODEL: Literal["rotation"] = "rotation"
-CAMERA_THREADS = 2  # cameras stabilised side by side (the results do not depend on it)
+# cameras stabilised side by side (the results do not depend on it). 2 threads took the full-res twin's two
+# cameras from 2.43-2.77 to 1.92-1.98 s in one process, but their working sets at once (1217 against 744 MB)
+# stay with the process (the allocator keeps them) and raised the epoch's peak, set by the surface stage,
+# from 2.81 to 3.14 GB, above #25's 3 GB: one thread until that memory is bounded
+CAMERA_THREADS = 1
 REFERENCE_FEATURES_DIR = "stabilise_reference"  # beside the reference's products, rebuilt when they do not fit
 # the stabilisation's reasons (server/pipeline/stabilise.py) and the cause each one names
 REASON_CAUSES = (("too few inliers", "too_few_inliers"), ("poor coverage", "poor_coverage"),
@@ -102,10 +106,10 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
 
     Each camera's corrected orientation chains the reference's own orientation (the site's, or its
     stabilised one) with the rotation found. Writes out/site.toml; a camera that cannot be stabilised
-    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason. The cameras are
-    stabilised side by side (JPEG decoding, SIFT and the patch refinement release the GIL; each camera has its
-    own inputs and seed), and their results are taken in camera order: the first camera's refusal is the one
-    raised, as one after the other.
+    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason. The cameras may
+    be stabilised side by side (CAMERA_THREADS; JPEG decoding, SIFT and the patch refinement release the GIL,
+    each camera has its own inputs and seed); their results are taken in camera order, so the first camera's
+    refusal is the one raised, as one after the other.
     """
     t0 = time.perf_counter()
     doc = site.model_dump(mode="json", exclude_none=True)
