@@ -116,10 +116,15 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
     cameras: dict[str, CameraRotation] = {}
     timings: dict[str, float] = {}
     items = sorted(pictures.files.items())
-    with ThreadPoolExecutor(max_workers=max(1, min(CAMERA_THREADS, len(items)))) as pool:
-        jobs = [(key, pool.submit(_stabilise_camera, site, key, path, reference, seed)) for key, path in items]
-        for key, job in jobs:
-            cameras[key], orientation, timings[f"camera_{key}_s"] = job.result()
+    threads = max(1, min(CAMERA_THREADS, len(items)))
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        # one thread: on the calling one (a worker thread's freed memory stays in its own arena, out of reach
+        # of the surface stage's allocations in the main thread: +174 MB on the epoch's peak)
+        jobs = [(key, pool.submit(_stabilise_camera, site, key, path, reference, seed) if threads > 1 else None,
+                 path) for key, path in items]
+        for key, job, path in jobs:
+            got = job.result() if job is not None else _stabilise_camera(site, key, path, reference, seed)
+            cameras[key], orientation, timings[f"camera_{key}_s"] = got
             if orientation is not None:
                 doc["cameras"][key]["orientation"] = orientation
     corrected = parse_config(doc, SiteConfig, "stabilised site")
