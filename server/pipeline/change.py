@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -18,7 +18,16 @@ from numpy.typing import NDArray
 from scipy import ndimage
 
 from server.pipeline.aggregate import CubicField, DisplacementGrid, fit_cubic_field, grid_medians
-from server.pipeline.area_correlation import AreaCorrelationParams, area_correlation, fill_gaps
+from server.pipeline.area_correlation import (
+    AreaChips,
+    AreaCorrelationParams,
+    AreaMatches,
+    area_chips,
+    area_correlation,
+    area_match,
+    area_vectors,
+    fill_gaps,
+)
 from server.pipeline.change_mask import ChangeMask, ChangeMaskParams, change_mask
 from server.pipeline.coregister import CoregistrationResult, coregister_dem
 from server.pipeline.correspond import EpochGrid, MatchParams, Vectors, match_correspondences
@@ -40,6 +49,9 @@ from server.pipeline.series import MEDIAN_SE, PointDisplacement, displacement_at
 from server.pipeline.similarity import refine_translation, subpixel_peak
 from shared.geometry.camera import Camera
 from shared.geometry.intersection import intersect_rays
+
+_T = TypeVar("_T")
+MATCHERS = ("relaxation", "area", "icp_voxels", "virtual_points")  # the order of ChangeResult.vectors
 
 
 @dataclass(frozen=True)
@@ -92,6 +104,12 @@ def _shift_epoch(epoch: EpochGrid, coreg: CoregistrationResult, height: FloatArr
                  move_ortho: bool = True) -> EpochGrid:
     ortho = shift_bilinear(epoch.ortho, coreg.fit.x_px, coreg.fit.y_px) if move_ortho else epoch.ortho
     return EpochGrid(height=coreg.aligned if height is None else height, ortho=ortho, geometry=epoch.geometry)
+
+
+def _timed_part(chips: AreaChips, part: slice) -> tuple[AreaMatches, float]:
+    """area_match of one part of the chips, and the seconds it took."""
+    start = time.perf_counter()
+    return area_match(chips, part), time.perf_counter() - start
 
 
 def _icp_qc(reference: EpochGrid, aligned: EpochGrid, stable: BoolArray, p: ChangeParams) -> IcpFit:
@@ -151,8 +169,13 @@ def _gap_filled(grid: EpochGrid, max_gap_cells: int) -> EpochGrid:
 
 
 def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, area: BoolArray | None = None,
-                   params: ChangeParams | None = None, points_xy: FloatArray | None = None) -> ChangeResult:
-    """Compare epoch with reference (same grid); stable cells drive co-registration and sigma."""
+                   params: ChangeParams | None = None, points_xy: FloatArray | None = None,
+                   after_mask: Callable[[FloatArray, ChangeMask], None] | None = None) -> ChangeResult:
+    """Compare epoch with reference (same grid); stable cells drive co-registration and sigma.
+
+    after_mask(difference, mask), when given, runs beside the matchers as soon as the change mask is there
+    (the products that need nothing else are written meanwhile); its error is raised when all is collected.
+    """
     p = params or ChangeParams()
     if reference.height.shape != epoch.height.shape:
         raise ValueError("reference and epoch must be on one grid")
@@ -166,70 +189,90 @@ def measure_change(reference: EpochGrid, epoch: EpochGrid, stable: BoolArray, ar
     aligned = epoch
     ortho_check: dict[str, Any] | None = None
     move_ortho = True
-    if p.coregister:
-        coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab,
-                               orthos=(reference.ortho, epoch.ortho))
-        if coreg.fit.x_px or coreg.fit.y_px:  # the orthoimage moves only when its own shift agrees (#29.2)
-            ortho_check = coreg.ortho_check
-            move_ortho = bool(ortho_check and ortho_check["agrees"])
-        aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
-    timings["coregister_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    icp = None
-    if p.icp_qc:
-        try:
-            icp = _icp_qc(reference, aligned, stable, p)
-        except IcpError as exc:
-            notes.append(f"icp skipped: {exc}")
-    timings["icp_qc_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    px_w, px_h = reference.geometry.pixel_size_m()
-    before = normal_difference(reference.height, epoch.height, (px_w, px_h))
-    diff = normal_difference(reference.height, aligned.height, (px_w, px_h))
-    st_before, st_after = diff_stats(before, stable), diff_stats(diff, stable)
-    mask = change_mask(diff, px_w * px_h, stable, params=p.mask)
-    changed = mask.mask
-    if p.match_dilation_m > 0:  # texture next to a changed region moves with it: search a little wider
-        radius = max(1, round(p.match_dilation_m / min(px_w, px_h)))
-        yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
-        changed = ndimage.binary_dilation(changed, structure=(xx * xx + yy * yy) <= radius * radius)
-    if area is not None:
-        changed = changed & area
-    # matchers work on gap-filled grids (filled before the co-registration shift: bilinear shifting spreads
-    # every hole to its neighbours); differences and statistics stay on the measured cells
-    ref_m, ep_m = _gap_filled(reference, p.fill_gap_cells), aligned
-    if p.fill_gap_cells > 0:
-        ep_m = _gap_filled(epoch, p.fill_gap_cells)
-        if coreg is not None:
-            ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
-    # the matchers are independent of each other: they run side by side (their bulk numpy, OpenCV and k-d
-    # tree work releases the GIL), each on its own inputs, and are collected in a fixed order
-    jobs: dict[str, Callable[[], Vectors]] = {
-        "relaxation": lambda: match_correspondences(ref_m, ep_m, changed, p.match)}
-    if p.area is not None:
-        # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
-        # along its own surface barely changes the height along the normal, so the change mask misses it
-        jobs["area"] = lambda: area_correlation(ref_m, ep_m, area, p.area)
-    if p.voxel_icp is not None:
-        voxel = p.voxel_icp
-        jobs["icp_voxels"] = lambda: _voxel_vectors(reference, aligned, changed, voxel)
-    if points_xy is not None and len(points_xy):
-        chosen = points_xy
-        jobs["virtual_points"] = lambda: point_vectors(ref_m, ep_m, chosen, p.point_radius_m, p.area,
-                                                       p.point_min_valid)
-    timings["mask_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    jobs: dict[str, Future[Vectors]] = {}
 
-    def timed(name: str, job: Callable[[], Vectors]) -> Vectors:
+    def timed(name: str, job: Callable[[], _T]) -> _T:
         start = time.perf_counter()
         out = job()
         timings[f"{name}_s"] = time.perf_counter() - start
         return out
 
-    with ThreadPoolExecutor(max_workers=min(p.threads, len(jobs))) as pool:
-        futures = {name: pool.submit(timed, name, job) for name, job in jobs.items()}
-        vectors: dict[str, Vectors] = {name: f.result() for name, f in futures.items()}
-    timings["matchers_s"] = time.perf_counter() - t0
+    # the steps run as soon as their inputs are there, side by side (their bulk numpy, OpenCV and k-d tree work
+    # releases the GIL), each on its own inputs, and are collected in a fixed order: the gap filling beside the
+    # co-registration; the area matcher and the virtual points (they need neither the ICP check nor the change
+    # mask) beside the ICP check and the change mask; then the relaxation and voxel matchers
+    with ThreadPoolExecutor(max_workers=max(1, p.threads)) as pool:
+        # matchers work on gap-filled grids (filled before the co-registration shift: bilinear shifting spreads
+        # every hole to its neighbours); differences and statistics stay on the measured cells
+        ref_fill = pool.submit(_gap_filled, reference, p.fill_gap_cells)
+        ep_fill = pool.submit(_gap_filled, epoch, p.fill_gap_cells) if p.fill_gap_cells > 0 else None
+        if p.coregister:
+            coreg = coregister_dem(reference.height, epoch.height, reference.geometry, stable, p.nuth_kaab,
+                                   orthos=(reference.ortho, epoch.ortho))
+            if coreg.fit.x_px or coreg.fit.y_px:  # the orthoimage moves only when its own shift agrees (#29.2)
+                ortho_check = coreg.ortho_check
+                move_ortho = bool(ortho_check and ortho_check["agrees"])
+            aligned = _shift_epoch(epoch, coreg, move_ortho=move_ortho)
+        timings["coregister_s"] = time.perf_counter() - t0
+        t_match = time.perf_counter()
+        ref_m, ep_m = ref_fill.result(), aligned
+        if ep_fill is not None:
+            ep_m = ep_fill.result()
+            if coreg is not None:
+                ep_m = _shift_epoch(ep_m, coreg, apply_shift(ep_m.height, coreg.fit), move_ortho=move_ortho)
+        chips: AreaChips | None = None
+        area_parts: list[Future[tuple[AreaMatches, float]]] = []
+        if p.area is not None:
+            # seed 001's area matcher over the whole area of interest, not only the changed cells: a slide moving
+            # along its own surface barely changes the height along the normal, so the change mask misses it.
+            # Its chips are matched in p.threads parts side by side (each chip's result is its own), so that
+            # the longest job of the stage no longer sets its pace
+            start = time.perf_counter()
+            chips = area_chips(ref_m, ep_m, area, p.area)
+            area_s = time.perf_counter() - start
+            area_parts = [pool.submit(_timed_part, chips, part) for part in chips.parts(p.threads)]
+        if points_xy is not None and len(points_xy):
+            chosen = points_xy
+            jobs["virtual_points"] = pool.submit(timed, "virtual_points", lambda: point_vectors(
+                ref_m, ep_m, chosen, p.point_radius_m, p.area, p.point_min_valid))
+        icp_job = pool.submit(timed, "icp_qc", lambda: _icp_qc(reference, aligned, stable, p)) if p.icp_qc else None
+        t0 = time.perf_counter()
+        px_w, px_h = reference.geometry.pixel_size_m()
+        before = normal_difference(reference.height, epoch.height, (px_w, px_h))
+        diff = normal_difference(reference.height, aligned.height, (px_w, px_h))
+        st_before, st_after = diff_stats(before, stable), diff_stats(diff, stable)
+        mask = change_mask(diff, px_w * px_h, stable, params=p.mask)
+        changed = mask.mask
+        if p.match_dilation_m > 0:  # texture next to a changed region moves with it: search a little wider
+            radius = max(1, round(p.match_dilation_m / min(px_w, px_h)))
+            yy, xx = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+            changed = ndimage.binary_dilation(changed, structure=(xx * xx + yy * yy) <= radius * radius)
+        if area is not None:
+            changed = changed & area
+        timings["mask_s"] = time.perf_counter() - t0
+        jobs["relaxation"] = pool.submit(timed, "relaxation", lambda: match_correspondences(ref_m, ep_m, changed,
+                                                                                              p.match))
+        if p.voxel_icp is not None:
+            voxel = p.voxel_icp
+            jobs["icp_voxels"] = pool.submit(timed, "icp_voxels",
+                                             lambda: _voxel_vectors(reference, aligned, changed, voxel))
+        early = pool.submit(after_mask, diff, mask) if after_mask is not None else None
+        icp = None
+        if icp_job is not None:
+            try:
+                icp = icp_job.result()
+            except IcpError as exc:
+                notes.append(f"icp skipped: {exc}")
+        if chips is not None:
+            done = [job.result() for job in area_parts]
+            start = time.perf_counter()
+            area_vec = area_vectors(chips, [m for m, _ in done])
+            timings["area_s"] = area_s + sum(t for _, t in done) + time.perf_counter() - start  # its threads' sum
+        order = [name for name in MATCHERS if name in jobs or (name == "area" and chips is not None)]
+        vectors: dict[str, Vectors] = {name: area_vec if name == "area" else jobs[name].result() for name in order}
+        if early is not None:
+            early.result()
+    timings["matchers_s"] = time.perf_counter() - t_match
     t0 = time.perf_counter()
     points = None
     if "virtual_points" in vectors and points_xy is not None:
