@@ -74,9 +74,9 @@ def _worker_context() -> tuple[Any, str]:
     if "ctx" not in _STATE:
         from server.context import ServerContext
         from server.processing.heartbeats import register_worker, worker_name
-        from server.processing.stages import load_plugins
+        from server.processing.stages import preload_stages
         ctx = ServerContext.open(os.environ[CONFIG_ENV])
-        load_plugins(ctx.config.processing.plugin_modules)
+        preload_stages(ctx.config)  # the stages' modules (numpy, OpenCV, the pipeline): once per pool process
         name = worker_name()
         register_worker(ctx, name, "celery")
         _STATE.update(ctx=ctx, name=name)

@@ -26,9 +26,10 @@ from server.processing.stage_types import (
 from shared.config.server import DEFAULT_STAGES, ServerConfig
 from shared.errors import SlopewatchError
 
+# the stage contract, re-exported for plugins
 __all__ = ["BUILTIN_STAGES", "CaptureInfo", "EpochContext", "EpochRejected", "ProductOut", "ReferenceInfo",
            "SeriesOut", "StabilisationOut", "StageFn", "StageResult", "check_stages", "load_plugins",
-           "register_stage", "registered_stages", "resolve_stage"]  # the stage contract, re-exported for plugins
+           "preload_stages", "register_stage", "registered_stages", "resolve_stage"]
 
 # the built-in stages by name and where they live (imported on first use: no registration at import time)
 BUILTIN_STAGES: dict[str, str] = {
@@ -97,6 +98,13 @@ def load_plugins(modules: list[str]) -> None:
             importlib.import_module(name)
         except ImportError as exc:
             raise SlopewatchError(f"processing plugin module {name!r} cannot be imported: {exc}") from None
+
+
+def preload_stages(config: ServerConfig) -> None:
+    """Import the configured stages' modules once, when a worker process starts, not inside its first epoch."""
+    load_plugins(config.processing.plugin_modules)
+    for spec in config.processing.stages:
+        resolve_stage(spec)
 
 
 def check_stages(config: ServerConfig, source: str) -> None:

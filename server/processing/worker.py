@@ -23,7 +23,7 @@ from server.processing.attempts import discard, in_final, promote, start_attempt
 from server.processing.heartbeats import JobHeartbeat, alive, register_worker, worker_name, worker_stopped
 from server.processing.queue import LeaseLost, claim, fail, fence, release_dead_workers
 from server.processing.stage_types import CaptureInfo, EpochContext, ReferenceInfo, StageResult
-from server.processing.stages import load_plugins, resolve_stage
+from server.processing.stages import load_plugins, preload_stages, resolve_stage
 from server.reference import settle_reference
 from server.series_store import add_series_values, lock_points
 from shared.log import get_logger
@@ -302,6 +302,7 @@ def worker_loop(config_path: str, stop: threading.Event | Any | None = None) -> 
     stopping = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, lambda *_: stopping.set())
+    preload_stages(ctx.config)  # the stages' modules (numpy, OpenCV, the pipeline) once, not in the first epoch
     name = worker_name()
     log.info("worker_started", worker=name)
     try:

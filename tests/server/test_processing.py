@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 from datetime import timedelta
 from pathlib import Path
@@ -270,3 +273,24 @@ def test_unknown_stage_names_are_refused_when_the_configuration_is_loaded(tmp_pa
     with pytest.raises(SlopewatchError, match=r"processing.stages\[1\] = 'stabilize': unknown stage; known: .*"
                                               r"'change'.*'stabilise'.*'surface'.*'verify'"):
         ServerContext.open(tmp_path / "server.toml")
+
+
+def test_a_worker_imports_its_stages_modules_when_it_starts_not_in_its_first_epoch(tmp_path: Path) -> None:
+    make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}").close()
+    text = (tmp_path / "server.toml").read_text()
+    text = text.replace('stages = [\n    "verify",\n]', 'stages = ["verify", "surface"]')
+    text = text.replace('stages = ["verify"]', 'stages = ["verify", "surface"]')
+    (tmp_path / "server.toml").write_text(text)
+    assert '"surface"' in text
+    code = ("import sys\n"
+            "from server.context import ServerContext\n"
+            "from server.processing.stages import preload_stages\n"
+            f"ctx = ServerContext.open({str(tmp_path / 'server.toml')!r})\n"
+            "mod = 'server.processing.photogrammetry'\n"
+            "before = mod in sys.modules\n"
+            "preload_stages(ctx.config)\n"
+            "print(before, mod in sys.modules)\n")
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=root,
+                         env={**os.environ, "PYTHONPATH": str(root)}, check=True).stdout.split()
+    assert out == ["False", "True"]
