@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
@@ -30,6 +31,27 @@ ctx = ServerContext.open(sys.argv[1], read_only_engine=True)
 uvicorn.run(create_app(ctx), host="127.0.0.1", port=int(sys.argv[2]), log_level="warning", access_log=False)
 """
 
+
+
+def run_child(script: str | Path, tree: Path, *args: str) -> dict[str, Any]:
+    """Run a bench script with args in a fresh process, tree's code first on the path; its last line's JSON."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run([sys.executable, str(Path(script).resolve()), *args], env=env, cwd=tree,
+                          capture_output=True, text=True, timeout=3600, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{tree}: {' '.join(args)}: {proc.stderr.strip()[-3000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def base_tree(rev: str) -> tuple[Path, str]:
+    """A detached worktree of rev under /tmp (made once), and the commit it is at."""
+    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    tree = Path("/tmp") / f"slopewatch-base-{sha[:12]}"
+    if not (tree / "server").is_dir():
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=ROOT, check=True,
+                       capture_output=True)
+    return tree, sha
 
 def cpu_model() -> str:
     """The CPU model name from /proc/cpuinfo."""

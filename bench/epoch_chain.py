@@ -30,6 +30,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from bench_common import base_tree, run_child
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out" / "epoch_chain"
 REPORTS = ROOT / "bench" / "reports"
@@ -109,23 +111,7 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
 
 def child(tree: Path, *args: str) -> dict[str, Any]:
     """Run this file's child mode with tree's code first on the path; its JSON."""
-    env = {**os.environ, "PYTHONPATH": str(tree)}
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", *args], env=env, cwd=tree,
-                          capture_output=True, text=True, timeout=3600, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{tree}: {' '.join(args)}: {proc.stderr.strip()[-3000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
-
-
-def base_tree(rev: str) -> tuple[Path, str]:
-    """A detached worktree of rev under /tmp (made once), and the commit it is at."""
-    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout.strip()
-    tree = Path("/tmp") / f"slopewatch-base-{sha[:12]}"
-    if not (tree / "server").is_dir():
-        subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=ROOT, check=True,
-                       capture_output=True)
-    return tree, sha
+    return run_child(__file__, tree, "--child", *args)
 
 
 def ensure_twin(twin: Path) -> float:
