@@ -9,7 +9,6 @@ geometry in one remap): a second bicubic resampling blurs the sub-pixel texture 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,11 +30,6 @@ from shared.fsutil import atomic_write_bytes, sha256_file
 from shared.geometry.rotation import opk_deg_to_r_cw, r_cw_to_opk_deg
 
 MODEL: Literal["rotation"] = "rotation"
-# cameras stabilised side by side (the results do not depend on it). 2 threads took the full-res twin's two
-# cameras from 2.43-2.77 to 1.92-1.98 s in one process, but their working sets at once (1217 against 744 MB)
-# stay with the process (the allocator keeps them) and raised the epoch's peak, set by the surface stage,
-# from 2.81 to 3.14 GB, above #25's 3 GB: one thread until that memory is bounded
-CAMERA_THREADS = 1
 REFERENCE_FEATURES_DIR = "stabilise_reference"  # beside the reference's products, rebuilt when they do not fit
 # the stabilisation's reasons (server/pipeline/stabilise.py) and the cause each one names
 REASON_CAUSES = (("too few inliers", "too_few_inliers"), ("poor coverage", "poor_coverage"),
@@ -106,27 +100,20 @@ def stabilise_epoch(site: SiteConfig, pictures: EpochPictures, reference: Refere
 
     Each camera's corrected orientation chains the reference's own orientation (the site's, or its
     stabilised one) with the rotation found. Writes out/site.toml; a camera that cannot be stabilised
-    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason. The cameras may
-    be stabilised side by side (CAMERA_THREADS; JPEG decoding, SIFT and the patch refinement release the GIL,
-    each camera has its own inputs and seed); their results are taken in camera order, so the first camera's
-    refusal is the one raised, as one after the other.
+    (fog, snow, night, a changed view) refuses the epoch, naming the camera and the reason.
     """
     t0 = time.perf_counter()
     doc = site.model_dump(mode="json", exclude_none=True)
     cameras: dict[str, CameraRotation] = {}
     timings: dict[str, float] = {}
-    items = sorted(pictures.files.items())
-    threads = max(1, min(CAMERA_THREADS, len(items)))
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        # one thread: on the calling one (a worker thread's freed memory stays in its own arena, out of reach
-        # of the surface stage's allocations in the main thread: +174 MB on the epoch's peak)
-        jobs = [(key, pool.submit(_stabilise_camera, site, key, path, reference, seed) if threads > 1 else None,
-                 path) for key, path in items]
-        for key, job, path in jobs:
-            got = job.result() if job is not None else _stabilise_camera(site, key, path, reference, seed)
-            cameras[key], orientation, timings[f"camera_{key}_s"] = got
-            if orientation is not None:
-                doc["cameras"][key]["orientation"] = orientation
+    # one camera after the other on the calling thread: two threads took the full-res twin's cameras from
+    # 2.43-2.77 to 1.92-1.98 s, but their working sets at once (1217 against 744 MB) stay with the process
+    # and raised the epoch's peak from 2.81 to 3.14 GB, above #25's 3 GB (epoch_chain_x1_stabilise_threads.md);
+    # even one pool thread added 174 MB (its freed memory stays in its own arena)
+    for key, path in sorted(pictures.files.items()):
+        cameras[key], orientation, timings[f"camera_{key}_s"] = _stabilise_camera(site, key, path, reference, seed)
+        if orientation is not None:
+            doc["cameras"][key]["orientation"] = orientation
     corrected = parse_config(doc, SiteConfig, "stabilised site")
     stage = staging_dir(out, replace=replace_out)
     try:
