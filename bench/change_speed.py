@@ -25,6 +25,7 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -44,19 +45,15 @@ EPOCH_ID, REFERENCE_ID = 2, 1
 def run_stages(data: Path, twin: Path, product_dir: Path, profile: Path | None) -> dict[str, Any]:
     """Import the stage modules (timed), then run stabilise and change on the worker's context (timed)."""
     t_imp = time.perf_counter()
-    from server.context import ServerContext
-    from server.processing.stage_types import EpochContext, ReferenceInfo
     from server.processing.stages import resolve_stage
 
     fns = {name: resolve_stage(name) for name in STAGES}
     import_s = time.perf_counter() - t_imp
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from epoch_chain import _captures
+    from epoch_chain import epoch_context, open_data
 
-    ctx = ServerContext.open(data / "server.toml")
-    caps = _captures(twin / "epochs" / "001")
-    reference = ReferenceInfo(REFERENCE_ID, _captures(twin / "epochs" / "000"),
-                              ctx.paths.products / f"epoch-{REFERENCE_ID:06d}", {})
+    ctx = open_data(data, twin)
+    epoch = epoch_context(ctx, twin, 1, EPOCH_ID, REFERENCE_ID, product_dir)  # results set per stage
     results: dict[str, Any] = {}
     wall: dict[str, float] = {}
     cpu: dict[str, float] = {}
@@ -67,9 +64,7 @@ def run_stages(data: Path, twin: Path, product_dir: Path, profile: Path | None) 
         profiler = Profiler(interval=0.002)
         profiler.start()
     for name in STAGES:
-        ectx = EpochContext(epoch_id=EPOCH_ID, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
-                            captures=caps, site=ctx.site, config=ctx.config, product_dir=product_dir,
-                            results=dict(results), reference=reference, attempt=1)
+        ectx = replace(epoch, results=dict(results))
         t0, c0 = time.perf_counter(), time.process_time()
         out = fns[name](ectx)
         wall[name], cpu[name] = time.perf_counter() - t0, time.process_time() - c0

@@ -26,6 +26,7 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -55,22 +56,38 @@ def _captures(epoch_dir: Path) -> dict[str, Any]:
     return caps
 
 
-def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None) -> dict[str, Any]:
-    """The configured stages of one epoch, timed; the queue's stage functions on the worker's context."""
+def open_data(data: Path, twin: Path) -> Any:
+    """The ServerContext of the data dir (server.toml written by init_server when missing)."""
     from server.context import ServerContext
-    from server.processing.stage_types import EpochContext, ReferenceInfo
-    from server.processing.stages import resolve_stage
     from server.service import init_server
 
     config = data / "server.toml"
     if not config.exists():
         init_server(data, twin / "site.toml")
-    ctx = ServerContext.open(config)
+    return ServerContext.open(config)
+
+
+def epoch_context(ctx: Any, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None,
+                  product_dir: Path | None = None, results: dict[str, Any] | None = None) -> Any:
+    """The worker's EpochContext of a twin epoch (twin epoch 0 as the reference epoch reference_id)."""
+    from server.processing.stage_types import EpochContext, ReferenceInfo
+
     caps = _captures(twin / "epochs" / f"{twin_epoch:03d}")
     reference = None
     if reference_id is not None:
-        ref_caps = _captures(twin / "epochs" / "000")
-        reference = ReferenceInfo(reference_id, ref_caps, ctx.paths.products / f"epoch-{reference_id:06d}", {})
+        reference = ReferenceInfo(reference_id, _captures(twin / "epochs" / "000"),
+                                  ctx.paths.products / f"epoch-{reference_id:06d}", {})
+    return EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
+                        captures=caps, site=ctx.site, config=ctx.config,
+                        product_dir=product_dir or ctx.paths.products / f"epoch-{epoch_id:06d}",
+                        results=dict(results or {}), reference=reference, attempt=1)
+
+
+def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None) -> dict[str, Any]:
+    """The configured stages of one epoch, timed; the queue's stage functions on the worker's context."""
+    from server.processing.stages import resolve_stage
+
+    ctx = open_data(data, twin)
     product_dir = ctx.paths.products / f"epoch-{epoch_id:06d}"
     if product_dir.exists():
         shutil.rmtree(product_dir)
@@ -85,11 +102,10 @@ def run_epoch(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_
     times: dict[str, float] = {}
     cpu: dict[str, float] = {}  # the process's CPU time (all threads) per stage
     peaks: dict[str, float] = {}  # the process's peak RSS after each stage: the first that raises it set it
+    epoch = epoch_context(ctx, twin, twin_epoch, epoch_id, reference_id, product_dir)  # results set per stage
     t_all = time.perf_counter()
     for name in ctx.config.processing.stages:
-        ectx = EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
-                            captures=caps, site=ctx.site, config=ctx.config, product_dir=product_dir,
-                            results=dict(results), reference=reference, attempt=1)
+        ectx = replace(epoch, results=dict(results))
         t0, c0 = time.perf_counter(), time.process_time()
         out = fns[name](ectx)
         times[name] = time.perf_counter() - t0

@@ -87,25 +87,10 @@ class RssSampler:
 def _context(data: Path, twin: Path, twin_epoch: int, epoch_id: int, reference_id: int | None) -> Any:
     """The worker's EpochContext of a twin epoch in data (server.toml made by init_server when missing)."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from epoch_chain import _captures
+    from epoch_chain import epoch_context, open_data
 
-    from server.context import ServerContext
-    from server.processing.stage_types import EpochContext, ReferenceInfo
-    from server.service import init_server
-
-    config = data / "server.toml"
-    if not config.exists():
-        init_server(data, twin / "site.toml")
-    ctx = ServerContext.open(config)
-    caps = _captures(twin / "epochs" / f"{twin_epoch:03d}")
-    reference = None
-    if reference_id is not None:
-        reference = ReferenceInfo(reference_id, _captures(twin / "epochs" / "000"),
-                                  ctx.paths.products / f"epoch-{reference_id:06d}", {})
-    return ctx, EpochContext(epoch_id=epoch_id, t_utc=min(c.captured_at_utc for c in caps.values()), complete=True,
-                             captures=caps, site=ctx.site, config=ctx.config,
-                             product_dir=ctx.paths.products / f"epoch-{epoch_id:06d}", results={},
-                             reference=reference, attempt=1)
+    ctx = open_data(data, twin)
+    return ctx, epoch_context(ctx, twin, twin_epoch, epoch_id, reference_id)
 
 
 def setup(data: Path, twin: Path) -> dict[str, Any]:
