@@ -263,29 +263,31 @@ def test_the_first_good_epoch_becomes_the_reference_and_status_says_so(tmp_path:
     ctx.close()
 
 
-def test_unknown_stage_names_are_refused_when_the_configuration_is_loaded(tmp_path: Path) -> None:
+def _server_with_stages(tmp_path: Path, stages: str) -> Path:
+    """A server data dir whose server.toml names these stages (a TOML list's inside); its path."""
     make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}").close()
-    text = (tmp_path / "server.toml").read_text()
-    text = text.replace('stages = [\n    "verify",\n]', 'stages = ["verify", "stabilize"]')
-    text = text.replace('stages = ["verify"]', 'stages = ["verify", "stabilize"]')
-    (tmp_path / "server.toml").write_text(text)
-    assert "stabilize" in text
+    config = tmp_path / "server.toml"
+    text = config.read_text()
+    text = text.replace('stages = [\n    "verify",\n]', f"stages = [{stages}]")
+    text = text.replace('stages = ["verify"]', f"stages = [{stages}]")
+    assert f"stages = [{stages}]" in text
+    config.write_text(text)
+    return config
+
+
+def test_unknown_stage_names_are_refused_when_the_configuration_is_loaded(tmp_path: Path) -> None:
+    config = _server_with_stages(tmp_path, '"verify", "stabilize"')
     with pytest.raises(SlopewatchError, match=r"processing.stages\[1\] = 'stabilize': unknown stage; known: .*"
                                               r"'change'.*'stabilise'.*'surface'.*'verify'"):
-        ServerContext.open(tmp_path / "server.toml")
+        ServerContext.open(config)
 
 
 def test_a_worker_imports_its_stages_modules_when_it_starts_not_in_its_first_epoch(tmp_path: Path) -> None:
-    make_server(tmp_path, f"sqlite:///{tmp_path / 's.db'}").close()
-    text = (tmp_path / "server.toml").read_text()
-    text = text.replace('stages = [\n    "verify",\n]', 'stages = ["verify", "surface"]')
-    text = text.replace('stages = ["verify"]', 'stages = ["verify", "surface"]')
-    (tmp_path / "server.toml").write_text(text)
-    assert '"surface"' in text
+    config = _server_with_stages(tmp_path, '"verify", "surface"')
     code = ("import sys\n"
             "from server.context import ServerContext\n"
             "from server.processing.stages import preload_stages\n"
-            f"ctx = ServerContext.open({str(tmp_path / 'server.toml')!r})\n"
+            f"ctx = ServerContext.open({str(config)!r})\n"
             "mod = 'server.processing.photogrammetry'\n"
             "before = mod in sys.modules\n"
             "preload_stages(ctx.config)\n"
